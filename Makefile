@@ -1,0 +1,36 @@
+# Two commands do everything on a fresh machine: `make demo` and `make test`. Each creates the
+# virtual environment (.venv) and installs the project into it the first time, and again only
+# when pyproject.toml changes.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+OUT    ?= out
+
+.PHONY: venv demo test experiment bench clean
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	@rm -f $(VENV)/.installed-*
+	@touch $@
+
+venv: $(STAMP)
+
+# The main job. Until the live system exists: the paper's experiment at demo size, printing the table.
+demo: venv
+	$(VENV)/bin/odvs-agent experiment --size demo --out $(OUT)/demo
+
+test: venv
+	$(PY) -m pytest -q
+
+# The paper-scale experiments behind docs/results.md (about 15-25 minutes on 2 cores).
+experiment: venv
+	$(VENV)/bin/odvs-agent experiment --size paper --out docs
+
+bench: venv
+	$(PY) -m bench.learning_throughput
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache

@@ -1,0 +1,290 @@
+"""One configuration object for the learning problem, and its presets.
+
+Every value SPEC.md marks [ours] is a named field here, with SPEC's value as the default; the
+``paper`` preset is SPEC exactly. Presets are plain ``LearningConfig`` values built by
+``preset(name)``; a TOML file (``load_config``) can start from a preset and override any field.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from simworld.camera import CameraConfig
+from simworld.kinematics import RobotConfig
+
+from .state import StateConfig
+
+
+@dataclass(frozen=True)
+class ActionConfig:
+    """15 actions, index a = 5 * i_v + i_w [paper pairs; ours values]."""
+
+    v_mps: tuple[float, ...] = (0.08, 0.20, 0.50)
+    w_deg_s: tuple[float, ...] = (-60.0, -30.0, 0.0, 30.0, 60.0)
+    dt_s: float = 0.5  # [ours] control step
+
+    def __post_init__(self) -> None:
+        if not self.v_mps or any(v <= 0 for v in self.v_mps):
+            raise ValueError(f"actions.v_mps: need positive speeds, got {self.v_mps!r}")
+        if not self.w_deg_s:
+            raise ValueError("actions.w_deg_s: empty")
+        if not self.dt_s > 0:
+            raise ValueError(f"actions.dt_s: must be > 0, got {self.dt_s!r}")
+
+    @property
+    def n(self) -> int:
+        return len(self.v_mps) * len(self.w_deg_s)
+
+    def pair(self, a: int) -> tuple[float, float]:
+        """(v m/s, w rad/s) of action index a."""
+        iv, iw = divmod(a, len(self.w_deg_s))
+        return self.v_mps[iv], math.radians(self.w_deg_s[iw])
+
+    def speed_level(self, a: int) -> int:
+        """l(v) in 1..3 of action a."""
+        return a // len(self.w_deg_s) + 1
+
+    @property
+    def layout_id(self) -> str:
+        v = ",".join(f"{x:g}" for x in self.v_mps)
+        w = ",".join(f"{x:g}" for x in self.w_deg_s)
+        return f"odvs-actions/1 v={v} w={w} dt={self.dt_s:g}"
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Reward and termination (SPEC section 3)."""
+
+    success: float = 10.0  # [paper]
+    failure: float = -60.0  # [paper] left the view or hit the tripod
+    shaping_scale: float = 0.25  # [ours] r = 0.25 (rho_v + rho_th)
+    level_span: float = 2.0  # [ours] rho_v = 1 - |l(v) - l*(D')| / 2
+    wanted_level: tuple[int, ...] = (1, 1, 2, 2, 3, 3, 3)  # [ours] l* for D4, D8, D12, D30, D60, D120, D240
+    tripod_along_arc: bool = True  # [ours] check the whole step's arc against the tripod
+    max_steps: int = 200  # [ours] timeout: a truncation, not a terminal state
+
+    def __post_init__(self) -> None:
+        if not self.max_steps >= 1:
+            raise ValueError(f"reward.max_steps: must be >= 1, got {self.max_steps!r}")
+
+
+@dataclass(frozen=True)
+class SarsaConfig:
+    """SARSA(lambda) with replacing traces (paper eq. 1)."""
+
+    alpha: float = 0.5  # [paper]
+    gamma: float = 0.95  # [paper]
+    lam: float = 0.02  # [paper]
+    traces: str = "paper"  # "paper": e(s_t,a_t)=1, others decay; "singh-sutton": also clear e(s_t, a != a_t)
+    trace_cutoff: float = 1e-10  # [ours] traces below this are dropped (exact to this tolerance)
+
+    def __post_init__(self) -> None:
+        if not 0 < self.alpha <= 1:
+            raise ValueError(f"sarsa.alpha: must be in (0, 1], got {self.alpha!r}")
+        if not 0 < self.gamma < 1:
+            raise ValueError(f"sarsa.gamma: must be in (0, 1), got {self.gamma!r}")
+        if not 0 <= self.lam <= 1:
+            raise ValueError(f"sarsa.lam: must be in [0, 1], got {self.lam!r}")
+        if self.traces not in ("paper", "singh-sutton"):
+            raise ValueError(f"sarsa.traces: 'paper' or 'singh-sutton', got {self.traces!r}")
+        if not self.trace_cutoff >= 0:
+            raise ValueError(f"sarsa.trace_cutoff: must be >= 0, got {self.trace_cutoff!r}")
+
+
+@dataclass(frozen=True)
+class EpsilonConfig:
+    """eps_n = floor + amplitude * exp(-n / tau), n the global episode index [ours]."""
+
+    floor: float = 0.01
+    amplitude: float = 0.29
+    tau_episodes: float = 4000.0
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.floor <= 1 and 0 <= self.floor + self.amplitude <= 1 and self.amplitude >= 0):
+            raise ValueError(f"epsilon: floor and floor + amplitude must lie in [0, 1], got {self.floor!r}, {self.amplitude!r}")
+        if not self.tau_episodes > 0:
+            raise ValueError(f"epsilon.tau_episodes: must be > 0, got {self.tau_episodes!r}")
+
+    def at(self, n: int) -> float:
+        return self.floor + self.amplitude * math.exp(-n / self.tau_episodes)
+
+
+@dataclass(frozen=True)
+class LemConfig:
+    """Learning from Easy Missions (SPEC section 4)."""
+
+    missions: str = "first"  # "first": S_k = {D, Z_R, Z_T, Theta} (1120); "distance": S_k = {D} (7)
+    delta_t: int = 14  # [paper] episodes per mission before the shift test (re-learning: 1800-2200)
+    cap_factor: int = 10  # [ours] safeguard: at most cap_factor * delta_t episodes per mission
+    zone_order: tuple[int, ...] = (2, 1, 3, 0, 4)  # [ours] Z3, Z2, Z4, Z1, Z5 (0-based), for Z_R and Z_T
+    max_start_tries: int = 20000  # [ours] rejection-sampling bound for a mission's start state
+    skip_empty: bool = True  # [derived] skip missions no configuration can reach
+
+    def __post_init__(self) -> None:
+        if self.missions not in ("first", "distance"):
+            raise ValueError(f"lem.missions: 'first' or 'distance', got {self.missions!r}")
+        if not (isinstance(self.delta_t, int) and self.delta_t >= 1):
+            raise ValueError(f"lem.delta_t: must be an integer >= 1, got {self.delta_t!r}")
+        if not (isinstance(self.cap_factor, int) and self.cap_factor >= 1):
+            raise ValueError(f"lem.cap_factor: must be an integer >= 1, got {self.cap_factor!r}")
+        if not self.max_start_tries >= 1:
+            raise ValueError(f"lem.max_start_tries: must be >= 1, got {self.max_start_tries!r}")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Greedy evaluation and checkpoints [paper: 200 tests; ours: the rest]."""
+
+    tests: int = 200  # [paper]
+    report_tests: int = 2000  # [ours] the figure any "best" choice is made on
+    checkpoint_every: int = 0  # [ours] episodes between learning-curve checkpoints (0: none)
+    checkpoint_tests: int = 500  # [ours] validation episodes per checkpoint
+    keep_best: bool = False  # [ours] re-learning keeps the best-validated table (never ends below its start)
+
+
+@dataclass(frozen=True)
+class AdoptConfig:
+    """How a new agent decides whether a copied table fits its camera [ours]."""
+
+    probe_tests: int = 100  # greedy probe episodes on the new camera before re-learning (counted)
+    min_success: float = 0.5  # below this the copy is judged not to fit
+    try_mirror: bool = True  # also probe the left-right mirrored table (a flipped image)
+
+
+@dataclass(frozen=True)
+class LearningConfig:
+    """Everything one Vision Agent's learning depends on."""
+
+    name: str = "paper"
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    state: StateConfig = field(default_factory=StateConfig)
+    actions: ActionConfig = field(default_factory=ActionConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    sarsa: SarsaConfig = field(default_factory=SarsaConfig)
+    epsilon: EpsilonConfig = field(default_factory=EpsilonConfig)
+    lem: LemConfig = field(default_factory=LemConfig)
+    evaluation: EvalConfig = field(default_factory=EvalConfig)
+    adopt: AdoptConfig = field(default_factory=AdoptConfig)
+
+    def __post_init__(self) -> None:
+        if len(self.reward.wanted_level) != self.state.n_d - 1:
+            raise ValueError(f"reward.wanted_level: need one level per non-terminal distance class "
+                             f"({self.state.n_d - 1}), got {len(self.reward.wanted_level)}")
+        if self.state.r_blind_px != self.camera.r_blind_px or self.state.r_rim_px != self.camera.r_rim_px:
+            raise ValueError("state.zone_edges_px: first and last edge must equal camera.r_blind_px and camera.r_rim_px")
+
+    @property
+    def layout_id(self) -> str:
+        return f"{self.state.layout_id}; {self.actions.layout_id}"
+
+    def with_camera(self, **kw: Any) -> "LearningConfig":
+        return replace(self, camera=replace(self.camera, **kw))
+
+    def with_robot(self, **kw: Any) -> "LearningConfig":
+        return replace(self, robot=replace(self.robot, **kw))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# --- presets ------------------------------------------------------------------------------------
+def _paper() -> LearningConfig:
+    return LearningConfig()
+
+
+def _paper_relearn() -> LearningConfig:
+    # [paper] 7 missions by distance class, Delta_t in [1800, 2200]; [ours] epsilon, keep-best.
+    return LearningConfig(
+        name="paper-relearn",
+        epsilon=EpsilonConfig(floor=0.01, amplitude=0.09, tau_episodes=4000.0),
+        lem=LemConfig(missions="distance", delta_t=2000),
+        evaluation=EvalConfig(checkpoint_every=1000, keep_best=True),
+    )
+
+
+def _short_relearn() -> LearningConfig:
+    # [ours] the same curriculum with a short Delta_t: a copied table needs little re-learning.
+    return LearningConfig(
+        name="short-relearn",
+        epsilon=EpsilonConfig(floor=0.01, amplitude=0.09, tau_episodes=4000.0),
+        lem=LemConfig(missions="distance", delta_t=100, cap_factor=4),
+        evaluation=EvalConfig(checkpoint_every=100, keep_best=True),
+    )
+
+
+PRESETS = {
+    "paper": _paper,
+    "paper-relearn": _paper_relearn,
+    "short-relearn": _short_relearn,
+}
+
+
+def preset(name: str) -> LearningConfig:
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; known: {', '.join(sorted(PRESETS))}") from None
+
+
+# --- TOML ---------------------------------------------------------------------------------------
+_SECTIONS = {f.name: f for f in dataclasses.fields(LearningConfig) if f.name != "name"}
+
+
+def config_from_dict(data: dict, base: LearningConfig | None = None, source: str = "config") -> LearningConfig:
+    """Apply a nested dict (as read from TOML) onto a preset; every unknown key or bad value is an
+    error naming the key. ``preset = "NAME"`` at the top level chooses the base."""
+    data = dict(data)
+    if "preset" in data:
+        base = preset(str(data.pop("preset")))
+    cfg = base or preset("paper")
+    changes: dict[str, Any] = {}
+    if "name" in data:
+        changes["name"] = str(data.pop("name"))
+    for section, values in data.items():
+        if section not in _SECTIONS:
+            raise ValueError(f"{source}: unknown section [{section}]; known: {', '.join(sorted(_SECTIONS))}")
+        if not isinstance(values, dict):
+            raise ValueError(f"{source}: [{section}] must be a table")
+        current = getattr(cfg, section)
+        known = {f.name: f for f in dataclasses.fields(current)}
+        kw = {}
+        for key, value in values.items():
+            if key not in known:
+                raise ValueError(f"{source}: unknown key {section}.{key}; known: {', '.join(sorted(known))}")
+            old = getattr(current, key)
+            if isinstance(old, tuple):
+                if not isinstance(value, list):
+                    raise ValueError(f"{source}: {section}.{key} must be a list")
+                value = tuple(value)
+            elif isinstance(old, bool):
+                if not isinstance(value, bool):
+                    raise ValueError(f"{source}: {section}.{key} must be true or false, got {value!r}")
+            elif isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            elif type(old) is not type(value):
+                raise ValueError(f"{source}: {section}.{key} must be {type(old).__name__}, got {value!r}")
+            kw[key] = value
+        try:
+            changes[section] = replace(current, **kw)
+        except ValueError as e:
+            raise ValueError(f"{source}: {e}") from None
+    try:
+        return replace(cfg, **changes)
+    except ValueError as e:
+        raise ValueError(f"{source}: {e}") from None
+
+
+def load_config(path: str | Path) -> LearningConfig:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such configuration file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: not valid TOML: {e}") from None
+    return config_from_dict(data, source=str(path))

@@ -1,0 +1,82 @@
+"""A plain, readable SARSA(lambda) + LEM learner: the textbook dense formulation.
+
+This is the reference the compiled learner (``agent.kernel`` driven by ``agent.train``) is checked
+against: the same world functions and the same random stream, but every step updates the whole
+table with a dense eligibility matrix E, exactly as equation (1) of the paper reads:
+
+    delta = r + gamma Q(s', a') - Q(s, a)
+    E(s, a) = 1                      (replacing trace; Singh-Sutton also clears E(s, other actions))
+    Q <- Q + alpha delta E           (every entry)
+    E <- gamma lambda E
+
+It is slow (about 10^4 steps per second) and meant to be read and to be compared with, nothing else.
+With ``trace_cutoff = 0`` the compiled learner gives the same Q-table bit for bit.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import kernel as K
+from .config import LearningConfig
+from .lem import missions_for, shift_due
+
+
+def dense_sarsa_episode(Q, E, pose, target, s, P, cfg: LearningConfig, eps, rng):
+    """One learning episode, dense traces. Returns (outcome, steps)."""
+    alpha, gamma, lam = cfg.sarsa.alpha, cfg.sarsa.gamma, cfg.sarsa.lam
+    singh_sutton = cfg.sarsa.traces == "singh-sutton"
+    E[:] = 0.0  # traces reset at each episode start
+    a = K.eps_greedy(Q, s, eps, rng)
+    for t in range(cfg.reward.max_steps):
+        status, r, s_next = K.env_step(pose, a, target[0], target[1], P, rng)
+        if status == K.RUNNING:
+            a_next = K.eps_greedy(Q, s_next, eps, rng)
+            delta = r + gamma * Q[s_next, a_next] - Q[s, a]
+        else:
+            delta = r - Q[s, a]  # terminal: the goal layer and "lost" have no value
+        if singh_sutton:
+            E[s, :] = 0.0
+        E[s, a] = 1.0
+        Q += (alpha * delta) * E
+        E *= gamma * lam
+        if status != K.RUNNING:
+            return status, t + 1
+        s, a = s_next, a_next
+    return K.TIMEOUT, cfg.reward.max_steps
+
+
+def reference_train(cfg: LearningConfig, seed: int, q0=None, max_episodes: int | None = None):
+    """LEM curriculum with dense SARSA(lambda). Returns (Q, episodes, steps)."""
+    P = K.env_params(cfg)
+    Q = np.zeros((cfg.state.n_states, cfg.actions.n)) if q0 is None else np.array(q0, dtype=np.float64)
+    E = np.zeros_like(Q)
+    rng = K.new_rng(seed)
+    start = np.empty(5)
+    delta_t, cap = cfg.lem.delta_t, cfg.lem.cap_factor * cfg.lem.delta_t
+    episodes = steps = 0
+    limit = math.inf if max_episodes is None else max_episodes
+    for m in missions_for(cfg):
+        if not m.reachable and cfg.lem.skip_empty:
+            continue
+        if episodes >= limit:
+            break
+        values = [K.mission_value(Q, m.lo, m.hi)]  # V_k(0), before the mission's first episode
+        t = 0
+        while episodes < limit:
+            s = K.sample_start(P, rng, m.d, m.zr, m.zt, m.theta, cfg.lem.max_start_tries, start)
+            if s < 0:
+                break  # no start state found: the mission is skipped
+            pose = start[:3].copy()
+            eps = cfg.epsilon.floor + cfg.epsilon.amplitude * math.exp(-episodes / cfg.epsilon.tau_episodes)
+            _, n = dense_sarsa_episode(Q, E, pose, start[3:5], s, P, cfg, eps, rng)
+            episodes += 1
+            steps += n
+            t += 1
+            values.append(K.mission_value(Q, m.lo, m.hi))
+            if t >= delta_t and shift_due(values[t], values[t - delta_t], cfg.sarsa.alpha, cfg.sarsa.gamma):
+                break
+            if t >= cap:
+                break
+    return Q, episodes, steps

@@ -1,0 +1,182 @@
+"""Offline training and evaluation of one Vision Agent: SARSA(lambda) + LEM over the simulated world.
+
+``train`` drives the curriculum (which mission, when to checkpoint) in Python and runs the episodes in
+the compiled kernel (``agent.kernel``); ``evaluate`` runs greedy test episodes with learning off.
+
+Seeds: the training stream comes from ``seed``; learning-curve checkpoints use a fixed validation
+stream (``VALIDATION_SEED``) and reported figures a different fixed test stream (``TEST_SEED``), so a
+table chosen on checkpoints is never scored on the episodes it was chosen with, and every policy is
+scored on the same test starts.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from . import kernel as K
+from .config import LearningConfig
+from .lem import Mission, missions_for
+
+TEST_SEED = 0x0D5_2004  # reported figures (paper-style 200 tests are the first 200 of these)
+VALIDATION_SEED = 0x0D5_1001  # checkpoints and "keep best" choices
+
+
+@dataclass
+class EvalResult:
+    tests: int
+    successes: int
+    steps: int
+    outcomes: dict[str, int]
+    first_200_successes: int
+    first_200_tests: int
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.tests if self.tests else 0.0
+
+    @property
+    def success_200(self) -> float:
+        return self.first_200_successes / self.first_200_tests if self.first_200_tests else 0.0
+
+    def to_dict(self) -> dict:
+        return {"tests": self.tests, "successes": self.successes, "success_rate": self.success_rate,
+                "success_200": self.success_200, "steps": self.steps,
+                "mean_steps": self.steps / self.tests if self.tests else 0.0, "outcomes": dict(self.outcomes)}
+
+
+@dataclass
+class Checkpoint:
+    episode: int
+    success: float  # on the validation stream
+
+
+@dataclass
+class TrainResult:
+    q: np.ndarray
+    episodes: int
+    steps: int
+    seconds: float
+    learning_successes: int
+    missions_total: int
+    missions_run: int
+    missions_empty_skipped: int
+    missions_unsampleable: int
+    missions_capped: int
+    curve: list[Checkpoint] = field(default_factory=list)
+    best_episode: int | None = None  # episode of the kept table when keep_best
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return {
+            "episodes": self.episodes, "steps": self.steps, "seconds": self.seconds,
+            "learning_success_rate": self.learning_successes / self.episodes if self.episodes else 0.0,
+            "missions_total": self.missions_total, "missions_run": self.missions_run,
+            "missions_empty_skipped": self.missions_empty_skipped,
+            "missions_unsampleable": self.missions_unsampleable, "missions_capped": self.missions_capped,
+            "best_episode": self.best_episode, "seed": self.seed,
+            "curve": [[c.episode, c.success] for c in self.curve],
+        }
+
+
+def evaluate(q: np.ndarray, cfg: LearningConfig, tests: int | None = None, seed: int = TEST_SEED) -> EvalResult:
+    """Greedy success over ``tests`` test episodes (default: the config's report_tests)."""
+    tests = cfg.evaluation.report_tests if tests is None else int(tests)
+    if tests < 1:
+        raise ValueError(f"tests: must be >= 1, got {tests}")
+    check_table(q, cfg)
+    P = K.env_params(cfg)
+    outcomes = np.zeros(5, dtype=np.int64)
+    first = np.zeros(1, dtype=np.int64)
+    k = min(200, tests)
+    steps = K.evaluate_greedy(np.ascontiguousarray(q, dtype=np.float64), P, tests, seed,
+                              cfg.lem.max_start_tries, outcomes, k, first)
+    named = {K.OUTCOME_NAMES[i]: int(outcomes[i]) for i in range(1, 5)}
+    return EvalResult(tests, named["success"], int(steps), named, int(first[0]), k)
+
+
+def check_table(q: np.ndarray, cfg: LearningConfig) -> None:
+    want = (cfg.state.n_states, cfg.actions.n)
+    if not isinstance(q, np.ndarray) or q.shape != want:
+        raise ValueError(f"Q-table shape {getattr(q, 'shape', None)} does not match the layout {want}")
+
+
+def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
+          max_episodes: int | None = None,
+          on_mission: Callable[[int, int, int], None] | None = None) -> TrainResult:
+    """Learn with SARSA(lambda) + LEM from ``q0`` (zero knowledge when None).
+
+    on_mission(missions_done, missions_total, episodes) is called after every mission (progress bars).
+    max_episodes stops early (for budgets and tests); the curriculum otherwise runs to its end."""
+    t0 = time.perf_counter()
+    P, L = K.env_params(cfg), K.learn_params(cfg)
+    q = np.zeros((cfg.state.n_states, cfg.actions.n)) if q0 is None else np.array(q0, dtype=np.float64, copy=True)
+    check_table(q, cfg)
+    missions = missions_for(cfg)
+    rng = K.new_rng(seed)
+    n_buf = cfg.reward.max_steps + 2
+    tr_s, tr_a, tr_e = np.zeros(n_buf, np.int64), np.zeros(n_buf, np.int64), np.zeros(n_buf)
+    delta_t = cfg.lem.delta_t
+    cap = cfg.lem.cap_factor * delta_t
+    eps = cfg.epsilon
+    ev = cfg.evaluation
+    stats = np.zeros(4)
+    progress = np.zeros(2, dtype=np.int64)
+    hist = np.zeros(delta_t + 1)
+    limit = max_episodes if max_episodes is not None else np.iinfo(np.int64).max
+    every = ev.checkpoint_every
+    curve: list[Checkpoint] = []
+    best = {"success": -1.0, "q": None, "episode": None}
+
+    def checkpoint() -> None:
+        r = evaluate(q, cfg, ev.checkpoint_tests, VALIDATION_SEED)
+        curve.append(Checkpoint(int(progress[1]), r.success_rate))
+        if ev.keep_best and r.success_rate > best["success"]:
+            best.update(success=r.success_rate, q=q.copy(), episode=int(progress[1]))
+
+    if every or ev.keep_best:
+        checkpoint()
+    next_ck = every if every else None
+    counts = {"run": 0, "empty": 0, "unsampleable": 0, "capped": 0}
+    reachable = [m for m in missions if m.reachable or not cfg.lem.skip_empty]
+    counts["empty"] = len(missions) - len(reachable)
+    for done, m in enumerate(reachable):
+        if progress[1] >= limit:
+            break
+        progress[0] = 0
+        hist[0] = K.mission_value(q, m.lo, m.hi)
+        want = np.array(m.wanted, dtype=np.int64)
+        while True:
+            budget = limit - int(progress[1])
+            if next_ck is not None:
+                budget = min(budget, next_ck - int(progress[1]))
+            code = K.lem_chunk(q, P, L, want, m.lo, m.hi, delta_t, cap, hist, progress, budget,
+                               eps.floor, eps.amplitude, eps.tau_episodes, cfg.lem.max_start_tries,
+                               rng, tr_s, tr_a, tr_e, stats)
+            if next_ck is not None and progress[1] >= next_ck:
+                checkpoint()
+                next_ck += every
+            if code != 0 or progress[1] >= limit:
+                break
+        counts["run"] += code in (1, 2)
+        counts["capped"] += code == 2
+        counts["unsampleable"] += code == 3
+        if on_mission is not None:
+            on_mission(done + 1, len(reachable), int(progress[1]))
+    if every and (not curve or curve[-1].episode != progress[1]):
+        checkpoint()
+    final_q = q
+    best_episode = None
+    if ev.keep_best and best["q"] is not None:
+        final_q, best_episode = best["q"], best["episode"]
+    return TrainResult(
+        q=final_q, episodes=int(progress[1]), steps=int(stats[1]), seconds=time.perf_counter() - t0,
+        learning_successes=int(stats[2]), missions_total=len(missions), missions_run=counts["run"],
+        missions_empty_skipped=counts["empty"], missions_unsampleable=counts["unsampleable"],
+        missions_capped=counts["capped"], curve=curve, best_episode=best_episode, seed=seed,
+    )
+
+
+__all__ = ["train", "evaluate", "TrainResult", "EvalResult", "Checkpoint", "Mission", "TEST_SEED", "VALIDATION_SEED"]

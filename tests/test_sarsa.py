@@ -1,0 +1,93 @@
+"""SARSA(lambda) with replacing traces: a hand-worked example, the dense formulation, a golden table."""
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent import kernel as K
+from agent.config import preset
+from agent.reference import reference_train
+from agent.train import train
+
+GOLDEN = Path(__file__).parent / "data" / "golden_q_paper_seed7_60ep.json"
+
+
+def _traces(n=8):
+    return np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(n)
+
+
+@pytest.mark.parametrize("singh_sutton,q00", [(False, 0.71875), (True, 0.75)])
+def test_replacing_traces_hand_worked(singh_sutton, q00):
+    # alpha = 0.5, gamma = lambda = 0.5, so gamma*lambda = 0.25.
+    L = K.LearnParams(0.5, 0.5, 0.5, singh_sutton, 0.0)
+    Q = np.zeros((3, 2))
+    ts, ta, te = _traces()
+    n = K.trace_update(Q, 0, 0, 1.0, L, 0.25, ts, ta, te, 0)   # step 1: (s0, a0), delta = 1
+    assert Q[0, 0] == 0.5 and n == 1 and te[0] == 0.25
+    n = K.trace_update(Q, 1, 1, 2.0, L, 0.25, ts, ta, te, n)   # step 2: (s1, a1), delta = 2
+    assert Q[0, 0] == 0.5 + 0.5 * 2 * 0.25 == 0.75
+    assert Q[1, 1] == 1.0
+    n = K.trace_update(Q, 0, 1, -1.0, L, 0.25, ts, ta, te, n)  # step 3: back to s0, other action
+    # paper variant: e(s0, a0) = 0.0625 still decays and takes 0.5 * -1 * 0.0625;
+    # Singh-Sutton: visiting s0 clears e(s0, a0), so Q(s0, a0) stays 0.75.
+    assert Q[0, 0] == q00
+    assert Q[1, 1] == 1.0 - 0.5 * 0.25 == 0.875
+    assert Q[0, 1] == -0.5
+
+
+def test_replacing_trace_resets_to_one_not_accumulates():
+    L = K.LearnParams(1.0, 0.5, 1.0, False, 0.0)
+    Q = np.zeros((2, 2))
+    ts, ta, te = _traces()
+    n = K.trace_update(Q, 0, 0, 0.0, L, 0.5, ts, ta, te, 0)
+    n = K.trace_update(Q, 0, 0, 1.0, L, 0.5, ts, ta, te, n)  # revisit: e = 1, not 1.5
+    assert n == 1 and Q[0, 0] == 1.0
+
+
+def test_cutoff_drops_small_traces():
+    L = K.LearnParams(0.5, 0.95, 0.02, False, 1e-4)
+    Q = np.zeros((10, 2))
+    ts, ta, te = _traces()
+    n = 0
+    for s in range(5):
+        n = K.trace_update(Q, s, 0, 1.0, L, 0.95 * 0.02, ts, ta, te, n)
+    assert n == 2  # 0.019^3 < 1e-4: only the last two traces survive
+
+
+@pytest.mark.parametrize("traces", ["paper", "singh-sutton"])
+def test_sparse_learning_equals_dense_formulation(traces):
+    cfg = preset("paper")
+    cfg = replace(cfg, sarsa=replace(cfg.sarsa, trace_cutoff=0.0, traces=traces),
+                  lem=replace(cfg.lem, delta_t=3, cap_factor=2))
+    q_ref, episodes, steps = reference_train(cfg, 5, max_episodes=150)
+    fast = train(cfg, 5, max_episodes=150)
+    assert (fast.episodes, fast.steps) == (episodes, steps)
+    assert np.array_equal(fast.q, q_ref)  # bit for bit
+    assert np.count_nonzero(q_ref) > 100
+
+
+def test_default_cutoff_is_exact_to_tolerance():
+    cfg = preset("paper")
+    exact = replace(cfg, sarsa=replace(cfg.sarsa, trace_cutoff=0.0))
+    a = train(exact, 3, max_episodes=200)
+    b = train(cfg, 3, max_episodes=200)
+    assert np.abs(a.q - b.q).max() < 1e-6
+
+
+def golden_run():
+    return train(preset("paper"), 7, max_episodes=60)
+
+
+def test_golden_q_table_after_seeded_short_run():
+    """Regression guard: a seeded 60-episode run of the paper preset. The stored table was
+    produced by this run and checked against the dense reference (test above) when it was made;
+    regenerate with `python tests/data/make_golden.py` only after a deliberate change of the
+    world, the sampler or the learner."""
+    got = golden_run()
+    want = json.loads(GOLDEN.read_text())
+    assert got.episodes == want["episodes"] and got.steps == want["steps"]
+    idx = np.array(want["rows"]), np.array(want["cols"])
+    assert np.count_nonzero(got.q) == len(want["values"])
+    np.testing.assert_allclose(got.q[idx], want["values"], rtol=0, atol=1e-12)
