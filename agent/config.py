@@ -48,6 +48,14 @@ class ActionConfig:
         """l(v) in 1..3 of action a."""
         return a // len(self.w_deg_s) + 1
 
+    def mirror_actions(self) -> list[int]:
+        """The action that does the mirror image of action a: same speed, opposite jog."""
+        w = self.w_deg_s
+        if tuple(-x for x in reversed(w)) != tuple(w):
+            raise ValueError(f"actions.w_deg_s {w!r} is not symmetric about 0: actions have no mirror image")
+        n_w = len(w)
+        return [(a // n_w) * n_w + (n_w - 1 - a % n_w) for a in range(self.n)]
+
     @property
     def layout_id(self) -> str:
         v = ",".join(f"{x:g}" for x in self.v_mps)
@@ -81,6 +89,9 @@ class SarsaConfig:
     lam: float = 0.02  # [paper]
     traces: str = "paper"  # "paper": e(s_t,a_t)=1, others decay; "singh-sutton": also clear e(s_t, a != a_t)
     trace_cutoff: float = 1e-10  # [ours] traces below this are dropped (exact to this tolerance)
+    # [ours, beyond the paper] the world is symmetric under a left-right reflection, so Q(s, a) and
+    # Q(M s, M a) (mirrored angles, opposite jog) are one value: every update goes to both.
+    mirror_sharing: bool = False
 
     def __post_init__(self) -> None:
         if not 0 < self.alpha <= 1:
@@ -123,6 +134,10 @@ class LemConfig:
     zone_order: tuple[int, ...] = (2, 1, 3, 0, 4)  # [ours] Z3, Z2, Z4, Z1, Z5 (0-based), for Z_R and Z_T
     max_start_tries: int = 20000  # [ours] rejection-sampling bound for a mission's start state
     skip_empty: bool = True  # [derived] skip missions no configuration can reach
+    # [ours, beyond the paper] after the curriculum, this many episodes from the test distribution
+    # (random target and start), learning with polish_alpha; 0 (the paper) turns it off.
+    polish_episodes: int = 0
+    polish_alpha: float = 0.5
 
     def __post_init__(self) -> None:
         if self.missions not in ("first", "distance"):
@@ -131,6 +146,10 @@ class LemConfig:
             raise ValueError(f"lem.delta_t: must be an integer >= 1, got {self.delta_t!r}")
         if not (isinstance(self.cap_factor, int) and self.cap_factor >= 1):
             raise ValueError(f"lem.cap_factor: must be an integer >= 1, got {self.cap_factor!r}")
+        if not (isinstance(self.polish_episodes, int) and self.polish_episodes >= 0):
+            raise ValueError(f"lem.polish_episodes: must be an integer >= 0, got {self.polish_episodes!r}")
+        if not 0 < self.polish_alpha <= 1:
+            raise ValueError(f"lem.polish_alpha: must be in (0, 1], got {self.polish_alpha!r}")
         if not self.max_start_tries >= 1:
             raise ValueError(f"lem.max_start_tries: must be >= 1, got {self.max_start_tries!r}")
 
@@ -144,6 +163,9 @@ class EvalConfig:
     checkpoint_every: int = 0  # [ours] episodes between learning-curve checkpoints (0: none)
     checkpoint_tests: int = 500  # [ours] validation episodes per checkpoint
     keep_best: bool = False  # [ours] re-learning keeps the best-validated table (never ends below its start)
+    # [ours] a later table replaces the kept one only when its validation success is higher by more
+    # than this (about one standard error of 2000 validation episodes), so noise cannot demote a good start.
+    keep_best_margin: float = 0.005
 
 
 @dataclass(frozen=True)
@@ -203,7 +225,7 @@ def _paper_relearn() -> LearningConfig:
         name="paper-relearn",
         epsilon=EpsilonConfig(floor=0.01, amplitude=0.09, tau_episodes=4000.0),
         lem=LemConfig(missions="distance", delta_t=2000),
-        evaluation=EvalConfig(checkpoint_every=1000, keep_best=True),
+        evaluation=EvalConfig(checkpoint_every=1000, checkpoint_tests=2000, keep_best=True),
     )
 
 
@@ -213,7 +235,7 @@ def _short_relearn() -> LearningConfig:
         name="short-relearn",
         epsilon=EpsilonConfig(floor=0.01, amplitude=0.09, tau_episodes=4000.0),
         lem=LemConfig(missions="distance", delta_t=100, cap_factor=4),
-        evaluation=EvalConfig(checkpoint_every=100, keep_best=True),
+        evaluation=EvalConfig(checkpoint_every=100, checkpoint_tests=2000, keep_best=True),
     )
 
 

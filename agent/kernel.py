@@ -45,7 +45,8 @@ EnvParams = namedtuple("EnvParams", [
     "tripod_along_arc", "max_steps",
 ])
 
-LearnParams = namedtuple("LearnParams", ["alpha", "gamma", "lam", "singh_sutton", "trace_cutoff"])
+LearnParams = namedtuple("LearnParams", ["alpha", "gamma", "lam", "singh_sutton", "trace_cutoff",
+                                         "mirror", "twin_s", "twin_a"])
 
 
 def env_params(cfg) -> EnvParams:
@@ -71,8 +72,14 @@ def env_params(cfg) -> EnvParams:
 
 def learn_params(cfg) -> LearnParams:
     s = cfg.sarsa
+    if s.mirror_sharing:
+        twin_s = cfg.state.mirror_states().astype(np.int64)
+        twin_a = np.array(cfg.actions.mirror_actions(), dtype=np.int64)
+    else:
+        twin_s = np.zeros(1, dtype=np.int64)
+        twin_a = np.zeros(1, dtype=np.int64)
     return LearnParams(float(s.alpha), float(s.gamma), float(s.lam), s.traces == "singh-sutton",
-                       float(s.trace_cutoff))
+                       float(s.trace_cutoff), bool(s.mirror_sharing), twin_s, twin_a)
 
 
 # --- random numbers ------------------------------------------------------------------------------
@@ -362,7 +369,14 @@ def trace_update(Q, s, a, delta, L, gl, tr_s, tr_a, tr_e, n):
     j = 0
     for i in range(n):
         e = tr_e[i]
-        Q[tr_s[i], tr_a[i]] += ad * e
+        si = tr_s[i]
+        ai = tr_a[i]
+        Q[si, ai] += ad * e
+        if L.mirror:
+            ms = L.twin_s[si]
+            ma = L.twin_a[ai]
+            if ms != si or ma != ai:
+                Q[ms, ma] += ad * e
         e *= gl
         if e > L.trace_cutoff:
             tr_s[j] = tr_s[i]

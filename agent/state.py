@@ -17,6 +17,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class StateConfig:
@@ -117,6 +119,15 @@ class StateConfig:
         index, zt = divmod(index, self.n_target_zones)
         d, zr = divmod(index, self.n_zones)
         return d, zr, zt, th, ph
+
+    def mirror_states(self) -> np.ndarray:
+        """M[s]: the state of the left-right mirror image of a configuration in state s. Distances
+        and zones stay, both image angles change sign (sectors are symmetric about 0)."""
+        idx = np.arange(self.n_states).reshape(self.n_d, self.n_zones, self.n_target_zones,
+                                               self.theta_sectors, self.phi_sectors)
+        th = (-np.arange(self.theta_sectors)) % self.theta_sectors
+        ph = (-np.arange(self.phi_sectors)) % self.phi_sectors
+        return np.ascontiguousarray(idx[:, :, :, th][:, :, :, :, ph].reshape(-1))
 
     def describe(self, index: int) -> str:
         d, zr, zt, th, ph = self.decode(index)

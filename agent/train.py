@@ -133,7 +133,7 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
     def checkpoint() -> None:
         r = evaluate(q, cfg, ev.checkpoint_tests, VALIDATION_SEED)
         curve.append(Checkpoint(int(progress[1]), r.success_rate))
-        if ev.keep_best and r.success_rate > best["success"]:
+        if ev.keep_best and (best["q"] is None or r.success_rate > best["success"] + ev.keep_best_margin):
             best.update(success=r.success_rate, q=q.copy(), episode=int(progress[1]))
 
     if every or ev.keep_best:
@@ -165,6 +165,25 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
         counts["unsampleable"] += code == 3
         if on_mission is not None:
             on_mission(done + 1, len(reachable), int(progress[1]))
+    if cfg.lem.polish_episodes and progress[1] < limit:
+        # Polish: episodes from the test distribution over every state, no shift rule.
+        n = min(cfg.lem.polish_episodes, limit - int(progress[1]))
+        L_polish = L._replace(alpha=cfg.lem.polish_alpha)
+        free = np.full(4, -1, dtype=np.int64)
+        lo, hi = cfg.state.per_d, cfg.state.n_states
+        polish_hist = np.zeros(n + 2)
+        progress[0] = 0
+        end = int(progress[1]) + n
+        while progress[1] < end:
+            budget = end - int(progress[1])
+            if next_ck is not None:
+                budget = min(budget, next_ck - int(progress[1]))
+            K.lem_chunk(q, P, L_polish, free, lo, hi, n + 1, n, polish_hist, progress, budget,
+                        eps.floor, eps.amplitude, eps.tau_episodes, cfg.lem.max_start_tries,
+                        rng, tr_s, tr_a, tr_e, stats)
+            if next_ck is not None and progress[1] >= next_ck:
+                checkpoint()
+                next_ck += every
     if every and (not curve or curve[-1].episode != progress[1]):
         checkpoint()
     final_q = q

@@ -19,7 +19,8 @@ What is compared (environment steps per second of learning, and the wall time of
                      this row is the gain of the sparse traces alone; this row vs row 2 is the gain of
                      compiling alone.
 4. env step only     ``agent.kernel.env_step`` in a compiled loop with random actions and no learning
-                     (episode restarts included): the ceiling any learner on this world can reach.
+                     (episode restarts included): context, what the world alone costs per step.
+                     Not a strict ceiling: a random policy's episodes and starts differ from training's.
 
 Why the comparison is fair: every learner calls the same compiled world functions
 (``agent.kernel.sample_start``, ``env_step``, ``eps_greedy``, ``mission_value``), draws from the same
@@ -28,9 +29,10 @@ LEM curriculum (``agent.lem.missions_for``, the same shift test and cap). Given 
 therefore run the same episodes: the "agreement" lines check it by running ours over each baseline's
 episode prefix and comparing step counts and Q-tables (with ``trace_cutoff = 0`` ours is bit for bit
 the dense update). The dense baselines are too slow for a whole training (~10^6 steps), so they run a
-prefix of the same curriculum for a fixed time budget; their per-step cost does not depend on where in
-the curriculum a step falls (the dense update costs the same for every step), and the whole-training
-time shown for them is that rate applied to ours' step count (marked "est.").
+prefix of the same curriculum for a wall-time budget (``--seconds``; the reference learner takes an
+episode count, chosen from a short probe of its rate so that it runs about that long). Their per-step
+cost does not depend on where in the curriculum a step falls (the dense update costs the same on every
+step), and the whole-training time shown for them is that rate applied to ours' step count ("est.").
 
 One core: nothing here starts a thread (no ``parallel=True`` kernel, no BLAS call); when run as a script,
 numba's and the BLAS/OpenMP thread pools are also capped at 1 before they load. The measured ratio of
@@ -85,7 +87,8 @@ def dense_sarsa_episode(Q, E, pose, tu, tv, s, P, L, eps, rng):
     Q and E (one fused pass). Same world calls and random draws in the same order. Returns
     (outcome, steps, return)."""
     gl = L.gamma * L.lam
-    n_s, n_a = Q.shape
+    q = Q.reshape(Q.size)  # flat views: one contiguous loop vectorises better than two nested
+    e = E.reshape(E.size)
     E[:, :] = 0.0  # traces reset at every episode start
     ret = 0.0
     a = K.eps_greedy(Q, s, eps, rng)
@@ -102,10 +105,9 @@ def dense_sarsa_episode(Q, E, pose, tu, tv, s, P, L, eps, rng):
             E[s, :] = 0.0
         E[s, a] = 1.0
         ad = L.alpha * delta
-        for i in range(n_s):
-            for j in range(n_a):
-                Q[i, j] += ad * E[i, j]
-                E[i, j] *= gl
+        for i in range(q.size):
+            q[i] += ad * e[i]
+            e[i] *= gl
         if status != K.RUNNING:
             return status, t + 1, ret
         s = s2
@@ -148,10 +150,11 @@ def dense_lem_chunk(Q, E, P, L, mission, lo, hi, delta_t, cap, hist, progress, b
 
 
 def dense_compiled_train(cfg: LearningConfig, seed: int, max_episodes: int | None = None,
-                         seconds: float | None = None, chunk: int = 16):
+                         seconds: float | None = None, chunk: int = 16, trace: list | None = None):
     """The LEM curriculum exactly as ``agent.train.train`` drives it, with dense traces. Stops after
     ``max_episodes`` episodes or once ``seconds`` of wall time have passed (checked every ``chunk``
-    episodes). Returns (Q, episodes, steps)."""
+    episodes). ``trace`` (a list) receives (episodes, steps) so far after every chunk. Returns
+    (Q, episodes, steps)."""
     P, L = K.env_params(cfg), K.learn_params(cfg)
     Q = np.zeros((cfg.state.n_states, cfg.actions.n))
     E = np.zeros_like(Q)
@@ -177,6 +180,8 @@ def dense_compiled_train(cfg: LearningConfig, seed: int, max_episodes: int | Non
             code = dense_lem_chunk(Q, E, P, L, want, m.lo, m.hi, delta_t, cap, hist, progress, budget,
                                    eps.floor, eps.amplitude, eps.tau_episodes, cfg.lem.max_start_tries,
                                    rng, stats)
+            if trace is not None:
+                trace.append((int(progress[1]), int(stats[1])))
             if code != 0 or progress[1] >= limit or time.perf_counter() >= deadline:
                 break
     return Q, int(progress[1]), int(stats[1])
@@ -312,11 +317,26 @@ def run(seconds: float = 15.0, seeds: int = 3, repeats: int = 2, quick: bool = F
                med_train, False,
                f"median of {len(runs)} {'300-episode prefixes' if quick else 'whole trainings'}")
 
-    # 2. dense numpy (the reference learner): calibrate the episode count on a probe, then run.
+    # 2. dense compiled (this file), for the wall-time budget; its (episodes, steps) trace tells how many
+    #    steps any prefix of the curriculum holds (every learner runs the same episodes).
+    prefix: list[tuple[int, int]] = []
+    with Clock() as c:
+        q_dense, ep_dense, st_dense = dense_compiled_train(cfg, seed_list[0], seconds=seconds, trace=prefix)
+    account(c)
+    rate = st_dense / c.wall
+    dense_row = Row("dense_compiled", "dense traces, compiled (numba, this bench)", st_dense, ep_dense, c.wall,
+                    rate, whole_steps / rate, True, f"first {ep_dense} episodes of the curriculum")
+
+    # 3. dense numpy (the reference learner, which takes an episode count): its rate on a probe gives
+    #    the steps it can do in the budget, the prefix trace the episode count holding that many steps.
     probe = 5 if quick else 200
     with Clock() as c:
-        reference_train(cfg, seed_list[0], max_episodes=probe)
-    n_numpy = max(probe, int(round(probe * seconds / max(c.wall, 1e-9))))
+        _, _, st_probe = reference_train(cfg, seed_list[0], max_episodes=probe)
+    want_steps = st_probe / max(c.wall, 1e-9) * seconds
+    n_numpy = next((e for e, st in prefix if st >= want_steps), None)
+    if n_numpy is None:  # beyond the compiled run: extrapolate at its mean episode length
+        n_numpy = int(ep_dense * want_steps / max(st_dense, 1))
+    n_numpy = max(probe, n_numpy)
     with Clock() as c:
         q_numpy, ep_numpy, st_numpy = reference_train(cfg, seed_list[0], max_episodes=n_numpy)
     account(c)
@@ -324,23 +344,16 @@ def run(seconds: float = 15.0, seeds: int = 3, repeats: int = 2, quick: bool = F
     numpy_row = Row("dense_numpy", "dense traces, numpy (agent.reference)", st_numpy, ep_numpy, c.wall, rate,
                     whole_steps / rate, True, f"first {ep_numpy} episodes of the curriculum")
 
-    # 3. dense compiled (this file), for the same wall-time budget.
-    with Clock() as c:
-        q_dense, ep_dense, st_dense = dense_compiled_train(cfg, seed_list[0], seconds=seconds)
-    account(c)
-    rate = st_dense / c.wall
-    dense_row = Row("dense_compiled", "dense traces, compiled (numba, this bench)", st_dense, ep_dense, c.wall,
-                    rate, whole_steps / rate, True, f"first {ep_dense} episodes of the curriculum")
-
     # 4. the world alone.
     P = K.env_params(cfg)
     rng = K.new_rng(seed_list[0])
-    env_budget = max(0.05, seconds / 5)
+    per_call = 20_000 if quick else 200_000
     env_steps = env_eps = 0
     with Clock() as c:
-        while c._w + env_budget > time.perf_counter():
-            env_eps += env_loop(P, rng, 200_000 if not quick else 20_000, cfg.lem.max_start_tries)
-            env_steps += 200_000 if not quick else 20_000
+        deadline = time.perf_counter() + max(0.05, seconds / 5)
+        while time.perf_counter() < deadline:
+            env_eps += env_loop(P, rng, per_call, cfg.lem.max_start_tries)
+            env_steps += per_call
     account(c)
     env_row = Row("env_only", "env step only, compiled (random actions, no learning)", env_steps, env_eps,
                   c.wall, env_steps / c.wall, 0.0, True, "context: the world's own cost")

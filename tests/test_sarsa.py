@@ -11,6 +11,7 @@ from agent.config import preset
 from agent.reference import reference_train
 from agent.train import train
 
+NO_TWIN = np.zeros(1, dtype=np.int64)
 GOLDEN = Path(__file__).parent / "data" / "golden_q_paper_seed7_60ep.json"
 
 
@@ -21,7 +22,7 @@ def _traces(n=8):
 @pytest.mark.parametrize("singh_sutton,q00", [(False, 0.71875), (True, 0.75)])
 def test_replacing_traces_hand_worked(singh_sutton, q00):
     # alpha = 0.5, gamma = lambda = 0.5, so gamma*lambda = 0.25.
-    L = K.LearnParams(0.5, 0.5, 0.5, singh_sutton, 0.0)
+    L = K.LearnParams(0.5, 0.5, 0.5, singh_sutton, 0.0, False, NO_TWIN, NO_TWIN)
     Q = np.zeros((3, 2))
     ts, ta, te = _traces()
     n = K.trace_update(Q, 0, 0, 1.0, L, 0.25, ts, ta, te, 0)   # step 1: (s0, a0), delta = 1
@@ -38,7 +39,7 @@ def test_replacing_traces_hand_worked(singh_sutton, q00):
 
 
 def test_replacing_trace_resets_to_one_not_accumulates():
-    L = K.LearnParams(1.0, 0.5, 1.0, False, 0.0)
+    L = K.LearnParams(1.0, 0.5, 1.0, False, 0.0, False, NO_TWIN, NO_TWIN)
     Q = np.zeros((2, 2))
     ts, ta, te = _traces()
     n = K.trace_update(Q, 0, 0, 0.0, L, 0.5, ts, ta, te, 0)
@@ -47,7 +48,7 @@ def test_replacing_trace_resets_to_one_not_accumulates():
 
 
 def test_cutoff_drops_small_traces():
-    L = K.LearnParams(0.5, 0.95, 0.02, False, 1e-4)
+    L = K.LearnParams(0.5, 0.95, 0.02, False, 1e-4, False, NO_TWIN, NO_TWIN)
     Q = np.zeros((10, 2))
     ts, ta, te = _traces()
     n = 0

@@ -1,0 +1,288 @@
+"""``odvs-agent``: the Vision Agent's command line.
+
+    odvs-agent train      learn from zero (or from --init FILE) on one camera, save a policy file
+    odvs-agent evaluate   greedy success of a policy file on a camera
+    odvs-agent transfer   copy a policy to another camera or robot (SPEC section 6) and re-learn
+    odvs-agent experiment the paper's experiments: results.json, results.md, figures
+    odvs-agent show       the header of a policy file
+
+Every command takes --json for scripting (one JSON object on stdout); progress goes to stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import replace
+from pathlib import Path
+
+from .config import PRESETS, LearningConfig, load_config, preset
+
+EXIT_USAGE = 2
+EXIT_BAD_INPUT = 3
+
+
+# --- helpers shared by the commands -----------------------------------------------------------------
+def _config(args, default_preset: str = "paper") -> LearningConfig:
+    cfg = load_config(args.config) if getattr(args, "config", None) else preset(args.preset or default_preset)
+    if getattr(args, "scenario", None):
+        from .transfer import scenario_config
+        cfg = scenario_config(cfg, args.scenario)
+    cam = {k: v for k, v in (("height_m", args.height), ("xi", args.xi), ("g_px", args.g),
+                             ("mirrored", True if args.mirrored else None)) if v is not None}
+    rob = {k: v for k, v in (("linear_gain", args.linear_gain), ("angular_gain", args.angular_gain),
+                             ("noise", True if args.noise else None)) if v is not None}
+    if cam:
+        cfg = cfg.with_camera(**cam)
+    if rob:
+        cfg = cfg.with_robot(**rob)
+    return cfg
+
+
+def _add_world_options(p: argparse.ArgumentParser, presets: bool = True) -> None:
+    if presets:
+        p.add_argument("--preset", choices=sorted(PRESETS), help="learning preset (default: paper)")
+        p.add_argument("--config", metavar="TOML", help="configuration file (overrides --preset)")
+    g = p.add_argument_group("camera and robot (default: the first agent's, 1.8 m)")
+    from .transfer import SCENARIOS
+    g.add_argument("--scenario", choices=list(SCENARIOS), help="a camera/robot of SPEC section 6")
+    g.add_argument("--height", type=float, metavar="M", help="camera height above the floor (m)")
+    g.add_argument("--xi", type=float, help="mirror parameter xi")
+    g.add_argument("--g", type=float, metavar="PX", help="mirror scale g (px)")
+    g.add_argument("--mirrored", action="store_true", help="image flipped left-right")
+    g.add_argument("--linear-gain", type=float, help="robot's real v / commanded v")
+    g.add_argument("--angular-gain", type=float, help="robot's real w / commanded w")
+    g.add_argument("--noise", action="store_true", help="actuation noise on")
+
+
+def _emit(args, data: dict, lines: list[str]) -> None:
+    if args.json:
+        print(json.dumps(data, sort_keys=True))
+    else:
+        print("\n".join(lines))
+
+
+@contextmanager
+def _mission_progress(label: str, enabled: bool = True):
+    """A progress bar over LEM missions on stderr; yields the trainer's on_mission callback."""
+    if not enabled or not sys.stderr.isatty():
+        yield None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    with Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("missions"),
+                  TextColumn("{task.fields[episodes]} episodes"), TimeElapsedColumn(),
+                  console=Console(stderr=True), transient=True) as prog:
+        task = prog.add_task(label, total=None, episodes=0)
+
+        def on_mission(done, total, episodes):
+            prog.update(task, completed=done, total=total, episodes=episodes)
+
+        yield on_mission
+
+
+def _record(q, cfg: LearningConfig, *, episodes, episodes_total, success, tests, seed, parent=None,
+            lineage=(), notes=None):
+    from protocol.policy_record import make_record
+    return make_record(q, cfg.layout_id, parent=parent, lineage=tuple(lineage), episodes=episodes,
+                       episodes_total=episodes_total, success=success, success_tests=tests,
+                       camera_height_m=cfg.camera.height_m, preset=cfg.name, seed=seed,
+                       notes=notes or {})
+
+
+def _world(cfg: LearningConfig) -> dict:
+    c, r = cfg.camera, cfg.robot
+    return {"height_m": c.height_m, "xi": c.xi, "g_px": c.g_px, "mirrored": c.mirrored,
+            "linear_gain": r.linear_gain, "angular_gain": r.angular_gain, "noise": r.noise}
+
+
+# --- commands ---------------------------------------------------------------------------------------
+def cmd_train(args) -> int:
+    from .policy_file import load_policy, save_policy
+    from .train import evaluate, train
+    cfg = _config(args)
+    q0, parent, lineage, prior = None, None, (), 0
+    if args.init:
+        src = load_policy(args.init, expected_layout=cfg.layout_id)
+        q0, parent, lineage, prior = src.q, src.policy_id, src.lineage + (src.policy_id,), src.episodes_total
+    with _mission_progress(f"train {cfg.name}", not args.json) as cb:
+        tr = train(cfg, args.seed, q0=q0, max_episodes=args.max_episodes, on_mission=cb)
+    ev = evaluate(tr.q, cfg, args.tests)
+    data = {"command": "train", "preset": cfg.name, "seed": args.seed, **_world(cfg),
+            "episodes": tr.episodes, "steps": tr.steps, "seconds": round(tr.seconds, 4),
+            "steps_per_second": round(tr.steps / tr.seconds) if tr.seconds else None,
+            "success_rate": ev.success_rate, "tests": ev.tests, "success_200": ev.success_200,
+            "outcomes": ev.outcomes, "missions_total": tr.missions_total, "missions_run": tr.missions_run,
+            "missions_empty_skipped": tr.missions_empty_skipped,
+            "missions_unsampleable": tr.missions_unsampleable, "missions_capped": tr.missions_capped}
+    lines = [
+        f"trained preset={cfg.name} camera={cfg.camera.height_m:g} m seed={args.seed}: {tr.episodes} episodes, "
+        f"{tr.steps} steps in {tr.seconds:.2f} s ({tr.steps / max(tr.seconds, 1e-9):,.0f} steps/s)",
+        f"missions: {tr.missions_total} ({tr.missions_empty_skipped} empty skipped, "
+        f"{tr.missions_unsampleable} unsampleable, {tr.missions_capped} ended by the safeguard cap)",
+        f"greedy success: {ev.success_rate:.1%} on {ev.tests} tests (first {min(200, ev.tests)}: {ev.success_200:.1%}); "
+        f"failures: {ev.outcomes['left_view']} left the view, {ev.outcomes['hit_tripod']} hit the tripod, "
+        f"{ev.outcomes['timeout']} timed out",
+    ]
+    if args.out:
+        rec = _record(tr.q, cfg, episodes=tr.episodes, episodes_total=prior + tr.episodes,
+                      success=ev.success_rate, tests=ev.tests, seed=args.seed, parent=parent, lineage=lineage)
+        save_policy(args.out, rec)
+        data.update(out=str(args.out), policy_id=rec.policy_id)
+        lines.append(f"wrote {args.out} ({rec.policy_id[:19]}...)")
+    _emit(args, data, lines)
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .policy_file import load_policy
+    from .train import evaluate
+    cfg = _config(args)
+    rec = load_policy(args.policy, expected_layout=cfg.layout_id)
+    t0 = time.perf_counter()
+    ev = evaluate(rec.q, cfg, args.tests)
+    seconds = time.perf_counter() - t0
+    data = {"command": "evaluate", "policy": str(args.policy), "policy_id": rec.policy_id, **_world(cfg),
+            "episodes": ev.tests, "steps": ev.steps, "seconds": round(seconds, 4),
+            "success_rate": ev.success_rate, "successes": ev.successes, "success_200": ev.success_200,
+            "outcomes": ev.outcomes, "mean_steps": ev.steps / ev.tests}
+    _emit(args, data, [
+        f"policy {args.policy} ({rec.policy_id[:19]}..., preset {rec.preset}, {rec.episodes_total} episodes, "
+        f"learned at {rec.camera_height_m} m)",
+        f"on camera {cfg.camera.height_m:g} m: greedy success {ev.success_rate:.1%} "
+        f"({ev.successes}/{ev.tests} test episodes, {ev.steps} steps, {seconds:.2f} s; first 200: {ev.success_200:.1%})",
+        f"failures: {ev.outcomes['left_view']} left the view, {ev.outcomes['hit_tripod']} hit the tripod, "
+        f"{ev.outcomes['timeout']} timed out",
+    ])
+    return 0
+
+
+def cmd_transfer(args) -> int:
+    from .policy_file import load_policy, save_policy
+    from .train import evaluate
+    from .transfer import relearn
+    cfg = _config(args, default_preset="short-relearn")
+    src = load_policy(args.policy, expected_layout=cfg.layout_id)
+    with _mission_progress(f"re-learn {cfg.name}", not args.json) as cb:
+        res = relearn(src.q, cfg, args.seed, jumpstart_tests=args.tests, on_mission=cb)
+    ev = evaluate(res.train.q, cfg, args.tests)
+    tr = res.train
+    data = {"command": "transfer", "source": src.policy_id, "preset": cfg.name, "seed": args.seed,
+            "scenario": args.scenario, **_world(cfg), "adopted": res.adoption.choice,
+            "probe_success": res.adoption.probe_success, "probe_episodes": res.adoption.probe_episodes,
+            "jumpstart_success": res.jumpstart, "episodes": res.episodes_total,
+            "learning_episodes": tr.episodes, "steps": tr.steps, "seconds": round(tr.seconds, 4),
+            "success_rate": ev.success_rate, "tests": ev.tests, "success_200": ev.success_200,
+            "best_episode": tr.best_episode}
+    lines = [
+        f"source {args.policy} ({src.policy_id[:19]}...) onto camera {cfg.camera.height_m:g} m"
+        + (" mirrored" if cfg.camera.mirrored else "") + f", robot gains {cfg.robot.linear_gain:g}/{cfg.robot.angular_gain:g}",
+        f"jumpstart (copy as it is): {res.jumpstart:.1%} on {args.tests} tests",
+        f"adopted: {res.adoption.choice} (probe: " + ", ".join(
+            f"{k} {v:.0%}" for k, v in res.adoption.probe_success.items()) + f", {res.adoption.probe_episodes} episodes)",
+        f"re-learned with {cfg.name}: {tr.episodes} episodes in {tr.seconds:.2f} s"
+        + (f", kept the table of episode {tr.best_episode}" if tr.best_episode is not None else ""),
+        f"greedy success after re-learning: {ev.success_rate:.1%} on {ev.tests} tests",
+    ]
+    if args.out:
+        rec = _record(tr.q, cfg, episodes=res.episodes_total, episodes_total=src.episodes_total + res.episodes_total,
+                      success=ev.success_rate, tests=ev.tests, seed=args.seed,
+                      parent=src.policy_id if res.adoption.choice != "zero" else None,
+                      lineage=(src.lineage + (src.policy_id,)) if res.adoption.choice != "zero" else (),
+                      notes={"adopted": res.adoption.choice, "scenario": args.scenario or ""})
+        save_policy(args.out, rec)
+        data.update(out=str(args.out), policy_id=rec.policy_id)
+        lines.append(f"wrote {args.out} ({rec.policy_id[:19]}...)")
+    _emit(args, data, lines)
+    return 0
+
+
+def cmd_show(args) -> int:
+    from .policy_file import load_policy, policy_summary
+    rec = load_policy(args.policy)
+    s = policy_summary(rec)
+    _emit(args, s, [f"{k}: {v}" for k, v in s.items()])
+    return 0
+
+
+def cmd_experiment(args) -> int:
+    from .experiments import SIZES, run_experiments
+    if args.size not in SIZES:
+        raise ValueError(f"--size: one of {', '.join(SIZES)}")
+    summary = run_experiments(SIZES[args.size], Path(args.out), workers=args.workers,
+                              progress=not args.json, command=" ".join(["odvs-agent"] + sys.argv[1:]))
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+    else:
+        print(summary["table"])
+        print(f"\nwrote {', '.join(summary['files'])}")
+    return 0
+
+
+# --- argument parsing -------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="odvs-agent", description="Vision Agent: learn, evaluate, transfer.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="learn with SARSA(lambda) + LEM and save a policy file")
+    _add_world_options(t)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--init", metavar="FILE", help="start from this policy instead of zero knowledge")
+    t.add_argument("--max-episodes", type=int, help="stop after this many learning episodes")
+    t.add_argument("--tests", type=int, default=2000, help="greedy test episodes after training (default 2000)")
+    t.add_argument("--out", metavar="FILE", help="write the policy file here (.npz)")
+    t.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("evaluate", help="greedy success of a policy file")
+    e.add_argument("policy", metavar="FILE")
+    _add_world_options(e)
+    e.add_argument("--tests", type=int, default=2000, help="test episodes (default 2000)")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=cmd_evaluate)
+
+    x = sub.add_parser("transfer", help="copy a policy to another camera or robot and re-learn")
+    x.add_argument("policy", metavar="FILE")
+    _add_world_options(x)
+    x.add_argument("--seed", type=int, default=0)
+    x.add_argument("--tests", type=int, default=2000)
+    x.add_argument("--out", metavar="FILE")
+    x.add_argument("--json", action="store_true")
+    x.set_defaults(func=cmd_transfer)
+
+    s = sub.add_parser("show", help="print a policy file's header")
+    s.add_argument("policy", metavar="FILE")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_show)
+
+    from .experiments import SIZES
+    r = sub.add_parser("experiment", help="run the paper's experiments, write results and figures")
+    r.add_argument("--size", default="demo", choices=list(SIZES), help="demo (minutes) or paper (full scale)")
+    r.add_argument("--out", default="out/experiment", metavar="DIR")
+    r.add_argument("--workers", type=int, default=2, help="parallel trainings (threads; default 2)")
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=cmd_experiment)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    for key in ("tests", "max_episodes", "workers"):
+        v = getattr(args, key, None)
+        if v is not None and v < 1:
+            print(f"odvs-agent: error: --{key.replace('_', '-')} must be >= 1, got {v}", file=sys.stderr)
+            return EXIT_USAGE
+    try:
+        return args.func(args)
+    except ValueError as e:  # bad configuration, bad or mismatched policy file: say what, no traceback
+        print(f"odvs-agent: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("odvs-agent: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,393 @@
+"""The paper's experiments, reproduced: first agent, parameter study, knowledge transfer T1-T6.
+
+``run_experiments(SIZES[name], out_dir)`` runs every training of one size in parallel threads (the
+compiled kernel releases the GIL), then writes ``results.json`` (rows and series), ``results.md``
+(the table with the paper's numbers beside ours) and the PNG figures (``agent.figures``).
+
+What is measured, per training seed: learning episodes; greedy success on the 2000 test episodes of
+``TEST_SEED`` (and on their first 200, the paper's figure); for transfer, the jumpstart (the copied
+table on the new camera before anything) and the learning curve on the validation stream, from
+which the episodes to reach 90% and 95% are read.
+"""
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import kernel as K
+from .config import LearningConfig, preset
+from .train import VALIDATION_SEED, evaluate, train
+from .transfer import SCENARIOS, relearn, scenario_config
+
+TRANSFER_SCENARIOS = ("T1", "T2", "T3", "T4", "T5", "T6")
+
+# The paper's own numbers (SPEC section 5), shown beside ours.
+PAPER = {
+    ("first", "paper"): {"episodes": "16,400 (best run 16,100)", "success_200": "95% (best run 98.5%)"},
+    ("T1", "paper-relearn"): {"episodes": "14,000-15,400", "success_200": "> 91%, best 97.5%"},
+    ("T2", "paper-relearn"): {"episodes": "14,000-15,400", "success_200": "> 91%, best 97%"},
+    ("T1", "zero"): {"episodes": "comparable", "success_200": "comparable"},
+    ("T2", "zero"): {"episodes": "comparable", "success_200": "comparable"},
+}
+
+
+@dataclass(frozen=True)
+class Size:
+    name: str
+    first_presets: tuple[str, ...]
+    first_seeds: int
+    transfer_presets: tuple[str, ...]
+    transfer_seeds: int
+    delta_t_grid: tuple[int, ...]
+    delta_t_seeds: int
+    alphas: tuple[float, ...]
+    lambdas: tuple[float, ...]  # at gamma = 0.95 (paper Figs. 7-8)
+    gammas: tuple[float, ...]  # at lambda = 0.1 (paper Figs. 9-10)
+    triplet_seeds: int
+    curve_every: int = 1000
+    curve_tests: int = 1000
+
+
+SIZES = {
+    "demo": Size("demo", ("paper", "tuned"), 4, ("paper-relearn", "short-relearn"), 2,
+                 (4, 8, 14, 20), 3, (0.2, 0.5, 0.8), (0.02, 0.1), (0.8, 0.9), 2),
+    "paper": Size("paper", ("paper", "tuned"), 20, ("paper-relearn", "short-relearn"), 10,
+                  (2, 4, 6, 8, 10, 12, 14, 16, 18, 20), 25,
+                  (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), (0.0, 0.02, 0.1, 0.3), (0.8, 0.9, 0.95), 20),
+}
+
+# Sample paths (paper Figs. 11-15): robot (u, v, image heading) and target (u, v), in pixels.
+SAMPLE_STARTS = (
+    ((175.0, 240.0, 0.0), (450.0, 250.0)),  # across the tripod: the obstacle must be avoided
+    ((150.0, 330.0, -1.2), (470.0, 120.0)),  # far target: fast first, slow at the end
+    ((545.0, 240.0, 1.2), (430.0, 330.0)),  # starting in Z5 heading along the rim: keep in view
+)
+
+
+# --- one training, as a job ----------------------------------------------------------------------
+def _with_curve(cfg: LearningConfig, size: Size) -> LearningConfig:
+    if cfg.evaluation.checkpoint_every:
+        return cfg
+    return replace(cfg, evaluation=replace(cfg.evaluation, checkpoint_every=size.curve_every,
+                                           checkpoint_tests=size.curve_tests))
+
+
+def _job_first(cfg: LearningConfig, seed: int, keep_q: bool) -> dict:
+    tr = train(cfg, seed)
+    ev = evaluate(tr.q, cfg)
+    out = {"seed": seed, "episodes": tr.episodes, "steps": tr.steps, "seconds": tr.seconds,
+           "success": ev.success_rate, "success_200": ev.success_200,
+           "curve": [[c.episode, c.success] for c in tr.curve],
+           "missions_empty_skipped": tr.missions_empty_skipped, "missions_capped": tr.missions_capped,
+           "missions_unsampleable": tr.missions_unsampleable}
+    if keep_q:
+        out["q"] = tr.q
+        out["validation_2000"] = evaluate(tr.q, cfg, 2000, VALIDATION_SEED).success_rate
+    return out
+
+
+def _job_transfer(q_src: np.ndarray, cfg: LearningConfig, seed: int, keep_q: bool) -> dict:
+    res = relearn(q_src, cfg, seed)
+    ev = evaluate(res.train.q, cfg)
+    out = {"seed": seed, "episodes": res.episodes_total, "steps": res.train.steps,
+           "seconds": res.train.seconds, "success": ev.success_rate, "success_200": ev.success_200,
+           "jumpstart": res.jumpstart, "adopted": res.adoption.choice,
+           "probe_success": res.adoption.probe_success, "best_episode": res.train.best_episode,
+           "curve": [[c.episode, c.success] for c in res.train.curve]}
+    if keep_q:
+        out["q"] = res.train.q
+    return out
+
+
+def _job_study(cfg: LearningConfig, seed: int) -> dict:
+    tr = train(cfg, seed)
+    ev = evaluate(tr.q, cfg)
+    return {"seed": seed, "episodes": tr.episodes, "success": ev.success_rate, "success_200": ev.success_200,
+            "seconds": tr.seconds}
+
+
+def _run_jobs(jobs: list[tuple[str, Callable[[], dict]]], workers: int, progress: bool) -> dict[str, list[dict]]:
+    """Run (group, job) pairs in threads; results grouped, in seed order."""
+    results: dict[str, list[dict]] = {}
+    bar = None
+    if progress:
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        bar = Progress(TextColumn("experiment"), BarColumn(), MofNCompleteColumn(), TextColumn("trainings"),
+                       TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), console=Console(stderr=True))
+        bar.start()
+        task = bar.add_task("run", total=len(jobs))
+    try:
+        with ThreadPoolExecutor(max_workers=workers) as ex:
+            futures = {ex.submit(fn): group for group, fn in jobs}
+            for f in as_completed(futures):
+                results.setdefault(futures[f], []).append(f.result())
+                if bar is not None:
+                    bar.advance(task)
+    finally:
+        if bar is not None:
+            bar.stop()
+    for rows in results.values():
+        rows.sort(key=lambda r: r["seed"])
+    return results
+
+
+# --- aggregation -----------------------------------------------------------------------------------
+def _mean(xs):
+    xs = [x for x in xs if x is not None]
+    return statistics.fmean(xs) if xs else None
+
+
+def _std(xs):
+    xs = [x for x in xs if x is not None]
+    return statistics.pstdev(xs) if len(xs) > 1 else 0.0 if xs else None
+
+
+def episodes_to(curve: list[list[float]], level: float) -> int | None:
+    """First checkpoint episode at which the validation success reached ``level``."""
+    for episode, success in curve:
+        if success >= level - 1e-12:
+            return int(episode)
+    return None
+
+
+def _mean_curve(runs: list[dict]) -> list[list[float]]:
+    """Checkpoints averaged across seeds at the episodes all seeds share (curves are ragged at the end)."""
+    by_ep: dict[int, list[float]] = {}
+    for r in runs:
+        for ep, s in r["curve"]:
+            by_ep.setdefault(int(ep), []).append(s)
+    n = len(runs)
+    return [[ep, statistics.fmean(v), statistics.pstdev(v) if len(v) > 1 else 0.0]
+            for ep, v in sorted(by_ep.items()) if len(v) == n]
+
+
+def _row(experiment: str, scenario: str, preset_name: str, cfg: LearningConfig, start: str,
+         runs: list[dict]) -> dict:
+    to90 = [episodes_to(r["curve"], 0.90) for r in runs] if runs and "curve" in runs[0] else []
+    to95 = [episodes_to(r["curve"], 0.95) for r in runs] if runs and "curve" in runs[0] else []
+    row = {
+        "experiment": experiment, "scenario": scenario, "preset": preset_name, "height_m": cfg.camera.height_m,
+        "start": start, "seeds": len(runs),
+        "episodes_mean": _mean([r["episodes"] for r in runs]), "episodes_std": _std([r["episodes"] for r in runs]),
+        "success_mean": _mean([r["success"] for r in runs]), "success_std": _std([r["success"] for r in runs]),
+        "success_min": min(r["success"] for r in runs), "success_max": max(r["success"] for r in runs),
+        "success_200_mean": _mean([r["success_200"] for r in runs]),
+        "success_200_std": _std([r["success_200"] for r in runs]),
+        "episodes_to_90": _mean(to90), "reached_90": sum(x is not None for x in to90),
+        "episodes_to_95": _mean(to95), "reached_95": sum(x is not None for x in to95),
+        "seconds_mean": _mean([r.get("seconds") for r in runs]),
+        "per_seed": [{k: r[k] for k in ("seed", "episodes", "success", "success_200") if k in r} for r in runs],
+    }
+    if "jumpstart" in runs[0]:
+        row["jumpstart_success"] = _mean([r["jumpstart"] for r in runs])
+        choices: dict[str, int] = {}
+        for r in runs:
+            choices[r["adopted"]] = choices.get(r["adopted"], 0) + 1
+        row["adopted"] = choices
+    if "missions_empty_skipped" in runs[0]:
+        row["missions_empty_skipped"] = runs[0]["missions_empty_skipped"]
+        row["missions_capped_mean"] = _mean([r["missions_capped"] for r in runs])
+        row["missions_unsampleable_mean"] = _mean([r["missions_unsampleable"] for r in runs])
+    paper = PAPER.get((scenario, preset_name if start != "zero" or scenario == "first" else "zero"))
+    if paper:
+        row["paper"] = paper
+    return row
+
+
+def _study_entry(cfg: LearningConfig, runs: list[dict]) -> dict:
+    return {"delta_t": cfg.lem.delta_t, "alpha": cfg.sarsa.alpha, "gamma": cfg.sarsa.gamma, "lam": cfg.sarsa.lam,
+            "seeds": len(runs),
+            "episodes_mean": _mean([r["episodes"] for r in runs]), "episodes_std": _std([r["episodes"] for r in runs]),
+            "success_mean": _mean([r["success"] for r in runs]), "success_std": _std([r["success"] for r in runs]),
+            "success_200_mean": _mean([r["success_200"] for r in runs]),
+            "success_200_std": _std([r["success_200"] for r in runs]),
+            "seconds_total": sum(r["seconds"] for r in runs)}
+
+
+def _paths(q: np.ndarray, cfg: LearningConfig) -> list[dict]:
+    P = K.env_params(cfg)
+    out = []
+    buf = np.empty((cfg.reward.max_steps + 2, 4))
+    for (u, v, hd), (tu, tv) in SAMPLE_STARTS:
+        x, y, psi = K.unproject(u, v, hd, P)
+        n, status = K.greedy_path(np.ascontiguousarray(q), P, x, y, psi, tu, tv, K.new_rng(0), buf)
+        out.append({"target": [tu, tv], "path": buf[:n].tolist(), "outcome": K.OUTCOME_NAMES[status],
+                    "steps": int(n - 1)})
+    return out
+
+
+# --- the whole run ---------------------------------------------------------------------------------
+def run_experiments(size: Size, out_dir: Path, workers: int = 2, progress: bool = True,
+                    command: str = "") -> dict:
+    t0 = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    first_cfg = {p: _with_curve(preset(p), size) for p in size.first_presets}
+
+    # 1. first agent, and the parameter study (independent of each other: one pool)
+    jobs: list[tuple[str, Callable[[], dict]]] = []
+    for p, cfg in first_cfg.items():
+        for seed in range(size.first_seeds):
+            jobs.append((f"first/{p}", lambda cfg=cfg, seed=seed, p=p: _job_first(cfg, seed, keep_q=(p == "paper"))))
+    study_cfgs: dict[str, LearningConfig] = {}
+    base = preset("paper")
+    for dt in size.delta_t_grid:
+        study_cfgs[f"delta_t/{dt}"] = replace(base, lem=replace(base.lem, delta_t=dt))
+    for lam in size.lambdas:
+        for a in size.alphas:
+            study_cfgs[f"alpha_lambda/{a}/{lam}"] = replace(base, sarsa=replace(base.sarsa, alpha=a, lam=lam))
+    for g in size.gammas:
+        for a in size.alphas:
+            study_cfgs[f"alpha_gamma/{a}/{g}"] = replace(base, sarsa=replace(base.sarsa, alpha=a, gamma=g, lam=0.1))
+    for key, cfg in study_cfgs.items():
+        n = size.delta_t_seeds if key.startswith("delta_t") else size.triplet_seeds
+        for seed in range(n):
+            jobs.append((key, lambda cfg=cfg, seed=seed: _job_study(cfg, seed)))
+    res = _run_jobs(jobs, workers, progress)
+
+    # The transferred policy: the paper preset's best run, chosen on the validation stream.
+    src = max(res["first/paper"], key=lambda r: (r["validation_2000"], -r["seed"]))
+    q_src = src["q"]
+    from protocol.policy_record import make_record
+    src_rec = make_record(q_src, first_cfg["paper"].layout_id, episodes=src["episodes"],
+                          episodes_total=src["episodes"], success=src["success"], success_tests=2000,
+                          camera_height_m=1.8, preset="paper", seed=src["seed"], created_unix=0.0)
+    from .policy_file import save_policy
+    save_policy(out_dir / "first_agent_best.npz", src_rec)
+
+    # 2. transfer T1-T6: re-learning from the copy, and learning from zero as the control
+    jobs = []
+    for sc in TRANSFER_SCENARIOS:
+        for p in size.transfer_presets:
+            cfg = scenario_config(preset(p), sc)
+            for seed in range(size.transfer_seeds):
+                jobs.append((f"{sc}/{p}", lambda cfg=cfg, seed=seed: _job_transfer(q_src, cfg, seed, keep_q=seed == 0)))
+        zcfg = _with_curve(scenario_config(preset("paper"), sc), size)
+        for seed in range(size.transfer_seeds):
+            jobs.append((f"{sc}/zero", lambda cfg=zcfg, seed=seed: _job_first(cfg, seed, keep_q=False)))
+    res.update(_run_jobs(jobs, workers, progress))
+
+    # 3. rows, series, paths
+    rows = []
+    for p, cfg in first_cfg.items():
+        rows.append(_row("first-agent", "first", p, cfg, "zero", res[f"first/{p}"]))
+    for sc in TRANSFER_SCENARIOS:
+        zero_cfg = scenario_config(preset("paper"), sc)
+        zrow = _row("control-from-zero", sc, "paper", zero_cfg, "zero", res[f"{sc}/zero"])
+        z_final = _mean([r["curve"][-1][1] for r in res[f"{sc}/zero"]])
+        for p in size.transfer_presets:
+            cfg = scenario_config(preset(p), sc)
+            row = _row("transfer", sc, p, cfg, src_rec.policy_id, res[f"{sc}/{p}"])
+            reach = [episodes_to(r["curve"], z_final) for r in res[f"{sc}/{p}"]]
+            row["zero_final_validation"] = z_final
+            row["episodes_to_zero_final"] = _mean(reach)
+            row["reached_zero_final"] = sum(x is not None for x in reach)
+            if row["episodes_to_zero_final"] is not None and zrow["episodes_mean"]:
+                row["fraction_of_zero_episodes"] = row["episodes_to_zero_final"] / zrow["episodes_mean"]
+            row["ends_at_or_above_jumpstart"] = sum(r["success"] >= r["jumpstart"] for r in res[f"{sc}/{p}"])
+            rows.append(row)
+        rows.append(zrow)
+    study = {"delta_t": [], "alpha_lambda": [], "alpha_gamma": []}
+    for key, cfg in study_cfgs.items():
+        study[key.split("/")[0]].append(_study_entry(cfg, res[key]))
+    curves = {f"first/{p}": _mean_curve(res[f"first/{p}"]) for p in first_cfg}
+    for sc in TRANSFER_SCENARIOS:
+        for p in size.transfer_presets + ("zero",):
+            curves[f"{sc}/{p}"] = _mean_curve(res[f"{sc}/{p}"])
+    paths = {"first": _paths(q_src, first_cfg["paper"])}
+    for sc in ("T1", "T2"):
+        rl = next((r for r in res.get(f"{sc}/paper-relearn", []) if "q" in r), None)
+        if rl is not None:
+            cfg = scenario_config(preset("paper-relearn"), sc)
+            paths[f"{sc}/before"] = _paths(q_src, cfg)
+            paths[f"{sc}/after"] = _paths(rl["q"], cfg)
+    seconds = time.perf_counter() - t0
+    results = {
+        "generated_by": command or f"odvs-agent experiment --size {size.name}",
+        "size": size.name, "seconds": round(seconds, 1), "workers": workers,
+        "source_policy": {"policy_id": src_rec.policy_id, "seed": src["seed"], "success": src["success"],
+                          "validation_2000": src["validation_2000"], "episodes": src["episodes"]},
+        "rows": rows, "parameter_study": study, "curves": curves, "paths": paths,
+        "scenarios": {k: v["about"] for k, v in SCENARIOS.items()},
+    }
+    (out_dir / "results.json").write_text(json.dumps(results, indent=1, sort_keys=True))
+    table = results_table(results)
+    (out_dir / "results.md").write_text(results_markdown(results, table))
+    files = [str(out_dir / "results.json"), str(out_dir / "results.md"), str(out_dir / "first_agent_best.npz")]
+    try:
+        from .figures import make_figures
+        files += [str(p) for p in make_figures(results, out_dir)]
+    except ImportError:
+        pass
+    return {"table": table, "files": files, "seconds": seconds, "rows": rows}
+
+
+# --- reporting -------------------------------------------------------------------------------------
+def _pct(x, sd=None):
+    if x is None:
+        return "-"
+    return f"{100 * x:.1f}" + (f" ± {100 * sd:.1f}" if sd is not None else "")
+
+
+def _num(x):
+    return "-" if x is None else f"{x:,.0f}"
+
+
+def results_table(results: dict) -> str:
+    head = ("| experiment | scenario | preset | start | seeds | episodes | success % (2000 tests) | "
+            "success % (200) | jumpstart % | ep. to 90% | ep. to 95% | ep. to zero's final (share) | paper |")
+    lines = [head, "|" + "---|" * 13]
+    for r in results["rows"]:
+        start = "zero" if r["start"] == "zero" else "copy"
+        share = "-"
+        if r.get("episodes_to_zero_final") is not None:
+            share = f"{_num(r['episodes_to_zero_final'])} ({100 * r.get('fraction_of_zero_episodes', 0):.0f}%)"
+        elif r["experiment"] == "transfer":
+            share = "not reached"
+        paper = r.get("paper")
+        lines.append(
+            f"| {r['experiment']} | {r['scenario']} | {r['preset']} | {start} | {r['seeds']} | "
+            f"{_num(r['episodes_mean'])} ± {_num(r['episodes_std'])} | {_pct(r['success_mean'], r['success_std'])} | "
+            f"{_pct(r['success_200_mean'])} | {_pct(r.get('jumpstart_success'))} | "
+            f"{_num(r['episodes_to_90'])} ({r['reached_90']}/{r['seeds']}) | "
+            f"{_num(r['episodes_to_95'])} ({r['reached_95']}/{r['seeds']}) | {share} | "
+            + (f"{paper['episodes']} ep., {paper['success_200']}" if paper else "") + " |")
+    return "\n".join(lines)
+
+
+def results_markdown(results: dict, table: str) -> str:
+    src = results["source_policy"]
+    lines = [
+        f"# Results ({results['size']} size)", "",
+        f"Generated by `{results['generated_by']}` in {results['seconds']:.0f} s with {results['workers']} workers.",
+        "Success is greedy, learning off, on the same 2000 test starts for every policy (and on their first 200,",
+        "the paper's own test count). Episodes to 90% / 95% are read from validation checkpoints (a separate",
+        "stream), averaged over the seeds that reached the level (count in brackets). The transferred policy is",
+        f"the paper preset's best run on the validation stream: seed {src['seed']}, {_pct(src['success'])}% on the",
+        f"test starts, `{src['policy_id'][:23]}...`.", "",
+        table, "",
+        "Scenarios: " + "; ".join(f"{k}: {v}" for k, v in results["scenarios"].items()), "",
+    ]
+    st = results["parameter_study"]
+    for key, title, cols in (("delta_t", "Delta_t (alpha 0.5, gamma 0.95, lambda 0.02)", ("delta_t",)),
+                             ("alpha_lambda", "alpha and lambda (gamma 0.95, Delta_t 14)", ("alpha", "lam")),
+                             ("alpha_gamma", "alpha and gamma (lambda 0.1, Delta_t 14)", ("alpha", "gamma"))):
+        if not st.get(key):
+            continue
+        lines += [f"## Parameter study: {title}", "",
+                  "| " + " | ".join(cols) + " | seeds | episodes | success % (2000) | success % (200) |",
+                  "|" + "---|" * (len(cols) + 4)]
+        for e in st[key]:
+            lines.append("| " + " | ".join(f"{e[c]:g}" for c in cols) +
+                         f" | {e['seeds']} | {_num(e['episodes_mean'])} ± {_num(e['episodes_std'])} | "
+                         f"{_pct(e['success_mean'], e['success_std'])} | {_pct(e['success_200_mean'])} |")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,110 @@
+"""Knowledge distribution: a new Vision Agent starts from a copied Q-table and re-learns (SPEC section 6).
+
+Scenarios T1-T6 say how the new agent differs from the first one. ``adopt`` decides, from greedy probe
+episodes on the new agent's own camera, whether the copy fits: the copy itself, its left-right mirror
+image (a flipped camera image reverses every turn as the agent sees it: ``mirror_table``), or zero knowledge.
+``relearn`` then runs the re-learning curriculum from the chosen start.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .config import LearningConfig, preset
+from .train import TrainResult, evaluate, train
+
+PROBE_SEED = 0x0D5_7777  # the agent's own probe episodes: neither the validation nor the test stream
+
+SCENARIOS: dict[str, dict] = {
+    "first": {"camera": {"height_m": 1.8}, "robot": {}, "about": "first agent: 1.8 m, xi 0.9, g 328.64"},
+    "T1": {"camera": {"height_m": 2.0}, "robot": {}, "about": "camera at 2.0 m (height only)"},
+    "T2": {"camera": {"height_m": 2.4}, "robot": {}, "about": "camera at 2.4 m (height only)"},
+    "T3": {"camera": {"height_m": 2.2, "xi": 0.6, "g_px": 262.92}, "robot": {},
+           "about": "another mirror: 2.2 m, xi 0.6, g 262.92 (rim sees 5.0 m)"},
+    "T4": {"camera": {}, "robot": {"linear_gain": 0.7, "angular_gain": 1.3},
+           "about": "another robot: 0.7 x commanded v, 1.3 x commanded w"},
+    "T5": {"camera": {"height_m": 2.2, "xi": 0.6, "g_px": 262.92},
+           "robot": {"linear_gain": 0.7, "angular_gain": 1.3, "noise": True},
+           "about": "T3's camera, T4's robot, actuation noise on"},
+    "T6": {"camera": {"height_m": 2.0, "mirrored": True}, "robot": {},
+           "about": "T1's camera with the image flipped left-right"},
+}
+
+
+def scenario_config(cfg: LearningConfig, scenario: str) -> LearningConfig:
+    """``cfg`` with the camera and robot of a scenario (learning parameters unchanged)."""
+    try:
+        sc = SCENARIOS[scenario]
+    except KeyError:
+        raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}") from None
+    base_cam = replace(preset("paper").camera, **sc["camera"])
+    base_rob = replace(preset("paper").robot, **sc["robot"])
+    return replace(cfg, camera=base_cam, robot=base_rob)
+
+
+def mirror_table(q: np.ndarray, cfg: LearningConfig) -> np.ndarray:
+    """The table for a camera whose image is flipped left-right relative to the source camera.
+
+    The flip leaves every distance and zone as it was and negates both image angles, while a motor
+    command still does on the floor what it did before. So the state this agent observes as
+    (D, Z_R, Z_T, Theta, Phi) is the one the source agent observed as (D, Z_R, Z_T, -Theta, -Phi),
+    and Q'(s, a) = Q(mirror(s), a) exactly (sectors are symmetric about 0)."""
+    return np.ascontiguousarray(q[cfg.state.mirror_states()])
+
+
+@dataclass
+class Adoption:
+    choice: str  # "copy", "mirrored" or "zero"
+    q: np.ndarray | None  # the start table (None: zero knowledge)
+    probe_success: dict[str, float]  # probe success of each candidate tried
+    probe_episodes: int  # greedy episodes spent deciding (counted as experience)
+
+
+def adopt(q_copy: np.ndarray, cfg: LearningConfig) -> Adoption:
+    """Choose the start of re-learning from probe episodes on this agent's own camera."""
+    ad = cfg.adopt
+    probes: dict[str, float] = {}
+    spent = 0
+    candidates = [("copy", q_copy)]
+    best_name, best_q, best_s = "zero", None, -1.0
+    for name, q in candidates:
+        s = evaluate(q, cfg, ad.probe_tests, PROBE_SEED).success_rate
+        spent += ad.probe_tests
+        probes[name] = s
+        if s > best_s:
+            best_name, best_q, best_s = name, q, s
+        if name == "copy" and s < ad.min_success and ad.try_mirror:
+            candidates.append(("mirrored", mirror_table(q_copy, cfg)))
+    if best_s < ad.min_success:
+        return Adoption("zero", None, probes, spent)
+    return Adoption(best_name, best_q, probes, spent)
+
+
+@dataclass
+class TransferResult:
+    adoption: Adoption
+    train: TrainResult
+    jumpstart: float  # test success of the copied table as it arrived, before anything
+    episodes_total: int  # learning episodes plus probe episodes
+
+
+def relearn(q_copy: np.ndarray, relearn_cfg: LearningConfig, seed: int,
+            zero_cfg: LearningConfig | None = None, jumpstart_tests: int | None = None,
+            on_mission=None) -> TransferResult:
+    """Copy, probe, and re-learn on the new agent described by ``relearn_cfg``'s camera and robot.
+    When the copy does not fit, learning starts from zero with ``zero_cfg`` (default: the paper's
+    first-learning preset on the same camera and robot)."""
+    jump = evaluate(q_copy, relearn_cfg, jumpstart_tests).success_rate
+    ad = adopt(q_copy, relearn_cfg)
+    if ad.choice == "zero":
+        zc = zero_cfg or replace(preset("paper"), camera=relearn_cfg.camera, robot=relearn_cfg.robot)
+        tr = train(zc, seed, on_mission=on_mission)
+    else:
+        tr = train(relearn_cfg, seed, q0=ad.q, on_mission=on_mission)
+    # Learning-curve episodes start after the probes: shift them so curves count every episode.
+    for c in tr.curve:
+        c.episode += ad.probe_episodes
+    if tr.best_episode is not None:
+        tr.best_episode += ad.probe_episodes
+    return TransferResult(ad, tr, jump, tr.episodes + ad.probe_episodes)
