@@ -230,17 +230,42 @@ def _paper_relearn() -> LearningConfig:
 
 
 def _short_relearn() -> LearningConfig:
-    # [ours] the same curriculum with a short Delta_t: a copied table needs little re-learning.
+    """[ours] A short re-learning for a copied table: the paper's 7 distance missions with Delta_t = 20
+    (at most 40 episodes each), then 1500 episodes from the test distribution at alpha = 0.07, mirror
+    sharing and lambda = 0.5 as in ``tuned``; the best-validated table is kept, so it never ends below
+    the copy it started from."""
+    base = LearningConfig()
     return LearningConfig(
         name="short-relearn",
+        sarsa=replace(base.sarsa, lam=0.5, mirror_sharing=True),
         epsilon=EpsilonConfig(floor=0.01, amplitude=0.09, tau_episodes=4000.0),
-        lem=LemConfig(missions="distance", delta_t=100, cap_factor=4),
+        lem=LemConfig(missions="distance", delta_t=20, cap_factor=2, polish_episodes=1500, polish_alpha=0.07),
         evaluation=EvalConfig(checkpoint_every=100, checkpoint_tests=2000, keep_best=True),
+    )
+
+
+def _tuned() -> LearningConfig:
+    """[ours] Beyond the paper, every change named (measured one by one in docs/results.md):
+    - sarsa.mirror_sharing: the world is symmetric under a left-right reflection, so a value and its
+      mirror twin are learned as one (twice the experience per value, rare states filled by their twins);
+    - lem.delta_t = 2: with sharing, a short stay per mission is enough to seed values easy-to-hard;
+    - lem.polish_episodes = 10000 at polish_alpha = 0.07: episodes from the test distribution with a
+      small step size, which averages the stochastic outcomes of aliased states that alpha = 0.5 cannot;
+    - sarsa.lam = 0.5: longer credit assignment (the paper: success grows with lambda);
+    - state: Z1 split at 25 px (Z1 spans the blind disc's edge, SPEC section 5), targets still in
+      40 < r <= 240 px: 9216 rows instead of 7680 (8064 non-terminal states instead of 6720)."""
+    base = LearningConfig()
+    return LearningConfig(
+        name="tuned",
+        state=StateConfig(zone_edges_px=(10.0, 25.0, 40.0, 100.0, 160.0, 210.0, 240.0), first_target_zone=2),
+        sarsa=replace(base.sarsa, lam=0.5, mirror_sharing=True),
+        lem=replace(base.lem, delta_t=2, zone_order=(3, 2, 4, 1, 0, 5), polish_episodes=10000, polish_alpha=0.07),
     )
 
 
 PRESETS = {
     "paper": _paper,
+    "tuned": _tuned,
     "paper-relearn": _paper_relearn,
     "short-relearn": _short_relearn,
 }

@@ -61,7 +61,7 @@ SIZES = {
                  (4, 8, 14, 20), 3, (0.2, 0.5, 0.8), (0.02, 0.1), (0.8, 0.9), 2),
     "paper": Size("paper", ("paper", "tuned"), 20, ("paper-relearn", "short-relearn"), 10,
                   (2, 4, 6, 8, 10, 12, 14, 16, 18, 20), 25,
-                  (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), (0.0, 0.02, 0.1, 0.3), (0.8, 0.9, 0.95), 20),
+                  (0.1, 0.3, 0.5, 0.7, 0.9), (0.0, 0.02, 0.1, 0.3), (0.8, 0.9, 0.95), 20),
 }
 
 # Sample paths (paper Figs. 11-15): robot (u, v, image heading) and target (u, v), in pixels.
@@ -232,11 +232,9 @@ def run_experiments(size: Size, out_dir: Path, workers: int = 2, progress: bool 
     out_dir.mkdir(parents=True, exist_ok=True)
     first_cfg = {p: _with_curve(preset(p), size) for p in size.first_presets}
 
-    # 1. first agent, and the parameter study (independent of each other: one pool)
+    timing: dict[str, float] = {}
+    # 1. the parameter study (paper Figs. 5-10), timed on its own
     jobs: list[tuple[str, Callable[[], dict]]] = []
-    for p, cfg in first_cfg.items():
-        for seed in range(size.first_seeds):
-            jobs.append((f"first/{p}", lambda cfg=cfg, seed=seed, p=p: _job_first(cfg, seed, keep_q=(p == "paper"))))
     study_cfgs: dict[str, LearningConfig] = {}
     base = preset("paper")
     for dt in size.delta_t_grid:
@@ -247,11 +245,29 @@ def run_experiments(size: Size, out_dir: Path, workers: int = 2, progress: bool 
     for g in size.gammas:
         for a in size.alphas:
             study_cfgs[f"alpha_gamma/{a}/{g}"] = replace(base, sarsa=replace(base.sarsa, alpha=a, gamma=g, lam=0.1))
+    # A configuration shown in two figures (gamma 0.95, lambda 0.1) is trained once.
+    unique: dict[tuple, str] = {}
     for key, cfg in study_cfgs.items():
+        ident = (cfg.lem.delta_t, cfg.sarsa.alpha, cfg.sarsa.gamma, cfg.sarsa.lam)
+        if ident in unique:
+            continue
+        unique[ident] = key
         n = size.delta_t_seeds if key.startswith("delta_t") else size.triplet_seeds
         for seed in range(n):
             jobs.append((key, lambda cfg=cfg, seed=seed: _job_study(cfg, seed)))
+    t = time.perf_counter()
     res = _run_jobs(jobs, workers, progress)
+    timing["parameter_study_s"] = time.perf_counter() - t
+    timing["parameter_study_trainings"] = len(jobs)
+
+    # 2. the first agent, with learning curves
+    jobs = []
+    for p, cfg in first_cfg.items():
+        for seed in range(size.first_seeds):
+            jobs.append((f"first/{p}", lambda cfg=cfg, seed=seed, p=p: _job_first(cfg, seed, keep_q=(p == "paper"))))
+    t = time.perf_counter()
+    res.update(_run_jobs(jobs, workers, progress))
+    timing["first_agent_s"] = time.perf_counter() - t
 
     # The transferred policy: the paper preset's best run, chosen on the validation stream.
     src = max(res["first/paper"], key=lambda r: (r["validation_2000"], -r["seed"]))
@@ -263,7 +279,7 @@ def run_experiments(size: Size, out_dir: Path, workers: int = 2, progress: bool 
     from .policy_file import save_policy
     save_policy(out_dir / "first_agent_best.npz", src_rec)
 
-    # 2. transfer T1-T6: re-learning from the copy, and learning from zero as the control
+    # 3. transfer T1-T6: re-learning from the copy, and learning from zero as the control
     jobs = []
     for sc in TRANSFER_SCENARIOS:
         for p in size.transfer_presets:
@@ -273,9 +289,11 @@ def run_experiments(size: Size, out_dir: Path, workers: int = 2, progress: bool 
         zcfg = _with_curve(scenario_config(preset("paper"), sc), size)
         for seed in range(size.transfer_seeds):
             jobs.append((f"{sc}/zero", lambda cfg=zcfg, seed=seed: _job_first(cfg, seed, keep_q=False)))
+    t = time.perf_counter()
     res.update(_run_jobs(jobs, workers, progress))
+    timing["transfer_s"] = time.perf_counter() - t
 
-    # 3. rows, series, paths
+    # 4. rows, series, paths
     rows = []
     for p, cfg in first_cfg.items():
         rows.append(_row("first-agent", "first", p, cfg, "zero", res[f"first/{p}"]))
@@ -297,7 +315,8 @@ def run_experiments(size: Size, out_dir: Path, workers: int = 2, progress: bool 
         rows.append(zrow)
     study = {"delta_t": [], "alpha_lambda": [], "alpha_gamma": []}
     for key, cfg in study_cfgs.items():
-        study[key.split("/")[0]].append(_study_entry(cfg, res[key]))
+        ident = (cfg.lem.delta_t, cfg.sarsa.alpha, cfg.sarsa.gamma, cfg.sarsa.lam)
+        study[key.split("/")[0]].append(_study_entry(cfg, res[unique[ident]]))
     curves = {f"first/{p}": _mean_curve(res[f"first/{p}"]) for p in first_cfg}
     for sc in TRANSFER_SCENARIOS:
         for p in size.transfer_presets + ("zero",):
@@ -313,6 +332,7 @@ def run_experiments(size: Size, out_dir: Path, workers: int = 2, progress: bool 
     results = {
         "generated_by": command or f"odvs-agent experiment --size {size.name}",
         "size": size.name, "seconds": round(seconds, 1), "workers": workers,
+        "timing": {k: round(v, 1) for k, v in timing.items()},
         "source_policy": {"policy_id": src_rec.policy_id, "seed": src["seed"], "success": src["success"],
                           "validation_2000": src["validation_2000"], "episodes": src["episodes"]},
         "rows": rows, "parameter_study": study, "curves": curves, "paths": paths,
@@ -349,7 +369,7 @@ def results_table(results: dict) -> str:
         start = "zero" if r["start"] == "zero" else "copy"
         share = "-"
         if r.get("episodes_to_zero_final") is not None:
-            share = f"{_num(r['episodes_to_zero_final'])} ({100 * r.get('fraction_of_zero_episodes', 0):.0f}%)"
+            share = f"{_num(r['episodes_to_zero_final'])} ({100 * r.get('fraction_of_zero_episodes', 0):.1f}%)"
         elif r["experiment"] == "transfer":
             share = "not reached"
         paper = r.get("paper")
@@ -367,7 +387,10 @@ def results_markdown(results: dict, table: str) -> str:
     src = results["source_policy"]
     lines = [
         f"# Results ({results['size']} size)", "",
-        f"Generated by `{results['generated_by']}` in {results['seconds']:.0f} s with {results['workers']} workers.",
+        f"Generated by `{results['generated_by']}` in {results['seconds']:.0f} s with {results['workers']} workers "
+        f"(parameter study {results['timing']['parameter_study_s']:.0f} s for "
+        f"{results['timing']['parameter_study_trainings']:.0f} trainings, first agent "
+        f"{results['timing']['first_agent_s']:.0f} s, transfer {results['timing']['transfer_s']:.0f} s).",
         "Success is greedy, learning off, on the same 2000 test starts for every policy (and on their first 200,",
         "the paper's own test count). Episodes to 90% / 95% are read from validation checkpoints (a separate",
         "stream), averaged over the seeds that reached the level (count in brackets). The transferred policy is",

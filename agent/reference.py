@@ -23,10 +23,24 @@ from .config import LearningConfig
 from .lem import missions_for, shift_due
 
 
-def dense_sarsa_episode(Q, E, pose, target, s, P, cfg: LearningConfig, eps, rng):
-    """One learning episode, dense traces. Returns (outcome, steps)."""
-    alpha, gamma, lam = cfg.sarsa.alpha, cfg.sarsa.gamma, cfg.sarsa.lam
+def mirror_sharing_maps(cfg: LearningConfig):
+    """(twin states, twin actions, mask of entries that are not their own twin) for mirror sharing."""
+    twin_s = cfg.state.mirror_states()
+    twin_a = np.array(cfg.actions.mirror_actions())
+    not_self = ~((twin_s[:, None] == np.arange(cfg.state.n_states)[:, None])
+                 & (twin_a[None, :] == np.arange(cfg.actions.n)[None, :]))
+    return twin_s, twin_a, not_self
+
+
+def dense_sarsa_episode(Q, E, pose, target, s, P, cfg: LearningConfig, eps, rng, alpha=None):
+    """One learning episode, dense traces. Returns (outcome, steps).
+
+    With mirror sharing, Q(s, a) and Q(M s, M a) are one value: every entry moves by
+    alpha delta (E(s, a) + E(M s, M a)), the twin counted once where an entry is its own twin."""
+    alpha = cfg.sarsa.alpha if alpha is None else alpha
+    gamma, lam = cfg.sarsa.gamma, cfg.sarsa.lam
     singh_sutton = cfg.sarsa.traces == "singh-sutton"
+    twins = mirror_sharing_maps(cfg) if cfg.sarsa.mirror_sharing else None
     E[:] = 0.0  # traces reset at each episode start
     a = K.eps_greedy(Q, s, eps, rng)
     for t in range(cfg.reward.max_steps):
@@ -39,7 +53,11 @@ def dense_sarsa_episode(Q, E, pose, target, s, P, cfg: LearningConfig, eps, rng)
         if singh_sutton:
             E[s, :] = 0.0
         E[s, a] = 1.0
-        Q += (alpha * delta) * E
+        if twins is None:
+            Q += (alpha * delta) * E
+        else:
+            twin_s, twin_a, not_self = twins
+            Q += (alpha * delta) * (E + E[twin_s][:, twin_a] * not_self)
         E *= gamma * lam
         if status != K.RUNNING:
             return status, t + 1
@@ -79,4 +97,15 @@ def reference_train(cfg: LearningConfig, seed: int, q0=None, max_episodes: int |
                 break
             if t >= cap:
                 break
+    # Polish (beyond the paper): episodes from the test distribution, no shift rule.
+    n_polish = min(cfg.lem.polish_episodes, max(0, limit - episodes)) if episodes < limit else 0
+    for _ in range(int(n_polish)):
+        s = K.sample_start(P, rng, -1, -1, -1, -1, cfg.lem.max_start_tries, start)
+        if s < 0:
+            break
+        pose = start[:3].copy()
+        eps = cfg.epsilon.floor + cfg.epsilon.amplitude * math.exp(-episodes / cfg.epsilon.tau_episodes)
+        _, n = dense_sarsa_episode(Q, E, pose, start[3:5], s, P, cfg, eps, rng, alpha=cfg.lem.polish_alpha)
+        episodes += 1
+        steps += n
     return Q, episodes, steps

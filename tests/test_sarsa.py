@@ -92,3 +92,39 @@ def test_golden_q_table_after_seeded_short_run():
     idx = np.array(want["rows"]), np.array(want["cols"])
     assert np.count_nonzero(got.q) == len(want["values"])
     np.testing.assert_allclose(got.q[idx], want["values"], rtol=0, atol=1e-12)
+
+
+def tiny_config(**sarsa):
+    """A coarse state space (48 rows, 16 missions) so the dense reference runs a whole curriculum."""
+    from agent.state import StateConfig
+    cfg = preset("paper")
+    return replace(cfg, state=StateConfig(d_edges_px=(4.0, 30.0), zone_edges_px=(10.0, 100.0, 240.0),
+                                          theta_sectors=4, phi_sectors=2),
+                   reward=replace(cfg.reward, wanted_level=(1, 3)),
+                   sarsa=replace(cfg.sarsa, trace_cutoff=0.0, **sarsa),
+                   lem=replace(cfg.lem, delta_t=3, cap_factor=3, zone_order=(0, 1), polish_episodes=50,
+                               polish_alpha=0.1))
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+def test_whole_curriculum_and_polish_equal_the_dense_formulation(mirror):
+    cfg = tiny_config(mirror_sharing=mirror)
+    q_ref, episodes, steps = reference_train(cfg, 9)
+    fast = train(cfg, 9)
+    assert fast.missions_run == 16 and fast.episodes > 16 * 3 + 50
+    assert (fast.episodes, fast.steps) == (episodes, steps)
+    if mirror:  # sums of two traces are added in another order: equal to rounding
+        np.testing.assert_allclose(fast.q, q_ref, rtol=0, atol=1e-12)
+        twin_s, twin_a = cfg.state.mirror_states(), np.array(cfg.actions.mirror_actions())
+        assert np.array_equal(fast.q, fast.q[twin_s][:, twin_a])  # Q(s, a) == Q(M s, M a) exactly
+    else:
+        assert np.array_equal(fast.q, q_ref)
+
+
+def test_polish_phase_runs_after_the_curriculum():
+    cfg = preset("paper")
+    short = replace(cfg, lem=replace(cfg.lem, delta_t=1, cap_factor=1))
+    base = train(short, 4)
+    polished = train(replace(short, lem=replace(short.lem, polish_episodes=500)), 4)
+    assert polished.episodes == base.episodes + 500
+    assert np.array_equal(train(short, 4).q, base.q)  # determinism

@@ -1,0 +1,52 @@
+"""Compare learning configurations over seeds: mean greedy success (2000 tests) and episodes.
+
+    python -m bench.compare_configs '{"NAME": {TOML-like overrides}, ...}' [SEEDS] [WORKERS]
+
+Each value is a dict as ``agent.config.config_from_dict`` takes it (``{"preset": "paper", "sarsa":
+{"lam": 0.5}}``); every configuration trains SEEDS seeds (0..SEEDS-1) and prints one line:
+mean episodes, mean and spread of success, the worst seed, and the mean failure counts. This is how
+the ``tuned`` preset was chosen (docs/tuning.md).
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from agent.config import config_from_dict
+from agent.train import evaluate, train
+
+
+def compare(variants: dict, seeds: int = 5, workers: int = 1) -> list[dict]:
+    rows = []
+    for name, over in variants.items():
+        cfg = config_from_dict(over, source=name)
+
+        def run(seed, cfg=cfg):
+            r = train(cfg, seed)
+            e = evaluate(r.q, cfg, 2000)
+            return r.episodes, e.success_rate, e.outcomes
+
+        t = time.time()
+        with ThreadPoolExecutor(workers) as ex:
+            res = list(ex.map(run, range(seeds)))
+        s = [x[1] for x in res]
+        row = {"name": name, "seeds": seeds, "episodes_mean": float(np.mean([x[0] for x in res])),
+               "success_mean": float(np.mean(s)), "success_std": float(np.std(s)), "success_min": min(s),
+               "fails_mean": {k: float(np.mean([x[2][k] for x in res])) for k in ("left_view", "hit_tripod", "timeout")},
+               "seconds": time.time() - t}
+        rows.append(row)
+        f = row["fails_mean"]
+        print(f"{name:28s} episodes {row['episodes_mean']:8.0f}  success {100 * row['success_mean']:6.2f} "
+              f"± {100 * row['success_std']:4.2f}  min {100 * row['success_min']:5.1f}  "
+              f"failures: left view {f['left_view']:.0f}, tripod {f['hit_tripod']:.0f}, timeout {f['timeout']:.0f} "
+              f"({row['seconds']:.0f} s)", flush=True)
+    return rows
+
+
+if __name__ == "__main__":
+    compare(json.loads(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) > 2 else 5,
+            int(sys.argv[3]) if len(sys.argv) > 3 else 1)

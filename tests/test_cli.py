@@ -1,0 +1,110 @@
+"""The odvs-agent commands, run as a user runs them, asserting on what they print."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from agent.policy_file import load_policy
+
+
+def run(*args, check=True):
+    p = subprocess.run([sys.executable, "-m", "agent.cli", *args], capture_output=True, text=True, timeout=300)
+    if check and p.returncode != 0:
+        raise AssertionError(f"exit {p.returncode}\nstdout:\n{p.stdout}\nstderr:\n{p.stderr}")
+    return p
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "policy.npz"
+    p = run("train", "--preset", "paper", "--height", "1.8", "--seed", "0", "--max-episodes", "3000",
+            "--tests", "300", "--out", str(out), "--json")
+    return out, json.loads(p.stdout)
+
+
+def test_train_json_reports_what_scripts_need(trained):
+    out, data = trained
+    for key in ("episodes", "steps", "seconds", "success_rate", "policy_id"):
+        assert key in data
+    assert data["episodes"] == 3000 and data["steps"] > 3000 and data["tests"] == 300
+    assert 0.0 <= data["success_rate"] <= 1.0
+    rec = load_policy(out)
+    assert rec.policy_id == data["policy_id"] and rec.episodes == 3000 and rec.camera_height_m == 1.8
+    assert rec.success == data["success_rate"] and rec.success_tests == 300
+
+
+def test_train_is_repeatable_with_a_seed(trained, tmp_path):
+    _, first = trained
+    p = run("train", "--seed", "0", "--max-episodes", "3000", "--tests", "300", "--json")
+    again = json.loads(p.stdout)
+    assert (again["steps"], again["success_rate"]) == (first["steps"], first["success_rate"])
+
+
+def test_train_text_output(tmp_path):
+    p = run("train", "--seed", "1", "--max-episodes", "200", "--tests", "50")
+    assert "trained preset=paper camera=1.8 m seed=1: 200 episodes" in p.stdout
+    assert "312 empty skipped" in p.stdout
+    assert "greedy success:" in p.stdout and "on 50 tests" in p.stdout
+
+
+def test_evaluate_on_another_camera(trained):
+    out, _ = trained
+    data = json.loads(run("evaluate", str(out), "--height", "2.4", "--tests", "200", "--json").stdout)
+    assert data["height_m"] == 2.4 and data["episodes"] == 200
+    assert data["successes"] == round(data["success_rate"] * 200)
+    text = run("evaluate", str(out), "--tests", "100").stdout
+    assert "greedy success" in text and "/100 test episodes" in text
+
+
+def test_evaluate_refuses_a_truncated_file(trained, tmp_path):
+    out, _ = trained
+    bad = tmp_path / "cut.npz"
+    bad.write_bytes(out.read_bytes()[:5000])
+    p = run("evaluate", str(bad), check=False)
+    assert p.returncode == 3 and "truncated or corrupt" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_evaluate_refuses_another_layout(trained, tmp_path):
+    out, _ = trained
+    cfg = tmp_path / "phi8.toml"
+    cfg.write_text('[state]\nphi_sectors = 8\n')
+    p = run("evaluate", str(out), "--config", str(cfg), check=False)
+    assert p.returncode == 3 and "layout" in p.stderr
+
+
+def test_bad_configuration_names_the_key(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('[sarsa]\nalpah = 0.3\n')
+    p = run("train", "--config", str(cfg), check=False)
+    assert p.returncode == 3 and "sarsa.alpah" in p.stderr
+    cfg.write_text('[sarsa]\nalpha = 7\n')
+    p = run("train", "--config", str(cfg), check=False)
+    assert p.returncode == 3 and "sarsa.alpha" in p.stderr
+
+
+def test_transfer_to_a_mirrored_camera_notices_and_mirrors(trained, tmp_path):
+    out, _ = trained
+    new = tmp_path / "t6.npz"
+    data = json.loads(run("transfer", str(out), "--scenario", "T6", "--seed", "0", "--tests", "300",
+                          "--out", str(new), "--json").stdout)
+    assert data["jumpstart_success"] < 0.2  # the copy as it is drives the wrong way
+    assert data["adopted"] == "mirrored" and data["probe_success"]["mirrored"] > 0.5
+    assert data["success_rate"] > data["jumpstart_success"]
+    rec = load_policy(new)
+    assert rec.parent == data["source"] and rec.lineage[-1] == data["source"]
+    assert rec.camera_height_m == 2.0
+
+
+def test_show_prints_the_header(trained):
+    out, data = trained
+    p = run("show", str(out))
+    assert f"policy_id: {data['policy_id']}" in p.stdout and "schema: odvs-policy/1" in p.stdout
+
+
+def test_usage_errors():
+    p = run("evaluate", "missing.npz", check=False)
+    assert p.returncode == 3 and "missing.npz" in p.stderr
+    p = run("train", "--tests", "0", check=False)
+    assert p.returncode == 2 and "--tests" in p.stderr
