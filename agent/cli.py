@@ -47,7 +47,8 @@ def _add_world_options(p: argparse.ArgumentParser, presets: bool = True) -> None
         p.add_argument("--config", metavar="TOML", help="configuration file (overrides --preset)")
     g = p.add_argument_group("camera and robot (default: the first agent's, 1.8 m)")
     from .transfer import SCENARIOS
-    g.add_argument("--scenario", choices=list(SCENARIOS), help="a camera/robot of SPEC section 6")
+    g.add_argument("--scenario", choices=list(SCENARIOS),
+                   help="a camera/robot of SPEC section 6 (replaces the configuration's camera and robot)")
     g.add_argument("--height", type=float, metavar="M", help="camera height above the floor (m)")
     g.add_argument("--xi", type=float, help="mirror parameter xi")
     g.add_argument("--g", type=float, metavar="PX", help="mirror scale g (px)")
@@ -187,10 +188,12 @@ def cmd_transfer(args) -> int:
         f"greedy success after re-learning: {ev.success_rate:.1%} on {ev.tests} tests",
     ]
     if args.out:
-        rec = _record(tr.q, cfg, episodes=res.episodes_total, episodes_total=src.episodes_total + res.episodes_total,
+        copied = res.adoption.choice != "zero"  # a table learned from zero has no parent
+        rec = _record(tr.q, cfg, episodes=res.episodes_total,
+                      episodes_total=(src.episodes_total if copied else 0) + res.episodes_total,
                       success=ev.success_rate, tests=ev.tests, seed=args.seed,
-                      parent=src.policy_id if res.adoption.choice != "zero" else None,
-                      lineage=(src.lineage + (src.policy_id,)) if res.adoption.choice != "zero" else (),
+                      parent=src.policy_id if copied else None,
+                      lineage=(src.lineage + (src.policy_id,)) if copied else (),
                       notes={"adopted": res.adoption.choice, "scenario": args.scenario or ""})
         save_policy(args.out, rec)
         data.update(out=str(args.out), policy_id=rec.policy_id)
@@ -209,8 +212,6 @@ def cmd_show(args) -> int:
 
 def cmd_experiment(args) -> int:
     from .experiments import SIZES, run_experiments
-    if args.size not in SIZES:
-        raise ValueError(f"--size: one of {', '.join(SIZES)}")
     summary = run_experiments(SIZES[args.size], Path(args.out), workers=args.workers,
                               progress=not args.json, command=" ".join(["odvs-agent"] + sys.argv[1:]))
     if args.json:
@@ -278,6 +279,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ValueError as e:  # bad configuration, bad or mismatched policy file: say what, no traceback
         print(f"odvs-agent: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as e:  # e.g. --out in a directory that does not exist or is not writable
+        print(f"odvs-agent: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("odvs-agent: interrupted", file=sys.stderr)

@@ -132,6 +132,7 @@ class LemConfig:
     delta_t: int = 14  # [paper] episodes per mission before the shift test (re-learning: 1800-2200)
     cap_factor: int = 10  # [ours] safeguard: at most cap_factor * delta_t episodes per mission
     zone_order: tuple[int, ...] = (2, 1, 3, 0, 4)  # [ours] Z3, Z2, Z4, Z1, Z5 (0-based), for Z_R and Z_T
+    positive_theta_first: bool = True  # [ours] of two sectors with the same |Theta|, + comes first
     max_start_tries: int = 20000  # [ours] rejection-sampling bound for a mission's start state
     skip_empty: bool = True  # [derived] skip missions no configuration can reach
     # [ours, beyond the paper] after the curriculum, this many episodes from the test distribution
@@ -164,7 +165,8 @@ class EvalConfig:
     checkpoint_tests: int = 500  # [ours] validation episodes per checkpoint
     keep_best: bool = False  # [ours] re-learning keeps the best-validated table (never ends below its start)
     # [ours] a later table replaces the kept one only when its validation success is higher by more
-    # than this (about one standard error of 2000 validation episodes), so noise cannot demote a good start.
+    # than this (over 4000 paired validation episodes, about two standard errors of the difference),
+    # so noise cannot demote a good start.
     keep_best_margin: float = 0.005
 
 
@@ -172,6 +174,7 @@ class EvalConfig:
 class AdoptConfig:
     """How a new agent decides whether a copied table fits its camera [ours]."""
 
+    enabled: bool = True  # off: re-learning starts from the copy as it is (the paper)
     probe_tests: int = 100  # greedy probe episodes on the new camera before re-learning (counted)
     min_success: float = 0.5  # below this the copy is judged not to fit
     try_mirror: bool = True  # also probe the left-right mirrored table (a flipped image)
@@ -225,7 +228,8 @@ def _paper_relearn() -> LearningConfig:
         name="paper-relearn",
         epsilon=EpsilonConfig(floor=0.01, amplitude=0.09, tau_episodes=4000.0),
         lem=LemConfig(missions="distance", delta_t=2000),
-        evaluation=EvalConfig(checkpoint_every=1000, checkpoint_tests=2000, keep_best=True),
+        evaluation=EvalConfig(checkpoint_every=1000, checkpoint_tests=4000, keep_best=True),
+        adopt=AdoptConfig(enabled=False),
     )
 
 
@@ -240,16 +244,16 @@ def _short_relearn() -> LearningConfig:
         sarsa=replace(base.sarsa, lam=0.5, mirror_sharing=True),
         epsilon=EpsilonConfig(floor=0.01, amplitude=0.09, tau_episodes=4000.0),
         lem=LemConfig(missions="distance", delta_t=20, cap_factor=2, polish_episodes=1500, polish_alpha=0.07),
-        evaluation=EvalConfig(checkpoint_every=100, checkpoint_tests=2000, keep_best=True),
+        evaluation=EvalConfig(checkpoint_every=100, checkpoint_tests=4000, keep_best=True),
     )
 
 
 def _tuned() -> LearningConfig:
-    """[ours] Beyond the paper, every change named (measured one by one in docs/results.md):
+    """[ours] Beyond the paper, every change named (measured one by one in docs/tuning.md):
     - sarsa.mirror_sharing: the world is symmetric under a left-right reflection, so a value and its
       mirror twin are learned as one (twice the experience per value, rare states filled by their twins);
     - lem.delta_t = 2: with sharing, a short stay per mission is enough to seed values easy-to-hard;
-    - lem.polish_episodes = 10000 at polish_alpha = 0.07: episodes from the test distribution with a
+    - lem.polish_episodes = 10000 at polish_alpha = 0.05: episodes from the test distribution with a
       small step size, which averages the stochastic outcomes of aliased states that alpha = 0.5 cannot;
     - sarsa.lam = 0.5: longer credit assignment (the paper: success grows with lambda);
     - state: Z1 split at 25 px (Z1 spans the blind disc's edge, SPEC section 5), targets still in
@@ -259,7 +263,7 @@ def _tuned() -> LearningConfig:
         name="tuned",
         state=StateConfig(zone_edges_px=(10.0, 25.0, 40.0, 100.0, 160.0, 210.0, 240.0), first_target_zone=2),
         sarsa=replace(base.sarsa, lam=0.5, mirror_sharing=True),
-        lem=replace(base.lem, delta_t=2, zone_order=(3, 2, 4, 1, 0, 5), polish_episodes=10000, polish_alpha=0.07),
+        lem=replace(base.lem, delta_t=2, zone_order=(3, 2, 4, 1, 0, 5), polish_episodes=10000, polish_alpha=0.05),
     )
 
 

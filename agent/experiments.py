@@ -57,6 +57,8 @@ class Size:
 
 
 SIZES = {
+    "smoke": Size("smoke", ("paper",), 1, ("short-relearn",), 1, (14,), 1, (0.5,), (0.02,), (0.9,), 1,
+                  curve_every=2000, curve_tests=200),
     "demo": Size("demo", ("paper", "tuned"), 4, ("paper-relearn", "short-relearn"), 2,
                  (4, 8, 14, 20), 3, (0.2, 0.5, 0.8), (0.02, 0.1), (0.8, 0.9), 2),
     "paper": Size("paper", ("paper", "tuned"), 20, ("paper-relearn", "short-relearn"), 10,
@@ -87,15 +89,19 @@ def _job_first(cfg: LearningConfig, seed: int, keep_q: bool) -> dict:
            "success": ev.success_rate, "success_200": ev.success_200,
            "curve": [[c.episode, c.success] for c in tr.curve],
            "missions_empty_skipped": tr.missions_empty_skipped, "missions_capped": tr.missions_capped,
-           "missions_unsampleable": tr.missions_unsampleable}
+           "missions_unsampleable": tr.missions_unsampleable, "missions_run": tr.missions_run,
+           "polish_episodes": tr.polish_episodes,
+           "shifted_at_delta_t": sum(e == cfg.lem.delta_t for e in tr.mission_episodes)}
     if keep_q:
         out["q"] = tr.q
         out["validation_2000"] = evaluate(tr.q, cfg, 2000, VALIDATION_SEED).success_rate
     return out
 
 
-def _job_transfer(q_src: np.ndarray, cfg: LearningConfig, seed: int, keep_q: bool) -> dict:
-    res = relearn(q_src, cfg, seed)
+def _job_transfer(q_src: np.ndarray, cfg: LearningConfig, seed: int, keep_q: bool, size: Size) -> dict:
+    # If the copy is judged not to fit, learning from zero is measured like the control (same curve).
+    zero_cfg = _with_curve(replace(preset("paper"), camera=cfg.camera, robot=cfg.robot), size)
+    res = relearn(q_src, cfg, seed, zero_cfg=zero_cfg)
     ev = evaluate(res.train.q, cfg)
     out = {"seed": seed, "episodes": res.episodes_total, "steps": res.train.steps,
            "seconds": res.train.seconds, "success": ev.success_rate, "success_200": ev.success_200,
@@ -197,6 +203,11 @@ def _row(experiment: str, scenario: str, preset_name: str, cfg: LearningConfig, 
         row["missions_empty_skipped"] = runs[0]["missions_empty_skipped"]
         row["missions_capped_mean"] = _mean([r["missions_capped"] for r in runs])
         row["missions_unsampleable_mean"] = _mean([r["missions_unsampleable"] for r in runs])
+        row["missions_run_mean"] = _mean([r["missions_run"] for r in runs])
+        row["polish_episodes"] = runs[0]["polish_episodes"]
+        row["missions_shifted_at_delta_t_mean"] = _mean([r["shifted_at_delta_t"] for r in runs])
+        curriculum = [r["episodes"] - r["polish_episodes"] for r in runs]
+        row["episodes_per_mission_mean"] = _mean([c / r["missions_run"] for c, r in zip(curriculum, runs)])
     paper = PAPER.get((scenario, preset_name if start != "zero" or scenario == "first" else "zero"))
     if paper:
         row["paper"] = paper
@@ -285,7 +296,7 @@ def run_experiments(size: Size, out_dir: Path, workers: int = 2, progress: bool 
         for p in size.transfer_presets:
             cfg = scenario_config(preset(p), sc)
             for seed in range(size.transfer_seeds):
-                jobs.append((f"{sc}/{p}", lambda cfg=cfg, seed=seed: _job_transfer(q_src, cfg, seed, keep_q=seed == 0)))
+                jobs.append((f"{sc}/{p}", lambda cfg=cfg, seed=seed: _job_transfer(q_src, cfg, seed, seed == 0, size)))
         zcfg = _with_curve(scenario_config(preset("paper"), sc), size)
         for seed in range(size.transfer_seeds):
             jobs.append((f"{sc}/zero", lambda cfg=zcfg, seed=seed: _job_first(cfg, seed, keep_q=False)))
@@ -383,6 +394,60 @@ def results_table(results: dict) -> str:
     return "\n".join(lines)
 
 
+def _find(rows, experiment, scenario, preset_name):
+    return next((r for r in rows if r["experiment"] == experiment and r["scenario"] == scenario
+                 and r["preset"] == preset_name), None)
+
+
+def targets(results: dict) -> list[tuple[str, str, bool | None]]:
+    """The issue's targets, each with what was measured and whether it is met (None: not measured)."""
+    rows = results["rows"]
+    out: list[tuple[str, str, bool | None]] = []
+    first = _find(rows, "first-agent", "first", "paper")
+    if first:
+        out.append(("paper preset: mean greedy success >= 95% at 1.8 m (2000 tests)",
+                    f"{_pct(first['success_mean'])}% ({first['seeds']} seeds; on the first 200 tests "
+                    f"{_pct(first['success_200_mean'])}%), {_num(first['episodes_mean'])} episodes",
+                    first["success_mean"] >= 0.95))
+    for sc, h in (("T1", "2.0"), ("T2", "2.4")):
+        r = _find(rows, "transfer", sc, "paper-relearn")
+        if r:
+            out.append((f"paper preset: >= 95% at {h} m after the copy ({sc})",
+                        f"{_pct(r['success_mean'])}% after re-learning, jumpstart {_pct(r['jumpstart_success'])}%",
+                        r["success_mean"] >= 0.95))
+    tuned = _find(rows, "first-agent", "first", "tuned")
+    if tuned:
+        out.append(("tuned preset: mean greedy success >= 98% at 1.8 m in <= 16,400 episodes",
+                    f"{_pct(tuned['success_mean'])}% in {_num(tuned['episodes_mean'])} episodes ({tuned['seeds']} seeds)",
+                    tuned["success_mean"] >= 0.98 and tuned["episodes_mean"] <= 16400))
+    tr = [r for r in rows if r["experiment"] == "transfer"]
+    if tr:
+        ok = sum(r["ends_at_or_above_jumpstart"] for r in tr)
+        n = sum(r["seeds"] for r in tr)
+        out.append(("every scenario: re-learning ends no lower than the jumpstart",
+                    f"{ok} of {n} re-learning runs end at or above their jumpstart (2000 tests)", ok == n))
+    for sc in ("T3", "T4", "T5"):
+        for r in (x for x in tr if x["scenario"] == sc):
+            frac = r.get("fraction_of_zero_episodes")
+            out.append((f"{sc} ({r['preset']}): copy + re-learning reaches zero's success in <= 1/5 of zero's episodes",
+                        "not reached" if frac is None else
+                        f"{_num(r['episodes_to_zero_final'])} episodes = {100 * frac:.1f}% of zero's "
+                        f"{_num(r['episodes_to_zero_final'] / frac)}", frac is not None and frac <= 0.2))
+    z6 = _find(rows, "control-from-zero", "T6", "paper")
+    for r in (x for x in tr if x["scenario"] == "T6"):
+        if z6 is None:
+            continue
+        mine, zero = r["episodes_to_95"], z6["episodes_to_95"]
+        mode = "adoption on" if preset(r["preset"]).adopt.enabled else "adoption off, as in the paper"
+        out.append((f"T6 ({r['preset']}, {mode}): notices the copy does not fit and reaches 95% in no more "
+                    "episodes than from zero",
+                    f"adopted {r.get('adopted')}, jumpstart {_pct(r['jumpstart_success'])}%; 95% after "
+                    f"{_num(mine)} episodes ({r['reached_95']}/{r['seeds']} seeds) vs from zero {_num(zero)} "
+                    f"({z6['reached_95']}/{z6['seeds']} seeds)",
+                    None if mine is None else (zero is None or mine <= zero) and r["reached_95"] >= z6["reached_95"]))
+    return out
+
+
 def results_markdown(results: dict, table: str) -> str:
     src = results["source_policy"]
     lines = [
@@ -396,9 +461,17 @@ def results_markdown(results: dict, table: str) -> str:
         "stream), averaged over the seeds that reached the level (count in brackets). The transferred policy is",
         f"the paper preset's best run on the validation stream: seed {src['seed']}, {_pct(src['success'])}% on the",
         f"test starts, `{src['policy_id'][:23]}...`.", "",
+        "\"ep. to zero's final (share)\": the episodes (probes included) after which re-learning from the",
+        "copy first reaches the final validation success of learning from zero on the same camera, and",
+        "that number as a share of the episodes learning from zero took in all.", "",
         table, "",
         "Scenarios: " + "; ".join(f"{k}: {v}" for k, v in results["scenarios"].items()), "",
+        "## The targets of the issue", "",
+        "| target | measured | met |", "|---|---|---|",
     ]
+    for name, measured, ok in targets(results):
+        lines.append(f"| {name} | {measured} | {'-' if ok is None else 'yes' if ok else '**no**'} |")
+    lines.append("")
     st = results["parameter_study"]
     for key, title, cols in (("delta_t", "Delta_t (alpha 0.5, gamma 0.95, lambda 0.02)", ("delta_t",)),
                              ("alpha_lambda", "alpha and lambda (gamma 0.95, Delta_t 14)", ("alpha", "lam")),

@@ -25,7 +25,9 @@ from simworld import kinematics as _kin
 
 from . import lem as _lem
 
-# Compiled copies of the simulator's scalar model (the same source, one definition).
+# Compiled copies of the simulator's scalar model (the same source). ``observe`` and ``unproject``
+# below are the scalar, compiled form of ``simworld.camera.project``/``unproject`` (which work on
+# numpy arrays); tests/test_camera.py checks that the two agree.
 image_radius = njit(cache=True)(_cam.image_radius)
 floor_radius = njit(cache=True)(_cam.floor_radius)
 radius_slope = njit(cache=True)(_cam.radius_slope)
@@ -51,10 +53,9 @@ LearnParams = namedtuple("LearnParams", ["alpha", "gamma", "lam", "singh_sutton"
 
 def env_params(cfg) -> EnvParams:
     cam, rob, st, act, rew = cfg.camera, cfg.robot, cfg.state, cfg.actions, cfg.reward
-    n_w = len(act.w_deg_s)
-    av = np.array([act.v_mps[a // n_w] for a in range(act.n)], dtype=np.float64)
-    aw = np.array([math.radians(act.w_deg_s[a % n_w]) for a in range(act.n)], dtype=np.float64)
-    al = np.array([a // n_w + 1 for a in range(act.n)], dtype=np.int64)
+    av = np.array([act.pair(a)[0] for a in range(act.n)], dtype=np.float64)
+    aw = np.array([act.pair(a)[1] for a in range(act.n)], dtype=np.float64)
+    al = np.array([act.speed_level(a) for a in range(act.n)], dtype=np.int64)
     return EnvParams(
         float(cam.cx), float(cam.cy), float(cam.height_m), float(cam.xi), float(cam.g_px),
         bool(cam.mirrored), float(cam.r_blind_px), float(cam.r_rim_px), float(cam.blind_floor_radius_m),
@@ -472,6 +473,10 @@ def evaluate_greedy(Q, P, n_tests, test_seed, max_tries, outcomes, first_k, firs
     for i in range(n_tests):
         episode_rng(test_seed, i, rng)
         s = sample_start(P, rng, -1, -1, -1, -1, max_tries, start)
+        if s < 0:  # no start found within max_tries: counted as a timeout, never a success
+            outcomes[TIMEOUT] += 1
+            steps_total += P.max_steps
+            continue
         pose[0], pose[1], pose[2] = start[0], start[1], start[2]
         status = TIMEOUT
         steps = P.max_steps

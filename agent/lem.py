@@ -54,13 +54,14 @@ def combination_reachable(st: StateConfig, d: int, zr: int, zt: int) -> bool:
     return gap < d_hi and b1 + b2 > d_lo
 
 
-def _theta_key(k: int, n: int) -> tuple[int, int]:
-    """(|Theta| rank, sign rank) of sector k: 0 first, then +45 before -45, ..."""
+def _theta_key(k: int, n: int, positive_first: bool = True) -> tuple[int, int]:
+    """(|Theta| rank, sign rank) of sector k: 0 first, then +45 before -45 (or after), ..."""
     mag = min(k, n - k)
-    return mag, 0 if k <= n // 2 else 1
+    positive = 0 < k < n / 2
+    return mag, 0 if positive == positive_first or k in (0, n // 2) else 1
 
 
-def first_missions(st: StateConfig, zone_order: tuple[int, ...]) -> list[Mission]:
+def first_missions(st: StateConfig, zone_order: tuple[int, ...], positive_first: bool = True) -> list[Mission]:
     """The first agent's 1120 missions (with SPEC's edges), in curriculum order, empty ones flagged."""
     z_rank = {z: i for i, z in enumerate(zone_order)}
     missing = set(range(st.n_zones)) - set(z_rank)
@@ -75,7 +76,8 @@ def first_missions(st: StateConfig, zone_order: tuple[int, ...]) -> list[Mission
                     lo = compose(d, zr, zt, th, 0, st.n_zones, st.n_target_zones, st.theta_sectors, st.phi_sectors)
                     out.append(Mission(d, zr, zt, th, lo, lo + st.phi_sectors, ok))
     out.sort(key=lambda m: (m.d, _theta_key(m.theta, st.theta_sectors)[0], z_rank[m.zr],
-                            z_rank[m.zt + st.first_target_zone], _theta_key(m.theta, st.theta_sectors)[1]))
+                            z_rank[m.zt + st.first_target_zone],
+                            _theta_key(m.theta, st.theta_sectors, positive_first)[1]))
     return out
 
 
@@ -86,7 +88,7 @@ def distance_missions(st: StateConfig) -> list[Mission]:
 
 def missions_for(cfg) -> list[Mission]:
     if cfg.lem.missions == "first":
-        return first_missions(cfg.state, cfg.lem.zone_order)
+        return first_missions(cfg.state, cfg.lem.zone_order, cfg.lem.positive_theta_first)
     return distance_missions(cfg.state)
 
 
@@ -97,7 +99,7 @@ def shift_due(v_now: float, v_before: float, alpha: float, gamma: float) -> bool
 
 def first_shift(values, delta_t: int, cap: int, alpha: float, gamma: float) -> tuple[int, str] | None:
     """The episode count t at which a mission ends, given its value history values[t] = V_k(t)
-    (values[0] before its first episode): ("shift", t) by equation (3), ("cap", t) by the
+    (values[0] before its first episode): (t, "shift") by equation (3), (t, "cap") by the
     safeguard, or None if neither happens within the history. The trainer applies the same rule
     incrementally (``agent.kernel.lem_chunk``)."""
     for t in range(1, len(values)):

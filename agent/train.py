@@ -68,6 +68,8 @@ class TrainResult:
     curve: list[Checkpoint] = field(default_factory=list)
     best_episode: int | None = None  # episode of the kept table when keep_best
     seed: int = 0
+    mission_episodes: list[int] = field(default_factory=list)  # episodes each run mission took
+    polish_episodes: int = 0
 
     def to_dict(self) -> dict:
         return {
@@ -76,7 +78,9 @@ class TrainResult:
             "missions_total": self.missions_total, "missions_run": self.missions_run,
             "missions_empty_skipped": self.missions_empty_skipped,
             "missions_unsampleable": self.missions_unsampleable, "missions_capped": self.missions_capped,
-            "best_episode": self.best_episode, "seed": self.seed,
+            "best_episode": self.best_episode, "seed": self.seed, "polish_episodes": self.polish_episodes,
+            "episodes_per_mission_mean": (sum(self.mission_episodes) / len(self.mission_episodes)
+                                          if self.mission_episodes else None),
             "curve": [[c.episode, c.success] for c in self.curve],
         }
 
@@ -90,7 +94,7 @@ def evaluate(q: np.ndarray, cfg: LearningConfig, tests: int | None = None, seed:
     P = K.env_params(cfg)
     outcomes = np.zeros(5, dtype=np.int64)
     first = np.zeros(1, dtype=np.int64)
-    k = min(200, tests)
+    k = min(cfg.evaluation.tests, tests)  # the paper's test count: the first k of the same starts
     steps = K.evaluate_greedy(np.ascontiguousarray(q, dtype=np.float64), P, tests, seed,
                               cfg.lem.max_start_tries, outcomes, k, first)
     named = {K.OUTCOME_NAMES[i]: int(outcomes[i]) for i in range(1, 5)}
@@ -114,6 +118,11 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
     P, L = K.env_params(cfg), K.learn_params(cfg)
     q = np.zeros((cfg.state.n_states, cfg.actions.n)) if q0 is None else np.array(q0, dtype=np.float64, copy=True)
     check_table(q, cfg)
+    if cfg.sarsa.mirror_sharing and q0 is not None:
+        # Shared updates move a value and its mirror twin together, so a start table must be
+        # symmetric already; a copied table is made so by averaging it with its mirror image.
+        twin_s, twin_a = cfg.state.mirror_states(), np.array(cfg.actions.mirror_actions())
+        q = np.ascontiguousarray(0.5 * (q + q[twin_s][:, twin_a]))
     missions = missions_for(cfg)
     rng = K.new_rng(seed)
     n_buf = cfg.reward.max_steps + 2
@@ -140,6 +149,8 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
         checkpoint()
     next_ck = every if every else None
     counts = {"run": 0, "empty": 0, "unsampleable": 0, "capped": 0}
+    mission_episodes: list[int] = []
+    polished = 0
     reachable = [m for m in missions if m.reachable or not cfg.lem.skip_empty]
     counts["empty"] = len(missions) - len(reachable)
     for done, m in enumerate(reachable):
@@ -160,6 +171,8 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
                 next_ck += every
             if code != 0 or progress[1] >= limit:
                 break
+        if code in (1, 2):
+            mission_episodes.append(int(progress[0]))
         counts["run"] += code in (1, 2)
         counts["capped"] += code == 2
         counts["unsampleable"] += code == 3
@@ -170,7 +183,7 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
         n = min(cfg.lem.polish_episodes, limit - int(progress[1]))
         L_polish = L._replace(alpha=cfg.lem.polish_alpha)
         free = np.full(4, -1, dtype=np.int64)
-        lo, hi = cfg.state.per_d, cfg.state.n_states
+        lo = hi = 0  # no mission value to track: the shift rule is off (delta_t > cap)
         polish_hist = np.zeros(n + 2)
         progress[0] = 0
         end = int(progress[1]) + n
@@ -178,13 +191,16 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
             budget = end - int(progress[1])
             if next_ck is not None:
                 budget = min(budget, next_ck - int(progress[1]))
-            K.lem_chunk(q, P, L_polish, free, lo, hi, n + 1, n, polish_hist, progress, budget,
-                        eps.floor, eps.amplitude, eps.tau_episodes, cfg.lem.max_start_tries,
-                        rng, tr_s, tr_a, tr_e, stats)
+            code = K.lem_chunk(q, P, L_polish, free, lo, hi, n + 1, n, polish_hist, progress, budget,
+                               eps.floor, eps.amplitude, eps.tau_episodes, cfg.lem.max_start_tries,
+                               rng, tr_s, tr_a, tr_e, stats)
             if next_ck is not None and progress[1] >= next_ck:
                 checkpoint()
                 next_ck += every
-    if every and (not curve or curve[-1].episode != progress[1]):
+            if code == 3:  # no start found (cannot happen for the test distribution): stop, do not spin
+                break
+        polished = int(progress[1]) - (end - n)
+    if (every or ev.keep_best) and (not curve or curve[-1].episode != progress[1]):
         checkpoint()
     final_q = q
     best_episode = None
@@ -195,6 +211,7 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
         learning_successes=int(stats[2]), missions_total=len(missions), missions_run=counts["run"],
         missions_empty_skipped=counts["empty"], missions_unsampleable=counts["unsampleable"],
         missions_capped=counts["capped"], curve=curve, best_episode=best_episode, seed=seed,
+        mission_episodes=mission_episodes, polish_episodes=polished,
     )
 
 

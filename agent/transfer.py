@@ -62,23 +62,20 @@ class Adoption:
 
 
 def adopt(q_copy: np.ndarray, cfg: LearningConfig) -> Adoption:
-    """Choose the start of re-learning from probe episodes on this agent's own camera."""
+    """Choose the start of re-learning from probe episodes on this agent's own camera: the copy if it
+    reaches ``min_success``; else its mirror image if that does better and reaches it; else zero."""
     ad = cfg.adopt
-    probes: dict[str, float] = {}
-    spent = 0
-    candidates = [("copy", q_copy)]
-    best_name, best_q, best_s = "zero", None, -1.0
-    for name, q in candidates:
-        s = evaluate(q, cfg, ad.probe_tests, PROBE_SEED).success_rate
-        spent += ad.probe_tests
-        probes[name] = s
-        if s > best_s:
-            best_name, best_q, best_s = name, q, s
-        if name == "copy" and s < ad.min_success and ad.try_mirror:
-            candidates.append(("mirrored", mirror_table(q_copy, cfg)))
-    if best_s < ad.min_success:
-        return Adoption("zero", None, probes, spent)
-    return Adoption(best_name, best_q, probes, spent)
+    if not ad.enabled:
+        return Adoption("copy", q_copy, {}, 0)
+    probes = {"copy": evaluate(q_copy, cfg, ad.probe_tests, PROBE_SEED).success_rate}
+    if probes["copy"] >= ad.min_success:
+        return Adoption("copy", q_copy, probes, ad.probe_tests)
+    if ad.try_mirror:
+        q_mirror = mirror_table(q_copy, cfg)
+        probes["mirrored"] = evaluate(q_mirror, cfg, ad.probe_tests, PROBE_SEED).success_rate
+        if probes["mirrored"] >= ad.min_success and probes["mirrored"] > probes["copy"]:
+            return Adoption("mirrored", q_mirror, probes, 2 * ad.probe_tests)
+    return Adoption("zero", None, probes, len(probes) * ad.probe_tests)
 
 
 @dataclass

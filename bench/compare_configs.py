@@ -1,11 +1,14 @@
 """Compare learning configurations over seeds: mean greedy success (2000 tests) and episodes.
 
     python -m bench.compare_configs '{"NAME": {TOML-like overrides}, ...}' [SEEDS] [WORKERS]
+           [--first-seed N] [--stream test|validation]
 
 Each value is a dict as ``agent.config.config_from_dict`` takes it (``{"preset": "paper", "sarsa":
 {"lam": 0.5}}``); every configuration trains SEEDS seeds (0..SEEDS-1) and prints one line:
 mean episodes, mean and spread of success, the worst seed, and the mean failure counts. This is how
-the ``tuned`` preset was chosen (docs/tuning.md).
+the ``tuned`` preset was chosen (docs/tuning.md). ``--stream validation`` scores on the validation
+starts instead of the test starts, and ``--first-seed`` moves to seeds never used before: a choice
+made on one set of seeds and starts is confirmed on others.
 """
 from __future__ import annotations
 
@@ -17,22 +20,23 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from agent.config import config_from_dict
-from agent.train import evaluate, train
+from agent.train import TEST_SEED, VALIDATION_SEED, evaluate, train
 
 
-def compare(variants: dict, seeds: int = 5, workers: int = 1) -> list[dict]:
+def compare(variants: dict, seeds: int = 5, workers: int = 1, first_seed: int = 0,
+            stream_seed: int = TEST_SEED) -> list[dict]:
     rows = []
     for name, over in variants.items():
         cfg = config_from_dict(over, source=name)
 
         def run(seed, cfg=cfg):
             r = train(cfg, seed)
-            e = evaluate(r.q, cfg, 2000)
+            e = evaluate(r.q, cfg, 2000, stream_seed)
             return r.episodes, e.success_rate, e.outcomes
 
         t = time.time()
         with ThreadPoolExecutor(workers) as ex:
-            res = list(ex.map(run, range(seeds)))
+            res = list(ex.map(run, range(first_seed, first_seed + seeds)))
         s = [x[1] for x in res]
         row = {"name": name, "seeds": seeds, "episodes_mean": float(np.mean([x[0] for x in res])),
                "success_mean": float(np.mean(s)), "success_std": float(np.std(s)), "success_min": min(s),
@@ -48,5 +52,13 @@ def compare(variants: dict, seeds: int = 5, workers: int = 1) -> list[dict]:
 
 
 if __name__ == "__main__":
-    compare(json.loads(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) > 2 else 5,
-            int(sys.argv[3]) if len(sys.argv) > 3 else 1)
+    import argparse
+    ap = argparse.ArgumentParser(description="Compare learning configurations over seeds.")
+    ap.add_argument("variants", help='JSON: {"NAME": {overrides}, ...}')
+    ap.add_argument("seeds", nargs="?", type=int, default=5)
+    ap.add_argument("workers", nargs="?", type=int, default=1)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--stream", choices=("test", "validation"), default="test")
+    a = ap.parse_args()
+    compare(json.loads(a.variants), a.seeds, a.workers, a.first_seed,
+            TEST_SEED if a.stream == "test" else VALIDATION_SEED)

@@ -35,7 +35,8 @@ class CameraConfig:
         checks = {
             "height_m": self.height_m > 0,
             "xi": 0.0 <= self.xi < 1.0,
-            "g_px": self.g_px > 0,
+            # the image radius tends to g / xi far away: the mirror must be able to reach the rim
+            "g_px": self.g_px > self.xi * self.r_rim_px,
             "r_blind_px": 0 <= self.r_blind_px < self.r_rim_px,
             "r_rim_px": self.r_rim_px <= min(self.cx, self.cy, self.width_px - self.cx, self.height_px - self.cy),
         }

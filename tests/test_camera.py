@@ -104,3 +104,30 @@ def test_arc_min_radius_is_the_closest_approach(x, y, psi, v, wd):
     _, _, _, pts = _euler(x, y, psi, v, w, 0.5, n=2000)
     brute = min([math.hypot(x, y)] + [math.hypot(px, py) for px, py in pts])
     assert arc_min_radius(x, y, psi, v, w, 0.5) == pytest.approx(brute, abs=2e-4)
+
+
+@given(x=st.floats(-4.4, 4.4), y=st.floats(-4.4, 4.4), psi=st.floats(-math.pi, math.pi), mirrored=st.booleans())
+def test_image_heading_is_the_image_of_the_heading_ray_everywhere(x, y, psi, mirrored):
+    if not 0.2 < math.hypot(x, y) < 4.4:
+        return
+    cam = CameraConfig(mirrored=mirrored)
+    u, v, hd = cam.project(x, y, psi)
+    eps = 1e-6
+    u2, v2, _ = cam.project(x + eps * math.cos(psi), y + eps * math.sin(psi), psi)
+    assert math.remainder(math.atan2(v2 - v, u2 - u) - hd, 2 * math.pi) == pytest.approx(0.0, abs=1e-4)
+
+
+@given(x=st.floats(-4.4, 4.4), y=st.floats(-4.4, 4.4), psi=st.floats(-math.pi, math.pi), mirrored=st.booleans(),
+       h=st.sampled_from([1.8, 2.0, 2.4]))
+def test_compiled_projection_agrees_with_the_camera_model(x, y, psi, mirrored, h):
+    from agent import kernel as K
+    from agent.config import preset
+    if math.hypot(x, y) < 0.05:
+        return
+    P = K.env_params(preset("paper").with_camera(height_m=h, mirrored=mirrored))
+    cam = CameraConfig(height_m=h, mirrored=mirrored)
+    u, v, hd = cam.project(x, y, psi)
+    ku, kv, khd, r, *_ = K.observe(x, y, psi, 320.0, 100.0, P)
+    assert (ku, kv) == pytest.approx((u, v), abs=1e-9)
+    assert math.remainder(khd - hd, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
+    assert K.unproject(u, v, hd, P) == pytest.approx(tuple(cam.unproject(u, v, hd)), abs=1e-9)

@@ -90,3 +90,24 @@ def test_actions_are_the_fifteen_pairs():
     assert CFG.actions.pair(0) == (0.08, math.radians(-60))
     assert CFG.actions.pair(14) == (0.5, math.radians(60))
     assert [CFG.actions.speed_level(a) for a in (0, 5, 10)] == [1, 2, 3]
+
+
+def test_a_curved_step_through_the_tripod_with_a_faster_turning_robot():
+    # T4's robot turns 1.3x faster than commanded: a 0.5 m/s, 60 deg/s command sweeps a 39 deg arc.
+    cfg = CFG.with_robot(linear_gain=1.0, angular_gain=1.3)
+    P4 = K.env_params(cfg)
+    rho_b = CAM.blind_floor_radius_m
+    v, w = 0.5, math.radians(60) * 1.3
+    # place the start so that the arc's closest point to the camera's foot lies inside the blind disc
+    psi = 0.0
+    k = v / w
+    for y0 in [i * 0.002 for i in range(-150, 150)]:
+        x0 = -0.125
+        end = K.unicycle_step(x0, y0, psi, v, w, 0.5)
+        if (math.hypot(x0, y0) > rho_b and math.hypot(end[0], end[1]) > rho_b
+                and K.arc_min_radius(x0, y0, psi, v, w, 0.5) < 0.8 * rho_b):
+            break
+    else:
+        pytest.fail("no start found whose arc crosses the disc with clear end points")
+    status, r, _ = K.env_step(np.array([x0, y0, psi]), action(0.5, 60.0), 320.0, 100.0, P4, K.new_rng(0))
+    assert status == K.HIT_TRIPOD and r == -60.0

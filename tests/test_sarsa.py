@@ -128,3 +128,21 @@ def test_polish_phase_runs_after_the_curriculum():
     polished = train(replace(short, lem=replace(short.lem, polish_episodes=500)), 4)
     assert polished.episodes == base.episodes + 500
     assert np.array_equal(train(short, 4).q, base.q)  # determinism
+
+
+def test_mirror_sharing_symmetrises_a_copied_start_table():
+    cfg = preset("paper")
+    cfg = replace(cfg, sarsa=replace(cfg.sarsa, mirror_sharing=True))
+    q0 = np.random.default_rng(1).normal(size=(cfg.state.n_states, cfg.actions.n))
+    out = train(cfg, 2, q0=q0, max_episodes=50).q
+    twin_s, twin_a = cfg.state.mirror_states(), np.array(cfg.actions.mirror_actions())
+    np.testing.assert_allclose(out, out[twin_s][:, twin_a], rtol=0, atol=1e-12)
+
+
+def test_keep_best_without_checkpoints_still_judges_the_learned_table():
+    cfg = preset("paper")
+    cfg = replace(cfg, evaluation=replace(cfg.evaluation, keep_best=True, checkpoint_every=0, checkpoint_tests=300))
+    zero = np.zeros((cfg.state.n_states, cfg.actions.n))
+    r = train(cfg, 0, q0=zero, max_episodes=3000)
+    assert [c.episode for c in r.curve] == [0, 3000]
+    assert r.best_episode == 3000 and np.count_nonzero(r.q) > 0  # the learned table won, not the zero start
