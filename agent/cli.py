@@ -211,9 +211,17 @@ def cmd_show(args) -> int:
 
 
 def cmd_experiment(args) -> int:
-    from .experiments import SIZES, run_experiments
-    summary = run_experiments(SIZES[args.size], Path(args.out), workers=args.workers,
-                              progress=not args.json, command=" ".join(["odvs-agent"] + sys.argv[1:]))
+    from .experiments import SIZES, render, run_experiments
+    if args.render_only:
+        path = Path(args.out) / "results.json"
+        try:
+            results = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path}: cannot read results ({e})") from None
+        summary = render(results, Path(args.out))
+    else:
+        summary = run_experiments(SIZES[args.size], Path(args.out), workers=args.workers,
+                                  progress=not args.json, command=" ".join(["odvs-agent"] + sys.argv[1:]))
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     else:
@@ -263,6 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--size", default="demo", choices=list(SIZES), help="demo (minutes) or paper (full scale)")
     r.add_argument("--out", default="out/experiment", metavar="DIR")
     r.add_argument("--workers", type=int, default=2, help="parallel trainings (threads; default 2)")
+    r.add_argument("--render-only", action="store_true",
+                   help="redraw results.md and the figures from DIR/results.json without training")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_experiment)
     return p

@@ -139,6 +139,7 @@ class LemConfig:
     # (random target and start), learning with polish_alpha; 0 (the paper) turns it off.
     polish_episodes: int = 0
     polish_alpha: float = 0.5
+    polish_epsilon: float = -1.0  # a fixed epsilon for the polish phase; < 0: the global schedule goes on
 
     def __post_init__(self) -> None:
         if self.missions not in ("first", "distance"):

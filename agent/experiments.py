@@ -319,6 +319,7 @@ def run_experiments(size: Size, out_dir: Path, workers: int = 2, progress: bool 
             row["zero_final_validation"] = z_final
             row["episodes_to_zero_final"] = _mean(reach)
             row["reached_zero_final"] = sum(x is not None for x in reach)
+            row["zero_episodes_mean"] = zrow["episodes_mean"]
             if row["episodes_to_zero_final"] is not None and zrow["episodes_mean"]:
                 row["fraction_of_zero_episodes"] = row["episodes_to_zero_final"] / zrow["episodes_mean"]
             row["ends_at_or_above_jumpstart"] = sum(r["success"] >= r["jumpstart"] for r in res[f"{sc}/{p}"])
@@ -350,15 +351,19 @@ def run_experiments(size: Size, out_dir: Path, workers: int = 2, progress: bool 
         "scenarios": {k: v["about"] for k, v in SCENARIOS.items()},
     }
     (out_dir / "results.json").write_text(json.dumps(results, indent=1, sort_keys=True))
+    out = render(results, out_dir)
+    out["files"].insert(0, str(out_dir / "results.json"))
+    out["files"].insert(2, str(out_dir / "first_agent_best.npz"))
+    return out
+
+
+def render(results: dict, out_dir: Path) -> dict:
+    """results.md and the figures from a results dict (as loaded from results.json)."""
+    from .figures import make_figures
     table = results_table(results)
     (out_dir / "results.md").write_text(results_markdown(results, table))
-    files = [str(out_dir / "results.json"), str(out_dir / "results.md"), str(out_dir / "first_agent_best.npz")]
-    try:
-        from .figures import make_figures
-        files += [str(p) for p in make_figures(results, out_dir)]
-    except ImportError:
-        pass
-    return {"table": table, "files": files, "seconds": seconds, "rows": rows}
+    files = [str(out_dir / "results.md")] + [str(p) for p in make_figures(results, out_dir)]
+    return {"table": table, "files": files, "seconds": results.get("seconds"), "rows": results["rows"]}
 
 
 # --- reporting -------------------------------------------------------------------------------------
@@ -432,7 +437,7 @@ def targets(results: dict) -> list[tuple[str, str, bool | None]]:
             out.append((f"{sc} ({r['preset']}): copy + re-learning reaches zero's success in <= 1/5 of zero's episodes",
                         "not reached" if frac is None else
                         f"{_num(r['episodes_to_zero_final'])} episodes = {100 * frac:.1f}% of zero's "
-                        f"{_num(r['episodes_to_zero_final'] / frac)}", frac is not None and frac <= 0.2))
+                        f"{_num(r.get('zero_episodes_mean'))}", frac is not None and frac <= 0.2))
     z6 = _find(rows, "control-from-zero", "T6", "paper")
     for r in (x for x in tr if x["scenario"] == "T6"):
         if z6 is None:

@@ -105,6 +105,8 @@ def reference_train(cfg: LearningConfig, seed: int, q0=None, max_episodes: int |
             break
         pose = start[:3].copy()
         eps = cfg.epsilon.floor + cfg.epsilon.amplitude * math.exp(-episodes / cfg.epsilon.tau_episodes)
+        if cfg.lem.polish_epsilon >= 0:
+            eps = cfg.lem.polish_epsilon
         _, n = dense_sarsa_episode(Q, E, pose, start[3:5], s, P, cfg, eps, rng, alpha=cfg.lem.polish_alpha)
         episodes += 1
         steps += n

@@ -118,11 +118,9 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
     P, L = K.env_params(cfg), K.learn_params(cfg)
     q = np.zeros((cfg.state.n_states, cfg.actions.n)) if q0 is None else np.array(q0, dtype=np.float64, copy=True)
     check_table(q, cfg)
-    if cfg.sarsa.mirror_sharing and q0 is not None:
-        # Shared updates move a value and its mirror twin together, so a start table must be
-        # symmetric already; a copied table is made so by averaging it with its mirror image.
-        twin_s, twin_a = cfg.state.mirror_states(), np.array(cfg.actions.mirror_actions())
-        q = np.ascontiguousarray(0.5 * (q + q[twin_s][:, twin_a]))
+    # With mirror sharing a value and its twin move together, so a copied table that is not symmetric
+    # keeps its asymmetries as they are (averaging a copy with its mirror image was measured to lose
+    # about 0.7 points of success in T1: docs/tuning.md); a zero start stays exactly symmetric.
     missions = missions_for(cfg)
     rng = K.new_rng(seed)
     n_buf = cfg.reward.max_steps + 2
@@ -191,9 +189,10 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
             budget = end - int(progress[1])
             if next_ck is not None:
                 budget = min(budget, next_ck - int(progress[1]))
+            fixed = cfg.lem.polish_epsilon >= 0
             code = K.lem_chunk(q, P, L_polish, free, lo, hi, n + 1, n, polish_hist, progress, budget,
-                               eps.floor, eps.amplitude, eps.tau_episodes, cfg.lem.max_start_tries,
-                               rng, tr_s, tr_a, tr_e, stats)
+                               cfg.lem.polish_epsilon if fixed else eps.floor, 0.0 if fixed else eps.amplitude,
+                               eps.tau_episodes, cfg.lem.max_start_tries, rng, tr_s, tr_a, tr_e, stats)
             if next_ck is not None and progress[1] >= next_ck:
                 checkpoint()
                 next_ck += every

@@ -130,13 +130,15 @@ def test_polish_phase_runs_after_the_curriculum():
     assert np.array_equal(train(short, 4).q, base.q)  # determinism
 
 
-def test_mirror_sharing_symmetrises_a_copied_start_table():
+def test_mirror_sharing_keeps_a_copied_tables_asymmetry():
     cfg = preset("paper")
     cfg = replace(cfg, sarsa=replace(cfg.sarsa, mirror_sharing=True))
     q0 = np.random.default_rng(1).normal(size=(cfg.state.n_states, cfg.actions.n))
     out = train(cfg, 2, q0=q0, max_episodes=50).q
     twin_s, twin_a = cfg.state.mirror_states(), np.array(cfg.actions.mirror_actions())
-    np.testing.assert_allclose(out, out[twin_s][:, twin_a], rtol=0, atol=1e-12)
+    assert not np.array_equal(out, q0)  # it learned
+    # a value and its twin moved by the same amount: their difference is the copy's
+    np.testing.assert_allclose(out - out[twin_s][:, twin_a], q0 - q0[twin_s][:, twin_a], rtol=0, atol=1e-9)
 
 
 def test_keep_best_without_checkpoints_still_judges_the_learned_table():
