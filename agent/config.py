@@ -169,6 +169,9 @@ class EvalConfig:
     # than this (over 4000 paired validation episodes, about two standard errors of the difference),
     # so noise cannot demote a good start.
     keep_best_margin: float = 0.005
+    # [ours] before a kept table replaces a copied start for good, both play this many fresh paired
+    # validation episodes and the start stays unless the kept table does strictly better (0: no test).
+    acceptance_tests: int = 0
 
 
 @dataclass(frozen=True)
@@ -229,7 +232,7 @@ def _paper_relearn() -> LearningConfig:
         name="paper-relearn",
         epsilon=EpsilonConfig(floor=0.01, amplitude=0.09, tau_episodes=4000.0),
         lem=LemConfig(missions="distance", delta_t=2000),
-        evaluation=EvalConfig(checkpoint_every=1000, checkpoint_tests=4000, keep_best=True),
+        evaluation=EvalConfig(checkpoint_every=1000, checkpoint_tests=4000, keep_best=True, acceptance_tests=10000),
         adopt=AdoptConfig(enabled=False),
     )
 
@@ -245,7 +248,7 @@ def _short_relearn() -> LearningConfig:
         sarsa=replace(base.sarsa, lam=0.5, mirror_sharing=True),
         epsilon=EpsilonConfig(floor=0.01, amplitude=0.09, tau_episodes=4000.0),
         lem=LemConfig(missions="distance", delta_t=20, cap_factor=2, polish_episodes=1500, polish_alpha=0.07),
-        evaluation=EvalConfig(checkpoint_every=100, checkpoint_tests=4000, keep_best=True),
+        evaluation=EvalConfig(checkpoint_every=100, checkpoint_tests=4000, keep_best=True, acceptance_tests=10000),
     )
 
 
@@ -258,13 +261,16 @@ def _tuned() -> LearningConfig:
       small step size, which averages the stochastic outcomes of aliased states that alpha = 0.5 cannot;
     - sarsa.lam = 0.5: longer credit assignment (the paper: success grows with lambda);
     - state: Z1 split at 25 px (Z1 spans the blind disc's edge, SPEC section 5), targets still in
-      40 < r <= 240 px: 9216 rows instead of 7680 (8064 non-terminal states instead of 6720)."""
+      40 < r <= 240 px: 9216 rows instead of 7680 (8064 non-terminal states instead of 6720);
+    - evaluation.keep_best: the table of the best checkpoint (every 1000 episodes, 2000 validation
+      episodes) is the result, not the last one."""
     base = LearningConfig()
     return LearningConfig(
         name="tuned",
         state=StateConfig(zone_edges_px=(10.0, 25.0, 40.0, 100.0, 160.0, 210.0, 240.0), first_target_zone=2),
         sarsa=replace(base.sarsa, lam=0.5, mirror_sharing=True),
         lem=replace(base.lem, delta_t=2, zone_order=(3, 2, 4, 1, 0, 5), polish_episodes=10000, polish_alpha=0.05),
+        evaluation=replace(base.evaluation, checkpoint_every=1000, checkpoint_tests=2000, keep_best=True),
     )
 
 

@@ -22,6 +22,7 @@ from .lem import Mission, missions_for
 
 TEST_SEED = 0x0D5_2004  # reported figures (paper-style 200 tests are the first 200 of these)
 VALIDATION_SEED = 0x0D5_1001  # checkpoints and "keep best" choices
+ACCEPTANCE_SEED = 0x0D5_3003  # the final check of a kept table against a copied start
 
 
 @dataclass
@@ -205,6 +206,12 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
     best_episode = None
     if ev.keep_best and best["q"] is not None:
         final_q, best_episode = best["q"], best["episode"]
+        if q0 is not None and best_episode != curve[0].episode and ev.acceptance_tests:
+            # Selection on checkpoints is noisy: a fresh paired test decides whether the copy goes.
+            start_s = evaluate(np.asarray(q0, dtype=np.float64), cfg, ev.acceptance_tests, ACCEPTANCE_SEED).success_rate
+            kept_s = evaluate(final_q, cfg, ev.acceptance_tests, ACCEPTANCE_SEED).success_rate
+            if not kept_s > start_s:
+                final_q, best_episode = np.array(q0, dtype=np.float64, copy=True), curve[0].episode
     return TrainResult(
         q=final_q, episodes=int(progress[1]), steps=int(stats[1]), seconds=time.perf_counter() - t0,
         learning_successes=int(stats[2]), missions_total=len(missions), missions_run=counts["run"],

@@ -22,6 +22,8 @@ import numpy as np
 from agent.config import config_from_dict
 from agent.train import TEST_SEED, VALIDATION_SEED, evaluate, train
 
+FRESH_SEED = 0x0D5_5005  # starts that no training, checkpoint or report uses
+
 
 def compare(variants: dict, seeds: int = 5, workers: int = 1, first_seed: int = 0,
             stream_seed: int = TEST_SEED) -> list[dict]:
@@ -58,7 +60,9 @@ if __name__ == "__main__":
     ap.add_argument("seeds", nargs="?", type=int, default=5)
     ap.add_argument("workers", nargs="?", type=int, default=1)
     ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--stream", choices=("test", "validation"), default="test")
+    ap.add_argument("--stream", choices=("test", "validation", "fresh"), default="test",
+                    help="which starts score the runs: the report's test starts, the validation starts, or a "
+                         "third set used by neither")
     a = ap.parse_args()
     compare(json.loads(a.variants), a.seeds, a.workers, a.first_seed,
-            TEST_SEED if a.stream == "test" else VALIDATION_SEED)
+            {"test": TEST_SEED, "validation": VALIDATION_SEED, "fresh": FRESH_SEED}[a.stream])

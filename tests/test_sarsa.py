@@ -148,3 +148,18 @@ def test_keep_best_without_checkpoints_still_judges_the_learned_table():
     r = train(cfg, 0, q0=zero, max_episodes=3000)
     assert [c.episode for c in r.curve] == [0, 3000]
     assert r.best_episode == 3000 and np.count_nonzero(r.q) > 0  # the learned table won, not the zero start
+
+
+def test_acceptance_keeps_the_start_unless_the_kept_table_is_better():
+    from agent.train import ACCEPTANCE_SEED, evaluate
+    cfg = preset("paper")
+    start = train(cfg, 0, max_episodes=8000).q
+    relearn = replace(cfg, sarsa=replace(cfg.sarsa, alpha=0.9),
+                      evaluation=replace(cfg.evaluation, keep_best=True, keep_best_margin=0.0, checkpoint_every=200,
+                                         checkpoint_tests=300, acceptance_tests=2000))
+    r = train(relearn, 1, q0=start, max_episodes=1000)
+    start_s = evaluate(start, cfg, 2000, ACCEPTANCE_SEED).success_rate
+    final_s = evaluate(r.q, cfg, 2000, ACCEPTANCE_SEED).success_rate
+    assert final_s >= start_s
+    if r.best_episode == 0:
+        assert np.array_equal(r.q, start)
