@@ -170,8 +170,10 @@ class EvalConfig:
     # so noise cannot demote a good start.
     keep_best_margin: float = 0.005
     # [ours] before a kept table replaces a copied start for good, both play this many fresh paired
-    # validation episodes and the start stays unless the kept table does strictly better (0: no test).
+    # episodes; the start stays unless the kept table's success is higher by more than acceptance_z
+    # standard errors of the paired difference (0 tests: no acceptance test).
     acceptance_tests: int = 0
+    acceptance_z: float = 2.0
 
 
 @dataclass(frozen=True)

@@ -462,10 +462,11 @@ def lem_chunk(Q, P, L, mission, lo, hi, delta_t, cap, hist, progress, budget,
 
 # --- greedy evaluation -------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def evaluate_greedy(Q, P, n_tests, test_seed, max_tries, outcomes, first_k, first_k_success):
+def evaluate_greedy(Q, P, n_tests, test_seed, max_tries, outcomes, first_k, first_k_success, flags):
     """Greedy test episodes, learning off; test i always starts from the same configuration for a given
     test_seed (its own stream). outcomes[status] counts results; returns total steps.
-    first_k_success[0] counts successes among the first ``first_k`` tests."""
+    first_k_success[0] counts successes among the first ``first_k`` tests; when flags has n_tests
+    entries, flags[i] = 1 if test i succeeded (for paired comparisons), else 0."""
     rng = np.empty(1, dtype=np.uint64)
     start = np.empty(5)
     pose = np.empty(3)
@@ -489,6 +490,8 @@ def evaluate_greedy(Q, P, n_tests, test_seed, max_tries, outcomes, first_k, firs
         if status == RUNNING:
             status = TIMEOUT
         outcomes[status] += 1
+        if flags.shape[0] == n_tests:
+            flags[i] = 1 if status == SUCCESS else 0
         if i < first_k and status == SUCCESS:
             first_k_success[0] += 1
         steps_total += steps

@@ -86,8 +86,10 @@ class TrainResult:
         }
 
 
-def evaluate(q: np.ndarray, cfg: LearningConfig, tests: int | None = None, seed: int = TEST_SEED) -> EvalResult:
-    """Greedy success over ``tests`` test episodes (default: the config's report_tests)."""
+def evaluate(q: np.ndarray, cfg: LearningConfig, tests: int | None = None, seed: int = TEST_SEED,
+             flags: np.ndarray | None = None) -> EvalResult:
+    """Greedy success over ``tests`` test episodes (default: the config's report_tests). If ``flags``
+    (int64, one per test) is given, it receives 1 for each test that succeeded."""
     tests = cfg.evaluation.report_tests if tests is None else int(tests)
     if tests < 1:
         raise ValueError(f"tests: must be >= 1, got {tests}")
@@ -97,9 +99,22 @@ def evaluate(q: np.ndarray, cfg: LearningConfig, tests: int | None = None, seed:
     first = np.zeros(1, dtype=np.int64)
     k = min(cfg.evaluation.tests, tests)  # the paper's test count: the first k of the same starts
     steps = K.evaluate_greedy(np.ascontiguousarray(q, dtype=np.float64), P, tests, seed,
-                              cfg.lem.max_start_tries, outcomes, k, first)
+                              cfg.lem.max_start_tries, outcomes, k, first,
+                              flags if flags is not None else np.zeros(0, dtype=np.int64))
     named = {K.OUTCOME_NAMES[i]: int(outcomes[i]) for i in range(1, 5)}
     return EvalResult(tests, named["success"], int(steps), named, int(first[0]), k)
+
+
+def significantly_better(q_new: np.ndarray, q_old: np.ndarray, cfg: LearningConfig) -> bool:
+    """Paired test on ``acceptance_tests`` fresh episodes (the same starts for both tables): is the
+    new table's success higher by more than ``acceptance_z`` standard errors of the paired difference?"""
+    n = cfg.evaluation.acceptance_tests
+    a, b = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+    evaluate(q_new, cfg, n, ACCEPTANCE_SEED, flags=a)
+    evaluate(q_old, cfg, n, ACCEPTANCE_SEED, flags=b)
+    d = (a - b).astype(np.float64)
+    se = d.std(ddof=1) / np.sqrt(n) if n > 1 else 0.0
+    return bool(d.mean() > 0 and d.mean() > cfg.evaluation.acceptance_z * se)
 
 
 def check_table(q: np.ndarray, cfg: LearningConfig) -> None:
@@ -208,9 +223,7 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
         final_q, best_episode = best["q"], best["episode"]
         if q0 is not None and best_episode != curve[0].episode and ev.acceptance_tests:
             # Selection on checkpoints is noisy: a fresh paired test decides whether the copy goes.
-            start_s = evaluate(np.asarray(q0, dtype=np.float64), cfg, ev.acceptance_tests, ACCEPTANCE_SEED).success_rate
-            kept_s = evaluate(final_q, cfg, ev.acceptance_tests, ACCEPTANCE_SEED).success_rate
-            if not kept_s > start_s:
+            if not significantly_better(final_q, np.asarray(q0, dtype=np.float64), cfg):
                 final_q, best_episode = np.array(q0, dtype=np.float64, copy=True), curve[0].episode
     return TrainResult(
         q=final_q, episodes=int(progress[1]), steps=int(stats[1]), seconds=time.perf_counter() - t0,

@@ -163,3 +163,14 @@ def test_acceptance_keeps_the_start_unless_the_kept_table_is_better():
     assert final_s >= start_s
     if r.best_episode == 0:
         assert np.array_equal(r.q, start)
+
+
+def test_paired_acceptance_test():
+    from agent.train import significantly_better
+    cfg = preset("paper")
+    cfg = replace(cfg, evaluation=replace(cfg.evaluation, acceptance_tests=1000))
+    good = train(cfg, 0, max_episodes=8000).q
+    weak = train(cfg, 0, max_episodes=1500).q
+    assert significantly_better(good, weak, cfg)
+    assert not significantly_better(weak, good, cfg)
+    assert not significantly_better(good, good.copy(), cfg)  # equal tables: no replacement
