@@ -93,6 +93,13 @@ def _record(q, cfg: LearningConfig, *, episodes, episodes_total, success, tests,
                        notes=notes or {})
 
 
+def _save(path, rec, data: dict, lines: list[str]) -> None:
+    from .policy_file import save_policy
+    save_policy(path, rec)
+    data.update(out=str(path), policy_id=rec.policy_id)
+    lines.append(f"wrote {path} ({rec.policy_id[:19]}...)")
+
+
 def _world(cfg: LearningConfig) -> dict:
     c, r = cfg.camera, cfg.robot
     return {"height_m": c.height_m, "xi": c.xi, "g_px": c.g_px, "mirrored": c.mirrored,
@@ -101,7 +108,7 @@ def _world(cfg: LearningConfig) -> dict:
 
 # --- commands ---------------------------------------------------------------------------------------
 def cmd_train(args) -> int:
-    from .policy_file import load_policy, save_policy
+    from .policy_file import load_policy
     from .train import evaluate, train
     cfg = _config(args)
     q0, parent, lineage, prior = None, None, (), 0
@@ -123,16 +130,14 @@ def cmd_train(args) -> int:
         f"{tr.steps} steps in {tr.seconds:.2f} s ({tr.steps / max(tr.seconds, 1e-9):,.0f} steps/s)",
         f"missions: {tr.missions_total} ({tr.missions_empty_skipped} empty skipped, "
         f"{tr.missions_unsampleable} unsampleable, {tr.missions_capped} ended by the safeguard cap)",
-        f"greedy success: {ev.success_rate:.1%} on {ev.tests} tests (first {min(200, ev.tests)}: {ev.success_200:.1%}); "
+        f"greedy success: {ev.success_rate:.1%} on {ev.tests} tests (first {ev.first_200_tests}: {ev.success_200:.1%}); "
         f"failures: {ev.outcomes['left_view']} left the view, {ev.outcomes['hit_tripod']} hit the tripod, "
         f"{ev.outcomes['timeout']} timed out",
     ]
     if args.out:
         rec = _record(tr.q, cfg, episodes=tr.episodes, episodes_total=prior + tr.episodes,
                       success=ev.success_rate, tests=ev.tests, seed=args.seed, parent=parent, lineage=lineage)
-        save_policy(args.out, rec)
-        data.update(out=str(args.out), policy_id=rec.policy_id)
-        lines.append(f"wrote {args.out} ({rec.policy_id[:19]}...)")
+        _save(args.out, rec, data, lines)
     _emit(args, data, lines)
     return 0
 
@@ -161,7 +166,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_transfer(args) -> int:
-    from .policy_file import load_policy, save_policy
+    from .policy_file import load_policy
     from .train import evaluate
     from .transfer import relearn
     cfg = _config(args, default_preset="short-relearn")
@@ -195,9 +200,7 @@ def cmd_transfer(args) -> int:
                       parent=src.policy_id if copied else None,
                       lineage=(src.lineage + (src.policy_id,)) if copied else (),
                       notes={"adopted": res.adoption.choice, "scenario": args.scenario or ""})
-        save_policy(args.out, rec)
-        data.update(out=str(args.out), policy_id=rec.policy_id)
-        lines.append(f"wrote {args.out} ({rec.policy_id[:19]}...)")
+        _save(args.out, rec, data, lines)
     _emit(args, data, lines)
     return 0
 
