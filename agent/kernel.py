@@ -28,12 +28,12 @@ from . import lem as _lem
 # Compiled copies of the simulator's scalar model (the same source). ``observe`` and ``unproject``
 # below are the scalar, compiled form of ``simworld.camera.project``/``unproject`` (which work on
 # numpy arrays); tests/test_camera.py checks that the two agree.
-image_radius = njit(cache=True)(_cam.image_radius)
-floor_radius = njit(cache=True)(_cam.floor_radius)
-radius_slope = njit(cache=True)(_cam.radius_slope)
+image_radius = njit(cache=True, nogil=True, error_model="numpy")(_cam.image_radius)
+floor_radius = njit(cache=True, nogil=True, error_model="numpy")(_cam.floor_radius)
+radius_slope = njit(cache=True, nogil=True, error_model="numpy")(_cam.radius_slope)
 unicycle_step = _kin.unicycle_step  # already compiled in simworld
 arc_min_radius = _kin.arc_min_radius
-shift_due = njit(cache=True, nogil=True)(_lem.shift_due)
+shift_due = njit(cache=True, nogil=True, error_model="numpy")(_lem.shift_due)
 
 RUNNING, SUCCESS, LEFT_VIEW, HIT_TRIPOD, TIMEOUT = 0, 1, 2, 3, 4
 OUTCOME_NAMES = ("running", "success", "left_view", "hit_tripod", "timeout")
@@ -91,7 +91,7 @@ _EPISODE_STRIDE = np.uint64(0xD1B54A32D192ED03)
 _S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def rng_next(state):
     s = state[0] + _GOLDEN
     state[0] = s
@@ -100,20 +100,20 @@ def rng_next(state):
     return z ^ (z >> _S31)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def rng_uniform(state):
     """A double in [0, 1)."""
     return float(rng_next(state) >> _S11) * (1.0 / 9007199254740992.0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def rng_int(state, n):
     """An integer in [0, n)."""
     k = int(rng_uniform(state) * n)
     return k if k < n else n - 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def rng_normal(state):
     u1 = 1.0 - rng_uniform(state)
     u2 = rng_uniform(state)
@@ -127,7 +127,7 @@ def new_rng(seed: int) -> np.ndarray:
     return st
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def episode_rng(base_seed, i, out):
     """Per-episode stream for test episode i: the same starts for every policy evaluated."""
     out[0] = np.uint64(base_seed) + np.uint64(i) * _EPISODE_STRIDE
@@ -135,7 +135,7 @@ def episode_rng(base_seed, i, out):
 
 
 # --- geometry and state ---------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def wrap(a):
     """Wrap to [-pi, pi). Inputs here are sums of a few wrapped angles: loops beat fmod."""
     while a >= math.pi:
@@ -145,7 +145,7 @@ def wrap(a):
     return a
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def observe(x, y, psi, tu, tv, P):
     """Image measurements of a floor pose and an image target: (u, v, heading, r_robot, d, theta, phi)."""
     rho = math.hypot(x, y)
@@ -169,7 +169,7 @@ def observe(x, y, psi, tu, tv, P):
     return u, v, hd, r, d, theta, phi
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def unproject(u, v, hd, P):
     if P.mirrored:
         u = 2.0 * P.cx - u
@@ -184,7 +184,7 @@ def unproject(u, v, hd, P):
     return rho * math.cos(az), rho * math.sin(az), wrap(az + bf)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def count_above(x, edges):
     n = 0
     for e in edges:
@@ -193,12 +193,12 @@ def count_above(x, edges):
     return n
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def sector(angle, n):
     return int(math.floor(angle / (2.0 * math.pi / n) + 0.5)) % n
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def classes(d, r_robot, r_target, theta, phi, P):
     """(D, Z_R, Z_T, Theta, Phi) class indices, as ``agent.state.StateConfig.encode``."""
     dc = count_above(d, P.d_edges)
@@ -207,14 +207,14 @@ def classes(d, r_robot, r_target, theta, phi, P):
     return dc, zr, max(zt, 0), sector(theta, P.n_th), sector(phi, P.n_ph)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def state_index(d, r_robot, r_target, theta, phi, P):
     dc, zr, zt, th, ph = classes(d, r_robot, r_target, theta, phi, P)
     return (((dc * P.n_zr + zr) * P.n_zt + zt) * P.n_th + th) * P.n_ph + ph
 
 
 # --- the world's step: dynamics, termination, reward (SPEC section 3) -------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def env_step(pose, a, tu, tv, P, rng):
     """Drive action a for one control step from ``pose`` (x, y, psi; updated in place).
     Returns (status, reward, state index of the new observation, or -1 when terminal by failure)."""
@@ -248,7 +248,7 @@ def env_step(pose, a, tu, tv, P, rng):
 
 
 # --- episode starts ---------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def sample_start(P, rng, want_d, want_zr, want_zt, want_th, max_tries, out):
     """Sample a start (robot floor pose, image target) whose state has the wanted classes (-1: any).
     With every class free this is the test distribution: target uniform over the image area of
@@ -312,7 +312,7 @@ def sample_start(P, rng, want_d, want_zr, want_zt, want_th, max_tries, out):
 
 
 # --- policy ------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def greedy(Q, s, rng):
     """argmax_a Q(s, a), ties broken uniformly at random (a random draw only when there is a tie)."""
     n_a = Q.shape[1]
@@ -338,7 +338,7 @@ def greedy(Q, s, rng):
     return n_a - 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def eps_greedy(Q, s, eps, rng):
     if eps > 0.0 and rng_uniform(rng) < eps:
         return rng_int(rng, Q.shape[1])
@@ -346,7 +346,7 @@ def eps_greedy(Q, s, eps, rng):
 
 
 # --- one learning episode with live traces -----------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def trace_update(Q, s, a, delta, L, gl, tr_s, tr_a, tr_e, n):
     """Equation (1) on the live traces: e(s, a) = 1 (replacing; Singh-Sutton also clears the
     state's other actions), Q += alpha delta e for every live trace, then e *= gamma lambda and
@@ -387,7 +387,7 @@ def trace_update(Q, s, a, delta, L, gl, tr_s, tr_a, tr_e, n):
     return j
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def sarsa_episode(Q, pose, tu, tv, s, P, L, eps, rng, tr_s, tr_a, tr_e):
     """Run one episode from state s, learning with SARSA(lambda) and replacing traces.
     Returns (outcome, steps, return). Traces start empty (reset at every episode start)."""
@@ -412,7 +412,7 @@ def sarsa_episode(Q, pose, tu, tv, s, P, L, eps, rng, tr_s, tr_a, tr_e):
     return TIMEOUT, P.max_steps, ret
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def mission_value(Q, lo, hi):
     """V_k = sum over the mission's states of max_a Q(s, a) (LEM)."""
     total = 0.0
@@ -425,7 +425,7 @@ def mission_value(Q, lo, hi):
     return total
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def lem_chunk(Q, P, L, mission, lo, hi, delta_t, cap, hist, progress, budget,
               eps_floor, eps_amp, eps_tau, max_tries, rng, tr_s, tr_a, tr_e, stats):
     """Run episodes of one LEM mission until it shifts, hits its cap, or ``budget`` episodes ran.
@@ -461,7 +461,7 @@ def lem_chunk(Q, P, L, mission, lo, hi, delta_t, cap, hist, progress, budget,
 
 
 # --- greedy evaluation -------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def evaluate_greedy(Q, P, n_tests, test_seed, max_tries, outcomes, first_k, first_k_success, flags):
     """Greedy test episodes, learning off; test i always starts from the same configuration for a given
     test_seed (its own stream). outcomes[status] counts results; returns total steps.
@@ -498,7 +498,7 @@ def evaluate_greedy(Q, P, n_tests, test_seed, max_tries, outcomes, first_k, firs
     return steps_total
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def greedy_path(Q, P, x, y, psi, tu, tv, rng, out):
     """One greedy episode from a given start, recording (u, v, heading, action) per visited pose.
     Returns (number of rows written, outcome)."""

@@ -33,7 +33,7 @@ class RobotConfig:
                 raise ValueError(f"robot.{key}: must be >= 0, got {getattr(self, key)!r}")
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def unicycle_step(x: float, y: float, psi: float, v: float, w: float, dt: float):
     """Exact pose after driving (v, w) for dt seconds from (x, y, psi)."""
     if abs(w) < 1e-12:
@@ -43,7 +43,7 @@ def unicycle_step(x: float, y: float, psi: float, v: float, w: float, dt: float)
     return x + k * (math.sin(psi1) - math.sin(psi)), y - k * (math.cos(psi1) - math.cos(psi)), psi1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def arc_min_radius(x: float, y: float, psi: float, v: float, w: float, dt: float) -> float:
     """Smallest distance from the origin (the camera's foot) along the step's path."""
     x1, y1, _ = unicycle_step(x, y, psi, v, w, dt)
