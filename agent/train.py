@@ -134,9 +134,7 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
     P, L = K.env_params(cfg), K.learn_params(cfg)
     q = np.zeros((cfg.state.n_states, cfg.actions.n)) if q0 is None else np.array(q0, dtype=np.float64, copy=True)
     check_table(q, cfg)
-    # With mirror sharing a value and its twin move together, so a copied table that is not symmetric
-    # keeps its asymmetries as they are (averaging a copy with its mirror image was measured to lose
-    # about 0.7 points of success in T1: docs/tuning.md); a zero start stays exactly symmetric.
+    # (With mirror sharing a copied table keeps its left-right asymmetry: docs/tuning.md.)
     missions = missions_for(cfg)
     rng = K.new_rng(seed)
     n_buf = cfg.reward.max_steps + 2
@@ -162,6 +160,23 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
     if every or ev.keep_best:
         checkpoint()
     next_ck = every if every else None
+
+    def run_until(want, lo, hi, dt, cap_, hist_, L_, eps_floor, eps_amp, end) -> int:
+        """Chunks of one mission until it ends or episode ``end``, checkpointing on the way;
+        returns the kernel's code for how the mission ended (0: ``end`` reached)."""
+        nonlocal next_ck
+        while True:
+            budget = end - int(progress[1])
+            if next_ck is not None:
+                budget = min(budget, next_ck - int(progress[1]))
+            code = K.lem_chunk(q, P, L_, want, lo, hi, dt, cap_, hist_, progress, budget, eps_floor, eps_amp,
+                               eps.tau_episodes, cfg.lem.max_start_tries, rng, tr_s, tr_a, tr_e, stats)
+            if next_ck is not None and progress[1] >= next_ck:
+                checkpoint()
+                next_ck += every
+            if code != 0 or progress[1] >= end:
+                return code
+
     counts = {"run": 0, "empty": 0, "unsampleable": 0, "capped": 0}
     mission_episodes: list[int] = []
     polished = 0
@@ -172,19 +187,8 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
             break
         progress[0] = 0
         hist[0] = K.mission_value(q, m.lo, m.hi)
-        want = np.array(m.wanted, dtype=np.int64)
-        while True:
-            budget = limit - int(progress[1])
-            if next_ck is not None:
-                budget = min(budget, next_ck - int(progress[1]))
-            code = K.lem_chunk(q, P, L, want, m.lo, m.hi, delta_t, cap, hist, progress, budget,
-                               eps.floor, eps.amplitude, eps.tau_episodes, cfg.lem.max_start_tries,
-                               rng, tr_s, tr_a, tr_e, stats)
-            if next_ck is not None and progress[1] >= next_ck:
-                checkpoint()
-                next_ck += every
-            if code != 0 or progress[1] >= limit:
-                break
+        code = run_until(np.array(m.wanted, dtype=np.int64), m.lo, m.hi, delta_t, cap, hist, L,
+                         eps.floor, eps.amplitude, limit)
         if code in (1, 2):
             mission_episodes.append(int(progress[0]))
         counts["run"] += code in (1, 2)
@@ -193,28 +197,16 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
         if on_mission is not None:
             on_mission(done + 1, len(reachable), int(progress[1]))
     if cfg.lem.polish_episodes and progress[1] < limit:
-        # Polish: episodes from the test distribution over every state, no shift rule.
+        # Polish: episodes from the test distribution, no mission value and no shift rule
+        # (delta_t > cap), a fixed epsilon if one is set.
         n = min(cfg.lem.polish_episodes, limit - int(progress[1]))
-        L_polish = L._replace(alpha=cfg.lem.polish_alpha)
-        free = np.full(4, -1, dtype=np.int64)
-        lo = hi = 0  # no mission value to track: the shift rule is off (delta_t > cap)
-        polish_hist = np.zeros(n + 2)
+        fixed = cfg.lem.polish_epsilon >= 0
         progress[0] = 0
-        end = int(progress[1]) + n
-        while progress[1] < end:
-            budget = end - int(progress[1])
-            if next_ck is not None:
-                budget = min(budget, next_ck - int(progress[1]))
-            fixed = cfg.lem.polish_epsilon >= 0
-            code = K.lem_chunk(q, P, L_polish, free, lo, hi, n + 1, n, polish_hist, progress, budget,
-                               cfg.lem.polish_epsilon if fixed else eps.floor, 0.0 if fixed else eps.amplitude,
-                               eps.tau_episodes, cfg.lem.max_start_tries, rng, tr_s, tr_a, tr_e, stats)
-            if next_ck is not None and progress[1] >= next_ck:
-                checkpoint()
-                next_ck += every
-            if code == 3:  # no start found (cannot happen for the test distribution): stop, do not spin
-                break
-        polished = int(progress[1]) - (end - n)
+        start = int(progress[1])
+        run_until(np.full(4, -1, dtype=np.int64), 0, 0, n + 1, n, np.zeros(n + 2),
+                  L._replace(alpha=cfg.lem.polish_alpha), cfg.lem.polish_epsilon if fixed else eps.floor,
+                  0.0 if fixed else eps.amplitude, start + n)
+        polished = int(progress[1]) - start
     if (every or ev.keep_best) and (not curve or curve[-1].episode != progress[1]):
         checkpoint()
     final_q = q
