@@ -5,6 +5,7 @@
     odvs-agent transfer   copy a policy to another camera or robot (SPEC section 6) and re-learn
     odvs-agent experiment the paper's experiments: results.json, results.md, figures
     odvs-agent show       the header of a policy file
+    odvs-agent run | status | policy push/list/pull | goal   the live system (agent.live_cli)
 
 Every command takes --json for scripting (one JSON object on stdout); progress goes to stderr.
 """
@@ -278,6 +279,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="redraw results.md and the figures from DIR/results.json without training")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_experiment)
+
+    from .live_cli import add_live_commands
+    add_live_commands(sub)
     return p
 
 

@@ -1,12 +1,307 @@
-"""``odvs-bridge``: the robot bridge process (not built yet)."""
+"""``odvs-bridge``: run the robot bridge of one robot, or operate its e-stop.
+
+    odvs-bridge run --robot r1 --listen tcp/127.0.0.1:7447 [--connect E ...] [--config bridge.toml]
+                    [--time-scale 1.0] [--state-dir DIR] [--driver sim] [--json]
+    odvs-bridge estop --robot r1 --connect E [--reset] [--reason TEXT] [--by NAME] [--timeout S] [--json]
+    odvs-bridge status --robot r1 --connect E [--timeout S] [--json]
+
+Exit codes: 0 success; 1 runtime failure (no bridge answered, session refused, another bridge of
+this robot alive, epoch store unusable); 2 usage error; 3 bad configuration (the message names the key).
+"""
 from __future__ import annotations
 
+import argparse
+import json
+import logging
+import queue
+import signal
 import sys
+import threading
+import time
+
+EXIT_OK, EXIT_RUNTIME, EXIT_USAGE, EXIT_BAD_CONFIG = 0, 1, 2, 3
+PROG = "odvs-bridge"
 
 
-def main(argv=None) -> int:
-    print("odvs-bridge: the robot bridge (lease arbiter, watchdog, drivers) is not built yet.", file=sys.stderr)
-    return 2
+def _emit(args, text: str, obj: dict) -> None:
+    print(json.dumps(obj) if args.json else text, flush=True)
+
+
+def _session_config(args, zenoh_section: dict | None = None):
+    from protocol.session import SessionConfig
+
+    z = dict(zenoh_section or {})
+    if args.listen:
+        z["listen"] = args.listen
+    if args.connect:
+        z["connect"] = args.connect
+    if getattr(args, "mode", None):
+        z["mode"] = args.mode
+    try:
+        return SessionConfig(mode=z.get("mode", "peer"), listen=tuple(z.get("listen", ())),
+                             connect=tuple(z.get("connect", ())), multicast=bool(z.get("multicast", False)),
+                             multicast_interface=z.get("multicast_interface", "auto"),
+                             lease_ms=z.get("lease_ms", 0))
+    except ValueError as exc:
+        raise _ConfigError(str(exc)) from None
+
+
+class _ConfigError(ValueError):
+    pass
+
+
+def _valid_id(robot: str) -> bool:
+    from protocol import keys
+
+    try:
+        keys.check_id("robot", robot)
+        return True
+    except keys.BadIdError as exc:
+        print(f"{PROG}: error: --robot: {exc}", file=sys.stderr)
+        return False
+
+
+# --- run ---------------------------------------------------------------------------------------------
+def cmd_run(args) -> int:
+    from .config import BridgeConfig, BridgeConfigError, load_bridge_config, load_zenoh_section
+    from .epochs import EpochStoreError
+    from .node import BridgeConflictError, run_bridge
+
+    if args.robot is not None and not _valid_id(args.robot):
+        return EXIT_USAGE
+    try:
+        if args.config:
+            cfg = load_bridge_config(args.config, robot=args.robot)
+            zsec = load_zenoh_section(args.config)
+        else:
+            cfg = BridgeConfig(robot=args.robot or "r1")
+            zsec = {}
+        sc = _session_config(args, zsec)
+    except (BridgeConfigError, _ConfigError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_CONFIG
+    if not sc.listen and not sc.connect:
+        print(f"{PROG}: error: give --listen (a peer must be reachable) and/or --connect", file=sys.stderr)
+        return EXIT_USAGE
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
+                        format=f"{PROG} {cfg.robot}: %(message)s")
+    stop = threading.Event()
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    def on_ready(info) -> None:
+        where = ", ".join(info.listen) or "nothing"
+        text = f"{PROG} {info.robot}: ready (epoch > {info.highest_epoch}, listening {where})"
+        _emit(args, text, {"event": "ready", "robot": info.robot, "highest_epoch": info.highest_epoch,
+                           "listen": list(info.listen), "connect": list(info.connect),
+                           "time_scale": info.time_scale, "state_file": info.state_file})
+
+    try:
+        summary = run_bridge(cfg, sc, time_scale=args.time_scale, state_dir=args.state_dir,
+                             driver_kind=args.driver, stop_event=stop, on_ready=on_ready)
+    except (EpochStoreError, BridgeConflictError, RuntimeError) as exc:
+        print(f"{PROG} {cfg.robot}: error: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
+    counts = ", ".join(f"{k} {summary[k]}" for k in ("accepted", "fenced", "stale", "out_of_order",
+                                                     "estop_dropped", "bad_request", "watchdog_trips"))
+    _emit(args, f"{PROG} {cfg.robot}: stopped (epoch {summary['epoch']}; {counts})", {"event": "stopped", **summary})
+    return EXIT_OK
+
+
+# --- estop and status: short-lived operator sessions ---------------------------------------------------
+def _wait_bridge(session, robot: str, deadline: float) -> bool:
+    from protocol import keys
+
+    while time.monotonic() < deadline:
+        replies = session.liveliness().get(keys.alive_bridge(robot), timeout=0.5)
+        if any(r.ok is not None for r in replies):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _lease_states(session, robot: str):
+    """A queue of decoded LeaseState messages of ``robot`` (with their arrival monotonic time)."""
+    from protocol import keys
+    from protocol.messages import LeaseState, try_decode
+
+    q: queue.Queue = queue.Queue(maxsize=1000)
+
+    def cb(sample) -> None:
+        msg, _ = try_decode(LeaseState, sample.payload.to_bytes())
+        if msg is not None:
+            try:
+                q.put_nowait((time.monotonic(), msg))
+            except queue.Full:
+                pass
+
+    return q, session.declare_subscriber(keys.lease(robot), cb)
+
+
+def _state_dict(m) -> dict:
+    return {"robot": m.robot, "epoch": m.epoch, "holder": m.holder, "cause": m.cause, "estop": m.estop,
+            "t_wall": m.t_wall, "accepted": m.accepted, "fenced": m.fenced, "stale": m.stale, "moving": m.moving}
+
+
+def cmd_estop(args) -> int:
+    import zenoh
+
+    from protocol import keys
+    from protocol.messages import EStop, encode
+    from protocol.session import open_session
+
+    try:
+        sc = _session_config(args)
+        keys.check_id("robot", args.robot)
+    except (_ConfigError, keys.BadIdError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    engage = not args.reset
+    deadline = time.monotonic() + args.timeout
+    try:
+        session = open_session(sc)
+    except RuntimeError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
+    try:
+        q, sub = _lease_states(session, args.robot)
+        if not _wait_bridge(session, args.robot, deadline):
+            print(f"{PROG} {args.robot}: error: no bridge answered within {args.timeout:g} s "
+                  f"(no token {keys.alive_bridge(args.robot)})", file=sys.stderr)
+            return EXIT_RUNTIME
+        pub = session.declare_publisher(keys.estop(args.robot), encoding=zenoh.Encoding("application/msgpack"),
+                                        congestion_control=zenoh.CongestionControl.BLOCK,
+                                        priority=zenoh.Priority.REAL_TIME, express=True)
+        payload = encode(EStop(robot=args.robot, engage=engage, by=args.by[:64], reason=args.reason[:256]))
+        confirmed = None
+        first_put = time.monotonic()
+        while confirmed is None and time.monotonic() < deadline:
+            pub.put(payload)  # idempotent: repeated until the bridge confirms
+            resend_at = time.monotonic() + 0.2
+            while confirmed is None and time.monotonic() < min(resend_at, deadline):
+                try:
+                    t, m = q.get(timeout=0.02)
+                except queue.Empty:
+                    continue
+                if t >= first_put and m.estop == engage and m.cause in ("estop", "reset"):
+                    confirmed = m
+        pub.undeclare()
+        sub.undeclare()
+    finally:
+        session.close()
+    if confirmed is None:
+        print(f"{PROG} {args.robot}: error: the bridge did not confirm the e-stop "
+              f"{'engage' if engage else 'reset'} within {args.timeout:g} s", file=sys.stderr)
+        return EXIT_RUNTIME
+    word = "ENGAGED" if engage else "reset"
+    _emit(args, f"{PROG} {args.robot}: e-stop {word} (epoch {confirmed.epoch}, holder {confirmed.holder or 'none'})",
+          {"event": "estop", "engaged": engage, **_state_dict(confirmed)})
+    return EXIT_OK
+
+
+def cmd_status(args) -> int:
+    from protocol import keys
+    from protocol.session import open_session
+
+    try:
+        sc = _session_config(args)
+        keys.check_id("robot", args.robot)
+    except (_ConfigError, keys.BadIdError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    deadline = time.monotonic() + args.timeout
+    try:
+        session = open_session(sc)
+    except RuntimeError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
+    m = None
+    try:
+        q, sub = _lease_states(session, args.robot)
+        try:
+            _, m = q.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            pass
+        sub.undeclare()
+    finally:
+        session.close()
+    if m is None:
+        print(f"{PROG} {args.robot}: error: no lease state heard within {args.timeout:g} s", file=sys.stderr)
+        return EXIT_RUNTIME
+    _emit(args, f"{PROG} {m.robot}: epoch {m.epoch}, holder {m.holder or 'none'}, "
+                f"e-stop {'ENGAGED' if m.estop else 'off'}, {'moving' if m.moving else 'at rest'}; "
+                f"accepted {m.accepted}, fenced {m.fenced}, stale {m.stale}", {"event": "status", **_state_dict(m)})
+    return EXIT_OK
+
+
+# --- argument parsing -------------------------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # usage errors exit 2 (argparse's own convention, kept explicit)
+        self.print_usage(sys.stderr)
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        sys.exit(EXIT_USAGE)
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .drivers import DRIVER_KINDS
+
+    p = _Parser(prog=PROG, description="The robot bridge: lease arbiter, watchdog, limits, e-stop, drivers.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def zenoh_opts(s, need_connect: bool) -> None:
+        s.add_argument("--robot", required=need_connect, default=None, help="robot id (default r1, or the config's)")
+        s.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                       help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+        s.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", required=need_connect,
+                       help="Zenoh endpoint to connect to (repeatable)")
+        s.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode (default peer)")
+        s.add_argument("--json", action="store_true", help="print JSON objects instead of text lines")
+
+    r = sub.add_parser("run", help="run the bridge of one robot")
+    zenoh_opts(r, need_connect=False)
+    r.add_argument("--config", metavar="FILE", help="bridge TOML ([bridge] and optional [zenoh] tables)")
+    r.add_argument("--time-scale", type=_positive, default=1.0, help="simulated seconds per wall second (default 1)")
+    r.add_argument("--state-dir", metavar="DIR", help="where the epoch store lives (default: in memory only)")
+    r.add_argument("--driver", choices=DRIVER_KINDS, default="sim", help="platform driver (default sim)")
+    r.add_argument("-v", "--verbose", action="store_true")
+    r.set_defaults(func=cmd_run)
+
+    e = sub.add_parser("estop", help="engage (or --reset) the latched e-stop of a robot and wait for confirmation")
+    zenoh_opts(e, need_connect=True)
+    e.add_argument("--reset", action="store_true", help="clear the e-stop (the only way)")
+    e.add_argument("--reason", default="", help="why (shown in the bridge's log)")
+    e.add_argument("--by", default="operator", help="who (default operator)")
+    e.add_argument("--timeout", type=_positive, default=5.0, help="wall seconds to wait for the bridge (default 5)")
+    e.set_defaults(func=cmd_estop)
+
+    s = sub.add_parser("status", help="print the next lease state a robot's bridge publishes")
+    zenoh_opts(s, need_connect=True)
+    s.add_argument("--timeout", type=_positive, default=3.0, help="wall seconds to wait (default 3)")
+    s.set_defaults(func=cmd_status)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,6 +1,9 @@
 """simworld: the physical world, simulated (SPEC section 1).
 
-The catadioptric camera model (``simworld.camera``) and the robot's kinematics
-(``simworld.kinematics``). The process that renders frames and plays the robot platform over Zenoh
-arrives with the distributed system; the offline trainer in ``agent`` uses these models directly.
+* ``camera``: the catadioptric camera model; ``kinematics``: the robot's unicycle step.
+* ``world``: a world file (cameras with poses, robots); ``render``: synthetic 640x480 frames.
+* ``node``: the world process (``odvs-sim run``), playing every camera and the robot platform over Zenoh.
+* ``operator`` and ``demo``: the site operator's view of a running system, and ``odvs-sim demo``.
+
+The offline trainer in ``agent`` uses the models directly; the deployed agent never needs this package.
 """

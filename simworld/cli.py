@@ -1,8 +1,8 @@
 """``odvs-sim``: the simulated world's command line.
 
     odvs-sim camera [--height M] [--xi XI] [--g PX] [--json]   the pixel <-> floor map of a camera
-
-The world process (frames and robot over Zenoh) is not built yet: ``odvs-sim demo`` says so.
+    odvs-sim run --world FILE [--time-scale S] --listen E --connect E   the world process
+    odvs-sim demo [--goals N] [--time-scale S] [--listen-port P] [--json]   the whole system
 """
 from __future__ import annotations
 
@@ -30,10 +30,39 @@ def cmd_camera(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    import logging
+    import signal
+    import threading
+
+    from protocol.session import SessionConfig
+
+    from .node import SimRunConfig, run_world
+    from .world import load_world
+
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    world = load_world(args.world)
+    run = SimRunConfig(time_scale=args.time_scale, encoding=args.encoding)
+    sc = SessionConfig(listen=tuple(args.listen or ()), connect=tuple(args.connect or ()))
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    return run_world(world, run, sc, stop, duration_s=args.duration)
+
+
 def cmd_demo(args) -> int:
-    print("odvs-sim demo: the live world process (cameras and robot over Zenoh) is not built yet; "
-          "run `make demo` for the offline experiment.", file=sys.stderr)
-    return 2
+    from .demo import Demo, format_summary
+    if args.goals < 1 or args.time_scale <= 0:
+        print("odvs-sim demo: --goals must be >= 1 and --time-scale > 0", file=sys.stderr)
+        return 2
+    summary = Demo(args).run()
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+    else:
+        print("\n" + format_summary(summary))
+        print(f"summary written to {args.out}/summary.json; process logs in {args.out}/logs/")
+    ok = summary["clean_exit"] and summary["two_controller_moments"] == 0 and summary["goals"]["reached"] > 0
+    return 0 if ok else 1
 
 
 def main(argv=None) -> int:
@@ -45,7 +74,26 @@ def main(argv=None) -> int:
     c.add_argument("--g", type=float, default=328.64)
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_camera)
-    d = sub.add_parser("demo", help="the live demo (not built yet)")
+    from .demo import DEFAULT_WORLD
+    r = sub.add_parser("run", help="the world process: cameras and robot platform over Zenoh")
+    r.add_argument("--world", default=str(DEFAULT_WORLD), help="world file (TOML; default the demo world)")
+    r.add_argument("--time-scale", type=float, default=1.0, help="simulated seconds per wall second")
+    r.add_argument("--encoding", choices=("bgr8", "jpeg"), default="bgr8", help="frame encoding")
+    r.add_argument("--duration", type=float, help="stop after this many simulated seconds")
+    r.add_argument("--listen", action="append", metavar="ENDPOINT")
+    r.add_argument("--connect", action="append", metavar="ENDPOINT")
+    r.set_defaults(func=cmd_run)
+    d = sub.add_parser("demo", help="world, bridge and three agents as processes; goals across all views")
+    d.add_argument("--goals", type=int, default=6, help="goals to reach (default 6)")
+    d.add_argument("--time-scale", type=float, default=4.0, help="simulated seconds per wall second (default 4)")
+    d.add_argument("--listen-port", type=int, default=7447, help="the operator's Zenoh port on 127.0.0.1 (the seed)")
+    d.add_argument("--world", default=str(DEFAULT_WORLD))
+    d.add_argument("--policy", help="the first agent's policy file (default docs/first_agent_best.npz)")
+    d.add_argument("--out", default="out/demo", help="logs, state and summary.json go here")
+    d.add_argument("--discover-timeout", type=float, default=600.0, help="simulated s for the agents to find gates")
+    d.add_argument("--goal-timeout", type=float, default=300.0, help="simulated s per goal")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--json", action="store_true", help="one JSON summary on stdout")
     d.set_defaults(func=cmd_demo)
     args = p.parse_args(argv)
     try:
@@ -53,6 +101,9 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"odvs-sim: error: {e}", file=sys.stderr)
         return 3
+    except RuntimeError as e:
+        print(f"odvs-sim: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -1,0 +1,354 @@
+"""The live commands of ``odvs-agent`` (everything that talks to other processes over Zenoh):
+
+    odvs-agent run --id VA ...        one Vision Agent process (one per camera machine)
+    odvs-agent status                 who is alive, who drives, goals and policy versions
+    odvs-agent policy push FILE       give a trained policy to every present and future agent
+    odvs-agent policy list            the policy records the agents hold
+    odvs-agent policy pull ORIGIN     fetch one record into a policy file
+    odvs-agent goal --agent VA U V    send the robot to pixel (U, V) of VA's image
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from dataclasses import replace
+
+from protocol import keys
+from protocol import messages as m
+from protocol.session import SessionConfig, open_session, wait_for_peers
+
+
+def add_zenoh_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("zenoh")
+    g.add_argument("--mode", choices=("peer", "client"), help="session mode (default peer)")
+    g.add_argument("--listen", action="append", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--connect", action="append", metavar="ENDPOINT", help="a peer or router to join (repeatable)")
+    g.add_argument("--multicast", action="store_true", help="multicast scouting on (a camera LAN)")
+
+
+def session_from_args(args, base: SessionConfig | None = None) -> SessionConfig:
+    sc = base or SessionConfig()
+    kw = {}
+    if args.mode:
+        kw["mode"] = args.mode
+    if args.listen:
+        kw["listen"] = tuple(args.listen)
+    if args.connect:
+        kw["connect"] = tuple(args.connect)
+    if args.multicast:
+        kw["multicast"] = True
+    return replace(sc, **kw) if kw else sc
+
+
+def _client_session(args) -> SessionConfig:
+    """A short-lived tool session: peer mode without listening, joined to the given seed."""
+    sc = session_from_args(args)
+    if not sc.connect and not sc.multicast:
+        raise ValueError("give --connect ENDPOINT (a running agent, bridge or router) or --multicast")
+    return sc
+
+
+# --- run ----------------------------------------------------------------------------------------------
+def cmd_run(args) -> int:
+    from .node import VisionAgent
+    from .runtime import AgentConfig, load_agent_config
+
+    cfg = load_agent_config(args.config) if args.config else AgentConfig()
+    over = {k: v for k, v in (("id", args.id), ("robot", args.robot), ("camera", args.camera),
+                              ("preset", args.preset), ("policy", args.policy), ("state_dir", args.state_dir),
+                              ("adopt", args.adopt), ("time_scale", args.time_scale), ("seed", args.seed))
+            if v is not None}
+    cfg = replace(cfg, **over, zenoh=session_from_args(args, cfg.zenoh))
+    if args.no_learn:
+        cfg = replace(cfg, online=replace(cfg.online, learn=False))
+    if args.no_practice:
+        cfg = replace(cfg, control=replace(cfg.control, practice=False))
+    logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    stop = threading.Event()
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    agent = VisionAgent(cfg)
+    code = agent.run(stop)
+    L = agent.learner
+    print(f"odvs-agent {cfg.id}: stopped; episodes {L.episodes if L else 0}, hand-overs {agent.handovers}, "
+          f"policy v{agent.record.version if agent.record else 0}, rejected messages {agent.warn.total}", flush=True)
+    return code
+
+
+# --- status ------------------------------------------------------------------------------------------
+def collect_status(sc: SessionConfig, listen_s: float) -> dict:
+    statuses: dict[str, m.AgentStatus] = {}
+    leases: dict[str, m.LeaseState] = {}
+    alive: set[str] = set()
+    lock = threading.Lock()
+
+    def on_status(sample):
+        st, err = m.try_decode(m.AgentStatus, sample.payload.to_bytes())
+        if st is not None and keys.agent_of_key(str(sample.key_expr)) == st.agent:
+            with lock:
+                statuses[st.agent] = st
+
+    def on_lease(sample):
+        st, err = m.try_decode(m.LeaseState, sample.payload.to_bytes())
+        if st is not None:
+            with lock:
+                leases[st.robot] = st
+
+    with open_session(sc) as session:
+        wait_for_peers(session, 1, 2.0)
+        subs = [session.declare_subscriber(keys.ALL_STATUS, on_status),
+                session.declare_subscriber(f"{keys.ROOT}/robot/*/lease/state", on_lease)]
+        for reply in session.liveliness().get(keys.ALL_ALIVE, timeout=1.0):
+            if reply.ok is not None:
+                alive.add(str(reply.ok.key_expr))
+        time.sleep(listen_s)
+        for s in subs:
+            s.undeclare()
+    with lock:
+        return {"alive": sorted(alive), "agents": {a: _status_dict(s) for a, s in sorted(statuses.items())},
+                "leases": {r: {"holder": s.holder, "epoch": s.epoch, "estop": s.estop, "fenced": s.fenced,
+                               "accepted": s.accepted, "stale": s.stale} for r, s in sorted(leases.items())}}
+
+
+def _status_dict(s: m.AgentStatus) -> dict:
+    return {k: getattr(s, k) for k in m.AgentStatus.FIELDS}
+
+
+def format_status(data: dict) -> str:
+    lines = []
+    for robot, ls in data["leases"].items():
+        lines.append(f"robot {robot}: driven by {ls['holder'] or 'nobody'} (epoch {ls['epoch']}"
+                     f"{', E-STOP latched' if ls['estop'] else ''}); commands accepted {ls['accepted']}, "
+                     f"fenced {ls['fenced']}, stale {ls['stale']}")
+    head = f"{'agent':<8} {'mode':<9} {'sees':<5} {'drives':<6} {'policy':<22} {'ver':>4} {'episodes':>8} " \
+           f"{'success':>7} {'peers':>5} {'gates':>5} {'detect':>7} {'frames':>7}"
+    lines.append(head)
+    for a, s in data["agents"].items():
+        pid = (s["policy_id"] or "-")[:19]
+        lines.append(f"{a:<8} {s['mode']:<9} {'yes' if s['sees_robot'] else 'no':<5} "
+                     f"{'yes' if s['holder'] else 'no':<6} {pid:<22} {s['policy_version']:>4} {s['episodes']:>8} "
+                     f"{100 * s['success_window']:>6.1f}% {s['peers']:>5} {s['gates']:>5} "
+                     f"{s['detect_ms']:>5.2f}ms {s['frames']:>7}")
+    if not data["agents"]:
+        lines.append("(no agent reported; is anything running at the --connect endpoint?)")
+    others = [k for k in data["alive"] if "/va/" not in k]
+    lines.append("also alive: " + (", ".join(others) if others else "-"))
+    return "\n".join(lines)
+
+
+def cmd_status(args) -> int:
+    data = collect_status(_client_session(args), args.listen_s)
+    print(json.dumps(data, sort_keys=True) if args.json else format_status(data))
+    return 0 if data["agents"] else 1
+
+
+# --- policies ----------------------------------------------------------------------------------------
+def fetch_records(sc: SessionConfig, timeout_s: float = 1.0) -> tuple[dict, list[str]]:
+    """Every record the agents serve: {origin: (record, holders)}, plus refusals."""
+    import zenoh
+
+    from protocol.policy_record import PolicyRecordError, decode_record
+
+    found: dict[str, tuple] = {}
+    refused: list[str] = []
+    with open_session(sc) as session:
+        wait_for_peers(session, 1, 2.0)
+        replies = session.get(keys.ALL_POLICIES, target=zenoh.QueryTarget.ALL,
+                              consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            origin = keys.origin_of_policy_key(str(reply.ok.key_expr))
+            if origin is None:
+                continue
+            try:
+                rec = decode_record(reply.ok.payload.to_bytes())
+            except PolicyRecordError as exc:
+                refused.append(f"{origin}: {exc}")
+                continue
+            old = found.get(origin)
+            if old is None or rec.version > old[0].version:
+                found[origin] = (rec, (old[1] + 1) if old else 1)
+            elif rec.policy_id == old[0].policy_id:
+                found[origin] = (old[0], old[1] + 1)
+    return found, refused
+
+
+def cmd_policy_list(args) -> int:
+    found, refused = fetch_records(_client_session(args))
+    rows = [{"origin": o, "version": r.version, "policy_id": r.policy_id, "success": r.success,
+             "success_tests": r.success_tests, "episodes_total": r.episodes_total, "agent": r.agent,
+             "parent": r.parent, "replicas": n} for o, (r, n) in sorted(found.items())]
+    if args.json:
+        print(json.dumps({"records": rows, "refused": refused}, sort_keys=True))
+    else:
+        print(f"{'origin':<20} {'ver':>4} {'policy':<22} {'success':>8} {'episodes':>9} {'replicas':>8}")
+        for r in rows:
+            succ = "-" if r["success"] is None else f"{100 * r['success']:.1f}%"
+            print(f"{r['origin']:<20} {r['version']:>4} {r['policy_id'][:19]:<22} {succ:>8} "
+                  f"{r['episodes_total']:>9} {r['replicas']:>8}")
+        if not rows:
+            print("(no records: no agent answered)")
+        for line in refused:
+            print(f"refused: {line}")
+    return 0 if rows else 1
+
+
+def cmd_policy_pull(args) -> int:
+    from .policy_file import save_policy
+    found, _ = fetch_records(_client_session(args))
+    if args.origin not in found:
+        known = ", ".join(sorted(found)) or "none"
+        raise ValueError(f"no record from origin {args.origin!r} (known: {known})")
+    rec, n = found[args.origin]
+    save_policy(args.out, rec)
+    print(json.dumps({"origin": args.origin, "out": args.out, "policy_id": rec.policy_id, "version": rec.version})
+          if args.json else f"wrote {args.out}: {args.origin} v{rec.version} {rec.policy_id[:19]} "
+                            f"(held by {n} agent(s))")
+    return 0
+
+
+def cmd_policy_push(args) -> int:
+    import zenoh
+
+    from protocol.policy_record import encode_record
+
+    from .config import preset
+    from .policy_file import load_policy
+    layout = preset(args.preset).layout_id
+    rec = load_policy(args.file, expected_layout=layout)
+    origin = keys.pushed_origin(rec.policy_id)
+    sc = _client_session(args)
+    held_by: set[str] = set()
+    with open_session(sc) as session:
+        if not wait_for_peers(session, 1, 2.0):
+            raise ValueError(f"no peer reachable at {', '.join(sc.connect) or 'multicast'}")
+        agents = {keys.agent_of_alive_key(str(r.ok.key_expr)) for r in
+                  session.liveliness().get(keys.ALL_ALIVE_AGENTS, timeout=1.0) if r.ok is not None}
+        agents.discard(None)
+        time.sleep(0.05)  # let declarations propagate before the first put (ZENOH_NOTES)
+        session.put(keys.policy(origin), encode_record(rec), congestion_control=zenoh.CongestionControl.BLOCK,
+                    priority=zenoh.Priority.DATA_LOW)
+        deadline = time.monotonic() + args.wait_s
+        while time.monotonic() < deadline and not agents <= held_by:
+            origins = collect_agent_policies(session, 0.5)
+            held_by = {a for a, o in origins.items() if o == origin}
+    ok = agents <= held_by
+    data = {"origin": origin, "policy_id": rec.policy_id, "agents": sorted(agents), "adopted_by": sorted(held_by)}
+    print(json.dumps(data, sort_keys=True) if args.json else
+          f"pushed {args.file} as {origin} ({rec.policy_id[:19]}); agents present: {len(agents)}, "
+          f"adopted by: {', '.join(sorted(held_by)) or 'none yet'}")
+    return 0 if ok else 1
+
+
+def collect_agent_policies(session, listen_s: float) -> dict[str, str | None]:
+    """agent -> the origin of the policy it drives with, from the agents' status reports."""
+    out: dict[str, str | None] = {}
+    lock = threading.Lock()
+
+    def on_status(sample):
+        st, _ = m.try_decode(m.AgentStatus, sample.payload.to_bytes())
+        if st is not None:
+            with lock:
+                out[st.agent] = st.policy_origin
+    sub = session.declare_subscriber(keys.ALL_STATUS, on_status)
+    time.sleep(listen_s)
+    sub.undeclare()
+    with lock:
+        return dict(out)
+
+
+# --- goal --------------------------------------------------------------------------------------------
+def cmd_goal(args) -> int:
+    import zenoh
+    goal = m.Goal(robot=args.robot, goal_id=args.goal_id or f"g{int(time.time() * 1000) % 10**9}",
+                  agent=args.agent, u=args.u, v=args.v, t_wall=time.time())
+    result: dict = {}
+    done = threading.Event()
+
+    def on_status(sample):
+        gs, _ = m.try_decode(m.GoalStatus, sample.payload.to_bytes())
+        if gs is not None and gs.goal_id == goal.goal_id:
+            result.update(state=gs.state, agent=gs.agent, detail=gs.detail)
+            if not args.json:
+                print(f"{gs.state}: {gs.detail}", flush=True)
+            if gs.state in ("reached", "failed", "unreachable"):
+                done.set()
+
+    with open_session(_client_session(args)) as session:
+        wait_for_peers(session, 1, 2.0)
+        sub = session.declare_subscriber(keys.goal_status(args.robot), on_status)
+        time.sleep(0.05)
+        session.put(keys.goal(args.robot), m.encode(goal), congestion_control=zenoh.CongestionControl.BLOCK)
+        done.wait(args.timeout_s)
+        sub.undeclare()
+    if args.json:
+        print(json.dumps({"goal_id": goal.goal_id, **result}, sort_keys=True))
+    return 0 if result.get("state") == "reached" else 1
+
+
+def add_live_commands(sub) -> None:
+    r = sub.add_parser("run", help="run one Vision Agent process (one per camera machine)")
+    r.add_argument("--id", help="this agent's id (default va1; also its camera's id)")
+    r.add_argument("--config", metavar="TOML", help="agent configuration file")
+    r.add_argument("--robot", help="the robot it drives (default r1)")
+    r.add_argument("--camera", help="camera id when it differs from the agent id")
+    r.add_argument("--preset", help="learning preset (state layout; default paper)")
+    r.add_argument("--policy", metavar="FILE", help="start from this policy file when the state dir holds none")
+    r.add_argument("--state-dir", metavar="DIR", help="where the agent keeps its table (default ./state)")
+    r.add_argument("--adopt", help="best | rank | none | origin:<id> (default best)")
+    r.add_argument("--time-scale", type=float, help="the world's clock speed (simulation)")
+    r.add_argument("--seed", type=int)
+    r.add_argument("--no-learn", action="store_true", help="drive with the policy, never change it")
+    r.add_argument("--no-practice", action="store_true", help="hold still when there is no goal")
+    r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    add_zenoh_options(r)
+    r.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("status", help="who is alive, who drives, policies (of a running system)")
+    add_zenoh_options(s)
+    s.add_argument("--listen-s", type=float, default=1.5, help="how long to listen for reports")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("policy", help="push, list or pull policy records of a running system")
+    psub = p.add_subparsers(dest="policy_command", required=True)
+    pp = psub.add_parser("push", help="give a trained policy to every present and future agent")
+    pp.add_argument("file", metavar="FILE")
+    pp.add_argument("--preset", default="paper", help="the agents' learning preset (layout check)")
+    pp.add_argument("--wait-s", type=float, default=5.0, help="how long to wait for the agents to adopt it")
+    add_zenoh_options(pp)
+    pp.add_argument("--json", action="store_true")
+    pp.set_defaults(func=cmd_policy_push)
+    pl = psub.add_parser("list", help="the records the agents hold")
+    add_zenoh_options(pl)
+    pl.add_argument("--json", action="store_true")
+    pl.set_defaults(func=cmd_policy_list)
+    pu = psub.add_parser("pull", help="fetch one origin's record into a file")
+    pu.add_argument("origin")
+    pu.add_argument("--out", required=True, metavar="FILE")
+    add_zenoh_options(pu)
+    pu.add_argument("--json", action="store_true")
+    pu.set_defaults(func=cmd_policy_pull)
+
+    g = sub.add_parser("goal", help="send the robot to a pixel of an agent's image")
+    g.add_argument("u", type=float)
+    g.add_argument("v", type=float)
+    g.add_argument("--agent", required=True, help="whose image the pixel is in")
+    g.add_argument("--robot", default="r1")
+    g.add_argument("--goal-id")
+    g.add_argument("--timeout-s", type=float, default=60.0)
+    add_zenoh_options(g)
+    g.add_argument("--json", action="store_true")
+    g.set_defaults(func=cmd_goal)
+

@@ -1,0 +1,845 @@
+"""The Vision Agent process: one per camera machine (``odvs-agent run``).
+
+Reads its camera's frames, finds the robot in them, publishes what it sees, learns where its view
+overlaps its peers' (gates), claims control of the robot from the robot's bridge when it is the
+preferred agent, drives it with its Q-table towards a goal, a gate or a practice target, learns
+online while it drives (SARSA(lambda) on the transitions it observes, LEM by target choice),
+hands the robot over along a route of gates, and shares its Q-table as a versioned record.
+
+Threads: the main thread runs the frame loop (detection, decisions, commands) and is the only
+writer of the Q-table. Zenoh callbacks only decode and store (peers' detections, gates, the lease,
+goals, policy records) under one lock. Saving and publishing the agent's own record happens on a
+worker thread from a copy of the table, so the control loop never waits for the disk.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol import keys
+from protocol import messages as m
+from protocol.policy_record import PolicyRecord, make_record
+from protocol.session import ScaledClock, open_session, wait_for_peers
+
+from .handover import GateTracker, OverlapGraph, preferred, should_hand_off
+from . import online as ol
+from .online import OnlineLearner, PracticeChooser, classify_lost, observe_image, step_outcome
+from .perception import Detector, image_of
+from .policy_file import PolicyFileError, load_policy
+from .policy_store import PolicyStore, load_own, save_own
+from .runtime import AgentConfig
+
+log = logging.getLogger("odvs.agent")
+
+
+class RateLimitedLog:
+    """Logs the first few occurrences of each kind of problem, then every 100th: a hostile or
+    broken peer cannot flood the log, and nothing is hidden (counts are in the status)."""
+
+    def __init__(self, logger: logging.Logger) -> None:
+        self.logger = logger
+        self.counts: dict[str, int] = {}
+
+    def warn(self, kind: str, text: str) -> None:
+        n = self.counts.get(kind, 0) + 1
+        self.counts[kind] = n
+        if n <= 3 or n % 100 == 0:
+            self.logger.warning("%s (%s #%d)", text, kind, n)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+class LatestFrame:
+    """A one-slot mailbox for frames: the newest replaces an unread one (counted as dropped).
+    The Zenoh callback only copies bytes into it, so the session never blocks on a slow agent."""
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self._item: tuple[bytes, float] | None = None
+        self.received = 0
+        self.dropped = 0
+
+    def put(self, data: bytes) -> None:
+        with self._cv:
+            if self._item is not None:
+                self.dropped += 1
+            self._item = (data, time.time())
+            self.received += 1
+            self._cv.notify()
+
+    def take(self, timeout: float) -> tuple[bytes, float] | None:
+        with self._cv:
+            if self._item is None:
+                self._cv.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+
+@dataclass
+class Episode:
+    kind: str  # practice | gate | goal
+    tu: float
+    tv: float
+    key: Any  # what the target belongs to: mission index, next agent, goal id
+    steps: int = 0
+    a: int = -1
+    occluded: int = 0
+    explore: bool = False
+
+
+class VisionAgent:
+    def __init__(self, cfg: AgentConfig) -> None:
+        self.cfg = cfg
+        self.me = cfg.id
+        self.lcfg = cfg.learning
+        self.st = self.lcfg.state
+        self.cam = self.lcfg.camera
+        self.clock = ScaledClock(cfg.time_scale)
+        self.lock = threading.RLock()
+        self.warn = RateLimitedLog(log)
+        self.detector = Detector(cfg.detector)
+        self.frames = LatestFrame()
+        self.tracker = GateTracker(self.me)
+        self.graph = OverlapGraph()
+        self.store = PolicyStore(self.lcfg.layout_id)
+        self.alive: set[str] = set()
+        self.peer_dets: dict[str, m.Detection] = {}
+        self.lease: m.LeaseState | None = None
+        self.lease_rx = -math.inf
+        self.lease_s = 1.0
+        self.my_epoch = 0
+        self.goal: m.Goal | None = None
+        self.done_goals: set[str] = set()
+        self.pending_adopt: str | None = None
+        self.last_claim = -math.inf
+        self.cmd_seq = 0
+        self.det_seq = 0
+        self.current_cmd = (0.0, 0.0)
+        self.episode: Episode | None = None
+        self.wait_decisions = 0
+        self.next_decision_t = -math.inf
+        self.last_frame_t = -math.inf
+        self.last_frame_clock = self.clock.now()
+        self.last_seen: m.Detection | None = None
+        self.detect_ms = 0.0
+        self.mode = "starting"
+        self.handovers = 0
+        self.adopted_after_s = -1.0
+        self.session_open_wall = time.time()
+        # policy: the table, the record it is published as, and its lineage
+        self.q: np.ndarray = np.zeros((self.st.n_states, self.lcfg.actions.n))
+        self.record: PolicyRecord | None = None
+        self.policy_origin: str | None = None
+        self.episodes_since_save = 0
+        self.learner: OnlineLearner | None = None
+        self.chooser = PracticeChooser(self.lcfg, cfg.online, cfg.seed)
+        self._saver: queue.Queue = queue.Queue(maxsize=1)
+        self._last_gates_t = -math.inf
+        self._last_status_wall = 0.0
+
+    # ==================================================================== policy: start, adopt, save
+    def _own_record(self, q: np.ndarray, *, parent: PolicyRecord | None, version: int, episodes: int,
+                    success: float | None, tests: int | None, notes: dict | None = None) -> PolicyRecord:
+        lineage = () if parent is None else parent.lineage + (parent.policy_id,)
+        prior = 0 if parent is None else parent.episodes_total
+        return make_record(q, self.lcfg.layout_id, parent=None if parent is None else parent.policy_id,
+                           lineage=lineage, episodes=episodes, episodes_total=prior + episodes,
+                           success=success, success_tests=tests, preset=self.lcfg.name, agent=self.me,
+                           version=version, notes=notes or {})
+
+    def _start_policy(self, session) -> None:
+        cfg = self.cfg
+        own = load_own(cfg.own_policy_path, self.lcfg.layout_id)  # a corrupt file raises: never overwrite it
+        if own is not None:
+            self._use(own, own, origin="restored", publish=False)
+            log.info("%s: restored its table from %s (v%d, %s)", self.me, cfg.own_policy_path, own.version,
+                     own.policy_id[:19])
+            return
+        if cfg.policy:
+            src = load_policy(cfg.policy, expected_layout=self.lcfg.layout_id)
+            rec = self._own_record(src.q, parent=src, version=1, episodes=0, success=src.success,
+                                   tests=src.success_tests, notes={"success_source": "parent evaluation"})
+            self._use(rec, src, origin=f"file:{Path(cfg.policy).name}"[:80])
+            log.info("%s: starts from policy file %s (%s)", self.me, cfg.policy, src.policy_id[:19])
+            return
+        if cfg.adopt != "none":
+            self._collect_records(session)
+            held = self.store.choose(cfg.adopt, exclude=self.me)
+            if held is not None:
+                self._adopt(held.origin, held.record)
+                return
+        rec = self._own_record(self.q, parent=None, version=1, episodes=0, success=None, tests=None)
+        self._use(rec, None, origin="zero")
+        log.info("%s: no policy available: starts from zero knowledge", self.me)
+
+    def _collect_records(self, session) -> None:
+        import zenoh
+        replies = session.get(keys.ALL_POLICIES, target=zenoh.QueryTarget.ALL,
+                              consolidation=zenoh.ConsolidationMode.NONE, timeout=self.cfg.adopt_wait_wall_s)
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            origin = keys.origin_of_policy_key(str(reply.ok.key_expr))
+            if origin is None or origin == self.me:
+                continue
+            with self.lock:
+                ok, why = self.store.offer(origin, reply.ok.payload.to_bytes())
+            if not ok and why != "duplicate" and not why.startswith("stale"):
+                self.warn.warn("policy", f"{self.me}: {why}")
+
+    def _adopt(self, origin: str, src: PolicyRecord) -> None:
+        version = 1 if self.record is None else self.record.version + 1
+        rec = self._own_record(src.q, parent=src, version=version, episodes=0, success=None, tests=None,
+                               notes={"adopted_from": origin})
+        self._use(rec, src, origin=origin)
+        self.adopted_after_s = time.time() - self.session_open_wall
+        log.info("%s: adopted %s's policy %s (success %s) %.0f ms after its session opened", self.me, origin,
+                 src.policy_id[:19], src.success, 1000 * self.adopted_after_s)
+
+    def _use(self, rec: PolicyRecord, parent: PolicyRecord | None, origin: str, publish: bool = True) -> None:
+        self.q = np.array(rec.q, dtype=np.float64, copy=True)
+        self.record = rec
+        self.parent = parent
+        self.policy_origin = origin
+        self.learner = OnlineLearner(self.q, self.lcfg, self.cfg.online, self.cfg.seed)
+        self.episode = None
+        self.episodes_since_save = 0
+        with self.lock:
+            self.store.offer_record(self.me, rec)
+        if publish:
+            self._queue_save(rec)
+
+    def _snapshot_record(self) -> PolicyRecord:
+        """A new version of the agent's own record from the live table."""
+        assert self.record is not None and self.learner is not None
+        L = self.learner
+        own_episodes = self.record.episodes + self.episodes_since_save
+        window = L.stats()["window"]
+        success = L.success_rate if window else self.record.success
+        tests = window if window else self.record.success_tests
+        notes = dict(self.record.notes)
+        if window:
+            notes["success_source"] = "online moving window"
+        return self._own_record(L.q.copy(), parent=self.parent, version=self.record.version + 1,
+                                episodes=own_episodes, success=success, tests=tests, notes=notes)
+
+    def _queue_save(self, rec: PolicyRecord) -> None:
+        try:
+            self._saver.put_nowait(rec)
+        except queue.Full:  # a save is running: replace the waiting one by this newer version
+            try:
+                self._saver.get_nowait()
+            except queue.Empty:
+                pass
+            self._saver.put_nowait(rec)
+
+    def _saver_loop(self, session, stop: threading.Event) -> None:
+        pub = session.declare_publisher(keys.policy(self.me), congestion_control=_zenoh().CongestionControl.BLOCK,
+                                        priority=_zenoh().Priority.DATA_LOW)
+        try:
+            while not (stop.is_set() and self._saver.empty()):
+                try:
+                    rec = self._saver.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                try:
+                    save_own(self.cfg.own_policy_path, rec)
+                except (OSError, PolicyFileError) as exc:
+                    log.error("%s: could not store its table at %s: %s", self.me, self.cfg.own_policy_path, exc)
+                with self.lock:
+                    self.store.offer_record(self.me, rec)
+                    held = self.store.get(self.me)
+                if held is not None:
+                    pub.put(held.wire)
+        finally:
+            pub.undeclare()
+
+    # ==================================================================== callbacks (decode + store)
+    def _on_alive(self, sample) -> None:
+        agent = keys.agent_of_alive_key(str(sample.key_expr))
+        if agent is None or agent == self.me:
+            return
+        with self.lock:
+            if sample.kind == _zenoh().SampleKind.PUT:
+                self.alive.add(agent)
+            else:
+                self.alive.discard(agent)
+                self.graph.forget(agent)
+                self.tracker.forget(agent)
+                self.peer_dets.pop(agent, None)
+
+    def _on_detection(self, sample) -> None:
+        det, err = m.try_decode(m.Detection, sample.payload.to_bytes())
+        if err is not None:
+            self.warn.warn("detection", f"{self.me}: refused a detection on {sample.key_expr}: {err}")
+            return
+        if det.agent == self.me or keys.agent_of_key(str(sample.key_expr)) != det.agent or det.robot != self.cfg.robot:
+            return
+        with self.lock:
+            self.peer_dets[det.agent] = det
+            self.tracker.on_peer(det)
+
+    def _on_gates(self, sample) -> None:
+        rep, err = m.try_decode(m.GateReport, sample.payload.to_bytes())
+        if err is not None or keys.agent_of_key(str(sample.key_expr)) != rep.agent:
+            self.warn.warn("gates", f"{self.me}: refused a gate report on {sample.key_expr}: {err or 'sender mismatch'}")
+            return
+        with self.lock:
+            self.graph.update(rep)
+
+    def _on_lease(self, sample) -> None:
+        st, err = m.try_decode(m.LeaseState, sample.payload.to_bytes())
+        if err is not None or st.robot != self.cfg.robot:
+            self.warn.warn("lease", f"{self.me}: refused a lease state: {err or 'other robot'}")
+            return
+        with self.lock:
+            if self.lease is not None and st.epoch < self.lease.epoch:
+                return  # an older state arriving late
+            self.lease = st
+            self.lease_rx = self.clock.now()
+            if st.holder == self.me:
+                self.my_epoch = st.epoch
+
+    def _on_goal(self, sample) -> None:
+        goal, err = m.try_decode(m.Goal, sample.payload.to_bytes())
+        if err is not None or goal.robot != self.cfg.robot:
+            self.warn.warn("goal", f"{self.me}: refused a goal: {err or 'other robot'}")
+            return
+        with self.lock:
+            if goal.goal_id not in self.done_goals:
+                self.goal = goal
+
+    def _on_goal_status(self, sample) -> None:
+        gs, err = m.try_decode(m.GoalStatus, sample.payload.to_bytes())
+        if err is not None:
+            return
+        if gs.state in ("reached", "failed", "unreachable"):
+            with self.lock:
+                self.done_goals.add(gs.goal_id)
+                if self.goal is not None and self.goal.goal_id == gs.goal_id:
+                    self.goal = None
+
+    def _on_policy(self, sample) -> None:
+        origin = keys.origin_of_policy_key(str(sample.key_expr))
+        if origin is None or origin == self.me:
+            return
+        with self.lock:
+            ok, why = self.store.offer(origin, sample.payload.to_bytes())
+            if not ok:
+                if why != "duplicate":
+                    self.warn.warn("policy", f"{self.me}: {why}")
+                return
+            log.info("%s: %s", self.me, why)
+            if origin.startswith("pushed-") and self.cfg.accept_pushed:
+                self.pending_adopt = origin
+            elif self.policy_origin == "zero" and self.learner is not None and \
+                    self.learner.episodes < self.cfg.adopt_until_episodes and self.cfg.adopt != "none":
+                self.pending_adopt = origin
+
+    def _on_policy_query(self, query) -> None:
+        with query:
+            with self.lock:
+                held = list(self.store.held().values())
+            import zenoh
+            for h in held:
+                key = keys.policy(h.origin)
+                if zenoh.KeyExpr(key).intersects(query.key_expr):
+                    query.reply(key, h.wire)
+
+    # ==================================================================== lease
+    def _holding(self, now: float) -> bool:
+        with self.lock:
+            st = self.lease
+            return (st is not None and st.holder == self.me and st.epoch == self.my_epoch and not st.estop
+                    and now - self.lease_rx <= self.cfg.control.lease_margin * self.lease_s)
+
+    def _request(self, session, op: str, successor: str | None = None, reason: str = "") -> m.LeaseReply | None:
+        req = m.LeaseRequest(robot=self.cfg.robot, agent=self.me, op=op, epoch=self.my_epoch if op != "claim" else 0,
+                             successor=successor, reason=reason)
+        try:
+            replies = session.get(keys.lease_request(self.cfg.robot), payload=m.encode(req),
+                                  timeout=self.cfg.control.request_timeout_wall_s)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                rep, err = m.try_decode(m.LeaseReply, reply.ok.payload.to_bytes())
+                if err is not None:
+                    self.warn.warn("lease_reply", f"{self.me}: bad lease reply: {err}")
+                    continue
+                with self.lock:
+                    self.lease_s = rep.lease_s or self.lease_s
+                    if rep.ok and rep.holder == self.me:
+                        self.my_epoch = rep.epoch
+                        self.lease = m.LeaseState(robot=self.cfg.robot, epoch=rep.epoch, holder=self.me,
+                                                  cause="claim", estop=False, t_wall=time.time())
+                        self.lease_rx = self.clock.now()
+                return rep
+        except Exception as exc:  # noqa: BLE001 - a failed query must not stop the agent
+            self.warn.warn("lease_request", f"{self.me}: lease {op} failed: {exc}")
+        return None
+
+    # ==================================================================== the frame loop
+    def run(self, stop: threading.Event, on_ready=None) -> int:
+        z = _zenoh()
+        cfg = self.cfg
+        with open_session(cfg.zenoh) as session:
+            self.session_open_wall = time.time()
+            if cfg.zenoh.connect:
+                wait_for_peers(session, 1, 2.0)
+            token = session.liveliness().declare_token(keys.alive_agent(self.me))  # held until exit
+            subs = [
+                session.liveliness().declare_subscriber(keys.ALL_ALIVE_AGENTS, self._on_alive, history=True),
+                session.declare_subscriber(keys.frame(cfg.camera_id), lambda s: self.frames.put(s.payload.to_bytes())),
+                session.declare_subscriber(keys.ALL_DETECTIONS, self._on_detection),
+                session.declare_subscriber(keys.ALL_GATES, self._on_gates),
+                session.declare_subscriber(keys.lease(cfg.robot), self._on_lease),
+                session.declare_subscriber(keys.goal(cfg.robot), self._on_goal),
+                session.declare_subscriber(keys.goal_status(cfg.robot), self._on_goal_status),
+                session.declare_subscriber(keys.ALL_POLICIES, self._on_policy),
+            ]
+            self._start_policy(session)
+            queryable = session.declare_queryable(keys.ALL_POLICIES, self._on_policy_query, complete=False)
+            pubs = {
+                "det": session.declare_publisher(keys.detection(self.me), congestion_control=z.CongestionControl.DROP,
+                                                 priority=z.Priority.DATA_HIGH, express=True),
+                "cmd": session.declare_publisher(keys.command(cfg.robot), congestion_control=z.CongestionControl.DROP,
+                                                 priority=z.Priority.REAL_TIME, express=True),
+                "gates": session.declare_publisher(keys.gates(self.me), congestion_control=z.CongestionControl.BLOCK,
+                                                   priority=z.Priority.DATA),
+                "status": session.declare_publisher(keys.status(self.me), congestion_control=z.CongestionControl.DROP,
+                                                    priority=z.Priority.DATA_LOW),
+                "goal_status": session.declare_publisher(keys.goal_status(cfg.robot),
+                                                         congestion_control=z.CongestionControl.BLOCK,
+                                                         priority=z.Priority.DATA_HIGH),
+            }
+            self.pubs = pubs
+            self.session = session
+            saver = threading.Thread(target=self._saver_loop, args=(session, stop), name="policy-saver", daemon=True)
+            saver.start()
+            self.mode = "idle"
+            self._publish_status(force=True)
+            if on_ready is not None:
+                on_ready(self)
+            print(f"odvs-agent {self.me}: ready (camera {cfg.camera_id}, robot {cfg.robot}, policy "
+                  f"{self.policy_origin} {self.record.policy_id[:19] if self.record else '-'})", flush=True)
+            try:
+                while not stop.is_set():
+                    self._tick(session)
+            finally:
+                self._shutdown(session)
+                stop.set()
+                saver.join(timeout=5.0)
+                queryable.undeclare()
+                for sub in subs:
+                    sub.undeclare()
+                for pub in pubs.values():
+                    pub.undeclare()
+                token.undeclare()
+        return 0
+
+    def _tick(self, session) -> None:
+        cfg = self.cfg
+        item = self.frames.take(timeout=min(0.05, self.clock.wall(cfg.control.frame_timeout_s)))
+        now = self.clock.now()
+        if self.pending_adopt is not None and (self.episode is None or self.pending_adopt.startswith("pushed-")):
+            with self.lock:
+                origin, self.pending_adopt = self.pending_adopt, None
+                held = self.store.get(origin)
+            if held is not None:
+                self._adopt(origin, held.record)
+        if item is None:
+            if now - self.last_frame_clock > cfg.control.frame_timeout_s:
+                self._camera_gone(session, now)
+            self._periodic(now)
+            return
+        data, rx_wall = item
+        frame, err = m.try_decode(m.Frame, data)
+        if err is not None:
+            self.warn.warn("frame", f"{self.me}: refused a frame: {err}")
+            return
+        try:
+            img = image_of(frame)
+        except ValueError as exc:
+            self.warn.warn("frame", f"{self.me}: undecodable frame: {exc}")
+            return
+        self.last_frame_clock = now
+        self.last_frame_t = frame.t
+        t0 = time.perf_counter()
+        seen = self.detector.detect(img)
+        self.detect_ms = 0.9 * self.detect_ms + 0.1 * 1000 * (time.perf_counter() - t0) if self.detect_ms else \
+            1000 * (time.perf_counter() - t0)
+        det = self._detection(frame, seen)
+        self.pubs["det"].put(m.encode(det))
+        with self.lock:
+            self.tracker.on_own(det)
+        if det.seen and det.confidence >= cfg.control.min_confidence:
+            self.last_seen = det
+        self._control(session, frame, det, rx_wall, now)
+        self._periodic(now)
+
+    def _detection(self, frame: m.Frame, s) -> m.Detection:
+        self.det_seq += 1
+        if not s.seen:
+            return m.Detection(agent=self.me, robot=self.cfg.robot, seq=self.det_seq, frame_seq=frame.seq,
+                               t=frame.t, seen=False)
+        r = math.hypot(s.u - self.cam.cx, s.v - self.cam.cy)
+        return m.Detection(agent=self.me, robot=self.cfg.robot, seq=self.det_seq, frame_seq=frame.seq, t=frame.t,
+                           seen=True, u=float(s.u), v=float(s.v), heading=float(s.heading),
+                           confidence=float(s.confidence), radius_px=float(r), zone=int(self.st.zone(r)))
+
+    def _periodic(self, now: float) -> None:
+        if now - self._last_gates_t >= self.cfg.control.gates_period_s:
+            self._last_gates_t = now
+            with self.lock:
+                rep = self.tracker.report(max(self.last_frame_t, 0.0))
+                self.graph.update(rep)
+            self.pubs["gates"].put(m.encode(rep))
+        self._publish_status()
+
+    def _publish_status(self, force: bool = False) -> None:
+        wall = time.time()
+        if not force and wall - self._last_status_wall < self.cfg.control.status_period_wall_s:
+            return
+        self._last_status_wall = wall
+        L = self.learner
+        holding = self._holding(self.clock.now())
+        with self.lock:
+            peers = len(self.alive)
+            gates = len(self.graph.edges())
+            goal_id = self.goal.goal_id if self.goal else None
+        mission = self.chooser.state().get("mission", -1) if self.chooser else -1
+        st = m.AgentStatus(
+            agent=self.me, robot=self.cfg.robot, t_wall=wall, mode=self.mode,
+            sees_robot=bool(self.last_seen is not None and self.last_seen.t >= self.last_frame_t - 0.3),
+            holder=holding, epoch=self.my_epoch if holding else 0,
+            policy_id=self.record.policy_id if self.record else None,
+            policy_version=self.record.version if self.record else 0, policy_origin=self.policy_origin,
+            episodes=L.episodes if L else 0, success_window=float(L.success_rate) if L else 0.0,
+            mission=int(mission if mission is not None else -1), frames=self.frames.received,
+            frames_dropped=self.frames.dropped, detect_ms=float(self.detect_ms), peers=peers, gates=gates,
+            rejected=self.warn.total + self.store.refused, adopted_after_s=float(self.adopted_after_s), goal_id=goal_id)
+        self.pubs["status"].put(m.encode(st))
+
+    # ==================================================================== control
+    def _send(self, v: float, w: float, rx_wall: float) -> None:
+        self.cmd_seq += 1
+        self.current_cmd = (v, w)
+        cmd = m.Command(robot=self.cfg.robot, agent=self.me, epoch=max(self.my_epoch, 1), seq=self.cmd_seq,
+                        v=float(v), w=float(w), t_wall=time.time(), rx_wall=rx_wall)
+        self.pubs["cmd"].put(m.encode(cmd))
+
+    def _send_action(self, a: int, rx_wall: float) -> None:
+        v, w = self.lcfg.actions.pair(a)
+        self._send(v, w, rx_wall)
+
+    def _fresh_peers(self, t: float) -> dict[str, m.Detection]:
+        c = self.cfg.control
+        with self.lock:
+            return {a: d for a, d in self.peer_dets.items()
+                    if a in self.alive and d.seen and d.confidence >= c.min_confidence and t - d.t <= c.fresh_s}
+
+    def _route(self, src: str, goal: m.Goal | None) -> list[str] | None:
+        if goal is None:
+            return None
+        with self.lock:
+            return self.graph.route(src, goal.agent)
+
+    def _control(self, session, frame: m.Frame, det: m.Detection, rx_wall: float, now: float) -> None:
+        c = self.cfg.control
+        if not self._holding(now):
+            if self.episode is not None:
+                self._abandon("lease lost")
+            if self.mode not in ("starting",):
+                self.mode = "idle" if det.seen else "lost"
+            if det.seen and det.confidence >= c.min_confidence:
+                self._maybe_claim(session, det, now)
+            return
+        # holder: keep the command alive between decisions, decide on control-step boundaries
+        dt = self.lcfg.actions.dt_s
+        if frame.t + 1e-9 < self.next_decision_t:
+            self._send(*self.current_cmd, rx_wall)
+            return
+        self.next_decision_t = max(self.next_decision_t + dt, frame.t + dt * 0.5) if \
+            self.next_decision_t > -math.inf else frame.t + dt
+        if self.next_decision_t < frame.t:
+            self.next_decision_t = frame.t + dt
+        self._decide(session, det, rx_wall)
+
+    def _maybe_claim(self, session, det: m.Detection, now: float) -> None:
+        with self.lock:
+            st = self.lease
+            goal = self.goal
+        if st is not None and (st.holder is not None or st.estop):
+            return
+        if now - self.last_claim < self.cfg.control.claim_retry_s:
+            return
+        peers = self._fresh_peers(det.t)
+        cands = [(self.me, det.zone, self._route_rank(self.me, goal))]
+        cands += [(a, d.zone, self._route_rank(a, goal)) for a, d in peers.items()]
+        if preferred(cands) != self.me:
+            return
+        self.last_claim = now
+        rep = self._request(session, "claim", reason="sees the robot")
+        if rep is not None and rep.ok:
+            log.info("%s: granted control of %s, epoch %d", self.me, self.cfg.robot, rep.epoch)
+            self.next_decision_t = -math.inf
+
+    def _route_rank(self, agent: str, goal: m.Goal | None) -> int | None:
+        route = self._route(agent, goal)
+        return None if route is None else len(route) - 1
+
+    def _task(self) -> tuple[str, float, float, Any] | None:
+        """(kind, target u, target v, key) for a new episode, or None (hold still)."""
+        with self.lock:
+            goal = self.goal
+        if goal is not None:
+            if goal.agent == self.me:
+                return ("goal", goal.u, goal.v, goal.goal_id)
+            route = self._route(self.me, goal)
+            if route is not None and len(route) >= 2:
+                with self.lock:
+                    gate = self.graph.gate(self.me, route[1])
+                if gate is not None:
+                    return ("gate", gate[0], gate[1], route[1])
+        if self.cfg.control.practice and self.last_seen is not None:
+            s = self.last_seen
+            choice = self.chooser.choose(s.u, s.v, s.heading, self.learner.q)
+            if choice is not None:
+                tu, tv, mission = choice
+                return ("practice", tu, tv, mission)
+        return None
+
+    def _decide(self, session, det: m.Detection, rx_wall: float) -> None:
+        L = self.learner
+        assert L is not None
+        seen = det.seen and det.confidence >= self.cfg.control.min_confidence
+        ep = self.episode
+        if ep is not None and ep.kind == "practice" and self._goal_pending():
+            self._abandon("a goal arrived")
+            ep = None
+        if ep is not None and ep.kind != "practice" and not self._episode_still_wanted(ep):
+            self._abandon("the route changed")
+            ep = None
+        if ep is not None:
+            if seen:
+                obs = observe_image(self.st, det.u, det.v, det.heading, ep.tu, ep.tv, self.cam.cx, self.cam.cy)
+                status, r = step_outcome(self.lcfg, ep.a, obs, None)
+            else:
+                status, r = step_outcome(self.lcfg, ep.a, None, self._lost_near())
+                if status == ol.OCCLUDED:
+                    ep.occluded += 1
+                    self._send(0.0, 0.0, rx_wall)
+                    if ep.occluded > self.cfg.online.occlusion_frames:
+                        self._abandon("robot occluded")
+                    return
+            ep.occluded = 0
+            if status == ol.RUNNING:
+                ep.steps += 1
+                ep.a = L.step(r, obs.state, explore=ep.explore)
+                if ep.steps >= self.lcfg.reward.max_steps:  # a truncation, as the kernel's timeout
+                    L.end(0.0, terminal=False, outcome=ol.TIMEOUT)
+                    self._episode_over(session, ep, ol.TIMEOUT, det, rx_wall)
+                    return
+                self._send_action(ep.a, rx_wall)
+                return
+            L.end(r, terminal=True, outcome=status)
+            self._episode_over(session, ep, status, det, rx_wall)
+            return
+        # no episode running: wait at a gate, or start the next episode
+        if not seen:
+            self._send(0.0, 0.0, rx_wall)
+            if self.last_seen is not None and self._lost_near() != ol.OCCLUDED:
+                self._let_go(session, "the robot left the view")
+            return
+        if self._maybe_hand_off(session, det, rx_wall):
+            return
+        task = self._task()
+        if task is None:
+            self.mode = "idle"
+            self._send(0.0, 0.0, rx_wall)
+            return
+        kind, tu, tv, key = task
+        try:
+            obs = observe_image(self.st, det.u, det.v, det.heading, tu, tv, self.cam.cx, self.cam.cy)
+        except ValueError as exc:  # a goal or gate next to the tripod: no state exists for it
+            self._bad_target(kind, key, str(exc), rx_wall)
+            return
+        if obs.d <= self.st.d_edges_px[0]:
+            ep = Episode(kind, tu, tv, key)
+            self._episode_over(session, ep, ol.SUCCESS, det, rx_wall)
+            return
+        if obs.state >= self.st.lost_index:
+            self._send(0.0, 0.0, rx_wall)
+            return
+        explore = kind == "practice"
+        self.episode = Episode(kind, tu, tv, key, explore=explore)
+        self.mode = {"practice": "practice", "gate": "route", "goal": "goal"}[kind]
+        self.episode.a = L.begin(obs.state, explore=explore)
+        self._send_action(self.episode.a, rx_wall)
+        if kind in ("gate", "goal"):
+            with self.lock:
+                goal = self.goal
+            if goal is not None:
+                self._goal_status(goal, "routing", key if kind == "gate" else None,
+                                  f"{self.me} drives to {'its gate towards ' + key if kind == 'gate' else 'the goal'}")
+
+    def _goal_pending(self) -> bool:
+        with self.lock:
+            return self.goal is not None
+
+    def _episode_still_wanted(self, ep: Episode) -> bool:
+        with self.lock:
+            goal = self.goal
+        if goal is None:
+            return False
+        if ep.kind == "goal":
+            return goal.goal_id == ep.key and goal.agent == self.me
+        route = self._route(self.me, goal)
+        return route is not None and len(route) >= 2 and route[1] == ep.key
+
+    def _lost_near(self) -> str:
+        s = self.last_seen
+        if s is None:
+            return ol.OCCLUDED
+        return classify_lost(self.st, s.radius_px, self.cfg.online.lost_margin_px)
+
+    def _abandon(self, why: str) -> None:
+        if self.learner is not None and self.learner.in_episode:
+            self.learner.end(0.0, terminal=False, outcome=ol.ABANDONED)
+            log.debug("%s: episode abandoned: %s", self.me, why)
+        self.episode = None
+
+    def _bad_target(self, kind: str, key, why: str, rx_wall: float) -> None:
+        self._send(0.0, 0.0, rx_wall)
+        if kind == "goal":
+            with self.lock:
+                goal = self.goal
+                self.goal = None
+            if goal is not None:
+                self.done_goals.add(goal.goal_id)
+                self._goal_status(goal, "failed", None, why)
+        else:
+            self.warn.warn("target", f"{self.me}: unusable {kind} target: {why}")
+
+    def _episode_over(self, session, ep: Episode, status: str, det: m.Detection, rx_wall: float) -> None:
+        self.episode = None
+        self.episodes_since_save += 1
+        if ep.kind == "practice":
+            self.chooser.episode_done(ep.key, self.learner.q)
+        if self.episodes_since_save >= self.cfg.control.publish_every_episodes:
+            rec = self._snapshot_record()
+            self.record = rec
+            self.episodes_since_save = 0
+            self._queue_save(rec)
+        if status == ol.SUCCESS and ep.kind == "goal":
+            self._send(0.0, 0.0, rx_wall)
+            with self.lock:
+                goal = self.goal
+                self.goal = None
+                if goal is not None:
+                    self.done_goals.add(goal.goal_id)
+            if goal is not None:
+                self._goal_status(goal, "reached", None, f"reached in {self.me}'s view")
+                log.info("%s: goal %s reached", self.me, goal.goal_id)
+            self.mode = "idle"
+            return
+        if status == ol.SUCCESS and ep.kind == "gate":
+            self.wait_decisions = 0
+            self._send(0.0, 0.0, rx_wall)
+            self._maybe_hand_off(session, det, rx_wall)
+            return
+        if status in (ol.LEFT_VIEW, ol.HIT_TRIPOD):
+            self._send(0.0, 0.0, rx_wall)
+            self._let_go(session, status)
+            return
+        if ep.kind == "practice":
+            self._maybe_hand_off(session, det, rx_wall)
+
+    def _maybe_hand_off(self, session, det: m.Detection, rx_wall: float) -> bool:
+        """Hand the robot to the next agent of the route when it is at the gate and that agent sees
+        it, or (no goal) to an agent that sees it clearly more inner. True when handed over."""
+        with self.lock:
+            goal = self.goal
+        peers = self._fresh_peers(det.t)
+        successor = None
+        if goal is not None and goal.agent != self.me:
+            route = self._route(self.me, goal)
+            if route is not None and len(route) >= 2:
+                nxt = route[1]
+                with self.lock:
+                    gate = self.graph.gate(self.me, nxt)
+                at_gate = gate is not None and math.hypot(det.u - gate[0], det.v - gate[1]) <= self.st.d_edges_px[1]
+                if nxt in peers and (at_gate or peers[nxt].zone <= det.zone - 1):
+                    successor = nxt
+                elif at_gate:
+                    self.wait_decisions += 1
+                    if self.wait_decisions <= self.cfg.control.handoff_wait_decisions:
+                        self._send(0.0, 0.0, rx_wall)
+                        self.mode = "route"
+                        return True  # hold still at the gate for the next agent to see the robot
+        elif goal is None and peers:
+            best = min(peers.items(), key=lambda kv: (kv[1].zone, kv[0]))
+            if should_hand_off(det.zone, best[1].zone, self.cfg.control.handoff_margin_zones):
+                successor = best[0]
+        if successor is None:
+            return False
+        rep = self._request(session, "handoff", successor=successor,
+                            reason="route" if goal is not None else "more inner view")
+        if rep is None or not rep.ok:
+            return False
+        self.handovers += 1
+        self.wait_decisions = 0
+        self.episode = None
+        self.mode = "idle"
+        log.info("%s: handed %s to %s (epoch %d)", self.me, self.cfg.robot, successor, rep.epoch)
+        if goal is not None:
+            self._goal_status(goal, "handover", successor, f"{self.me} -> {successor}")
+        return True
+
+    def _let_go(self, session, why: str) -> None:
+        if self._holding(self.clock.now()):
+            self._request(session, "release", reason=why)
+            log.info("%s: released %s: %s", self.me, self.cfg.robot, why)
+        self.episode = None
+        self.mode = "lost"
+
+    def _camera_gone(self, session, now: float) -> None:
+        if self.mode != "lost":
+            log.warning("%s: no frame for %.1f s: letting go of control", self.me, now - self.last_frame_clock)
+        if self.episode is not None:
+            self._abandon("no frames")
+        if self._holding(now):
+            self._request(session, "release", reason="camera stopped")
+        self.mode = "lost"
+
+    def _goal_status(self, goal: m.Goal, state: str, next_agent: str | None, detail: str) -> None:
+        gs = m.GoalStatus(robot=self.cfg.robot, goal_id=goal.goal_id, agent=self.me, state=state,
+                          next_agent=next_agent, t_wall=time.time(), detail=detail[:200])
+        self.pubs["goal_status"].put(m.encode(gs))
+
+    def _shutdown(self, session) -> None:
+        try:
+            if self._holding(self.clock.now()):
+                self._send(0.0, 0.0, time.time())
+                self._request(session, "release", reason="agent stopping")
+            if self.record is not None and self.episodes_since_save > 0:
+                rec = self._snapshot_record()
+                self.record = rec
+                self._queue_save(rec)
+        except Exception as exc:  # noqa: BLE001 - shutting down: report, keep closing
+            log.error("%s: error while stopping: %s", self.me, exc)
+
+
+def _zenoh():
+    import zenoh
+    return zenoh

@@ -1,0 +1,134 @@
+"""The policies an agent holds: its own table on disk, and the latest record of every origin it has
+heard of (peers and pushed files), kept so that it can re-serve them to late joiners.
+
+Pure data and files, no Zenoh: the agent process feeds it bytes from the network and asks it what
+to adopt. Rules:
+
+* a record is stored only after it decodes and verifies completely (schema, fields, digest) and
+  has this agent's layout; a refused record never touches what is stored;
+* per origin, a record replaces the stored one only when its ``version`` is higher (a replayed or
+  older record is refused as stale; the same id again is a harmless duplicate);
+* the agent's own table goes to disk with ``agent.policy_file.save_policy`` (temporary file,
+  fsync, rename), so a crash mid-write leaves the previous file or the new one, never half.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from protocol.policy_record import (
+    DEFAULT_MAX_BYTES,
+    PolicyRecord,
+    PolicyRecordError,
+    check_layout,
+    decode_record,
+    encode_record,
+)
+
+from .policy_file import PolicyFileMissingError, load_policy, save_policy
+
+log = logging.getLogger("odvs.policy")
+
+# "best": the newest pushed record if there is one (an operator's explicit choice), else the best
+# ranked; "rank": the best ranked, pushed or not; "none": never adopt (learn from zero).
+STRATEGIES = ("best", "rank", "none")
+
+
+@dataclass(frozen=True)
+class Held:
+    origin: str
+    record: PolicyRecord
+    wire: bytes  # the verified wire form, re-served as received
+
+
+def rank_key(rec: PolicyRecord) -> tuple:
+    """Higher is better: evaluated success (unknown counts as -1), then more evidence, then more
+    learning, then newer; the id breaks the last tie so every agent picks the same record."""
+    success = -1.0 if rec.success is None else rec.success
+    return (round(success, 6), rec.success_tests or 0, rec.episodes_total, rec.created_unix, rec.policy_id)
+
+
+class PolicyStore:
+    def __init__(self, layout: str, max_bytes: int = DEFAULT_MAX_BYTES) -> None:
+        self.layout = layout
+        self.max_bytes = max_bytes
+        self._held: dict[str, Held] = {}
+        self.refused = 0
+        self.stale = 0
+
+    # --- records from the network ------------------------------------------------------------
+    def offer(self, origin: str, data: bytes) -> tuple[bool, str]:
+        """Validate and maybe store a wire record from ``origin``. Returns (stored, why)."""
+        try:
+            rec = decode_record(data, self.max_bytes)
+            check_layout(rec, self.layout)
+        except PolicyRecordError as exc:
+            self.refused += 1
+            return False, f"refused record from {origin}: {exc}"
+        return self._keep(origin, rec, bytes(data))
+
+    def offer_record(self, origin: str, rec: PolicyRecord) -> tuple[bool, str]:
+        """Store a record built in this process (already a valid PolicyRecord)."""
+        try:
+            check_layout(rec, self.layout)
+        except PolicyRecordError as exc:
+            self.refused += 1
+            return False, f"refused record from {origin}: {exc}"
+        return self._keep(origin, rec, encode_record(rec))
+
+    def _keep(self, origin: str, rec: PolicyRecord, wire: bytes) -> tuple[bool, str]:
+        old = self._held.get(origin)
+        if old is not None:
+            if old.record.policy_id == rec.policy_id:
+                return False, "duplicate"
+            if rec.version <= old.record.version:
+                self.stale += 1
+                return False, (f"stale record from {origin}: version {rec.version} <= held version "
+                               f"{old.record.version}")
+        self._held[origin] = Held(origin, rec, wire)
+        return True, f"stored {origin} v{rec.version} {rec.policy_id[:19]}"
+
+    def forget(self, origin: str) -> None:
+        self._held.pop(origin, None)
+
+    def held(self) -> dict[str, Held]:
+        return dict(self._held)
+
+    def get(self, origin: str) -> Held | None:
+        return self._held.get(origin)
+
+    def choose(self, strategy: str = "best", exclude: str | None = None) -> Held | None:
+        """The record a joining agent without a policy adopts (None: nothing suitable)."""
+        if strategy not in STRATEGIES and not strategy.startswith("origin:"):
+            raise ValueError(f"adopt strategy {strategy!r}: use one of {', '.join(STRATEGIES)} or origin:<id>")
+        pool = [h for o, h in self._held.items() if o != exclude]
+        if strategy == "none" or not pool:
+            return None
+        if strategy.startswith("origin:"):
+            return self._held.get(strategy.split(":", 1)[1])
+        if strategy == "best":
+            pushed = [h for h in pool if h.origin.startswith("pushed-")]
+            if pushed:
+                return max(pushed, key=lambda h: (h.record.created_unix, h.record.policy_id))
+        return max(pool, key=lambda h: rank_key(h.record))
+
+
+# --- the agent's own table on disk ------------------------------------------------------------------
+def load_own(path: Path, layout: str) -> PolicyRecord | None:
+    """The agent's stored table, or None when there is none yet. A file that exists but does not
+    verify raises ``PolicyFileError``: the agent must not silently start from zero over it."""
+    try:
+        return load_policy(path, expected_layout=layout)
+    except PolicyFileMissingError:
+        return None
+
+
+def save_own(path: Path, rec: PolicyRecord) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_policy(path, rec)
+
+
+def finite_or(value: float | None, default: float) -> float:
+    return default if value is None or not math.isfinite(value) else float(value)

@@ -1,0 +1,170 @@
+"""Configuration of a live Vision Agent process (``odvs-agent run``): one object, from TOML and flags.
+
+Sections: ``[agent]`` (identity, policy, storage, time), ``[control]`` (claiming, hand-over,
+timeouts), ``[online]`` (learning while driving, ``agent.online.OnlineConfig``), ``[detector]``
+(``agent.perception.DetectorConfig``) and ``[zenoh]`` (``protocol.session.SessionConfig``). The
+learning problem itself (state layout, actions, reward, SARSA constants) is a preset of
+``agent.config``. Every key is checked; an unknown key or a bad value names the file and the key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from protocol.keys import check_id
+from protocol.session import SessionConfig
+
+from .config import PRESETS, LearningConfig, preset
+from .online import OnlineConfig
+from .perception import DetectorConfig
+from .policy_store import STRATEGIES
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """When an agent claims, keeps and hands over control [ours]. Times in simulated seconds
+    (the world's clock; equal to real seconds with a real camera)."""
+
+    min_confidence: float = 0.5  # a sighting below this does not count as seeing the robot
+    fresh_s: float = 0.3  # a peer's detection older than this is ignored for preference and hand-over
+    claim_retry_s: float = 0.5  # at most one claim per this interval
+    handoff_margin_zones: int = 1  # practice hand-off only to a peer that sees the robot this many zones more inner
+    handoff_wait_decisions: int = 6  # at a gate, wait this many control steps for the next agent to see the robot
+    frame_timeout_s: float = 1.0  # no frame for this long: the camera is gone, let go of control
+    lease_margin: float = 0.8  # the holder trusts its lease only for this fraction of lease_s after the last confirmation
+    practice: bool = True  # drive practice targets (LEM by target choice) when no goal is given
+    gates_period_s: float = 1.0  # republish the gate report at least this often
+    status_period_wall_s: float = 1.0  # agent status reports (wall seconds)
+    publish_every_episodes: int = 20  # new own policy record (disk + network) after this many episodes
+    request_timeout_wall_s: float = 0.2  # lease request round trip bound
+
+    def __post_init__(self) -> None:
+        positive = ("fresh_s", "claim_retry_s", "frame_timeout_s", "gates_period_s", "status_period_wall_s",
+                    "request_timeout_wall_s")
+        for key in positive:
+            if not getattr(self, key) > 0:
+                raise ValueError(f"control.{key}: must be > 0, got {getattr(self, key)!r}")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise ValueError(f"control.min_confidence: must be in [0, 1], got {self.min_confidence!r}")
+        if not 0.0 < self.lease_margin <= 1.0:
+            raise ValueError(f"control.lease_margin: must be in (0, 1], got {self.lease_margin!r}")
+        for key in ("handoff_margin_zones", "handoff_wait_decisions", "publish_every_episodes"):
+            if not (isinstance(getattr(self, key), int) and getattr(self, key) >= 1):
+                raise ValueError(f"control.{key}: must be an int >= 1, got {getattr(self, key)!r}")
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    id: str = "va1"
+    robot: str = "r1"
+    camera: str | None = None  # the camera this agent reads; None: the camera with the agent's id
+    preset: str = "paper"  # the learning problem (agent.config presets); policies must share its layout
+    policy: str | None = None  # a policy file to start from (used when the state dir holds none)
+    state_dir: str = "state"  # the agent's own table lives in <state_dir>/<id>/policy.npz
+    adopt: str = "best"  # best (pushed first, then best ranked) | rank | none | origin:<id>
+    adopt_wait_wall_s: float = 0.3  # how long a joining agent collects peers' records
+    adopt_until_episodes: int = 50  # a record arriving later is adopted only before this many own episodes
+    accept_pushed: bool = True  # adopt a policy pushed while running (odvs-agent policy push)
+    time_scale: float = 1.0  # the world's clock speed (simulation); 1 with a real camera
+    seed: int = 0
+    control: ControlConfig = field(default_factory=ControlConfig)
+    online: OnlineConfig = field(default_factory=OnlineConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    zenoh: SessionConfig = field(default_factory=SessionConfig)
+
+    def __post_init__(self) -> None:
+        try:
+            check_id("agent", self.id)
+            check_id("robot", self.robot)
+            if self.camera is not None:
+                check_id("camera", self.camera)
+        except ValueError as exc:
+            raise ValueError(f"agent: {exc}") from None
+        if self.preset not in PRESETS:
+            raise ValueError(f"agent.preset: unknown preset {self.preset!r}; known: {', '.join(sorted(PRESETS))}")
+        if self.adopt not in STRATEGIES and not self.adopt.startswith("origin:"):
+            raise ValueError(f"agent.adopt: {self.adopt!r}; use one of {', '.join(STRATEGIES)} or origin:<id>")
+        if not self.time_scale > 0:
+            raise ValueError(f"agent.time_scale: must be > 0, got {self.time_scale!r}")
+        if not self.adopt_wait_wall_s > 0:
+            raise ValueError(f"agent.adopt_wait_wall_s: must be > 0, got {self.adopt_wait_wall_s!r}")
+
+    @property
+    def camera_id(self) -> str:
+        return self.camera or self.id
+
+    @property
+    def learning(self) -> LearningConfig:
+        return preset(self.preset)
+
+    @property
+    def own_policy_path(self) -> Path:
+        return Path(self.state_dir) / self.id / "policy.npz"
+
+
+_NESTED = {"control": ControlConfig, "online": OnlineConfig, "detector": DetectorConfig, "zenoh": SessionConfig}
+
+
+def _coerce(source: str, where: str, old: Any, value: Any, annotation: str) -> Any:
+    if isinstance(old, bool) or annotation == "bool":
+        if not isinstance(value, bool):
+            raise ValueError(f"{source}: {where} must be true or false, got {value!r}")
+        return value
+    if isinstance(old, tuple):
+        if not isinstance(value, list):
+            raise ValueError(f"{source}: {where} must be a list, got {value!r}")
+        return tuple(tuple(v) if isinstance(v, list) else v for v in value)
+    if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if old is None or "None" in annotation:
+        return value
+    if type(old) is not type(value):
+        raise ValueError(f"{source}: {where} must be {type(old).__name__}, got {value!r}")
+    return value
+
+
+def _apply(obj: Any, values: dict, source: str, section: str) -> Any:
+    known = {f.name: f for f in dataclasses.fields(obj)}
+    kw = {}
+    for key, value in values.items():
+        if key not in known or key in _NESTED:
+            names = sorted(k for k in known if k not in _NESTED)
+            raise ValueError(f"{source}: unknown key {section}.{key}; known: {', '.join(names)}")
+        kw[key] = _coerce(source, f"{section}.{key}", getattr(obj, key), value, str(known[key].type))
+    try:
+        return replace(obj, **kw)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: {exc}") from None
+
+
+def agent_config_from_dict(data: dict, base: AgentConfig | None = None, source: str = "config") -> AgentConfig:
+    cfg = base or AgentConfig()
+    data = dict(data)
+    changes: dict[str, Any] = {}
+    for section, values in data.items():
+        if section != "agent" and section not in _NESTED:
+            raise ValueError(f"{source}: unknown section [{section}]; known: agent, {', '.join(_NESTED)}")
+        if not isinstance(values, dict):
+            raise ValueError(f"{source}: [{section}] must be a table")
+        if section in _NESTED:
+            changes[section] = _apply(getattr(cfg, section), values, source, section)
+    if "agent" in data:
+        cfg = _apply(cfg, data["agent"], source, "agent")
+    try:
+        return replace(cfg, **changes)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: {exc}") from None
+
+
+def load_agent_config(path: str | Path, base: AgentConfig | None = None) -> AgentConfig:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such configuration file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    return agent_config_from_dict(data, base, source=str(path))

@@ -1,0 +1,113 @@
+"""How every odvs process opens its Zenoh session, and the scaled clock they share.
+
+Zenoh is imported inside the functions, so ``protocol`` stays importable (and its codecs usable)
+without zenoh installed. Rules from ZENOH_NOTES.md applied here: never a bare ``zenoh.Config()``;
+mode, listen and connect endpoints and multicast scouting are always set explicitly;
+``scouting/delay`` is 0 so ``open()`` does not sit out 500 ms.
+"""
+from __future__ import annotations
+
+import json
+import socket
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """One process's Zenoh settings (every value can come from TOML or the command line)."""
+
+    mode: str = "peer"  # peer on a LAN of camera machines; client towards a router
+    listen: tuple[str, ...] = ()  # e.g. ("tcp/127.0.0.1:7447",); a peer must listen to be reachable
+    connect: tuple[str, ...] = ()  # seeds; gossip links every peer once one link exists
+    multicast: bool = False  # multicast scouting: off unless a LAN wants it
+    multicast_interface: str = "auto"
+    lease_ms: int = 0  # transport/link/tx/lease (0: Zenoh's default 10 s); hang detection time
+    extra: tuple[tuple[str, Any], ...] = field(default=())  # further (key, value) json5 inserts
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"zenoh.mode: expected peer, client or router, got {self.mode!r}")
+        for name in ("listen", "connect"):
+            value = getattr(self, name)
+            if isinstance(value, str) or not all(isinstance(e, str) and "/" in e for e in value):
+                raise ValueError(f"zenoh.{name}: expected a list of endpoints like 'tcp/127.0.0.1:7447', got {value!r}")
+            object.__setattr__(self, name, tuple(value))
+        if self.mode == "client" and not self.connect:
+            raise ValueError("zenoh.connect: a client needs at least one router endpoint")
+        if not isinstance(self.lease_ms, int) or self.lease_ms < 0:
+            raise ValueError(f"zenoh.lease_ms: expected an int >= 0, got {self.lease_ms!r}")
+
+
+def zenoh_config(sc: SessionConfig):
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(sc.mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(sc.listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(sc.connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(sc.multicast)))
+    if sc.multicast:
+        conf.insert_json5("scouting/multicast/interface", json.dumps(sc.multicast_interface))
+    conf.insert_json5("scouting/delay", "0")
+    if sc.lease_ms:
+        conf.insert_json5("transport/link/tx/lease", str(sc.lease_ms))
+        conf.insert_json5("transport/link/tx/keep_alive", "4")
+    for key, value in sc.extra:
+        conf.insert_json5(key, json.dumps(value))
+    return conf
+
+
+def open_session(sc: SessionConfig):
+    """Open a session; raise ``RuntimeError`` naming the endpoints when Zenoh refuses."""
+    import zenoh
+
+    try:
+        return zenoh.open(zenoh_config(sc))
+    except Exception as exc:  # zenoh raises ZError with the Rust message
+        raise RuntimeError(f"cannot open a Zenoh session (mode {sc.mode}, listen {list(sc.listen)}, "
+                           f"connect {list(sc.connect)}): {exc}") from None
+
+
+def wait_for_peers(session, n: int = 1, timeout_s: float = 2.0) -> bool:
+    """Wait (bounded) until the session has at least n peer or router links."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        info = session.info
+        if len(list(info.peers_zid())) + len(list(info.routers_zid())) >= n:
+            return True
+        time.sleep(0.002)
+    return False
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free right now (Zenoh cannot report the port it bound for ``:0``)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+class ScaledClock:
+    """Simulated seconds that run ``scale`` times faster than the wall clock, from 0 at creation
+    (or from ``start``). Every duration in the safety core and the agent's control loop (lease,
+    watchdog, control step) is measured on this clock, so a demo at 5x keeps its proportions.
+    With scale 1 it is the plain monotonic clock: what a real robot uses."""
+
+    def __init__(self, scale: float = 1.0, start: float = 0.0) -> None:
+        if not scale > 0:
+            raise ValueError(f"time scale must be > 0, got {scale!r}")
+        self.scale = float(scale)
+        self._m0 = time.monotonic()
+        self._start = float(start)
+
+    def now(self) -> float:
+        return self._start + (time.monotonic() - self._m0) * self.scale
+
+    def wall(self, sim_seconds: float) -> float:
+        """Wall seconds that ``sim_seconds`` of this clock take."""
+        return sim_seconds / self.scale
+
+    def sleep(self, sim_seconds: float) -> None:
+        if sim_seconds > 0:
+            time.sleep(sim_seconds / self.scale)

@@ -1,0 +1,317 @@
+"""The robot bridge process: the pure ``BridgeCore`` wired to Zenoh, a clock and a driver.
+
+Threads and the one lock
+------------------------
+- Zenoh callback threads (one per subscriber/queryable, owned by zenoh-python): the liveliness
+  subscriber, the lease queryable, the command and e-stop subscribers. Each callback only decodes,
+  calls the core under ``self._lock``, (queryable) replies, and sets ``self._wake``. Nothing in a
+  callback blocks or publishes, except the query reply (which must come from there).
+- The control loop (the thread that calls ``run_bridge``, the main thread in the CLI): every
+  ``1/resend_hz`` simulated seconds, or at once when woken for an e-stop, it runs
+  ``core.tick`` under the lock, then, outside the lock, sends the driver output and publishes
+  what ``core.take_outbox`` returned (LeaseState on every change and heartbeat, one Forwarded per
+  accepted command). The driver is only ever called from this thread.
+
+Publications use congestion DROP: a blocked publication must never stall the control loop (the
+loop is what stops the robot); LeaseState is re-published every ``heartbeat_s`` anyway.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from protocol import keys
+from protocol.messages import Command, EStop, Forwarded, LeaseRequest, LeaseState, encode, try_decode
+from protocol.session import ScaledClock, SessionConfig, open_session, wait_for_peers
+
+from .config import BridgeConfig
+from .core import BridgeCore
+from .drivers import Driver, make_driver
+from .epochs import EpochStore
+
+log = logging.getLogger("odvs.bridge")
+MSGPACK = "application/msgpack"
+
+
+class BridgeConflictError(RuntimeError):
+    """Another bridge of the same robot is alive on the network."""
+
+
+class RateLimitedLog:
+    """At most one line per topic every ``interval_s`` wall seconds; counts the rest."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 5.0) -> None:
+        self.logger = logger
+        self.interval_s = interval_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def warning(self, topic: str, msg: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            last = self._last.get(topic)
+            if last is not None and now - last < self.interval_s:
+                self._suppressed[topic] = self._suppressed.get(topic, 0) + 1
+                return
+            n = self._suppressed.pop(topic, 0)
+            self._last[topic] = now
+        self.logger.warning("%s%s", msg, f" (+{n} similar suppressed)" if n else "")
+
+
+@dataclass(frozen=True)
+class ReadyInfo:
+    robot: str
+    highest_epoch: int
+    listen: tuple[str, ...]
+    connect: tuple[str, ...]
+    time_scale: float
+    state_file: str | None
+
+
+class BridgeNode:
+    """The Zenoh edge around one ``BridgeCore``. Use through ``run_bridge``."""
+
+    def __init__(self, cfg: BridgeConfig, session, clock: ScaledClock, store: EpochStore, driver: Driver) -> None:
+        import zenoh
+
+        self.cfg = cfg
+        self.session = session
+        self.clock = clock
+        self.driver = driver
+        self.core = BridgeCore(cfg, store, clock.scale, clock.now())
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._rl = RateLimitedLog(log)
+        self._seen_live: set[str] = set()  # agents the liveliness subscriber reported (join or leave)
+        self._entities: list = []
+        self._token = None
+        r = cfg.robot
+        enc = zenoh.Encoding(MSGPACK)
+        self._state_pub = session.declare_publisher(
+            keys.lease(r), encoding=enc, congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.INTERACTIVE_HIGH)
+        self._fwd_pub = session.declare_publisher(
+            keys.forwarded(r), encoding=enc, congestion_control=zenoh.CongestionControl.DROP)
+        self._entities += [self._state_pub, self._fwd_pub]
+
+    # --- declarations ---------------------------------------------------------------------------
+    def start(self, snapshot_timeout_s: float = 1.0) -> None:
+        """Declare everything; the bridge's liveliness token last, so whoever sees it can talk."""
+        s, r = self.session, self.cfg.robot
+        self._entities.append(s.liveliness().declare_subscriber(keys.ALL_ALIVE_AGENTS, self._on_alive, history=True))
+        self._snapshot_agents(snapshot_timeout_s)
+        self._entities.append(s.declare_queryable(keys.lease_request(r), self._on_query))
+        self._entities.append(s.declare_subscriber(keys.command(r), self._on_command))
+        self._entities.append(s.declare_subscriber(keys.estop(r), self._on_estop))
+        self._token = s.liveliness().declare_token(keys.alive_bridge(r))  # held until close()
+
+    def _snapshot_agents(self, timeout_s: float) -> None:
+        """One liveliness get (the rmw_zenoh graph-cache pattern); the subscriber is authoritative
+        for any agent it already reported, so a leave seen meanwhile is not undone."""
+        try:
+            replies = self.session.liveliness().get(keys.ALL_ALIVE_AGENTS, timeout=timeout_s)
+            for reply in replies:
+                sample = reply.ok
+                if sample is None:
+                    continue
+                agent = keys.agent_of_alive_key(str(sample.key_expr))
+                if agent is None:
+                    continue
+                with self._lock:
+                    if agent not in self._seen_live:
+                        self.core.agent_joined(agent)
+        except Exception as exc:  # noqa: BLE001 - the subscriber still tracks presence
+            log.warning("liveliness snapshot failed (%s); relying on the subscriber", exc)
+
+    # --- callbacks (Zenoh threads): decode, core call under the lock, wake ----------------------------
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        try:
+            agent = keys.agent_of_alive_key(str(sample.key_expr))
+            if agent is None:
+                return
+            with self._lock:
+                self._seen_live.add(agent)
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self.core.agent_joined(agent)
+                else:
+                    self.core.agent_left(agent, self.clock.now())
+            self._wake.set()
+        except Exception as exc:  # noqa: BLE001 - a callback must never die
+            self._rl.warning("alive", f"liveliness callback failed: {exc!r}")
+
+    def _on_query(self, query) -> None:
+        with query:  # always answered or dropped, so the querier never waits out its timeout
+            try:
+                payload = query.payload
+                req, err = (None, "empty payload") if payload is None else try_decode(LeaseRequest, payload.to_bytes())
+                with self._lock:
+                    if req is None:
+                        reply = self.core.arbiter.refuse(f"bad lease request: {err}")
+                    else:
+                        reply = self.core.request(req, self.clock.now())
+                if req is None:
+                    self._rl.warning("bad_request", f"refused a malformed lease request: {err}")
+                elif reply.ok:
+                    log.debug("%s %s -> ok epoch %d", req.agent, req.op, reply.epoch)
+                query.reply(query.key_expr, encode(reply), encoding=MSGPACK)
+                self._wake.set()
+            except Exception as exc:  # noqa: BLE001
+                self._rl.warning("query", f"lease request handling failed: {exc!r}")
+
+    def _on_command(self, sample) -> None:
+        try:
+            cmd, err = try_decode(Command, sample.payload.to_bytes())
+            if cmd is None:
+                with self._lock:
+                    self.core.arbiter.count("bad_request")
+                self._rl.warning("bad_command", f"dropped a malformed command: {err}")
+                return
+            with self._lock:
+                verdict = self.core.command(cmd, self.clock.now(), time.time())
+            if verdict == "accepted":
+                self._wake.set()
+            else:
+                self._rl.warning(f"cmd_{verdict}", f"dropped a command ({verdict}) from {cmd.agent} "
+                                                   f"epoch {cmd.epoch} seq {cmd.seq}")
+        except Exception as exc:  # noqa: BLE001
+            self._rl.warning("cmd", f"command callback failed: {exc!r}")
+
+    def _on_estop(self, sample) -> None:
+        try:
+            msg, err = try_decode(EStop, sample.payload.to_bytes())
+            if msg is None:
+                with self._lock:
+                    self.core.arbiter.count("bad_request")
+                self._rl.warning("bad_estop", f"dropped a malformed e-stop message: {err}")
+                return
+            with self._lock:
+                applied = self.core.estop(msg, self.clock.now())
+            if applied:
+                log.warning("e-stop %s by %s%s", "ENGAGED" if msg.engage else "reset", msg.by or "?",
+                            f": {msg.reason}" if msg.reason else "")
+            self._wake.set()
+        except Exception as exc:  # noqa: BLE001
+            self._rl.warning("estop", f"e-stop callback failed: {exc!r}")
+
+    # --- the control loop -----------------------------------------------------------------------
+    def _publish(self, out: list) -> None:
+        for msg in out:
+            try:
+                if isinstance(msg, LeaseState):
+                    self._state_pub.put(encode(msg))
+                    if msg.cause != "heartbeat":
+                        log.info("lease %s: epoch %d holder %s%s", msg.cause, msg.epoch, msg.holder or "none",
+                                 " E-STOP" if msg.estop else "")
+                elif isinstance(msg, Forwarded):
+                    self._fwd_pub.put(encode(msg))
+            except Exception as exc:  # noqa: BLE001
+                self._rl.warning("publish", f"publishing {type(msg).__name__} failed: {exc!r}")
+
+    def run(self, stop_event: threading.Event) -> None:
+        period_wall = self.clock.wall(self.cfg.period_s)
+        next_tick = time.monotonic()
+        while not stop_event.is_set():
+            self._wake.wait(max(0.0, next_tick - time.monotonic()))
+            self._wake.clear()
+            mono = time.monotonic()
+            send = None
+            with self._lock:
+                due = mono >= next_tick
+                if due or self.core.urgent:
+                    v, w, ok = self.core.tick(self.clock.now())
+                    send = (v, w) if ok else None
+                out = self.core.take_outbox(self.clock.now(), time.time())
+            if send is not None:
+                try:
+                    self.driver.send(*send)
+                except Exception as exc:  # noqa: BLE001 - keep looping: the next tick retries
+                    self._rl.warning("driver", f"driver send failed: {exc!r}")
+            self._publish(out)
+            if due:
+                next_tick += period_wall
+                if next_tick < mono:  # fell behind (stall): no burst of catch-up ticks
+                    next_tick = mono + period_wall
+
+    def close(self) -> None:
+        """Zero to the driver, then undeclare everything (token first: we are leaving)."""
+        with self._lock:
+            self.core.motion.stop(self.clock.now(), immediate=True)
+        for _ in range(3):  # DROP congestion: repeat the zero
+            try:
+                self.driver.send(0.0, 0.0)
+            except Exception as exc:  # noqa: BLE001
+                log.warning("final zero to the driver failed: %r", exc)
+                break
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for ent in reversed(self._entities):
+            try:
+                ent.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self._entities = []
+        try:
+            self.driver.close()
+        except Exception as exc:  # noqa: BLE001
+            log.warning("driver close failed: %r", exc)
+
+    def summary(self) -> dict:
+        with self._lock:
+            a = self.core.arbiter
+            return {"robot": self.cfg.robot, "epoch": a.epoch, "holder": a.holder, "estop": a.estop,
+                    "watchdog_trips": self.core.motion.watchdog_trips, **a.counters}
+
+
+def _other_bridge_alive(session, robot: str, timeout_s: float) -> bool:
+    try:
+        return any(r.ok is not None for r in session.liveliness().get(keys.alive_bridge(robot), timeout=timeout_s))
+    except Exception:  # noqa: BLE001
+        return False
+
+
+def run_bridge(cfg: BridgeConfig, session_cfg: SessionConfig, time_scale: float = 1.0,
+               state_dir: str | Path | None = None, driver_kind: str = "sim",
+               stop_event: threading.Event | None = None,
+               on_ready: Callable[[ReadyInfo], None] | None = None,
+               driver_factory: Callable[[object, str], Driver] | None = None,
+               peer_wait_s: float = 2.0) -> dict:
+    """Run the bridge of ``cfg.robot`` until ``stop_event`` is set; return the final counters.
+
+    Raises ``EpochStoreError`` (bad state dir / store), ``RuntimeError`` (session), ``ValueError``
+    (unknown driver), ``BridgeConflictError`` (a bridge of this robot is already alive)."""
+    stop_event = stop_event or threading.Event()
+    clock = ScaledClock(time_scale)
+    store = EpochStore.in_dir(state_dir, cfg.robot)
+    try:
+        session = open_session(session_cfg)
+        try:
+            if session_cfg.connect:
+                if not wait_for_peers(session, 1, peer_wait_s):
+                    log.warning("no peer reached yet at %s; continuing (peers may join later)",
+                                ", ".join(session_cfg.connect))
+            if _other_bridge_alive(session, cfg.robot, 0.5):
+                raise BridgeConflictError(f"another bridge of robot {cfg.robot} is alive "
+                                          f"({keys.alive_bridge(cfg.robot)}): one arbiter per robot")
+            driver = driver_factory(session, cfg.robot) if driver_factory else make_driver(driver_kind, session, cfg.robot)
+            node = BridgeNode(cfg, session, clock, store, driver)
+            try:
+                node.start()
+                if on_ready is not None:
+                    on_ready(ReadyInfo(cfg.robot, store.highest, session_cfg.listen, session_cfg.connect,
+                                       clock.scale, str(store.path) if store.path else None))
+                node.run(stop_event)
+            finally:
+                node.close()
+            return node.summary()
+        finally:
+            session.close()
+    finally:
+        store.close()

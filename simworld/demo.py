@@ -1,0 +1,268 @@
+"""``odvs-sim demo``: the whole system on this machine, as separate processes, with a summary.
+
+It plays the site operator: starts the simulated world (three cameras at 1.8, 2.0 and 2.4 m with
+overlapping views), the robot's bridge and three Vision Agents, each its own process in Zenoh peer
+mode on 127.0.0.1. The first agent brings a policy; the other two join and adopt it from their
+peers. While no goal is given the agents practise, and so find where their views overlap; then
+the operator sends the robot to goals that need all three views, one after the other, and
+measures what happened from the traffic itself (leases, accepted commands, goal reports, ground
+truth). Every process is stopped by its PID at the end and must exit cleanly.
+
+This module starts the agents as programs (``python -m agent.cli run``); it does not import the
+agent package (simworld never does).
+"""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from protocol import keys
+
+from .operator import Site, controller_violations
+from .world import camera_view, load_world
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_WORLD = Path(__file__).resolve().parent / "worlds" / "demo.toml"
+DEFAULT_POLICY = ROOT / "docs" / "first_agent_best.npz"
+
+
+def _percentile(xs, q):
+    return float(np.percentile(np.asarray(xs, dtype=float), q)) if xs else float("nan")
+
+
+class Demo:
+    def __init__(self, args) -> None:
+        self.args = args
+        self.out = Path(args.out)
+        self.world = load_world(args.world)
+        self.scale = args.time_scale
+        self.ids = [c.id for c in self.world.cameras]
+        self.robot = self.world.robots[0].id
+        self.site: Site | None = None
+
+    @property
+    def obs(self):
+        return self.site.obs
+
+    def _wait(self, what: str, cond, timeout_wall: float) -> bool:
+        return self.site.wait(lambda o: cond(), timeout_wall, what, tick=lambda: self._status_line(what))
+
+    def _edges(self) -> set:
+        return self.site.edges()
+
+    def _connected(self) -> bool:
+        edges = self._edges()
+        return all(tuple(sorted(p)) in edges for p in zip(self.ids, self.ids[1:]))
+
+    _last_line = 0.0
+
+    def _status_line(self, phase: str) -> None:
+        if self.args.json or time.time() - self._last_line < (0.5 if sys.stderr.isatty() else 5.0):
+            return
+        self._last_line = time.time()
+        o = self.obs
+        with o.lock:
+            alive = sorted(k.rsplit("/", 1)[-1] for k in o.alive if "/va/" in k)
+            lease = o.leases[-1][1] if o.leases else None
+            pols = {a: f"v{s.policy_version}" for a, s in sorted(o.status.items())}
+            goal = next((g.goal_id for g in reversed(o.goal_status)), "-")
+        line = (f"[{phase}] alive: {','.join(alive) or '-'} | drives: {lease.holder if lease else '-'} "
+                f"(epoch {lease.epoch if lease else 0}) | goal: {goal} | policies: "
+                f"{' '.join(f'{a}:{v}' for a, v in pols.items()) or '-'} | gates: {len(self._edges())}")
+        if sys.stderr.isatty():
+            print("\r" + line[:160].ljust(160), end="", file=sys.stderr, flush=True)
+        else:
+            print(line, file=sys.stderr, flush=True)
+
+    # --- goals -----------------------------------------------------------------------------------
+    def _goal_pixel(self, cam_id: str, rng) -> tuple[float, float]:
+        """A pixel of cam_id's image whose floor point no other camera sees, 60-180 px from the
+        centre: reaching it needs that agent."""
+        cam = next(c for c in self.world.cameras if c.id == cam_id)
+        others = [c for c in self.world.cameras if c.id != cam_id]
+        for _ in range(10_000):
+            rho = cam.camera.floor_radius(rng.uniform(60.0, 180.0))
+            az = rng.uniform(-math.pi, math.pi)
+            x, y = cam.x_m + rho * math.cos(az), cam.y_m + rho * math.sin(az)
+            if any(camera_view(c, x, y, 0.0)[0] for c in others):
+                continue
+            vis, u, v, _ = camera_view(cam, x, y, 0.0)
+            if vis:
+                return float(u), float(v)
+        raise RuntimeError(f"no pixel of {cam_id} lies outside every other view")
+
+    def _run_goals(self, site: Site) -> list[dict]:
+        rng = np.random.default_rng(self.args.seed)
+        ends = [self.ids[-1], self.ids[0]]
+        results = []
+        for i in range(self.args.goals):
+            cam_id = ends[i % 2]
+            u, v = self._goal_pixel(cam_id, rng)
+            gid = f"goal{i + 1}"
+            t0 = time.time()
+            n_before = len(self.obs.goal_status)
+            site.send_goal(gid, cam_id, u, v)
+            reached = self._wait(f"goal {i + 1}/{self.args.goals} in {cam_id}",
+                                 lambda: any(g.goal_id == gid and g.state == "reached"
+                                             for g in self.obs.goal_status[n_before:]),
+                                 self.args.goal_timeout / self.scale)
+            took = (time.time() - t0) * self.scale
+            with self.obs.lock:
+                by = [g.agent for g in self.obs.goal_status[n_before:] if g.goal_id == gid]
+            if not reached:  # tell the agents to drop it
+                site.cancel_goal(gid)
+            results.append({"goal": gid, "agent": cam_id, "u": round(u, 1), "v": round(v, 1), "reached": reached,
+                            "sim_s": round(took, 1), "agents": sorted(set(by))})
+            if not self.args.json:
+                print(f"\n{gid}: {'reached' if reached else 'NOT reached'} in {cam_id}'s view after {took:.1f} "
+                      f"simulated s (driven by {', '.join(dict.fromkeys(by)) or '-'})", file=sys.stderr, flush=True)
+        return results
+
+    # --- summary ---------------------------------------------------------------------------------
+    def _summary(self, goals, codes, adopt) -> dict:
+        o = self.obs
+        with o.lock:
+            fwd = list(o.forwarded)
+            leases = [x for _, x in o.leases]
+            dets = list(o.detections)
+            truth = list(o.truth)
+            status = dict(o.status)
+        violations = controller_violations(fwd)
+        longest = 0.0
+        handoffs = sum(1 for x in leases if x.cause == "handoff")
+        epochs_handoff = {x.epoch for x in leases if x.cause == "handoff"}
+        ho_gaps = [(b.t_wall - a.t_wall) * self.scale for a, b in zip(fwd, fwd[1:])
+                   if b.epoch != a.epoch and b.epoch in epochs_handoff]
+        for a, b in zip(fwd, fwd[1:]):
+            if b.epoch == a.epoch:
+                longest = max(longest, (b.t_wall - a.t_wall) * self.scale)
+        lat = [1000 * f.latency_s for f in fwd if f.latency_s >= 0]
+        # detector error against ground truth (matched by simulated time, same camera)
+        err_px, err_deg = [], []
+        if truth:
+            tt = np.array([t.t for t in truth])
+            for d in dets:
+                if not d.seen:
+                    continue
+                i = int(np.clip(np.searchsorted(tt, d.t), 0, len(tt) - 1))
+                tr = truth[i]
+                if abs(tr.t - d.t) > 0.02:
+                    continue
+                ct = next((c for c in tr.cameras if c.camera == d.agent), None)
+                if ct is None or not ct.visible:
+                    continue
+                err_px.append(math.hypot(d.u - ct.u, d.v - ct.v))
+                dh = (d.heading - ct.heading + math.pi) % (2 * math.pi) - math.pi
+                err_deg.append(abs(math.degrees(dh)))
+        last = leases[-1] if leases else None
+        reached = sum(1 for g in goals if g["reached"])
+        return {
+            "goals": {"reached": reached, "total": len(goals), "rate": reached / len(goals) if goals else None,
+                      "list": goals},
+            "handovers": handoffs,
+            "command_gap_at_handover_s": {"max": max(ho_gaps) if ho_gaps else None, "all": [round(g, 3) for g in ho_gaps],
+                                          "control_step_s": 0.5},
+            "longest_command_gap_same_holder_s": round(longest, 3),
+            "adoption": adopt,
+            "fenced_commands": last.fenced if last else 0,
+            "stale_commands": last.stale if last else 0,
+            "accepted_commands": last.accepted if last else 0,
+            "two_controller_moments": violations,
+            "latency_ms": {"p50": _percentile(lat, 50), "p99": _percentile(lat, 99), "n": len(lat)},
+            "detector": {"px_median": _percentile(err_px, 50), "px_p95": _percentile(err_px, 95),
+                         "heading_deg_median": _percentile(err_deg, 50), "heading_deg_p95": _percentile(err_deg, 95),
+                         "n": len(err_px)},
+            "rescues": truth[-1].rescues if truth else 0,
+            "agents": {a: {"episodes": s.episodes, "policy_version": s.policy_version, "policy_origin": s.policy_origin,
+                           "detect_ms": round(s.detect_ms, 3), "frames": s.frames, "frames_dropped": s.frames_dropped}
+                       for a, s in sorted(status.items())},
+            "exit_codes": codes,
+            "clean_exit": all(c == 0 for c in codes.values()),
+            "bad_messages_seen_by_operator": o.bad,
+            "time_scale": self.scale,
+        }
+
+    # --- the run ---------------------------------------------------------------------------------
+    def run(self) -> dict:
+        a = self.args
+        self.out.mkdir(parents=True, exist_ok=True)
+        state = self.out / "state"
+        shutil.rmtree(state, ignore_errors=True)  # a demo starts fresh: the joiners must adopt
+        shutil.rmtree(self.out / "logs", ignore_errors=True)
+        policy = Path(a.policy) if a.policy else DEFAULT_POLICY
+        if not policy.exists():
+            policy = self._train_quickly()
+        with Site(self.out, self.robot, self.scale, port=a.listen_port) as site:
+            self.site = site
+            site.start_world(a.world)
+            site.start_bridge()
+            if not self._wait("world and bridge", lambda: keys.ALIVE_SIM in self.obs.alive and
+                              keys.alive_bridge(self.robot) in self.obs.alive, 30):
+                raise RuntimeError(f"the world or the bridge did not come up within 30 s; see {self.out}/logs")
+            first, joiners = self.ids[0], self.ids[1:]
+            site.start_agent(first, policy=policy, seed=1)
+            if not self._wait(f"{first} with its policy", lambda: first in self.obs.status and
+                              self.obs.status[first].policy_id is not None, 60):
+                raise RuntimeError(f"{first} did not report a policy within 60 s; see {self.out}/logs")
+            for i, va in enumerate(joiners):
+                site.start_agent(va, seed=i + 2)
+            self._wait("joiners adopt", lambda: all(v in self.obs.status and self.obs.status[v].policy_id
+                                                    for v in joiners), 60)
+            adopt = {}
+            with self.obs.lock:
+                for va in joiners:
+                    s = self.obs.status.get(va)
+                    adopt[va] = {"origin": s.policy_origin if s else None,
+                                 "after_session_open_ms": round(1000 * s.adopted_after_s, 1) if s else None,
+                                 "after_process_start_s": round(self.obs.first_policy_wall[va] -
+                                                                site.started_wall[f"agent-{va}"], 2)
+                                 if va in self.obs.first_policy_wall else None}
+            if not self._wait("agents practise and find their gates", self._connected,
+                              a.discover_timeout / self.scale):
+                raise RuntimeError(f"the overlap graph did not connect within {a.discover_timeout:g} simulated s "
+                                   f"(edges: {sorted(self._edges())})")
+            discovered_wall = time.time()
+            goals = self._run_goals(site)
+            goals_wall = time.time() - discovered_wall
+            codes = site.close()
+        summary = self._summary(goals, codes, adopt)
+        summary["goals_phase_sim_s"] = round(goals_wall * self.scale, 1)
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
+        return summary
+
+    def _train_quickly(self) -> Path:
+        out = self.out / "first_agent.npz"
+        print(f"no policy at {DEFAULT_POLICY}: training one (paper preset, a few minutes) ...", file=sys.stderr)
+        subprocess.run([sys.executable, "-m", "agent.cli", "train", "--preset", "paper", "--seed", "2",
+                        "--out", str(out)], check=True, cwd=str(ROOT))
+        return out
+
+
+def format_summary(s: dict) -> str:
+    g = s["goals"]
+    d = s["detector"]
+    lat = s["latency_ms"]
+    gap = s["command_gap_at_handover_s"]["max"]
+    lines = [
+        f"goals reached: {g['reached']}/{g['total']}",
+        f"hand-overs: {s['handovers']}; longest command gap at a hand-over: "
+        f"{'-' if gap is None else f'{gap:.3f}'} s (one control step = 0.5 s)",
+        f"longest command gap while one agent drove: {s['longest_command_gap_same_holder_s']:.3f} s",
+        "join -> adopted policy: " + "; ".join(f"{a}: {v['after_session_open_ms']} ms after its session opened "
+                                               f"(from {v['origin']})" for a, v in s["adoption"].items()),
+        f"commands accepted {s['accepted_commands']}, fenced {s['fenced_commands']}, stale {s['stale_commands']}; "
+        f"moments with two accepted controllers: {s['two_controller_moments']}",
+        f"frame -> accepted command latency: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms ({lat['n']} commands)",
+        f"detector vs ground truth: {d['px_median']:.2f} px median, {d['px_p95']:.2f} px p95; heading "
+        f"{d['heading_deg_median']:.1f} deg median, {d['heading_deg_p95']:.1f} deg p95 ({d['n']} sightings)",
+        f"operator rescues: {s['rescues']}",
+        "exit codes: " + ", ".join(f"{k} {v}" for k, v in s["exit_codes"].items()),
+    ]
+    return "\n".join(lines)

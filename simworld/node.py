@@ -1,0 +1,253 @@
+"""The simulated world as a process (``odvs-sim run``): it plays every camera and the robot platform.
+
+* Cameras: each renders its synthetic 640x480 frame at its own rate on the world's clock and
+  publishes it on ``odvs/cam/<id>/frame`` (latest wins: congestion DROP).
+* The platform: each robot integrates the body velocities it receives from its bridge's
+  simulated-platform driver (``odvs/sim/robot/<r>/cmd_vel``) with the exact unicycle step at
+  ``physics_hz``. Like a real robot's firmware it stops by itself when no command arrived for
+  ``platform_ttl_s`` (the RBP/1 TTL idea), whatever the bridge does. A tripod is an obstacle: a
+  step that would enter one is refused and the robot stops (counted as a collision).
+* The operator: a robot that stays outside every view for ``rescue_after_s`` is put back by hand
+  (placed inside the nearest view, counted as a rescue): a sensorless robot nobody sees cannot be
+  driven back by anyone.
+* Ground truth (``odvs/sim/robot/<r>/truth``) is for evaluation and viewers only.
+
+The clock is a ``ScaledClock``: ``--time-scale 5`` runs five simulated seconds per wall second.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol import keys
+from protocol import messages as m
+from protocol.session import ScaledClock, SessionConfig, open_session
+
+from .camera import wrap_angle
+from .kinematics import unicycle_step
+from .render import Renderer, frame_message
+from .world import WorldConfig, camera_view, tripods
+
+log = logging.getLogger("odvs.sim")
+
+
+@dataclass(frozen=True)
+class SimRunConfig:
+    """Process settings of the world [ours]; the world itself is the WorldConfig (TOML)."""
+
+    time_scale: float = 1.0
+    encoding: str = "bgr8"  # bgr8 on one machine (shared memory); jpeg across a network
+    platform_ttl_s: float = 0.3  # the platform stops when its last command is older than this
+    rescue_after_s: float = 2.0  # a robot unseen by every camera this long is put back by the operator
+    truth_hz: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not self.time_scale > 0:
+            raise ValueError(f"sim.time_scale: must be > 0, got {self.time_scale!r}")
+        if self.encoding not in ("bgr8", "jpeg"):
+            raise ValueError(f"sim.encoding: bgr8 or jpeg, got {self.encoding!r}")
+        for key in ("platform_ttl_s", "rescue_after_s", "truth_hz"):
+            if not getattr(self, key) > 0:
+                raise ValueError(f"sim.{key}: must be > 0, got {getattr(self, key)!r}")
+
+
+class RobotBody:
+    def __init__(self, spec) -> None:
+        self.spec = spec
+        self.x, self.y, self.yaw = spec.x_m, spec.y_m, math.radians(spec.yaw_deg)
+        self.v_cmd = self.w_cmd = 0.0
+        self.cmd_t = -math.inf
+        self.v = self.w = 0.0
+        self.collided = False
+        self.collisions = 0
+        self.rescues = 0
+        self.unseen_since: float | None = None
+        self.cmd_seq = -1
+
+
+class World:
+    """The world's state and its step; no Zenoh here, so tests can drive it directly."""
+
+    def __init__(self, world: WorldConfig, run: SimRunConfig) -> None:
+        self.world = world
+        self.run = run
+        self.robots = {spec.id: RobotBody(spec) for spec in world.robots}
+        self.obstacles = [(t.x_m, t.y_m, t.radius_m) for t in tripods(world)]
+        self.rng = np.random.default_rng(world.seed)
+        self.t = 0.0
+        self.lock = threading.Lock()
+
+    def command(self, cmd: m.WheelCommand, now: float) -> bool:
+        with self.lock:
+            body = self.robots.get(cmd.robot)
+            if body is None:
+                return False
+            body.v_cmd, body.w_cmd, body.cmd_t = cmd.v, cmd.w, now
+            body.cmd_seq = cmd.seq
+            return True
+
+    def place(self, robot: str, x: float, y: float, yaw: float) -> bool:
+        with self.lock:
+            body = self.robots.get(robot)
+            if body is None:
+                return False
+            body.x, body.y, body.yaw = x, y, yaw
+            body.v = body.w = 0.0
+            body.unseen_since = None
+            return True
+
+    def _blocked(self, x: float, y: float) -> bool:
+        return any(math.hypot(x - ox, y - oy) <= r for ox, oy, r in self.obstacles)
+
+    def step(self, dt: float) -> None:
+        """Advance every robot by dt simulated seconds."""
+        with self.lock:
+            self.t += dt
+            for body in self.robots.values():
+                live = self.t - body.cmd_t <= self.run.platform_ttl_s
+                v, w = (body.v_cmd, body.w_cmd) if live else (0.0, 0.0)
+                rc = body.spec.robot
+                v, w = v * rc.linear_gain, w * rc.angular_gain
+                if rc.noise and (v or w):
+                    v *= 1.0 + rc.noise_v_rel * self.rng.standard_normal() * math.sqrt(dt / 0.5)
+                    w += (rc.noise_w_rel * abs(w) + math.radians(rc.noise_w_abs_deg_s)) * \
+                        self.rng.standard_normal() * math.sqrt(dt / 0.5)
+                x, y, yaw = unicycle_step(body.x, body.y, body.yaw, v, w, dt)
+                if self._blocked(x, y):
+                    if not body.collided:
+                        body.collisions += 1
+                    body.collided = True
+                    body.v = body.w = 0.0
+                    continue
+                body.collided = False
+                body.x, body.y, body.yaw = x, y, float(wrap_angle(yaw))
+                body.v, body.w = v, w
+                self._rescue_if_lost(body)
+
+    def _rescue_if_lost(self, body: RobotBody) -> None:
+        seen = any(camera_view(cam, body.x, body.y, body.yaw)[0] for cam in self.world.cameras)
+        if seen:
+            body.unseen_since = None
+            return
+        if body.unseen_since is None:
+            body.unseen_since = self.t
+            return
+        if self.t - body.unseen_since < self.run.rescue_after_s:
+            return
+        # The operator carries the robot back: to half-way between the nearest camera's foot and
+        # its rim, on the side where the robot was, facing inwards.
+        cam = min(self.world.cameras, key=lambda c: math.hypot(body.x - c.x_m, body.y - c.y_m))
+        az = math.atan2(body.y - cam.y_m, body.x - cam.x_m)
+        rho = 0.5 * cam.camera.rim_floor_radius_m
+        body.x, body.y = cam.x_m + rho * math.cos(az), cam.y_m + rho * math.sin(az)
+        body.yaw = float(wrap_angle(az + math.pi))
+        body.v = body.w = 0.0
+        body.v_cmd = body.w_cmd = 0.0
+        body.unseen_since = None
+        body.rescues += 1
+        log.info("operator: robot %s was out of every view for %.1f s: put back into %s's view",
+                 body.spec.id, self.run.rescue_after_s, cam.id)
+
+    def poses(self) -> list[tuple]:
+        with self.lock:
+            return [(b.spec, b.x, b.y, b.yaw) for b in self.robots.values()]
+
+    def truth(self, robot: str) -> m.Truth:
+        with self.lock:
+            b = self.robots[robot]
+            cams = []
+            for cam in self.world.cameras:
+                vis, u, v, hd = camera_view(cam, b.x, b.y, b.yaw)
+                cams.append(m.CameraTruth(camera=cam.id, visible=bool(vis), u=float(u) if vis else 0.0,
+                                          v=float(v) if vis else 0.0, heading=float(hd) if vis else 0.0))
+            return m.Truth(robot=robot, t=self.t, x=b.x, y=b.y, yaw=float(wrap_angle(b.yaw)), v=b.v, w=b.w,
+                           collided=b.collided, rescues=b.rescues, cameras=tuple(cams))
+
+
+def run_world(world: WorldConfig, run: SimRunConfig, zenoh_cfg: SessionConfig, stop: threading.Event,
+              duration_s: float | None = None) -> int:
+    import zenoh
+
+    clock = ScaledClock(run.time_scale)
+    state = World(world, run)
+    renderers = {cam.id: Renderer(cam, world) for cam in world.cameras}
+    rng = np.random.default_rng(world.seed + 1)
+    bad = {"n": 0}
+
+    def on_cmd(sample) -> None:
+        cmd, err = m.try_decode(m.WheelCommand, sample.payload.to_bytes())
+        if err is not None:
+            bad["n"] += 1
+            if bad["n"] <= 3 or bad["n"] % 100 == 0:
+                log.warning("world: refused a wheel command: %s (#%d)", err, bad["n"])
+            return
+        state.command(cmd, state.t)
+
+    def on_control(sample) -> None:
+        ctl, err = m.try_decode(m.SimControl, sample.payload.to_bytes())
+        if err is not None:
+            bad["n"] += 1
+            log.warning("world: refused a control request: %s", err)
+            return
+        state.place(ctl.robot, ctl.x, ctl.y, ctl.yaw)
+
+    with open_session(zenoh_cfg) as session:
+        token = session.liveliness().declare_token(keys.ALIVE_SIM)
+        subs = []
+        pubs_truth = {}
+        for spec in world.robots:
+            subs.append(session.declare_subscriber(keys.sim_cmd_vel(spec.id), on_cmd))
+            subs.append(session.declare_subscriber(keys.sim_control(spec.id), on_control))
+            pubs_truth[spec.id] = session.declare_publisher(keys.sim_truth(spec.id),
+                                                            congestion_control=zenoh.CongestionControl.DROP,
+                                                            priority=zenoh.Priority.DATA_LOW)
+        pubs_frame = {cam.id: session.declare_publisher(keys.frame(cam.id),
+                                                        congestion_control=zenoh.CongestionControl.DROP,
+                                                        priority=zenoh.Priority.DATA)
+                      for cam in world.cameras}
+        seq = {cam.id: 0 for cam in world.cameras}
+        next_frame = {cam.id: 0.0 for cam in world.cameras}
+        late = {cam.id: 0 for cam in world.cameras}
+        dt = 1.0 / world.physics_hz
+        next_truth = 0.0
+        print(f"odvs-sim: ready ({len(world.cameras)} cameras: {', '.join(c.id for c in world.cameras)}; "
+              f"robots: {', '.join(r.id for r in world.robots)}; time x{run.time_scale:g})", flush=True)
+        try:
+            while not stop.is_set():
+                now = clock.now()
+                if duration_s is not None and now >= duration_s:
+                    break
+                while state.t + dt <= now:
+                    state.step(dt)
+                poses = None
+                for cam in world.cameras:
+                    if state.t + 1e-9 >= next_frame[cam.id]:
+                        if poses is None:
+                            poses = state.poses()
+                        img = renderers[cam.id].render(poses, rng)
+                        msg = frame_message(cam.id, seq[cam.id], state.t, img, run.encoding, cam.jpeg_quality)
+                        pubs_frame[cam.id].put(m.encode(msg))
+                        seq[cam.id] += 1
+                        next_frame[cam.id] += 1.0 / cam.fps
+                        if next_frame[cam.id] < state.t:  # fell behind: skip frames rather than burst
+                            late[cam.id] += 1
+                            next_frame[cam.id] = state.t + 1.0 / cam.fps
+                if state.t >= next_truth:
+                    next_truth = state.t + 1.0 / run.truth_hz
+                    for rid, pub in pubs_truth.items():
+                        pub.put(m.encode(state.truth(rid)))
+                wake = min(min(next_frame.values()), state.t + dt, next_truth)
+                clock.sleep(max(0.0, wake - clock.now()))
+        finally:
+            for sub in subs:
+                sub.undeclare()
+            token.undeclare()
+        skipped = sum(late.values())
+        print(f"odvs-sim: stopped at t={state.t:.1f} s; frames {sum(seq.values())} (late {skipped}); "
+              f"rescues {sum(b.rescues for b in state.robots.values())}; collisions "
+              f"{sum(b.collisions for b in state.robots.values())}; bad messages {bad['n']}", flush=True)
+    return 0
