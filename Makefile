@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 OUT    ?= out
 
-.PHONY: venv demo test experiment bench clean
+.PHONY: venv demo test experiment experiment-quick bench clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -18,9 +18,10 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-# The main job. Until the live system exists: the paper's experiment at demo size, printing the table.
+# The main job: world, bridge and three Vision Agents as separate processes (Zenoh peer mode on
+# 127.0.0.1), goals across all three views, a live status line and a summary (~5 minutes).
 demo: venv
-	$(VENV)/bin/odvs-agent experiment --size demo --out $(OUT)/demo
+	$(VENV)/bin/odvs-sim demo --out $(OUT)/demo
 
 test: venv
 	$(PY) -m pytest -q
@@ -28,6 +29,10 @@ test: venv
 # The paper-scale experiments behind docs/results.md (about 15-25 minutes on 2 cores).
 experiment: venv
 	$(VENV)/bin/odvs-agent experiment --size paper --out docs
+
+# The paper's experiments at demo size (~1.5 minutes): results table, figures, a policy file.
+experiment-quick: venv
+	$(VENV)/bin/odvs-agent experiment --size demo --out $(OUT)/experiment
 
 bench: venv
 	$(PY) -m bench.learning_throughput

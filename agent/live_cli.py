@@ -20,7 +20,7 @@ from dataclasses import replace
 
 from protocol import keys
 from protocol import messages as m
-from protocol.session import SessionConfig, open_session, wait_for_peers
+from protocol.session import SessionConfig, open_session, settle_peers
 
 
 def add_zenoh_options(p: argparse.ArgumentParser) -> None:
@@ -105,7 +105,7 @@ def collect_status(sc: SessionConfig, listen_s: float) -> dict:
                 leases[st.robot] = st
 
     with open_session(sc) as session:
-        wait_for_peers(session, 1, 2.0)
+        settle_peers(session)
         subs = [session.declare_subscriber(keys.ALL_STATUS, on_status),
                 session.declare_subscriber(f"{keys.ROOT}/robot/*/lease/state", on_lease)]
         for reply in session.liveliness().get(keys.ALL_ALIVE, timeout=1.0):
@@ -135,9 +135,11 @@ def format_status(data: dict) -> str:
     lines.append(head)
     for a, s in data["agents"].items():
         pid = (s["policy_id"] or "-")[:19]
+        succ = f"{100 * s['success_window']:.1f}%" if s["episodes"] else "-"
         lines.append(f"{a:<8} {s['mode']:<9} {'yes' if s['sees_robot'] else 'no':<5} "
                      f"{'yes' if s['holder'] else 'no':<6} {pid:<22} {s['policy_version']:>4} {s['episodes']:>8} "
-                     f"{100 * s['success_window']:>6.1f}% {s['peers']:>5} {s['gates']:>5} "
+                     f"{succ:>7} "
+                     f"{s['peers']:>5} {s['gates']:>5} "
                      f"{s['detect_ms']:>5.2f}ms {s['frames']:>7}")
     if not data["agents"]:
         lines.append("(no agent reported; is anything running at the --connect endpoint?)")
@@ -162,7 +164,7 @@ def fetch_records(sc: SessionConfig, timeout_s: float = 1.0) -> tuple[dict, list
     found: dict[str, tuple] = {}
     refused: list[str] = []
     with open_session(sc) as session:
-        wait_for_peers(session, 1, 2.0)
+        settle_peers(session)
         replies = session.get(keys.ALL_POLICIES, target=zenoh.QueryTarget.ALL,
                               consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
         for reply in replies:
@@ -178,7 +180,7 @@ def fetch_records(sc: SessionConfig, timeout_s: float = 1.0) -> tuple[dict, list
                 continue
             old = found.get(origin)
             if old is None or rec.version > old[0].version:
-                found[origin] = (rec, (old[1] + 1) if old else 1)
+                found[origin] = (rec, 1)
             elif rec.policy_id == old[0].policy_id:
                 found[origin] = (old[0], old[1] + 1)
     return found, refused
@@ -231,7 +233,7 @@ def cmd_policy_push(args) -> int:
     sc = _client_session(args)
     held_by: set[str] = set()
     with open_session(sc) as session:
-        if not wait_for_peers(session, 1, 2.0):
+        if not settle_peers(session):
             raise ValueError(f"no peer reachable at {', '.join(sc.connect) or 'multicast'}")
         agents = {keys.agent_of_alive_key(str(r.ok.key_expr)) for r in
                   session.liveliness().get(keys.ALL_ALIVE_AGENTS, timeout=1.0) if r.ok is not None}
@@ -240,14 +242,15 @@ def cmd_policy_push(args) -> int:
         session.put(keys.policy(origin), encode_record(rec), congestion_control=zenoh.CongestionControl.BLOCK,
                     priority=zenoh.Priority.DATA_LOW)
         deadline = time.monotonic() + args.wait_s
-        while time.monotonic() < deadline and not agents <= held_by:
+        while time.monotonic() < deadline and not (agents and agents <= held_by):
             origins = collect_agent_policies(session, 0.5)
-            held_by = {a for a, o in origins.items() if o == origin}
-    ok = agents <= held_by
+            held_by |= {a for a, o in origins.items() if o == origin}  # reports arrive ~1/s per agent
+    ok = bool(agents) and agents <= held_by  # no agent: nobody stores the record, it would be lost
     data = {"origin": origin, "policy_id": rec.policy_id, "agents": sorted(agents), "adopted_by": sorted(held_by)}
     print(json.dumps(data, sort_keys=True) if args.json else
           f"pushed {args.file} as {origin} ({rec.policy_id[:19]}); agents present: {len(agents)}, "
-          f"adopted by: {', '.join(sorted(held_by)) or 'none yet'}")
+          f"adopted by: {', '.join(sorted(held_by)) or 'none yet'}"
+          + ("" if agents else " -- no agent is running: nothing stores the record; push again when one is"))
     return 0 if ok else 1
 
 
@@ -286,7 +289,7 @@ def cmd_goal(args) -> int:
                 done.set()
 
     with open_session(_client_session(args)) as session:
-        wait_for_peers(session, 1, 2.0)
+        settle_peers(session)
         sub = session.declare_subscriber(keys.goal_status(args.robot), on_status)
         time.sleep(0.05)
         session.put(keys.goal(args.robot), m.encode(goal), congestion_control=zenoh.CongestionControl.BLOCK)

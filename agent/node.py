@@ -26,7 +26,7 @@ import numpy as np
 
 from protocol import keys
 from protocol import messages as m
-from protocol.policy_record import PolicyRecord, make_record
+from protocol.policy_record import PolicyRecord, encode_record, make_record
 from protocol.session import ScaledClock, open_session, wait_for_peers
 
 from .handover import GateTracker, OverlapGraph, preferred, should_hand_off
@@ -143,6 +143,8 @@ class VisionAgent:
         self.episodes_since_save = 0
         self.learner: OnlineLearner | None = None
         self.chooser = PracticeChooser(self.lcfg, cfg.online, cfg.seed)
+        # Load the compiled learning kernel now (numba cache), not while a joiner adopts a policy.
+        OnlineLearner(self.q, self.lcfg, cfg.online, cfg.seed).begin(self.st.per_d)
         self._saver: queue.Queue = queue.Queue(maxsize=1)
         self._last_gates_t = -math.inf
         self._last_status_wall = 0.0
@@ -152,7 +154,12 @@ class VisionAgent:
                     success: float | None, tests: int | None, notes: dict | None = None) -> PolicyRecord:
         lineage = () if parent is None else parent.lineage + (parent.policy_id,)
         prior = 0 if parent is None else parent.episodes_total
-        return make_record(q, self.lcfg.layout_id, parent=None if parent is None else parent.policy_id,
+        return self._record(q, None if parent is None else parent.policy_id, lineage, prior, version=version,
+                            episodes=episodes, success=success, tests=tests, notes=notes)
+
+    def _record(self, q: np.ndarray, parent_id: str | None, lineage: tuple[str, ...], prior: int, *, version: int,
+                episodes: int, success: float | None, tests: int | None, notes: dict | None = None) -> PolicyRecord:
+        return make_record(q, self.lcfg.layout_id, parent=parent_id,
                            lineage=lineage, episodes=episodes, episodes_total=prior + episodes,
                            success=success, success_tests=tests, preset=self.lcfg.name, agent=self.me,
                            version=version, notes=notes or {})
@@ -161,7 +168,7 @@ class VisionAgent:
         cfg = self.cfg
         own = load_own(cfg.own_policy_path, self.lcfg.layout_id)  # a corrupt file raises: never overwrite it
         if own is not None:
-            self._use(own, own, origin="restored", publish=False)
+            self._use(own, origin="restored")
             log.info("%s: restored its table from %s (v%d, %s)", self.me, cfg.own_policy_path, own.version,
                      own.policy_id[:19])
             return
@@ -169,7 +176,7 @@ class VisionAgent:
             src = load_policy(cfg.policy, expected_layout=self.lcfg.layout_id)
             rec = self._own_record(src.q, parent=src, version=1, episodes=0, success=src.success,
                                    tests=src.success_tests, notes={"success_source": "parent evaluation"})
-            self._use(rec, src, origin=f"file:{Path(cfg.policy).name}"[:80])
+            self._use(rec, origin=f"file:{Path(cfg.policy).name}"[:80])
             log.info("%s: starts from policy file %s (%s)", self.me, cfg.policy, src.policy_id[:19])
             return
         if cfg.adopt != "none":
@@ -179,45 +186,62 @@ class VisionAgent:
                 self._adopt(held.origin, held.record)
                 return
         rec = self._own_record(self.q, parent=None, version=1, episodes=0, success=None, tests=None)
-        self._use(rec, None, origin="zero")
+        self._use(rec, origin="zero")
         log.info("%s: no policy available: starts from zero knowledge", self.me)
 
     def _collect_records(self, session) -> None:
+        """Ask every peer for the records it holds. Gossip links this session to the peers a few ms
+        after the first link, so a query that finds nobody is repeated (short timeouts) until one
+        answers or ``adopt_wait_wall_s`` has passed; then one more round collects the stragglers."""
+        deadline = time.monotonic() + self.cfg.adopt_wait_wall_s
+        while True:
+            got = self._query_records(session, 0.05)
+            if time.monotonic() >= deadline:
+                return
+            if got:
+                self._query_records(session, 0.05)
+                return
+            time.sleep(0.005)
+
+    def _query_records(self, session, timeout: float) -> int:
         import zenoh
         replies = session.get(keys.ALL_POLICIES, target=zenoh.QueryTarget.ALL,
-                              consolidation=zenoh.ConsolidationMode.NONE, timeout=self.cfg.adopt_wait_wall_s)
+                              consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
+        n = 0
         for reply in replies:
             if reply.ok is None:
                 continue
             origin = keys.origin_of_policy_key(str(reply.ok.key_expr))
             if origin is None or origin == self.me:
                 continue
+            n += 1
             with self.lock:
                 ok, why = self.store.offer(origin, reply.ok.payload.to_bytes())
             if not ok and why != "duplicate" and not why.startswith("stale"):
                 self.warn.warn("policy", f"{self.me}: {why}")
+        return n
 
     def _adopt(self, origin: str, src: PolicyRecord) -> None:
         version = 1 if self.record is None else self.record.version + 1
         rec = self._own_record(src.q, parent=src, version=version, episodes=0, success=None, tests=None,
                                notes={"adopted_from": origin})
-        self._use(rec, src, origin=origin)
-        self.adopted_after_s = time.time() - self.session_open_wall
+        self._use(rec, origin=origin)
+        if self.adopted_after_s < 0:  # the join; later adoptions (a push) are not a join
+            self.adopted_after_s = time.time() - self.session_open_wall
         log.info("%s: adopted %s's policy %s (success %s) %.0f ms after its session opened", self.me, origin,
                  src.policy_id[:19], src.success, 1000 * self.adopted_after_s)
 
-    def _use(self, rec: PolicyRecord, parent: PolicyRecord | None, origin: str, publish: bool = True) -> None:
+    def _use(self, rec: PolicyRecord, origin: str) -> None:
+        """Drive and learn with ``rec``'s table from now on; its later versions keep its parent and
+        lineage, and count episodes on top of what the ancestors had."""
         self.q = np.array(rec.q, dtype=np.float64, copy=True)
         self.record = rec
-        self.parent = parent
         self.policy_origin = origin
         self.learner = OnlineLearner(self.q, self.lcfg, self.cfg.online, self.cfg.seed)
         self.episode = None
         self.episodes_since_save = 0
-        with self.lock:
-            self.store.offer_record(self.me, rec)
-        if publish:
-            self._queue_save(rec)
+        # Encoding (zlib), writing and publishing take tens of ms: the saver thread does them.
+        self._queue_save(rec)
 
     def _snapshot_record(self) -> PolicyRecord:
         """A new version of the agent's own record from the live table."""
@@ -230,8 +254,10 @@ class VisionAgent:
         notes = dict(self.record.notes)
         if window:
             notes["success_source"] = "online moving window"
-        return self._own_record(L.q.copy(), parent=self.parent, version=self.record.version + 1,
-                                episodes=own_episodes, success=success, tests=tests, notes=notes)
+        rec = self.record
+        return self._record(L.q.copy(), rec.parent, rec.lineage, rec.episodes_total - rec.episodes,
+                            version=rec.version + 1, episodes=own_episodes, success=success, tests=tests,
+                            notes=notes)
 
     def _queue_save(self, rec: PolicyRecord) -> None:
         try:
@@ -256,8 +282,9 @@ class VisionAgent:
                     save_own(self.cfg.own_policy_path, rec)
                 except (OSError, PolicyFileError) as exc:
                     log.error("%s: could not store its table at %s: %s", self.me, self.cfg.own_policy_path, exc)
+                wire = encode_record(rec)
                 with self.lock:
-                    self.store.offer_record(self.me, rec)
+                    self.store.offer_record(self.me, rec, wire)
                     held = self.store.get(self.me)
                 if held is not None:
                     pub.put(held.wire)
@@ -424,7 +451,9 @@ class VisionAgent:
             }
             self.pubs = pubs
             self.session = session
-            saver = threading.Thread(target=self._saver_loop, args=(session, stop), name="policy-saver", daemon=True)
+            saver_stop = threading.Event()  # set only after the final record is queued
+            saver = threading.Thread(target=self._saver_loop, args=(session, saver_stop), name="policy-saver",
+                                     daemon=True)
             saver.start()
             self.mode = "idle"
             self._publish_status(force=True)
@@ -438,7 +467,8 @@ class VisionAgent:
             finally:
                 self._shutdown(session)
                 stop.set()
-                saver.join(timeout=5.0)
+                saver_stop.set()
+                saver.join(timeout=10.0)
                 queryable.undeclare()
                 for sub in subs:
                     sub.undeclare()
@@ -479,12 +509,12 @@ class VisionAgent:
         self.detect_ms = 0.9 * self.detect_ms + 0.1 * 1000 * (time.perf_counter() - t0) if self.detect_ms else \
             1000 * (time.perf_counter() - t0)
         det = self._detection(frame, seen)
+        if det.seen and det.confidence >= cfg.control.min_confidence:
+            self.last_seen = det
+        self._control(session, frame, det, rx_wall, now)  # the command first: it is what waits
         self.pubs["det"].put(m.encode(det))
         with self.lock:
             self.tracker.on_own(det)
-        if det.seen and det.confidence >= cfg.control.min_confidence:
-            self.last_seen = det
-        self._control(session, frame, det, rx_wall, now)
         self._periodic(now)
 
     def _detection(self, frame: m.Frame, s) -> m.Detection:
@@ -527,7 +557,7 @@ class VisionAgent:
             episodes=L.episodes if L else 0, success_window=float(L.success_rate) if L else 0.0,
             mission=int(mission if mission is not None else -1), frames=self.frames.received,
             frames_dropped=self.frames.dropped, detect_ms=float(self.detect_ms), peers=peers, gates=gates,
-            rejected=self.warn.total + self.store.refused, adopted_after_s=float(self.adopted_after_s), goal_id=goal_id)
+            rejected=self.warn.total, adopted_after_s=float(self.adopted_after_s), goal_id=goal_id)
         self.pubs["status"].put(m.encode(st))
 
     # ==================================================================== control
@@ -613,11 +643,20 @@ class VisionAgent:
                     return ("gate", gate[0], gate[1], route[1])
         if self.cfg.control.practice and self.last_seen is not None:
             s = self.last_seen
-            choice = self.chooser.choose(s.u, s.v, s.heading, self.learner.q)
+            choice = self.chooser.choose(s.u, s.v, s.heading, self.learner.q, self._known_gate_azimuths())
             if choice is not None:
                 tu, tv, mission = choice
                 return ("practice", tu, tv, mission)
         return None
+
+    def _known_gate_azimuths(self) -> tuple[float, ...]:
+        """Image azimuths of this agent's gates, while some live peer still has none (else ())."""
+        with self.lock:
+            peers = set(self.alive)
+            known = {p: self.graph.gate(self.me, p) for p in peers}
+        if all(g is not None for g in known.values()):
+            return ()
+        return tuple(math.atan2(g[1] - self.cam.cy, g[0] - self.cam.cx) for g in known.values() if g is not None)
 
     def _decide(self, session, det: m.Detection, rx_wall: float) -> None:
         L = self.learner
@@ -715,6 +754,8 @@ class VisionAgent:
 
     def _abandon(self, why: str) -> None:
         if self.learner is not None and self.learner.in_episode:
+            if self.learner.episode_steps > 0:  # its steps changed the table: it must be saved too
+                self.episodes_since_save += 1
             self.learner.end(0.0, terminal=False, outcome=ol.ABANDONED)
             log.debug("%s: episode abandoned: %s", self.me, why)
         self.episode = None
@@ -734,6 +775,8 @@ class VisionAgent:
     def _episode_over(self, session, ep: Episode, status: str, det: m.Detection, rx_wall: float) -> None:
         self.episode = None
         self.episodes_since_save += 1
+        log.debug("%s: %s episode ended: %s after %d steps (target %.0f,%.0f; key %s)", self.me, ep.kind, status,
+                  ep.steps, ep.tu, ep.tv, ep.key)
         if ep.kind == "practice":
             self.chooser.episode_done(ep.key, self.learner.q)
         if self.episodes_since_save >= self.cfg.control.publish_every_episodes:

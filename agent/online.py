@@ -86,6 +86,16 @@ class OnlineConfig:
     practice_tries: int = 200
     # Episodes in the moving success rate reported by the learner.
     success_window: int = 50
+    # Free practice targets (after the curriculum, or with curriculum "none"): this fraction of
+    # them lies in the outermost target zone (Z5), the rest anywhere in Z2..Z5. Neighbouring views
+    # overlap at the periphery, so outer targets are what finds the gates (0: the test distribution).
+    outer_fraction: float = 0.0
+    # ... and while some live peer has no gate yet, outer targets keep this far (rad) from the
+    # azimuths of the gates already found (explore the other sides of the view).
+    avoid_half_width_rad: float = math.radians(60.0)
+    # Fraction of the outer targets that obey ``avoid`` (the others may go anywhere, so a robot
+    # still wanders back towards the known neighbours and control keeps moving between views).
+    explore_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         def bad(key: str, why: str) -> ValueError:
@@ -108,6 +118,13 @@ class OnlineConfig:
             value = getattr(self, key)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise bad(key, "must be an integer >= 1")
+        for key in ("outer_fraction", "explore_fraction"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and 0 <= value <= 1):
+                raise bad(key, "must be in [0, 1]")
+        if isinstance(self.avoid_half_width_rad, bool) or not (
+                isinstance(self.avoid_half_width_rad, (int, float)) and 0 <= self.avoid_half_width_rad <= math.pi):
+            raise bad("avoid_half_width_rad", "must be in [0, pi]")
         if not (isinstance(self.lost_margin_px, (int, float)) and math.isfinite(self.lost_margin_px)
                 and self.lost_margin_px >= 0):
             raise bad("lost_margin_px", "must be a finite number >= 0")
@@ -586,17 +603,25 @@ class PracticeChooser:
             return None  # triangle inequality: no target of this mission from radius r
         return d_lo, d_hi
 
-    def _sample(self, m: Mission | None, u: float, v: float, heading: float):
+    def _sample(self, m: Mission | None, u: float, v: float, heading: float, avoid: tuple[float, ...] = ()):
         st = self.cfg.state
         rng = self._rng
         r = math.hypot(u - self.cx, v - self.cy)
         if m is None:
-            lo2, hi2 = self._r_t_lo ** 2, self._r_t_hi ** 2
+            lo = self._r_t_lo
+            outer = self.online.outer_fraction > 0 and rng.random() < self.online.outer_fraction
+            if not (outer and rng.random() < self.online.explore_fraction):
+                avoid = ()
+            if outer:
+                lo = st.zone_edges_px[-2]
+            lo2, hi2 = lo ** 2, self._r_t_hi ** 2
             for _ in range(self.online.practice_tries):
                 rt = math.sqrt(lo2 + rng.random() * (hi2 - lo2))
                 at = 2.0 * math.pi * rng.random()
+                if outer and any(abs(wrap(at - az)) < self.online.avoid_half_width_rad for az in avoid):
+                    continue  # a side whose neighbour is known already: explore elsewhere
                 tu, tv = self.cx + rt * math.cos(at), self.cy + rt * math.sin(at)
-                if not self._r_t_lo < rt < self._r_t_hi:
+                if not max(self._r_t_lo, lo) <= rt < self._r_t_hi or rt <= self._r_t_lo:
                     continue
                 obs = observe_image(st, u, v, heading, tu, tv, self.cx, self.cy)
                 if obs.d > st.d_edges_px[0]:
@@ -622,10 +647,13 @@ class PracticeChooser:
                 return tu, tv
         return None
 
-    def choose(self, u: float, v: float, heading: float, q: np.ndarray) -> tuple[float, float, int] | None:
+    def choose(self, u: float, v: float, heading: float, q: np.ndarray,
+               avoid: tuple[float, ...] = ()) -> tuple[float, float, int] | None:
         """A practice target for the robot seen at (u, v, heading): (tu, tv, mission index), the
         index -1 for a free target (from the test distribution). None when the robot is outside
-        the ring or no target fits within the tries.
+        the ring or no target fits within the tries. ``avoid``: image azimuths (rad) of the gates
+        already known; outer free targets keep ``avoid_half_width_rad`` away from them, so practice
+        explores the sides of the view whose neighbours are not yet known.
 
         "first": when every unfinished mission of the robot's zone is infeasible from where the
         robot stands, later ones of the same zone are tried in order; when the robot's zone has
@@ -646,7 +674,7 @@ class PracticeChooser:
                     return target[0], target[1], k
             if cands:
                 return None
-        target = self._sample(None, u, v, heading)
+        target = self._sample(None, u, v, heading, avoid)
         if target is None:
             return None
         self.last_mission = -1

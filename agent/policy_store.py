@@ -69,14 +69,15 @@ class PolicyStore:
             return False, f"refused record from {origin}: {exc}"
         return self._keep(origin, rec, bytes(data))
 
-    def offer_record(self, origin: str, rec: PolicyRecord) -> tuple[bool, str]:
-        """Store a record built in this process (already a valid PolicyRecord)."""
+    def offer_record(self, origin: str, rec: PolicyRecord, wire: bytes | None = None) -> tuple[bool, str]:
+        """Store a record built in this process (already a valid PolicyRecord). ``wire``: its
+        encoding when the caller has it (encoding costs tens of ms: do it outside any lock)."""
         try:
             check_layout(rec, self.layout)
         except PolicyRecordError as exc:
             self.refused += 1
             return False, f"refused record from {origin}: {exc}"
-        return self._keep(origin, rec, encode_record(rec))
+        return self._keep(origin, rec, encode_record(rec) if wire is None else wire)
 
     def _keep(self, origin: str, rec: PolicyRecord, wire: bytes) -> tuple[bool, str]:
         old = self._held.get(origin)

@@ -33,7 +33,7 @@ class ControlConfig:
     claim_retry_s: float = 0.5  # at most one claim per this interval
     handoff_margin_zones: int = 1  # practice hand-off only to a peer that sees the robot this many zones more inner
     handoff_wait_decisions: int = 6  # at a gate, wait this many control steps for the next agent to see the robot
-    frame_timeout_s: float = 1.0  # no frame for this long: the camera is gone, let go of control
+    frame_timeout_s: float = 0.8  # no frame for this long (8 frames at 10 fps; under the 1 s lease): the camera is gone, let go of control
     lease_margin: float = 0.8  # the holder trusts its lease only for this fraction of lease_s after the last confirmation
     practice: bool = True  # drive practice targets (LEM by target choice) when no goal is given
     gates_period_s: float = 1.0  # republish the gate report at least this often
@@ -65,7 +65,7 @@ class AgentConfig:
     policy: str | None = None  # a policy file to start from (used when the state dir holds none)
     state_dir: str = "state"  # the agent's own table lives in <state_dir>/<id>/policy.npz
     adopt: str = "best"  # best (pushed first, then best ranked) | rank | none | origin:<id>
-    adopt_wait_wall_s: float = 0.3  # how long a joining agent collects peers' records
+    adopt_wait_wall_s: float = 1.0  # at most this long a joining agent asks its peers for records
     adopt_until_episodes: int = 50  # a record arriving later is adopted only before this many own episodes
     accept_pushed: bool = True  # adopt a policy pushed while running (odvs-agent policy push)
     time_scale: float = 1.0  # the world's clock speed (simulation); 1 with a real camera

@@ -81,6 +81,25 @@ def wait_for_peers(session, n: int = 1, timeout_s: float = 2.0) -> bool:
     return False
 
 
+def settle_peers(session, timeout_s: float = 2.0, quiet_s: float = 0.15) -> int:
+    """Wait until the session has a link and its number of links has not grown for ``quiet_s``
+    (bounded by ``timeout_s``); returns that number. A short-lived tool joins through one seed,
+    and gossip then links it to every other peer within a few ms: querying before that reaches
+    only the seed (peers do not relay for other peers)."""
+    deadline = time.monotonic() + timeout_s
+    count, since = -1, time.monotonic()
+    while time.monotonic() < deadline:
+        info = session.info
+        n = len(list(info.peers_zid())) + len(list(info.routers_zid()))
+        now = time.monotonic()
+        if n != count:
+            count, since = n, now
+        elif n > 0 and now - since >= quiet_s:
+            break
+        time.sleep(0.01)
+    return max(count, 0)
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port free right now (Zenoh cannot report the port it bound for ``:0``)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

@@ -55,7 +55,17 @@ def cmd_demo(args) -> int:
     if args.goals < 1 or args.time_scale <= 0:
         print("odvs-sim demo: --goals must be >= 1 and --time-scale > 0", file=sys.stderr)
         return 2
-    summary = Demo(args).run()
+    import signal
+
+    def interrupt(signum, frame):  # noqa: ARG001 - SIGTERM cleans up like Ctrl-C: every process is stopped
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, interrupt)
+    try:
+        summary = Demo(args).run()
+    except KeyboardInterrupt:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the clean-up short
+        print("odvs-sim demo: interrupted; every process it started has been stopped", file=sys.stderr)
+        return 130
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     else:

@@ -140,9 +140,14 @@ class Demo:
         epochs_handoff = {x.epoch for x in leases if x.cause == "handoff"}
         ho_gaps = [(b.t_wall - a.t_wall) * self.scale for a, b in zip(fwd, fwd[1:])
                    if b.epoch != a.epoch and b.epoch in epochs_handoff]
+        long_gaps = []
         for a, b in zip(fwd, fwd[1:]):
             if b.epoch == a.epoch:
-                longest = max(longest, (b.t_wall - a.t_wall) * self.scale)
+                gap = (b.t_wall - a.t_wall) * self.scale
+                longest = max(longest, gap)
+                if gap > 0.5:
+                    long_gaps.append({"agent": a.agent, "epoch": a.epoch, "gap_s": round(gap, 3),
+                                      "after_wall": round(a.t_wall - self.site.started_wall.get("world", 0.0), 2)})
         lat = [1000 * f.latency_s for f in fwd if f.latency_s >= 0]
         # detector error against ground truth (matched by simulated time, same camera)
         err_px, err_deg = [], []
@@ -170,6 +175,7 @@ class Demo:
             "command_gap_at_handover_s": {"max": max(ho_gaps) if ho_gaps else None, "all": [round(g, 3) for g in ho_gaps],
                                           "control_step_s": 0.5},
             "longest_command_gap_same_holder_s": round(longest, 3),
+            "command_gaps_over_watchdog": long_gaps,
             "adoption": adopt,
             "fenced_commands": last.fenced if last else 0,
             "stale_commands": last.stale if last else 0,
@@ -184,6 +190,11 @@ class Demo:
                            "detect_ms": round(s.detect_ms, 3), "frames": s.frames, "frames_dropped": s.frames_dropped}
                        for a, s in sorted(status.items())},
             "exit_codes": codes,
+            "cpu": {n: {"cpu_s": round(c, 2), "wall_s": round(self.site.stopped_wall[n] - self.site.started_wall[n], 1),
+                        "core_fraction": round(c / (self.site.stopped_wall[n] - self.site.started_wall[n]), 3),
+                        "core_fraction_per_real_time": round(
+                            c / ((self.site.stopped_wall[n] - self.site.started_wall[n]) * self.scale), 4)}
+                    for n, c in self.site.cpu.items() if c is not None},
             "clean_exit": all(c == 0 for c in codes.values()),
             "bad_messages_seen_by_operator": o.bad,
             "time_scale": self.scale,
@@ -263,6 +274,8 @@ def format_summary(s: dict) -> str:
         f"detector vs ground truth: {d['px_median']:.2f} px median, {d['px_p95']:.2f} px p95; heading "
         f"{d['heading_deg_median']:.1f} deg median, {d['heading_deg_p95']:.1f} deg p95 ({d['n']} sightings)",
         f"operator rescues: {s['rescues']}",
+        "CPU (fraction of one core at this time scale; per real-time second): " + ", ".join(
+            f"{k} {v['core_fraction']:.2f} ({v['core_fraction_per_real_time']:.3f})" for k, v in s["cpu"].items()),
         "exit codes: " + ", ".join(f"{k} {v}" for k, v in s["exit_codes"].items()),
     ]
     return "\n".join(lines)

@@ -25,6 +25,8 @@ from protocol import messages as m
 from protocol.session import SessionConfig, free_port, open_session, wait_for_peers
 
 ROOT = Path(__file__).resolve().parent.parent
+SIM_BRIDGE_PROFILE = Path(__file__).resolve().parent / "worlds" / "sim_robot_bridge.toml"
+DEMO_AGENT_CONFIG = Path(__file__).resolve().parent / "worlds" / "demo_agent.toml"
 
 
 @dataclass
@@ -53,6 +55,8 @@ class Site:
         self.obs = Observed()
         self.procs: dict[str, subprocess.Popen] = {}
         self.started_wall: dict[str, float] = {}
+        self.stopped_wall: dict[str, float] = {}
+        self.cpu: dict[str, float | None] = {}
         self._logs: list = []
         self.session = None
         self._subs: list = []
@@ -67,7 +71,14 @@ class Site:
         self.close()
 
     def close(self) -> dict[str, int | None]:
-        codes = self.stop_all()
+        # A second Ctrl-C while stopping would leave processes behind: ignore it until they are gone.
+        main = threading.current_thread() is threading.main_thread()
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            codes = self.stop_all()
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, old)
         if self.session is not None:
             for s in self._subs:
                 try:
@@ -142,13 +153,18 @@ class Site:
         self.spawn("world", ["simworld.cli", "run", "--world", str(world), "--time-scale", str(self.scale),
                              *extra, *self.zenoh_args()])
 
-    def start_bridge(self, extra: list[str] = ()) -> None:
+    def start_bridge(self, extra: list[str] = (), config: str | Path | None = SIM_BRIDGE_PROFILE) -> None:
+        if config is not None:
+            extra = ["--config", str(config), *extra]
         self.spawn("bridge", ["robot_bridge.cli", "run", "--robot", self.robot, "--time-scale", str(self.scale),
                               "--state-dir", str(self.workdir / "state" / "bridge"), *extra, *self.zenoh_args()])
 
-    def start_agent(self, agent: str, policy: str | Path | None = None, extra: list[str] = (), seed: int = 1) -> None:
+    def start_agent(self, agent: str, policy: str | Path | None = None, extra: list[str] = (), seed: int = 1,
+                    config: str | Path | None = DEMO_AGENT_CONFIG) -> None:
         argv = ["agent.cli", "run", "--id", agent, "--robot", self.robot, "--state-dir", str(self.workdir / "state"),
                 "--time-scale", str(self.scale), "--seed", str(seed)]
+        if config is not None:
+            argv += ["--config", str(config)]
         if policy is not None:
             argv += ["--policy", str(policy)]
         self.spawn(f"agent-{agent}", [*argv, *extra, *self.zenoh_args()])
@@ -158,9 +174,20 @@ class Site:
         if p.poll() is None:
             os.kill(p.pid, sig)
 
+    def cpu_seconds(self, name: str) -> float | None:
+        """User + system CPU time of a running process (Linux /proc), None when unknown."""
+        p = self.procs[name]
+        try:
+            fields = Path(f"/proc/{p.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            return None
+
     def stop(self, name: str, timeout: float = 15.0) -> int | None:
         p = self.procs[name]
         if p.poll() is None:
+            self.cpu[name] = self.cpu_seconds(name)
+            self.stopped_wall[name] = time.time()
             os.kill(p.pid, signal.SIGCONT)  # a stopped process cannot handle SIGTERM
             p.send_signal(signal.SIGTERM)
         try:

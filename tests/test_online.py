@@ -491,3 +491,38 @@ def test_choose_none_outside_ring_and_when_nothing_fits():
     assert got is not None and got[2] == -1 and not first.done
     none = PracticeChooser(cfg, OnlineConfig(curriculum="none"), seed=0)
     assert none.done and none.choose(320 + 15.0, 240.0, 0.0, q)[2] == -1
+
+
+def test_outer_practice_targets_and_avoided_sides():
+    """Free targets: outer_fraction of them in the outermost zone; with known gates, the share
+    that obeys ``avoid`` keeps away from the gates' azimuths."""
+    cfg = preset("paper")
+    st = cfg.state
+    q = np.zeros((st.n_states, cfg.actions.n))
+    online = OnlineConfig(curriculum="none", outer_fraction=1.0, explore_fraction=1.0)
+    ch = PracticeChooser(cfg, online, seed=3)
+    radii, azimuths = [], []
+    for _ in range(300):
+        tu, tv, k = ch.choose(320.0, 240.0 + 100.0, 0.3, q, avoid=(0.0,))
+        assert k == -1
+        radii.append(math.hypot(tu - 320.0, tv - 240.0))
+        azimuths.append(math.atan2(tv - 240.0, tu - 320.0))
+    assert min(radii) > st.zone_edges_px[-2] and max(radii) < st.r_rim_px
+    assert min(abs(a) for a in azimuths) >= online.avoid_half_width_rad
+    plain = PracticeChooser(cfg, OnlineConfig(curriculum="none"), seed=3)
+    r_plain = [math.hypot(t[0] - 320.0, t[1] - 240.0) for t in
+               (plain.choose(320.0, 340.0, 0.3, q) for _ in range(300))]
+    inner = sum(r <= st.zone_edges_px[-2] for r in r_plain)
+    assert inner > 150  # the test distribution: most of the target area lies inside Z5
+    half = PracticeChooser(cfg, OnlineConfig(curriculum="none", outer_fraction=0.5), seed=4)
+    r_half = [math.hypot(t[0] - 320.0, t[1] - 240.0) for t in (half.choose(320.0, 340.0, 0.3, q) for _ in range(400))]
+    share = sum(r > st.zone_edges_px[-2] for r in r_half) / len(r_half)
+    plain_share = 1 - inner / len(r_plain)
+    assert share > plain_share + 0.25
+
+
+@pytest.mark.parametrize("key, value", [("outer_fraction", 1.5), ("explore_fraction", -0.1),
+                                        ("avoid_half_width_rad", 4.0), ("outer_fraction", True)])
+def test_exploration_settings_validated(key, value):
+    with pytest.raises(ValueError, match=f"online.{key}"):
+        OnlineConfig(**{key: value})

@@ -1,0 +1,174 @@
+"""Process-level tests of control: real world, bridge and agent processes on 127.0.0.1.
+
+Each test starts its own small site (``simworld.operator.Site``: one operator session that every
+process connects to) at 4x simulated time, and ends every process by its PID when it closes.
+What is asserted comes from the traffic itself: the bridge's lease states and accepted commands,
+the world's ground truth, the agents' reports.
+"""
+from __future__ import annotations
+
+import math
+import signal
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from protocol import keys
+from protocol import messages as m
+from simworld.operator import Site, controller_violations
+from simworld.world import camera_view, load_world
+
+pytestmark = pytest.mark.timeout(180)
+
+ROOT = Path(__file__).resolve().parent.parent
+WORLD = ROOT / "tests" / "data" / "world_two.toml"
+POLICY = ROOT / "docs" / "first_agent_best.npz"
+SCALE = 4.0
+OVERLAP = (2.75, 0.0)  # seen by both va1 and va2
+
+
+def _up(site: Site) -> None:
+    site.start_world(WORLD)
+    site.start_bridge()
+    assert site.wait(lambda o: keys.ALIVE_SIM in o.alive and keys.alive_bridge("r1") in o.alive, 30, "world+bridge")
+
+
+def _holder(o) -> str | None:
+    return o.leases[-1][1].holder if o.leases else None
+
+
+def _place_and_settle(site: Site, x: float, y: float, yaw: float) -> None:
+    # place twice: the first put can race the world's subscriber declaration
+    for _ in range(2):
+        site.place(x, y, yaw)
+        time.sleep(0.2)
+    assert site.wait(lambda o: o.truth and abs(o.truth[-1].x - x) < 0.05 and abs(o.truth[-1].y - y) < 0.05, 10,
+                     "robot placed")
+
+
+def test_two_agents_that_both_see_the_robot_yield_exactly_one_controller(tmp_path):
+    with Site(tmp_path, time_scale=SCALE) as site:
+        _up(site)
+        _place_and_settle(site, *OVERLAP, 0.5)
+        for i, va in enumerate(("va1", "va2")):
+            site.start_agent(va, policy=POLICY, extra=["--no-practice"], seed=i + 1)
+        assert site.wait(lambda o: _holder(o) is not None, 30, "a holder")
+        assert site.wait(lambda o: all(a in o.status and o.status[a].sees_robot for a in ("va1", "va2")), 20,
+                         "both see the robot")
+        time.sleep(3.0)  # 12 simulated seconds of both agents seeing the robot
+        with site.obs.lock:
+            holder = _holder(site.obs)
+            holders = {a for a, s in site.obs.status.items() if s.holder}
+            drivers = {f.agent for f in site.obs.forwarded}
+            violations = controller_violations(site.obs.forwarded)
+            grants = [x for _, x in site.obs.leases if x.cause in ("claim", "handoff")]
+        assert holders == {holder}
+        assert drivers == {holder}, f"accepted commands came from {drivers}"
+        assert violations == 0
+        assert len(grants) == 1, f"control flapped: {[(g.cause, g.holder) for g in grants]}"
+
+
+def test_a_frozen_holder_is_fenced_and_after_resuming_sends_nothing_accepted(tmp_path):
+    with Site(tmp_path, time_scale=SCALE) as site:
+        _up(site)
+        _place_and_settle(site, *OVERLAP, 0.5)
+        for i, va in enumerate(("va1", "va2")):
+            site.start_agent(va, policy=POLICY, extra=["--no-practice"], seed=i + 1)
+        assert site.wait(lambda o: _holder(o) is not None and len(o.forwarded) > 5, 30, "a driving holder")
+        frozen = site.holder()
+        other = "va2" if frozen == "va1" else "va1"
+        with site.obs.lock:
+            old_epoch = site.obs.leases[-1][1].epoch
+        site.signal(f"agent-{frozen}", signal.SIGSTOP)
+        try:
+            assert site.wait(lambda o: _holder(o) == other, 20, "the lease moves on")
+            with site.obs.lock:
+                new_epoch = site.obs.leases[-1][1].epoch
+                fenced_before = site.obs.leases[-1][1].fenced
+            assert new_epoch > old_epoch
+            # what the frozen agent would send if it woke up believing it still drove
+            stale = m.Command(robot="r1", agent=frozen, epoch=old_epoch, seq=10**6, v=0.5, w=0.0,
+                              t_wall=time.time(), rx_wall=time.time())
+            site.session.put(keys.command("r1"), m.encode(stale), congestion_control=zenoh.CongestionControl.BLOCK)
+            assert site.wait(lambda o: o.leases[-1][1].fenced > fenced_before, 5, "the stale command counted")
+        finally:
+            site.signal(f"agent-{frozen}", signal.SIGCONT)
+        n_before = len(site.obs.forwarded)
+        time.sleep(2.5)  # 10 simulated seconds after waking up
+        with site.obs.lock:
+            late = [f for f in site.obs.forwarded[n_before:] if f.agent == frozen]
+            assert _holder(site.obs) == other
+            status = site.obs.status[frozen]
+            violations = controller_violations(site.obs.forwarded)
+        assert late == [], "the woken agent had commands accepted"
+        assert not status.holder
+        assert violations == 0
+
+
+def test_the_watchdog_stops_the_robot_when_its_holder_is_killed(tmp_path):
+    with Site(tmp_path, time_scale=SCALE) as site:
+        _up(site)
+        site.start_agent("va1", policy=POLICY, seed=3)
+        assert site.wait(lambda o: o.truth and abs(o.truth[-1].v) > 0.05 and _holder(o) == "va1", 60, "driving")
+        site.expect_exit("agent-va1")
+        with site.obs.lock:
+            t_kill = site.obs.truth[-1].t
+            n0 = len(site.obs.truth)
+        site.signal("agent-va1", signal.SIGKILL)
+        assert site.wait(lambda o: any(t.v == 0.0 and t.w == 0.0 for t in o.truth[n0:]), 10, "robot at rest",
+                         check_procs=False)
+        with site.obs.lock:
+            t_rest = next(t.t for t in site.obs.truth[n0:] if t.v == 0.0 and t.w == 0.0)
+            revoked = [x for _, x in site.obs.leases if x.cause == "holder_left"]
+        # watchdog 0.5 s + the ramp to zero (< 0.1 s in the sim profile) + one truth period (0.05 s),
+        # + the time between the last command and the kill (up to one frame, 0.1 s)
+        assert t_rest - t_kill <= 0.5 + 0.1 + 0.05 + 0.1 + 0.05, f"robot still moving {t_rest - t_kill:.2f} s after the kill"
+        assert revoked and revoked[-1].holder is None
+        print(f"robot at rest {t_rest - t_kill:.3f} simulated s after SIGKILL of its holder")
+
+
+def test_an_agent_whose_camera_stops_lets_go_of_control(tmp_path):
+    with Site(tmp_path, time_scale=SCALE) as site:
+        _up(site)
+        site.start_agent("va1", policy=POLICY, extra=["--no-practice"], seed=4)
+        assert site.wait(lambda o: _holder(o) == "va1", 30, "va1 holds")
+        n0 = len(site.obs.leases)
+        site.stop("world")
+        assert site.wait(lambda o: _holder(o) is None, 10, "va1 lets go", check_procs=False)
+        with site.obs.lock:
+            causes = [x.cause for _, x in site.obs.leases[n0:] if x.cause != "heartbeat"]
+            status = site.obs.status.get("va1")
+        assert causes == ["release"], causes  # let go by the agent itself, not by the lease lapsing
+        assert site.wait(lambda o: o.status["va1"].mode == "lost", 5, "va1 reports lost", check_procs=False), status
+
+
+def test_a_goal_in_another_agents_view_is_reached_by_a_hand_over(tmp_path):
+    world = load_world(WORLD)
+    va2 = world.camera("va2")
+    goal_xy = (8.0, 1.0)  # only va2 sees it
+    assert not camera_view(world.camera("va1"), *goal_xy, 0.0)[0]
+    visible, u, v, _ = camera_view(va2, *goal_xy, 0.0)
+    assert visible
+    with Site(tmp_path, time_scale=SCALE) as site:
+        _up(site)
+        for i, va in enumerate(("va1", "va2")):
+            site.start_agent(va, policy=POLICY, seed=i + 5)
+        assert site.wait(lambda o: ("va1", "va2") in site.edges(), 90, "the gate va1-va2 found")
+        site.send_goal("g1", "va2", u, v)
+        reached = site.wait(lambda o: any(g.goal_id == "g1" and g.state == "reached" for g in o.goal_status), 90,
+                            "goal reached")
+        with site.obs.lock:
+            statuses = [(g.agent, g.state) for g in site.obs.goal_status if g.goal_id == "g1"]
+            causes = [x.cause for _, x in site.obs.leases]
+            holders = [x.holder for _, x in site.obs.leases if x.holder]
+            violations = controller_violations(site.obs.forwarded)
+            truth = site.obs.truth[-1]
+        assert reached, statuses
+        assert ("va2", "reached") in statuses
+        assert "va1" in holders and "va2" in holders  # control moved between the views
+        assert "handoff" in causes or "release" in causes
+        assert violations == 0
+        # the robot is at the goal on the floor: within 4 px of va2's image there is a few cm
+        assert math.hypot(truth.x - goal_xy[0], truth.y - goal_xy[1]) < 0.25
