@@ -32,7 +32,8 @@ from protocol.session import ScaledClock, open_session, wait_for_peers
 from .handover import GateTracker, OverlapGraph, preferred, should_hand_off
 from . import online as ol
 from .online import OnlineLearner, PracticeChooser, classify_lost, observe_image, step_outcome
-from .perception import Detector, image_of
+from .camera_source import Captured, ZenohCameraSource
+from .perception import Detector
 from .policy_file import PolicyFileError, load_policy
 from .policy_store import PolicyStore, load_own, save_own
 from .runtime import AgentConfig
@@ -59,32 +60,6 @@ class RateLimitedLog:
         return sum(self.counts.values())
 
 
-class LatestFrame:
-    """A one-slot mailbox for frames: the newest replaces an unread one (counted as dropped).
-    The Zenoh callback only copies bytes into it, so the session never blocks on a slow agent."""
-
-    def __init__(self) -> None:
-        self._cv = threading.Condition()
-        self._item: tuple[bytes, float] | None = None
-        self.received = 0
-        self.dropped = 0
-
-    def put(self, data: bytes) -> None:
-        with self._cv:
-            if self._item is not None:
-                self.dropped += 1
-            self._item = (data, time.time())
-            self.received += 1
-            self._cv.notify()
-
-    def take(self, timeout: float) -> tuple[bytes, float] | None:
-        with self._cv:
-            if self._item is None:
-                self._cv.wait(timeout)
-            item, self._item = self._item, None
-            return item
-
-
 @dataclass
 class Episode:
     kind: str  # practice | gate | goal
@@ -108,7 +83,7 @@ class VisionAgent:
         self.lock = threading.RLock()
         self.warn = RateLimitedLog(log)
         self.detector = Detector(cfg.detector)
-        self.frames = LatestFrame()
+        self.frames = None  # the camera source, opened with the session
         self.tracker = GateTracker(self.me)
         self.graph = OverlapGraph()
         self.store = PolicyStore(self.lcfg.layout_id)
@@ -127,6 +102,12 @@ class VisionAgent:
         self.current_cmd = (0.0, 0.0)
         self.episode: Episode | None = None
         self.wait_decisions = 0
+        self.unseen_decisions = 0
+        self.detour = False
+        self.came_from: str | None = None  # the agent that handed the robot to this one
+        self.explore_to: str | None = None  # exploring: the neighbour this agent takes the robot to
+        self.practice_since_grant = 0
+        self._grant_epoch = -1
         self.next_decision_t = -math.inf
         self.last_frame_t = -math.inf
         self.last_frame_clock = self.clock.now()
@@ -332,6 +313,8 @@ class VisionAgent:
         with self.lock:
             if self.lease is not None and st.epoch < self.lease.epoch:
                 return  # an older state arriving late
+            if st.holder == self.me and self.lease is not None and self.lease.holder not in (None, self.me):
+                self.came_from = self.lease.holder  # handed over by that agent
             self.lease = st
             self.lease_rx = self.clock.now()
             if st.holder == self.me:
@@ -426,7 +409,6 @@ class VisionAgent:
             token = session.liveliness().declare_token(keys.alive_agent(self.me))  # held until exit
             subs = [
                 session.liveliness().declare_subscriber(keys.ALL_ALIVE_AGENTS, self._on_alive, history=True),
-                session.declare_subscriber(keys.frame(cfg.camera_id), lambda s: self.frames.put(s.payload.to_bytes())),
                 session.declare_subscriber(keys.ALL_DETECTIONS, self._on_detection),
                 session.declare_subscriber(keys.ALL_GATES, self._on_gates),
                 session.declare_subscriber(keys.lease(cfg.robot), self._on_lease),
@@ -434,6 +416,7 @@ class VisionAgent:
                 session.declare_subscriber(keys.goal_status(cfg.robot), self._on_goal_status),
                 session.declare_subscriber(keys.ALL_POLICIES, self._on_policy),
             ]
+            self.frames = ZenohCameraSource(session, cfg.camera_id)
             self._start_policy(session)
             queryable = session.declare_queryable(keys.ALL_POLICIES, self._on_policy_query, complete=False)
             pubs = {
@@ -472,6 +455,7 @@ class VisionAgent:
                 queryable.undeclare()
                 for sub in subs:
                     sub.undeclare()
+                self.frames.close()
                 for pub in pubs.values():
                     pub.undeclare()
                 token.undeclare()
@@ -479,7 +463,11 @@ class VisionAgent:
 
     def _tick(self, session) -> None:
         cfg = self.cfg
-        item = self.frames.take(timeout=min(0.05, self.clock.wall(cfg.control.frame_timeout_s)))
+        try:
+            frame = self.frames.take(timeout=min(0.05, self.clock.wall(cfg.control.frame_timeout_s)))
+        except ValueError as exc:
+            self.warn.warn("frame", f"{self.me}: {exc}")
+            return
         now = self.clock.now()
         if self.pending_adopt is not None and (self.episode is None or self.pending_adopt.startswith("pushed-")):
             with self.lock:
@@ -487,25 +475,16 @@ class VisionAgent:
                 held = self.store.get(origin)
             if held is not None:
                 self._adopt(origin, held.record)
-        if item is None:
+        if frame is None:
             if now - self.last_frame_clock > cfg.control.frame_timeout_s:
                 self._camera_gone(session, now)
             self._periodic(now)
             return
-        data, rx_wall = item
-        frame, err = m.try_decode(m.Frame, data)
-        if err is not None:
-            self.warn.warn("frame", f"{self.me}: refused a frame: {err}")
-            return
-        try:
-            img = image_of(frame)
-        except ValueError as exc:
-            self.warn.warn("frame", f"{self.me}: undecodable frame: {exc}")
-            return
+        rx_wall = frame.rx_wall
         self.last_frame_clock = now
         self.last_frame_t = frame.t
         t0 = time.perf_counter()
-        seen = self.detector.detect(img)
+        seen = self.detector.detect(frame.image)
         self.detect_ms = 0.9 * self.detect_ms + 0.1 * 1000 * (time.perf_counter() - t0) if self.detect_ms else \
             1000 * (time.perf_counter() - t0)
         det = self._detection(frame, seen)
@@ -517,7 +496,7 @@ class VisionAgent:
             self.tracker.on_own(det)
         self._periodic(now)
 
-    def _detection(self, frame: m.Frame, s) -> m.Detection:
+    def _detection(self, frame: Captured, s) -> m.Detection:
         self.det_seq += 1
         if not s.seen:
             return m.Detection(agent=self.me, robot=self.cfg.robot, seq=self.det_seq, frame_seq=frame.seq,
@@ -555,8 +534,8 @@ class VisionAgent:
             policy_id=self.record.policy_id if self.record else None,
             policy_version=self.record.version if self.record else 0, policy_origin=self.policy_origin,
             episodes=L.episodes if L else 0, success_window=float(L.success_rate) if L else 0.0,
-            mission=int(mission if mission is not None else -1), frames=self.frames.received,
-            frames_dropped=self.frames.dropped, detect_ms=float(self.detect_ms), peers=peers, gates=gates,
+            mission=int(mission if mission is not None else -1), frames=self.frames.received if self.frames else 0,
+            frames_dropped=self.frames.dropped if self.frames else 0, detect_ms=float(self.detect_ms), peers=peers, gates=gates,
             rejected=self.warn.total, adopted_after_s=float(self.adopted_after_s), goal_id=goal_id)
         self.pubs["status"].put(m.encode(st))
 
@@ -584,7 +563,7 @@ class VisionAgent:
         with self.lock:
             return self.graph.route(src, goal.agent)
 
-    def _control(self, session, frame: m.Frame, det: m.Detection, rx_wall: float, now: float) -> None:
+    def _control(self, session, frame: Captured, det: m.Detection, rx_wall: float, now: float) -> None:
         c = self.cfg.control
         if not self._holding(now):
             if self.episode is not None:
@@ -632,6 +611,15 @@ class VisionAgent:
         """(kind, target u, target v, key) for a new episode, or None (hold still)."""
         with self.lock:
             goal = self.goal
+        if self.detour:
+            # The next agent did not see the robot at the gate: one practice target elsewhere,
+            # then the gate again (the robot arrives from another side).
+            self.detour = False
+            if self.last_seen is not None:
+                s = self.last_seen
+                choice = self.chooser.choose(s.u, s.v, s.heading, self.learner.q)
+                if choice is not None:
+                    return ("detour", choice[0], choice[1], -1)
         if goal is not None:
             if goal.agent == self.me:
                 return ("goal", goal.u, goal.v, goal.goal_id)
@@ -641,6 +629,14 @@ class VisionAgent:
                     gate = self.graph.gate(self.me, route[1])
                 if gate is not None:
                     return ("gate", gate[0], gate[1], route[1])
+        if goal is None and self.cfg.control.practice:
+            nxt = self._explore_next()
+            if nxt is not None:
+                with self.lock:
+                    gate = self.graph.gate(self.me, nxt)
+                if gate is not None:
+                    self.explore_to = nxt
+                    return ("gate", gate[0], gate[1], nxt)
         if self.cfg.control.practice and self.last_seen is not None:
             s = self.last_seen
             choice = self.chooser.choose(s.u, s.v, s.heading, self.learner.q, self._known_gate_azimuths())
@@ -648,6 +644,25 @@ class VisionAgent:
                 tu, tv, mission = choice
                 return ("practice", tu, tv, mission)
         return None
+
+    def _explore_next(self) -> str | None:
+        """While some live agent cannot be reached over the overlap graph, an agent that has
+        practised ``explore_budget`` episodes since it got the robot takes it to a neighbour (not
+        back where it came from, if it can), so that the robot travels to the unexplored views
+        (a depth-first walk; the gates are found there by the next agent's practice)."""
+        if self.practice_since_grant < self.cfg.control.explore_budget:
+            return None
+        unreachable = self._unreachable_peers()
+        with self.lock:
+            neighbours = [n for n in self.graph.neighbours(self.me) if n in self.alive]
+        if not unreachable or not neighbours:
+            return None
+        onward = [n for n in neighbours if n != self.came_from]
+        return (onward or neighbours)[0]
+
+    def _unreachable_peers(self) -> list[str]:
+        with self.lock:
+            return sorted(p for p in self.alive if self.graph.route(self.me, p) is None)
 
     def _known_gate_azimuths(self) -> tuple[float, ...]:
         """Image azimuths of this agent's gates, while some live peer still has none (else ())."""
@@ -661,7 +676,13 @@ class VisionAgent:
     def _decide(self, session, det: m.Detection, rx_wall: float) -> None:
         L = self.learner
         assert L is not None
+        if self.my_epoch != self._grant_epoch:  # a new grant: this agent's turn starts now
+            self._grant_epoch = self.my_epoch
+            self.practice_since_grant = 0
+            if self.explore_to is not None and self.episode is None:
+                self.explore_to = None
         seen = det.seen and det.confidence >= self.cfg.control.min_confidence
+        self.unseen_decisions = 0 if seen else self.unseen_decisions + 1
         ep = self.episode
         if ep is not None and ep.kind == "practice" and self._goal_pending():
             self._abandon("a goal arrived")
@@ -699,6 +720,8 @@ class VisionAgent:
             self._send(0.0, 0.0, rx_wall)
             if self.last_seen is not None and self._lost_near() != ol.OCCLUDED:
                 self._let_go(session, "the robot left the view")
+            elif self.unseen_decisions > self.cfg.online.occlusion_frames:
+                self._let_go(session, "the robot is not seen any more")
             return
         if self._maybe_hand_off(session, det, rx_wall):
             return
@@ -720,9 +743,9 @@ class VisionAgent:
         if obs.state >= self.st.lost_index:
             self._send(0.0, 0.0, rx_wall)
             return
-        explore = kind == "practice"
+        explore = kind in ("practice", "detour")
         self.episode = Episode(kind, tu, tv, key, explore=explore)
-        self.mode = {"practice": "practice", "gate": "route", "goal": "goal"}[kind]
+        self.mode = {"practice": "practice", "detour": "route", "gate": "route", "goal": "goal"}[kind]
         self.episode.a = L.begin(obs.state, explore=explore)
         self._send_action(self.episode.a, rx_wall)
         if kind in ("gate", "goal"):
@@ -739,8 +762,10 @@ class VisionAgent:
     def _episode_still_wanted(self, ep: Episode) -> bool:
         with self.lock:
             goal = self.goal
+        if ep.kind == "detour":
+            return True
         if goal is None:
-            return False
+            return ep.kind == "gate" and ep.key == self.explore_to
         if ep.kind == "goal":
             return goal.goal_id == ep.key and goal.agent == self.me
         route = self._route(self.me, goal)
@@ -779,6 +804,7 @@ class VisionAgent:
                   ep.steps, ep.tu, ep.tv, ep.key)
         if ep.kind == "practice":
             self.chooser.episode_done(ep.key, self.learner.q)
+            self.practice_since_grant += 1
         if self.episodes_since_save >= self.cfg.control.publish_every_episodes:
             rec = self._snapshot_record()
             self.record = rec
@@ -830,10 +856,32 @@ class VisionAgent:
                         self._send(0.0, 0.0, rx_wall)
                         self.mode = "route"
                         return True  # hold still at the gate for the next agent to see the robot
-        elif goal is None and peers:
-            best = min(peers.items(), key=lambda kv: (kv[1].zone, kv[0]))
-            if should_hand_off(det.zone, best[1].zone, self.cfg.control.handoff_margin_zones):
-                successor = best[0]
+                    self.wait_decisions = 0
+                    self.detour = True
+        elif goal is None and self.explore_to is not None:
+            nxt = self.explore_to
+            with self.lock:
+                gate = self.graph.gate(self.me, nxt)
+            at_gate = gate is not None and math.hypot(det.u - gate[0], det.v - gate[1]) <= self.st.d_edges_px[1]
+            if nxt in peers and (at_gate or peers[nxt].zone <= det.zone - 1):
+                successor = nxt
+            elif at_gate:
+                self.wait_decisions += 1
+                if self.wait_decisions <= self.cfg.control.handoff_wait_decisions:
+                    self._send(0.0, 0.0, rx_wall)
+                    return True
+                self.explore_to = None  # the neighbour does not see it here: practise instead
+                self.practice_since_grant = 0
+        elif goal is None and peers and self.practice_since_grant >= 1:
+            # Practice: pass the robot to a peer that sees it clearly more inner, but only after an
+            # episode of one's own (a robot just brought to a gate is inner for both sides), and
+            # while exploring never straight back to where it came from.
+            exploring = self._unreachable_peers()
+            cands = {a: d for a, d in peers.items() if not (exploring and a == self.came_from)}
+            if cands:
+                best = min(cands.items(), key=lambda kv: (kv[1].zone, kv[0]))
+                if should_hand_off(det.zone, best[1].zone, self.cfg.control.handoff_margin_zones):
+                    successor = best[0]
         if successor is None:
             return False
         rep = self._request(session, "handoff", successor=successor,
@@ -842,6 +890,7 @@ class VisionAgent:
             return False
         self.handovers += 1
         self.wait_decisions = 0
+        self.explore_to = None
         self.episode = None
         self.mode = "idle"
         log.info("%s: handed %s to %s (epoch %d)", self.me, self.cfg.robot, successor, rep.epoch)

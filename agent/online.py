@@ -77,8 +77,9 @@ class OnlineConfig:
     cap_factor: int = 10
     # A robot that disappears within this many px of the rim has left the view (failure, terminal);
     # within this many px of the blind disc it has hit the tripod (failure, terminal); anywhere else
-    # it is occluded (not terminal: the episode waits).
-    lost_margin_px: float = 20.0
+    # it is occluded (not terminal: the episode waits). 30 px is the outermost zone Z5: there the
+    # heading marker is only a few pixels wide and the last confident sighting comes early.
+    lost_margin_px: float = 30.0
     # An occluded robot that stays unseen for this many decisions: the episode is abandoned without
     # a terminal update (its traces are dropped), since nothing is known about what happened.
     occlusion_frames: int = 5

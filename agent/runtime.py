@@ -36,6 +36,7 @@ class ControlConfig:
     frame_timeout_s: float = 0.8  # no frame for this long (8 frames at 10 fps; under the 1 s lease): the camera is gone, let go of control
     lease_margin: float = 0.8  # the holder trusts its lease only for this fraction of lease_s after the last confirmation
     practice: bool = True  # drive practice targets (LEM by target choice) when no goal is given
+    explore_budget: int = 3  # practice episodes before taking the robot on to a neighbour while some live agent is unreachable
     gates_period_s: float = 1.0  # republish the gate report at least this often
     status_period_wall_s: float = 1.0  # agent status reports (wall seconds)
     publish_every_episodes: int = 20  # new own policy record (disk + network) after this many episodes
@@ -51,7 +52,7 @@ class ControlConfig:
             raise ValueError(f"control.min_confidence: must be in [0, 1], got {self.min_confidence!r}")
         if not 0.0 < self.lease_margin <= 1.0:
             raise ValueError(f"control.lease_margin: must be in (0, 1], got {self.lease_margin!r}")
-        for key in ("handoff_margin_zones", "handoff_wait_decisions", "publish_every_episodes"):
+        for key in ("handoff_margin_zones", "handoff_wait_decisions", "publish_every_episodes", "explore_budget"):
             if not (isinstance(getattr(self, key), int) and getattr(self, key) >= 1):
                 raise ValueError(f"control.{key}: must be an int >= 1, got {getattr(self, key)!r}")
 

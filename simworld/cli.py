@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     d.add_argument("--world", default=str(DEFAULT_WORLD))
     d.add_argument("--policy", help="the first agent's policy file (default docs/first_agent_best.npz)")
     d.add_argument("--out", default="out/demo", help="logs, state and summary.json go here")
-    d.add_argument("--discover-timeout", type=float, default=600.0, help="simulated s for the agents to find gates")
+    d.add_argument("--discover-timeout", type=float, default=1500.0, help="simulated s for the agents to find gates")
     d.add_argument("--goal-timeout", type=float, default=300.0, help="simulated s per goal")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--json", action="store_true", help="one JSON summary on stdout")

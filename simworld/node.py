@@ -7,7 +7,8 @@
   ``physics_hz``. Like a real robot's firmware it stops by itself when no command arrived for
   ``platform_ttl_s`` (the RBP/1 TTL idea), whatever the bridge does. A tripod is an obstacle: a
   step that would enter one is refused and the robot stops (counted as a collision).
-* The operator: a robot that stays outside every view for ``rescue_after_s`` is put back by hand
+* The operator: a robot that no camera sees whole (outside every view, or cut by every rim), or
+  that stays pinned against a tripod, for ``rescue_after_s`` is put back by hand
   (placed inside the nearest view, counted as a rescue): a sensorless robot nobody sees cannot be
   driven back by anyone.
 * Ground truth (``odvs/sim/robot/<r>/truth``) is for evaluation and viewers only.
@@ -42,7 +43,8 @@ class SimRunConfig:
     time_scale: float = 1.0
     encoding: str = "bgr8"  # bgr8 on one machine (shared memory); jpeg across a network
     platform_ttl_s: float = 0.3  # the platform stops when its last command is older than this
-    rescue_after_s: float = 2.0  # a robot unseen by every camera this long is put back by the operator
+    rescue_after_s: float = 2.0  # a robot no camera sees whole for this long is put back by the operator
+    rescue_band_px: float = 8.0  # "whole": its centre this far inside some camera's rim (the body's image radius)
     truth_hz: float = 20.0
 
     def __post_init__(self) -> None:
@@ -50,6 +52,8 @@ class SimRunConfig:
             raise ValueError(f"sim.time_scale: must be > 0, got {self.time_scale!r}")
         if self.encoding not in ("bgr8", "jpeg"):
             raise ValueError(f"sim.encoding: bgr8 or jpeg, got {self.encoding!r}")
+        if not self.rescue_band_px >= 0:
+            raise ValueError(f"sim.rescue_band_px: must be >= 0, got {self.rescue_band_px!r}")
         for key in ("platform_ttl_s", "rescue_after_s", "truth_hz"):
             if not getattr(self, key) > 0:
                 raise ValueError(f"sim.{key}: must be > 0, got {getattr(self, key)!r}")
@@ -66,6 +70,7 @@ class RobotBody:
         self.collisions = 0
         self.rescues = 0
         self.unseen_since: float | None = None
+        self.stuck_since = 0.0
         self.cmd_seq = -1
 
 
@@ -120,16 +125,29 @@ class World:
                 if self._blocked(x, y):
                     if not body.collided:
                         body.collisions += 1
+                        body.stuck_since = self.t
                     body.collided = True
                     body.v = body.w = 0.0
+                    if self.t - body.stuck_since >= self.run.rescue_after_s:
+                        self._put_back(body, "pinned against a tripod")
                     continue
                 body.collided = False
                 body.x, body.y, body.yaw = x, y, float(wrap_angle(yaw))
                 body.v, body.w = v, w
                 self._rescue_if_lost(body)
 
+    def _drivable(self, body: RobotBody) -> bool:
+        """Some camera sees the whole robot: its centre inside the ring by more than ``rescue_band_px``.
+        A robot whose body is cut by every rim is detected only now and then (its heading marker
+        comes and goes), so no agent can take it back: for the operator it is as good as lost."""
+        for cam in self.world.cameras:
+            vis, u, v, _ = camera_view(cam, body.x, body.y, body.yaw)
+            if vis and math.hypot(u - cam.camera.cx, v - cam.camera.cy) < cam.camera.r_rim_px - self.run.rescue_band_px:
+                return True
+        return False
+
     def _rescue_if_lost(self, body: RobotBody) -> None:
-        seen = any(camera_view(cam, body.x, body.y, body.yaw)[0] for cam in self.world.cameras)
+        seen = self._drivable(body)
         if seen:
             body.unseen_since = None
             return
@@ -138,6 +156,9 @@ class World:
             return
         if self.t - body.unseen_since < self.run.rescue_after_s:
             return
+        self._put_back(body, "out of every view (or cut by every rim)")
+
+    def _put_back(self, body: RobotBody, why: str) -> None:
         # The operator carries the robot back: to half-way between the nearest camera's foot and
         # its rim, on the side where the robot was, facing inwards.
         cam = min(self.world.cameras, key=lambda c: math.hypot(body.x - c.x_m, body.y - c.y_m))
@@ -148,9 +169,10 @@ class World:
         body.v = body.w = 0.0
         body.v_cmd = body.w_cmd = 0.0
         body.unseen_since = None
+        body.collided = False
         body.rescues += 1
-        log.info("operator: robot %s was out of every view for %.1f s: put back into %s's view",
-                 body.spec.id, self.run.rescue_after_s, cam.id)
+        log.info("operator: robot %s was %s for %.1f s: put back into %s's view",
+                 body.spec.id, why, self.run.rescue_after_s, cam.id)
 
     def poses(self) -> list[tuple]:
         with self.lock:

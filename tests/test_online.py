@@ -49,7 +49,7 @@ def test_config_defaults_and_from_dict():
     c = OnlineConfig()
     assert (c.learn, c.alpha, c.epsilon_practice, c.epsilon_route, c.curriculum, c.delta_t, c.cap_factor,
             c.lost_margin_px, c.occlusion_frames, c.practice_tries, c.success_window) == \
-        (True, 0.1, 0.05, 0.0, "distance", 3, 10, 20.0, 5, 200, 50)
+        (True, 0.1, 0.05, 0.0, "distance", 3, 10, 30.0, 5, 200, 50)
     assert c.cap == 30
     assert OnlineConfig.from_dict({"alpha": 1, "curriculum": "first"}).alpha == 1.0
     with pytest.raises(ValueError, match=r"online\.bogus: unknown key"):

@@ -155,7 +155,7 @@ def test_a_goal_in_another_agents_view_is_reached_by_a_hand_over(tmp_path):
         _up(site)
         for i, va in enumerate(("va1", "va2")):
             site.start_agent(va, policy=POLICY, seed=i + 5)
-        assert site.wait(lambda o: ("va1", "va2") in site.edges(), 90, "the gate va1-va2 found")
+        assert site.wait(lambda o: ("va1", "va2") in site.edges(), 120, "the gate va1-va2 found")
         site.send_goal("g1", "va2", u, v)
         reached = site.wait(lambda o: any(g.goal_id == "g1" and g.state == "reached" for g in o.goal_status), 90,
                             "goal reached")
