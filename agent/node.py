@@ -35,7 +35,7 @@ from .online import OnlineLearner, PracticeChooser, classify_lost, observe_image
 from .camera_source import Captured, ZenohCameraSource
 from .perception import Detector
 from .policy_file import PolicyFileError, load_policy
-from .policy_store import PolicyStore, load_own, save_own
+from .policy_store import PolicyStore, candidate_order, load_own, save_own
 from .runtime import AgentConfig
 
 log = logging.getLogger("odvs.agent")
@@ -127,6 +127,7 @@ class VisionAgent:
         # Load the compiled learning kernel now (numba cache), not while a joiner adopts a policy.
         OnlineLearner(self.q, self.lcfg, cfg.online, cfg.seed).begin(self.st.per_d)
         self._saver: queue.Queue = queue.Queue(maxsize=1)
+        self._deferred: list[tuple[str, bytes]] = []
         self._last_gates_t = -math.inf
         self._last_status_wall = 0.0
 
@@ -161,30 +162,46 @@ class VisionAgent:
             log.info("%s: starts from policy file %s (%s)", self.me, cfg.policy, src.policy_id[:19])
             return
         if cfg.adopt != "none":
-            self._collect_records(session)
-            held = self.store.choose(cfg.adopt, exclude=self.me)
-            if held is not None:
-                self._adopt(held.origin, held.record)
-                return
+            cands = self._collect_records(session)
+            # Verify the best-looking record first and adopt it; the other replicas are verified
+            # and stored afterwards, a few per frame (so adoption does not wait for all of them).
+            ordered = candidate_order(cands, cfg.adopt)
+            while ordered:
+                origin, data = ordered.pop(0)
+                with self.lock:
+                    ok, why = self.store.offer(origin, data)
+                if not ok and why != "duplicate":
+                    if not why.startswith("stale"):
+                        self.warn.warn("policy", f"{self.me}: {why}")
+                    continue
+                held = self.store.choose(cfg.adopt, exclude=self.me)
+                if held is not None:
+                    self._adopt(held.origin, held.record)
+                    self._deferred = ordered
+                    return
+            self._deferred = ordered
         rec = self._own_record(self.q, parent=None, version=1, episodes=0, success=None, tests=None)
         self._use(rec, origin="zero")
         log.info("%s: no policy available: starts from zero knowledge", self.me)
 
-    def _collect_records(self, session) -> None:
-        """Ask every peer for the records it holds. Gossip links this session to the peers a few ms
-        after the first link, so a query that finds nobody is repeated (short timeouts) until one
-        answers or ``adopt_wait_wall_s`` has passed; then one more round collects the stragglers."""
+    def _collect_records(self, session) -> list[tuple[str, bytes]]:
+        """Ask every peer for the records it holds: (origin, wire bytes) of every reply, unverified.
+        Gossip links this session to the peers a few ms after the first link, so a query that finds
+        nobody is repeated (short timeouts) until one answers or ``adopt_wait_wall_s`` has passed;
+        then one more round collects the stragglers. Identical replicas are kept once."""
         deadline = time.monotonic() + self.cfg.adopt_wait_wall_s
+        seen: dict[tuple[str, bytes], None] = {}
         while True:
-            got = self._query_records(session, 0.05)
+            got = self._query_records(session, 0.05, seen)
             if time.monotonic() >= deadline:
-                return
+                break
             if got:
-                self._query_records(session, 0.05)
-                return
+                self._query_records(session, 0.05, seen)
+                break
             time.sleep(0.005)
+        return list(seen)
 
-    def _query_records(self, session, timeout: float) -> int:
+    def _query_records(self, session, timeout: float, into: dict) -> int:
         import zenoh
         replies = session.get(keys.ALL_POLICIES, target=zenoh.QueryTarget.ALL,
                               consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
@@ -196,11 +213,18 @@ class VisionAgent:
             if origin is None or origin == self.me:
                 continue
             n += 1
-            with self.lock:
-                ok, why = self.store.offer(origin, reply.ok.payload.to_bytes())
-            if not ok and why != "duplicate" and not why.startswith("stale"):
-                self.warn.warn("policy", f"{self.me}: {why}")
+            into.setdefault((origin, reply.ok.payload.to_bytes()), None)
         return n
+
+    def _offer_deferred(self) -> None:
+        """Verify and store one of the replicas collected at the join (they are re-served later)."""
+        if not self._deferred:
+            return
+        origin, data = self._deferred.pop(0)
+        with self.lock:
+            ok, why = self.store.offer(origin, data)
+        if not ok and why != "duplicate" and not why.startswith("stale"):
+            self.warn.warn("policy", f"{self.me}: {why}")
 
     def _adopt(self, origin: str, src: PolicyRecord) -> None:
         version = 1 if self.record is None else self.record.version + 1
@@ -507,6 +531,7 @@ class VisionAgent:
                            confidence=float(s.confidence), radius_px=float(r), zone=int(self.st.zone(r)))
 
     def _periodic(self, now: float) -> None:
+        self._offer_deferred()
         if now - self._last_gates_t >= self.cfg.control.gates_period_s:
             self._last_gates_t = now
             with self.lock:

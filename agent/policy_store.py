@@ -116,6 +116,41 @@ class PolicyStore:
         return max(pool, key=lambda h: rank_key(h.record))
 
 
+def peek_header(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> dict | None:
+    """The header fields of a wire record without inflating or verifying its table (None when the
+    bytes are not even a map): only for ordering candidates. Nothing peeked is trusted or kept;
+    a record is used only after ``PolicyStore.offer`` has verified it completely."""
+    if not isinstance(data, (bytes, bytearray)) or len(data) > max_bytes:
+        return None
+    try:
+        import msgpack
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception:  # noqa: BLE001 - any garbage: no header
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+def candidate_order(cands: list[tuple[str, bytes]], strategy: str) -> list[tuple[str, bytes]]:
+    """Wire records ordered as ``PolicyStore.choose`` would rank them, from their peeked headers,
+    so a joining agent verifies the best one first and adopts it without decoding every replica."""
+    def num(h, k, default):
+        v = h.get(k)
+        return v if isinstance(v, (int, float)) and not isinstance(v, bool) else default
+
+    def key(item):
+        origin, data = item
+        h = peek_header(data) or {}
+        pushed = strategy == "best" and origin.startswith("pushed-")
+        if pushed:
+            return (1, num(h, "created_unix", 0.0), 0, 0, 0.0)
+        return (0, round(num(h, "success", -1.0), 6), num(h, "success_tests", 0), num(h, "episodes_total", 0),
+                num(h, "created_unix", 0.0))
+    if strategy.startswith("origin:"):
+        want = strategy.split(":", 1)[1]
+        return [c for c in cands if c[0] == want] + [c for c in cands if c[0] != want]
+    return sorted(cands, key=key, reverse=True)
+
+
 # --- the agent's own table on disk ------------------------------------------------------------------
 def load_own(path: Path, layout: str) -> PolicyRecord | None:
     """The agent's stored table, or None when there is none yet. A file that exists but does not

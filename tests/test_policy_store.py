@@ -114,3 +114,24 @@ def test_save_is_atomic_old_file_survives_a_refused_write(tmp_path):
         save_own(path, forged)
     assert load_own(path, LAYOUT) == good
     assert [p.name for p in tmp_path.iterdir()] == ["policy.npz"]  # no temporary file left behind
+
+
+def test_candidates_are_ordered_as_choose_ranks_them_without_verifying():
+    from agent.policy_store import candidate_order, peek_header
+    a = rec(1.0, success=0.90, tests=2000, agent="va1")
+    b = rec(2.0, success=0.97, tests=2000, agent="va2")
+    pushed = rec(3.0, success=0.5, tests=100, agent=None, created=5.0)
+    cands = [("va1", encode_record(a)), ("pushed-abc", encode_record(pushed)), ("va2", encode_record(b)),
+             ("junk", b"\x00garbage")]
+    assert [o for o, _ in candidate_order(cands, "rank")][:2] == ["va2", "va1"]
+    assert [o for o, _ in candidate_order(cands, "best")][0] == "pushed-abc"
+    assert [o for o, _ in candidate_order(cands, "origin:va1")][0] == "va1"
+    assert peek_header(b"\x00garbage") is None
+    assert peek_header(encode_record(a))["success"] == 0.90
+    # the order agrees with what the store would choose once everything is verified
+    store = PolicyStore(LAYOUT)
+    for origin, data in cands:
+        store.offer(origin, data)
+    for strategy in ("rank", "best"):
+        first = next(o for o, d in candidate_order(cands, strategy) if store.get(o) is not None)
+        assert store.choose(strategy).origin == first
