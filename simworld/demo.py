@@ -73,7 +73,7 @@ class Demo:
             lease = o.leases[-1][1] if o.leases else None
             pols = {a: f"v{s.policy_version}" for a, s in sorted(o.status.items())}
             goal = next((g.goal_id for g in reversed(o.goal_status)), "-")
-        line = (f"[{phase}] alive: {','.join(alive) or '-'} | drives: {lease.holder if lease else '-'} "
+        line = (f"[{phase}] alive: {','.join(alive) or '-'} | drives: {(lease.holder or 'nobody') if lease else '-'} "
                 f"(epoch {lease.epoch if lease else 0}) | goal: {goal} | policies: "
                 f"{' '.join(f'{a}:{v}' for a, v in pols.items()) or '-'} | gates: {len(self._edges())}")
         if sys.stderr.isatty():

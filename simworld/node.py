@@ -7,7 +7,8 @@
   ``physics_hz``. Like a real robot's firmware it stops by itself when no command arrived for
   ``platform_ttl_s`` (the RBP/1 TTL idea), whatever the bridge does. A tripod is an obstacle: a
   step that would enter one is refused and the robot stops (counted as a collision).
-* The operator: a robot that no camera sees whole (outside every view, or cut by every rim), or
+* The operator: a robot that no camera sees whole (outside every view, or cut by every rim or
+  blind disc), or
   that stays pinned against a tripod, for ``rescue_after_s`` is put back by hand
   (placed inside the nearest view, counted as a rescue): a sensorless robot nobody sees cannot be
   driven back by anyone.
@@ -45,6 +46,9 @@ class SimRunConfig:
     platform_ttl_s: float = 0.3  # the platform stops when its last command is older than this
     rescue_after_s: float = 2.0  # a robot no camera sees whole for this long is put back by the operator
     rescue_band_px: float = 8.0  # "whole": its centre this far inside some camera's rim (the body's image radius)
+    # ... and this far outside the blind disc: next to the camera's foot the robot is large in the
+    # image and the self-reflection disc hides part of it, so it is seen only with low confidence.
+    rescue_blind_band_px: float = 15.0
     truth_hz: float = 20.0
 
     def __post_init__(self) -> None:
@@ -52,8 +56,9 @@ class SimRunConfig:
             raise ValueError(f"sim.time_scale: must be > 0, got {self.time_scale!r}")
         if self.encoding not in ("bgr8", "jpeg"):
             raise ValueError(f"sim.encoding: bgr8 or jpeg, got {self.encoding!r}")
-        if not self.rescue_band_px >= 0:
-            raise ValueError(f"sim.rescue_band_px: must be >= 0, got {self.rescue_band_px!r}")
+        for key in ("rescue_band_px", "rescue_blind_band_px"):
+            if not getattr(self, key) >= 0:
+                raise ValueError(f"sim.{key}: must be >= 0, got {getattr(self, key)!r}")
         for key in ("platform_ttl_s", "rescue_after_s", "truth_hz"):
             if not getattr(self, key) > 0:
                 raise ValueError(f"sim.{key}: must be > 0, got {getattr(self, key)!r}")
@@ -137,12 +142,14 @@ class World:
                 self._rescue_if_lost(body)
 
     def _drivable(self, body: RobotBody) -> bool:
-        """Some camera sees the whole robot: its centre inside the ring by more than ``rescue_band_px``.
+        """Some camera sees the whole robot: its centre inside the ring by more than ``rescue_band_px``
+        (and clear of the blind disc by ``rescue_blind_band_px``).
         A robot whose body is cut by every rim is detected only now and then (its heading marker
         comes and goes), so no agent can take it back: for the operator it is as good as lost."""
         for cam in self.world.cameras:
             vis, u, v, _ = camera_view(cam, body.x, body.y, body.yaw)
-            if vis and math.hypot(u - cam.camera.cx, v - cam.camera.cy) < cam.camera.r_rim_px - self.run.rescue_band_px:
+            r = math.hypot(u - cam.camera.cx, v - cam.camera.cy)
+            if vis and cam.camera.r_blind_px + self.run.rescue_blind_band_px < r < cam.camera.r_rim_px - self.run.rescue_band_px:
                 return True
         return False
 

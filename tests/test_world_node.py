@@ -91,3 +91,16 @@ def test_truth_lists_every_camera():
     assert [c.camera for c in t.cameras] == ["va1", "va2"]
     assert all(c.visible for c in t.cameras)
     assert m.decode(m.Truth, m.encode(t)) == t
+
+
+def test_a_robot_half_hidden_by_the_blind_disc_is_put_back():
+    cam = WORLD.camera("va2")
+    rho = cam.camera.floor_radius(15.0)  # centre 5 px outside va2's blind disc
+    x, y = cam.x_m + rho, cam.y_m
+    assert camera_view(cam, x, y, 0.0)[0] and not camera_view(WORLD.camera("va1"), x, y, 0.0)[0]
+    w = World(WORLD, SimRunConfig(rescue_after_s=2.0))
+    w.place("r1", x, y, 0.0)
+    _run(w, 2.5)
+    b = w.robots["r1"]
+    assert b.rescues == 1
+    assert math.hypot(b.x - cam.x_m, b.y - cam.y_m) > 1.0
