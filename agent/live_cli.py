@@ -61,7 +61,8 @@ def cmd_run(args) -> int:
     cfg = load_agent_config(args.config) if args.config else AgentConfig()
     over = {k: v for k, v in (("id", args.id), ("robot", args.robot), ("camera", args.camera),
                               ("preset", args.preset), ("policy", args.policy), ("state_dir", args.state_dir),
-                              ("adopt", args.adopt), ("time_scale", args.time_scale), ("seed", args.seed))
+                              ("adopt", args.adopt), ("time_scale", args.time_scale), ("seed", args.seed),
+                              ("rerun", args.rerun), ("rerun_id", args.rerun_id))
             if v is not None}
     cfg = replace(cfg, **over, zenoh=session_from_args(args, cfg.zenoh))
     if args.no_learn:
@@ -314,6 +315,8 @@ def add_live_commands(sub) -> None:
     r.add_argument("--seed", type=int)
     r.add_argument("--no-learn", action="store_true", help="drive with the policy, never change it")
     r.add_argument("--no-practice", action="store_true", help="hold still when there is no goal")
+    r.add_argument("--rerun", metavar="MODE", help="live viewing: off (default), save:PATH or connect:URL")
+    r.add_argument("--rerun-id", metavar="ID", help="recording id shared by the processes of one run")
     r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     add_zenoh_options(r)
     r.set_defaults(func=cmd_run)

@@ -26,6 +26,7 @@ import numpy as np
 
 from protocol import keys
 from protocol import messages as m
+from protocol import recording as rv
 from protocol.policy_record import PolicyRecord, encode_record, make_record
 from protocol.session import ScaledClock, open_session, wait_for_peers
 
@@ -84,6 +85,7 @@ class VisionAgent:
         self.warn = RateLimitedLog(log)
         self.detector = Detector(cfg.detector)
         self.frames = None  # the camera source, opened with the session
+        self.viewer = rv.Viewer(cfg.rerun, cfg.rerun_id, cfg.id)
         self.tracker = GateTracker(self.me)
         self.graph = OverlapGraph()
         self.store = PolicyStore(self.lcfg.layout_id)
@@ -233,8 +235,8 @@ class VisionAgent:
         self._use(rec, origin=origin)
         if self.adopted_after_s < 0:  # the join; later adoptions (a push) are not a join
             self.adopted_after_s = time.time() - self.session_open_wall
-        log.info("%s: adopted %s's policy %s (success %s) %.0f ms after its session opened", self.me, origin,
-                 src.policy_id[:19], src.success, 1000 * self.adopted_after_s)
+        self._event("%s: adopted %s's policy %s (success %s) %.0f ms after its session opened", self.me, origin,
+                    src.policy_id[:19], src.success, 1000 * self.adopted_after_s)
 
     def _use(self, rec: PolicyRecord, origin: str) -> None:
         """Drive and learn with ``rec``'s table from now on; its later versions keep its parent and
@@ -483,6 +485,7 @@ class VisionAgent:
                 for pub in pubs.values():
                     pub.undeclare()
                 token.undeclare()
+                self.viewer.close()
         return 0
 
     def _tick(self, session) -> None:
@@ -514,6 +517,8 @@ class VisionAgent:
         det = self._detection(frame, seen)
         if det.seen and det.confidence >= cfg.control.min_confidence:
             self.last_seen = det
+        if self.viewer.enabled:
+            self._view(det)
         self._control(session, frame, det, rx_wall, now)  # the command first: it is what waits
         self.pubs["det"].put(m.encode(det))
         with self.lock:
@@ -529,6 +534,21 @@ class VisionAgent:
         return m.Detection(agent=self.me, robot=self.cfg.robot, seq=self.det_seq, frame_seq=frame.seq, t=frame.t,
                            seen=True, u=float(s.u), v=float(s.v), heading=float(s.heading),
                            confidence=float(s.confidence), radius_px=float(r), zone=int(self.st.zone(r)))
+
+    def _view(self, det: m.Detection) -> None:
+        v = self.viewer
+        v.time(det.t)
+        if det.seen:
+            v.point(rv.detection(self.me), det.u, det.v)
+            v.arrow(rv.heading(self.me), det.u, det.v, 20.0 * math.cos(det.heading), 20.0 * math.sin(det.heading))
+        if self.episode is not None:
+            v.point(rv.target(self.me), self.episode.tu, self.episode.tv, radius=6.0)
+
+    def _event(self, text: str, *args) -> None:
+        """An event worth a log line and a line in the recording (claims, hand-overs, adoptions)."""
+        message = text % args if args else text
+        log.info("%s", message)
+        self.viewer.text(rv.events(self.me), message)
 
     def _periodic(self, now: float) -> None:
         self._offer_deferred()
@@ -625,7 +645,7 @@ class VisionAgent:
         self.last_claim = now
         rep = self._request(session, "claim", reason="sees the robot")
         if rep is not None and rep.ok:
-            log.info("%s: granted control of %s, epoch %d", self.me, self.cfg.robot, rep.epoch)
+            self._event("%s: granted control of %s, epoch %d", self.me, self.cfg.robot, rep.epoch)
             self.next_decision_t = -math.inf
 
     def _route_rank(self, agent: str, goal: m.Goal | None) -> int | None:
@@ -830,6 +850,10 @@ class VisionAgent:
         if ep.kind == "practice":
             self.chooser.episode_done(ep.key, self.learner.q)
             self.practice_since_grant += 1
+        if self.viewer.enabled:
+            self.viewer.scalar(rv.learning(self.me, "episodes"), self.learner.episodes)
+            self.viewer.scalar(rv.learning(self.me, "success_rate"), self.learner.success_rate)
+            self.viewer.scalar(rv.learning(self.me, "td_error"), self.learner.last_td)
         if self.episodes_since_save >= self.cfg.control.publish_every_episodes:
             rec = self._snapshot_record()
             self.record = rec
@@ -844,7 +868,7 @@ class VisionAgent:
                     self.done_goals.add(goal.goal_id)
             if goal is not None:
                 self._goal_status(goal, "reached", None, f"reached in {self.me}'s view")
-                log.info("%s: goal %s reached", self.me, goal.goal_id)
+                self._event("%s: goal %s reached", self.me, goal.goal_id)
             self.mode = "idle"
             return
         if status == ol.SUCCESS and ep.kind == "gate":
@@ -918,7 +942,7 @@ class VisionAgent:
         self.explore_to = None
         self.episode = None
         self.mode = "idle"
-        log.info("%s: handed %s to %s (epoch %d)", self.me, self.cfg.robot, successor, rep.epoch)
+        self._event("%s: handed %s to %s (epoch %d)", self.me, self.cfg.robot, successor, rep.epoch)
         if goal is not None:
             self._goal_status(goal, "handover", successor, f"{self.me} -> {successor}")
         return True
@@ -926,7 +950,7 @@ class VisionAgent:
     def _let_go(self, session, why: str) -> None:
         if self._holding(self.clock.now()):
             self._request(session, "release", reason=why)
-            log.info("%s: released %s: %s", self.me, self.cfg.robot, why)
+            self._event("%s: released %s: %s", self.me, self.cfg.robot, why)
         self.episode = None
         self.mode = "lost"
 

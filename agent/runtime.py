@@ -71,6 +71,8 @@ class AgentConfig:
     accept_pushed: bool = True  # adopt a policy pushed while running (odvs-agent policy push)
     time_scale: float = 1.0  # the world's clock speed (simulation); 1 with a real camera
     seed: int = 0
+    rerun: str = "off"  # live viewing: off | save:PATH | connect:URL (protocol.recording)
+    rerun_id: str = "odvs"  # the recording id shared by every process of one run
     control: ControlConfig = field(default_factory=ControlConfig)
     online: OnlineConfig = field(default_factory=OnlineConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
@@ -90,6 +92,11 @@ class AgentConfig:
             raise ValueError(f"agent.adopt: {self.adopt!r}; use one of {', '.join(STRATEGIES)} or origin:<id>")
         if not self.time_scale > 0:
             raise ValueError(f"agent.time_scale: must be > 0, got {self.time_scale!r}")
+        from protocol.recording import parse_mode
+        try:
+            parse_mode(self.rerun)
+        except ValueError as exc:
+            raise ValueError(f"agent.rerun: {exc}") from None
         if not self.adopt_wait_wall_s > 0:
             raise ValueError(f"agent.adopt_wait_wall_s: must be > 0, got {self.adopt_wait_wall_s!r}")
 
