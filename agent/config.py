@@ -339,12 +339,16 @@ def config_from_dict(data: dict, base: LearningConfig | None = None, source: str
         raise ValueError(f"{source}: {e}") from None
 
 
-def load_config(path: str | Path) -> LearningConfig:
+def read_toml(path: str | Path) -> dict:
+    """A TOML file as a dict; a missing or malformed file is a ValueError naming it."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ValueError(f"{path}: no such configuration file") from None
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{path}: not valid TOML: {e}") from None
-    return config_from_dict(data, source=str(path))
+
+
+def load_config(path: str | Path) -> LearningConfig:
+    return config_from_dict(read_toml(path), source=str(path))

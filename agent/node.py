@@ -623,10 +623,9 @@ class VisionAgent:
         if frame.t + 1e-9 < self.next_decision_t:
             self._send(*self.current_cmd, rx_wall)
             return
-        self.next_decision_t = max(self.next_decision_t + dt, frame.t + dt * 0.5) if \
-            self.next_decision_t > -math.inf else frame.t + dt
-        if self.next_decision_t < frame.t:
-            self.next_decision_t = frame.t + dt
+        # Keep the 0.5 s grid, but never less than half a step ahead (after missed frames).
+        self.next_decision_t = frame.t + dt if self.next_decision_t == -math.inf else \
+            max(self.next_decision_t + dt, frame.t + 0.5 * dt)
         self._decide(session, det, rx_wall)
 
     def _maybe_claim(self, session, det: m.Detection, now: float) -> None:
@@ -893,32 +892,21 @@ class VisionAgent:
         if goal is not None and goal.agent != self.me:
             route = self._route(self.me, goal)
             if route is not None and len(route) >= 2:
-                nxt = route[1]
-                with self.lock:
-                    gate = self.graph.gate(self.me, nxt)
-                at_gate = gate is not None and math.hypot(det.u - gate[0], det.v - gate[1]) <= self.st.d_edges_px[1]
-                if nxt in peers and (at_gate or peers[nxt].zone <= det.zone - 1):
-                    successor = nxt
-                elif at_gate:
-                    self.wait_decisions += 1
-                    if self.wait_decisions <= self.cfg.control.handoff_wait_decisions:
-                        self._send(0.0, 0.0, rx_wall)
-                        self.mode = "route"
-                        return True  # hold still at the gate for the next agent to see the robot
-                    self.wait_decisions = 0
-                    self.detour = True
-        elif goal is None and self.explore_to is not None:
-            nxt = self.explore_to
-            with self.lock:
-                gate = self.graph.gate(self.me, nxt)
-            at_gate = gate is not None and math.hypot(det.u - gate[0], det.v - gate[1]) <= self.st.d_edges_px[1]
-            if nxt in peers and (at_gate or peers[nxt].zone <= det.zone - 1):
-                successor = nxt
-            elif at_gate:
-                self.wait_decisions += 1
-                if self.wait_decisions <= self.cfg.control.handoff_wait_decisions:
-                    self._send(0.0, 0.0, rx_wall)
+                verdict = self._at_gate_towards(route[1], det, peers, rx_wall)
+                if verdict == "hand":
+                    successor = route[1]
+                elif verdict == "wait":
+                    self.mode = "route"
                     return True
+                elif verdict == "gave_up":
+                    self.detour = True  # come back to the gate from another side
+        elif goal is None and self.explore_to is not None:
+            verdict = self._at_gate_towards(self.explore_to, det, peers, rx_wall)
+            if verdict == "hand":
+                successor = self.explore_to
+            elif verdict == "wait":
+                return True
+            elif verdict == "gave_up":
                 self.explore_to = None  # the neighbour does not see it here: practise instead
                 self.practice_since_grant = 0
         elif goal is None and peers and self.practice_since_grant >= 1:
@@ -946,6 +934,24 @@ class VisionAgent:
         if goal is not None:
             self._goal_status(goal, "handover", successor, f"{self.me} -> {successor}")
         return True
+
+    def _at_gate_towards(self, nxt: str, det: m.Detection, peers: dict, rx_wall: float) -> str | None:
+        """Is the robot ready to go to ``nxt``? "hand": nxt sees it, at the gate or already more
+        inner; "wait": at the gate, nxt does not see it yet, hold still (up to
+        ``handoff_wait_decisions`` steps); "gave_up": waited that long; None: not at the gate."""
+        with self.lock:
+            gate = self.graph.gate(self.me, nxt)
+        at_gate = gate is not None and math.hypot(det.u - gate[0], det.v - gate[1]) <= self.st.d_edges_px[1]
+        if nxt in peers and (at_gate or peers[nxt].zone <= det.zone - 1):
+            return "hand"
+        if not at_gate:
+            return None
+        self.wait_decisions += 1
+        if self.wait_decisions <= self.cfg.control.handoff_wait_decisions:
+            self._send(0.0, 0.0, rx_wall)
+            return "wait"
+        self.wait_decisions = 0
+        return "gave_up"
 
     def _let_go(self, session, why: str) -> None:
         if self._holding(self.clock.now()):

@@ -9,7 +9,6 @@ learning problem itself (state layout, actions, reward, SARSA constants) is a pr
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -17,7 +16,7 @@ from typing import Any
 from protocol.keys import check_id
 from protocol.session import SessionConfig
 
-from .config import PRESETS, LearningConfig, preset
+from .config import PRESETS, LearningConfig, preset, read_toml
 from .online import OnlineConfig
 from .perception import DetectorConfig
 from .policy_store import STRATEGIES
@@ -168,11 +167,4 @@ def agent_config_from_dict(data: dict, base: AgentConfig | None = None, source: 
 
 
 def load_agent_config(path: str | Path, base: AgentConfig | None = None) -> AgentConfig:
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such configuration file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from None
-    return agent_config_from_dict(data, base, source=str(path))
+    return agent_config_from_dict(read_toml(path), base, source=str(path))

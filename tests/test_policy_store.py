@@ -84,7 +84,7 @@ def test_choose_best_prefers_pushed_then_rank():
     assert store.choose("rank").origin == "va2"
     assert store.choose("none") is None
     assert store.choose("origin:va1").origin == "va1"
-    assert store.choose("rank", exclude="va2").origin == "pushed-abc" or store.choose("rank", exclude="va2").origin == "va1"
+    assert store.choose("rank", exclude="va2").origin == "va1"  # 0.90 over 2000 tests beats 0.50 over 100
     with pytest.raises(ValueError, match="adopt strategy"):
         store.choose("favourite")
 
