@@ -8,6 +8,14 @@
     odvs-agent run | status | policy push/list/pull | goal   the live system (agent.live_cli)
 
 Every command takes --json for scripting (one JSON object on stdout); progress goes to stderr.
+
+train, transfer and experiment also take --rerun MODE (off, save:PATH, connect[:URL], serve[:PORT]) and
+--rerun-id ID: after the run its learning curves (and the experiments' sample paths) are logged to a
+Rerun recording under /train/... (agent.offline_view), e.g.
+
+    odvs-agent train --max-episodes 20000 --curve-every 1000 --rerun save:out/train/run.rrd
+    odvs-agent experiment --out out/exp --render-only --rerun save:out/exp/run.rrd
+    rerun out/exp/run.rrd
 """
 from __future__ import annotations
 
@@ -107,17 +115,85 @@ def _world(cfg: LearningConfig) -> dict:
             "linear_gain": r.linear_gain, "angular_gain": r.angular_gain, "noise": r.noise}
 
 
+def _add_rerun_options(p: argparse.ArgumentParser, run_name: bool = True) -> None:
+    g = p.add_argument_group("rerun (logged after the run, from its results; agent.offline_view)")
+    g.add_argument("--rerun", default="off", metavar="MODE",
+                   help="off (default), save:PATH (.rrd; open with: rerun PATH), connect[:URL] or serve[:PORT]")
+    g.add_argument("--rerun-id", default="odvs", metavar="ID", help="recording id (default odvs)")
+    if run_name:
+        g.add_argument("--rerun-run", metavar="NAME",
+                       help="the run's name under /train (default <preset>-seed<seed>[-<scenario>])")
+
+
+def _curve_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--curve-every", type=int, metavar="N",
+                   help="validation checkpoints (the learning curve) every N episodes (default: the preset's; "
+                        "paper has none). Changes what is learned only for presets that keep the best checkpoint")
+    p.add_argument("--curve-tests", type=int, metavar="N", help="validation episodes per checkpoint (default: the preset's)")
+
+
+def _with_curve_options(cfg: LearningConfig, args) -> LearningConfig:
+    ev = {k: v for k, v in (("checkpoint_every", getattr(args, "curve_every", None)),
+                            ("checkpoint_tests", getattr(args, "curve_tests", None))) if v is not None}
+    return replace(cfg, evaluation=replace(cfg.evaluation, **ev)) if ev else cfg
+
+
+def _run_name(args, cfg: LearningConfig, prefix: str = "") -> str:
+    if getattr(args, "rerun_run", None):
+        return args.rerun_run
+    return prefix + f"{cfg.name}-seed{args.seed}" + (f"-{args.scenario}" if getattr(args, "scenario", None) else "")
+
+
+def _rerun_on(args) -> bool:
+    from protocol.recording import parse_mode
+    return bool(parse_mode(args.rerun))
+
+
+def _rerun_log(args, data: dict, lines: list[str], log) -> None:
+    """Open the recording of --rerun, call log(viewer), close it, and say where it went."""
+    if not _rerun_on(args):
+        return
+    from protocol.recording import Viewer
+
+    from .offline_view import report
+    t0 = time.perf_counter()
+    viewer = Viewer(args.rerun, args.rerun_id, f"odvs-agent {args.command}")
+    try:
+        log(viewer)
+        viewer.flush()
+        seconds = time.perf_counter() - t0
+        line = f"{report(viewer)} in {seconds:.2f} s"
+        if viewer.hub is not None and sys.stdin.isatty():  # serve: keep the hub up while someone looks
+            print(f"{line}\nrerun: press Enter (or Ctrl-C) to stop the hub", file=sys.stderr, flush=True)
+            try:
+                sys.stdin.readline()
+            except KeyboardInterrupt:
+                pass
+    finally:
+        viewer.close()
+    data["rerun"] = {"mode": args.rerun, "recording_id": args.rerun_id, "seconds": round(seconds, 4)}
+    if args.json:  # stdout carries only the JSON object
+        print(line, file=sys.stderr)
+    else:
+        lines.append(line)
+
+
 # --- commands ---------------------------------------------------------------------------------------
 def cmd_train(args) -> int:
     from .policy_file import load_policy
     from .train import evaluate, train
-    cfg = _config(args)
+    from .offline_view import MissionLog
+    cfg = _with_curve_options(_config(args), args)
     q0, parent, lineage, prior = None, None, (), 0
     if args.init:
         src = load_policy(args.init, expected_layout=cfg.layout_id)
         q0, parent, lineage, prior = src.q, src.policy_id, src.lineage + (src.policy_id,), src.episodes_total
+    if _rerun_on(args) and not (cfg.evaluation.checkpoint_every or cfg.evaluation.keep_best):
+        print(f"odvs-agent: note: preset {cfg.name} records no learning curve; add --curve-every N for one "
+              "in the recording", file=sys.stderr)
     with _mission_progress(f"train {cfg.name}", not args.json) as cb:
-        tr = train(cfg, args.seed, q0=q0, max_episodes=args.max_episodes, on_mission=cb)
+        missions = MissionLog(cb)
+        tr = train(cfg, args.seed, q0=q0, max_episodes=args.max_episodes, on_mission=missions)
     ev = evaluate(tr.q, cfg, args.tests)
     data = {"command": "train", "preset": cfg.name, "seed": args.seed, **_world(cfg),
             "episodes": tr.episodes, "steps": tr.steps, "seconds": round(tr.seconds, 4),
@@ -139,6 +215,9 @@ def cmd_train(args) -> int:
         rec = _record(tr.q, cfg, episodes=tr.episodes, episodes_total=prior + tr.episodes,
                       success=ev.success_rate, tests=ev.tests, seed=args.seed, parent=parent, lineage=lineage)
         _save(args.out, rec, data, lines)
+    from .offline_view import log_training
+    _rerun_log(args, data, lines, lambda v: log_training(v, _run_name(args, cfg), tr, missions=missions.points,
+                                                         evaluation=ev))
     _emit(args, data, lines)
     return 0
 
@@ -170,10 +249,12 @@ def cmd_transfer(args) -> int:
     from .policy_file import load_policy
     from .train import evaluate
     from .transfer import relearn
-    cfg = _config(args, default_preset="short-relearn")
+    from .offline_view import MissionLog
+    cfg = _with_curve_options(_config(args, default_preset="short-relearn"), args)
     src = load_policy(args.policy, expected_layout=cfg.layout_id)
     with _mission_progress(f"re-learn {cfg.name}", not args.json) as cb:
-        res = relearn(src.q, cfg, args.seed, jumpstart_tests=args.tests, on_mission=cb)
+        missions = MissionLog(cb)
+        res = relearn(src.q, cfg, args.seed, jumpstart_tests=args.tests, on_mission=missions)
     ev = evaluate(res.train.q, cfg, args.tests)
     tr = res.train
     data = {"command": "transfer", "source": src.policy_id, "preset": cfg.name, "seed": args.seed,
@@ -202,6 +283,9 @@ def cmd_transfer(args) -> int:
                       lineage=(src.lineage + (src.policy_id,)) if copied else (),
                       notes={"adopted": res.adoption.choice, "scenario": args.scenario or ""})
         _save(args.out, rec, data, lines)
+    from .offline_view import log_training
+    _rerun_log(args, data, lines, lambda v: log_training(v, _run_name(args, cfg, "transfer-"), tr,
+                                                         missions=missions.points, evaluation=ev))
     _emit(args, data, lines)
     return 0
 
@@ -226,11 +310,19 @@ def cmd_experiment(args) -> int:
     else:
         summary = run_experiments(SIZES[args.size], Path(args.out), workers=args.workers,
                                   progress=not args.json, command=" ".join(["odvs-agent"] + sys.argv[1:]))
+        if _rerun_on(args):
+            results = json.loads((Path(args.out) / "results.json").read_text())
+    lines: list[str] = []
+    if _rerun_on(args):
+        from .offline_view import log_experiments
+        _rerun_log(args, summary, lines, lambda v: log_experiments(v, results))
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     else:
         print(summary["table"])
         print(f"\nwrote {', '.join(summary['files'])}")
+        for line in lines:
+            print(line)
     return 0
 
 
@@ -246,7 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-episodes", type=int, help="stop after this many learning episodes")
     t.add_argument("--tests", type=int, default=2000, help="greedy test episodes after training (default 2000)")
     t.add_argument("--out", metavar="FILE", help="write the policy file here (.npz)")
+    _curve_options(t)
     t.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    _add_rerun_options(t)
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("evaluate", help="greedy success of a policy file")
@@ -262,7 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--seed", type=int, default=0)
     x.add_argument("--tests", type=int, default=2000)
     x.add_argument("--out", metavar="FILE")
+    _curve_options(x)
     x.add_argument("--json", action="store_true")
+    _add_rerun_options(x)
     x.set_defaults(func=cmd_transfer)
 
     s = sub.add_parser("show", help="print a policy file's header")
@@ -276,8 +372,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="out/experiment", metavar="DIR")
     r.add_argument("--workers", type=int, default=2, help="parallel trainings (threads; default 2)")
     r.add_argument("--render-only", action="store_true",
-                   help="redraw results.md and the figures from DIR/results.json without training")
+                   help="redraw results.md and the figures from DIR/results.json without training "
+                        "(with --rerun: log the stored results)")
     r.add_argument("--json", action="store_true")
+    _add_rerun_options(r, run_name=False)
     r.set_defaults(func=cmd_experiment)
 
     from .live_cli import add_live_commands
@@ -287,10 +385,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    for key in ("tests", "max_episodes", "workers"):
+    for key in ("tests", "max_episodes", "workers", "curve_every", "curve_tests"):
         v = getattr(args, key, None)
         if v is not None and v < 1:
             print(f"odvs-agent: error: --{key.replace('_', '-')} must be >= 1, got {v}", file=sys.stderr)
+            return EXIT_USAGE
+    if args.func in (cmd_train, cmd_transfer, cmd_experiment):  # before a long run, not after it
+        from protocol.recording import check_mode
+        try:
+            check_mode(args.rerun, "--rerun")
+        except ValueError as e:
+            print(f"odvs-agent: error: {e}", file=sys.stderr)
             return EXIT_USAGE
     try:
         return args.func(args)

@@ -125,15 +125,17 @@ def _status_dict(s: m.AgentStatus) -> dict:
     return {k: getattr(s, k) for k in m.AgentStatus.FIELDS}
 
 
-def format_status(data: dict) -> str:
+def format_status(data: dict, now: float | None = None) -> str:
     lines = []
     for robot, ls in data["leases"].items():
         lines.append(f"robot {robot}: driven by {ls['holder'] or 'nobody'} (epoch {ls['epoch']}"
                      f"{', E-STOP latched' if ls['estop'] else ''}); commands accepted {ls['accepted']}, "
                      f"fenced {ls['fenced']}, stale {ls['stale']}")
     head = f"{'agent':<8} {'mode':<9} {'sees':<5} {'drives':<6} {'policy':<22} {'ver':>4} {'episodes':>8} " \
-           f"{'success':>7} {'peers':>5} {'gates':>5} {'detect':>7} {'frames':>7}"
+           f"{'success':>7} {'peers':>5} {'gates':>5} {'detect':>7} {'frames':>7} {'dropped':>7} {'rejected':>8}"
     lines.append(head)
+    hints = []
+    now = time.time() if now is None else now
     for a, s in data["agents"].items():
         pid = (s["policy_id"] or "-")[:19]
         succ = f"{100 * s['success_window']:.1f}%" if s["episodes"] else "-"
@@ -141,9 +143,19 @@ def format_status(data: dict) -> str:
                      f"{'yes' if s['holder'] else 'no':<6} {pid:<22} {s['policy_version']:>4} {s['episodes']:>8} "
                      f"{succ:>7} "
                      f"{s['peers']:>5} {s['gates']:>5} "
-                     f"{s['detect_ms']:>5.2f}ms {s['frames']:>7}")
+                     f"{s['detect_ms']:>5.2f}ms {s['frames']:>7} {s['frames_dropped']:>7} {s['rejected']:>8}")
+        if s["rejected"]:
+            hints.append(f"{a} refused {s['rejected']} messages or records: its log names each kind "
+                         f"(rate-limited), and so does /agents/{a}/events in a Rerun recording")
+        if now - s["t_wall"] > 5.0:
+            hints.append(f"{a}'s last report is {now - s['t_wall']:.0f} s old: is its process running, "
+                         f"or are the clocks of the two machines apart?")
+        if s["mode"] == "starting":
+            hints.append(f"{a} is still starting (adopting a policy or waiting for its first frame)")
     if not data["agents"]:
-        lines.append("(no agent reported; is anything running at the --connect endpoint?)")
+        lines.append("(no agent reported; is anything running at the --connect endpoint? Try "
+                     "`odvs-bridge status` against the same endpoint, or check the port in its log)")
+    lines += hints
     others = [k for k in data["alive"] if "/va/" not in k]
     lines.append("also alive: " + (", ".join(others) if others else "-"))
     return "\n".join(lines)
@@ -315,7 +327,7 @@ def add_live_commands(sub) -> None:
     r.add_argument("--seed", type=int)
     r.add_argument("--no-learn", action="store_true", help="drive with the policy, never change it")
     r.add_argument("--no-practice", action="store_true", help="hold still when there is no goal")
-    r.add_argument("--rerun", metavar="MODE", help="live viewing: off (default), save:PATH or connect:URL")
+    r.add_argument("--rerun", metavar="MODE", help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (comma-joined)")
     r.add_argument("--rerun-id", metavar="ID", help="recording id shared by the processes of one run")
     r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     add_zenoh_options(r)

@@ -37,6 +37,7 @@ from .camera_source import Captured, ZenohCameraSource
 from .perception import Detector
 from .policy_file import PolicyFileError, load_policy
 from .policy_store import PolicyStore, candidate_order, load_own, save_own
+from .view import AgentView
 from .runtime import AgentConfig
 
 log = logging.getLogger("odvs.agent")
@@ -46,8 +47,9 @@ class RateLimitedLog:
     """Logs the first few occurrences of each kind of problem, then every 100th: a hostile or
     broken peer cannot flood the log, and nothing is hidden (counts are in the status)."""
 
-    def __init__(self, logger: logging.Logger) -> None:
+    def __init__(self, logger: logging.Logger, echo=None) -> None:
         self.logger = logger
+        self.echo = echo  # also called with each line that is logged (the recording's event log)
         self.counts: dict[str, int] = {}
 
     def warn(self, kind: str, text: str) -> None:
@@ -55,6 +57,8 @@ class RateLimitedLog:
         self.counts[kind] = n
         if n <= 3 or n % 100 == 0:
             self.logger.warning("%s (%s #%d)", text, kind, n)
+            if self.echo is not None:
+                self.echo(f"{text} ({kind} #{n})")
 
     @property
     def total(self) -> int:
@@ -82,10 +86,15 @@ class VisionAgent:
         self.cam = self.lcfg.camera
         self.clock = ScaledClock(cfg.time_scale)
         self.lock = threading.RLock()
-        self.warn = RateLimitedLog(log)
         self.detector = Detector(cfg.detector)
         self.frames = None  # the camera source, opened with the session
         self.viewer = rv.Viewer(cfg.rerun, cfg.rerun_id, cfg.id)
+        self.warn = RateLimitedLog(log, echo=self._warn_event if self.viewer.enabled else None)
+        for name, url in self.viewer.urls.items():
+            print(f"odvs-agent {self.me}: rerun hub {name}: {url}", flush=True)
+        # what the agent shows in the recording; None when the viewer is off (nothing is built)
+        self.view = AgentView(self.viewer, self.me, self.lcfg, self.cam.cx, self.cam.cy, cfg.view) \
+            if self.viewer.enabled else None
         self.tracker = GateTracker(self.me)
         self.graph = OverlapGraph()
         self.store = PolicyStore(self.lcfg.layout_id)
@@ -517,12 +526,14 @@ class VisionAgent:
         det = self._detection(frame, seen)
         if det.seen and det.confidence >= cfg.control.min_confidence:
             self.last_seen = det
-        if self.viewer.enabled:
-            self._view(det)
         self._control(session, frame, det, rx_wall, now)  # the command first: it is what waits
         self.pubs["det"].put(m.encode(det))
         with self.lock:
             self.tracker.on_own(det)
+        if self.view is not None:  # after the command and the detection: logging never delays them
+            self._show("frame", frame.image, det)
+            ep = self.episode
+            self._show("target", ep.kind if ep else None, ep.tu if ep else 0.0, ep.tv if ep else 0.0)
         self._periodic(now)
 
     def _detection(self, frame: Captured, s) -> m.Detection:
@@ -535,20 +546,30 @@ class VisionAgent:
                            seen=True, u=float(s.u), v=float(s.v), heading=float(s.heading),
                            confidence=float(s.confidence), radius_px=float(r), zone=int(self.st.zone(r)))
 
-    def _view(self, det: m.Detection) -> None:
-        v = self.viewer
-        v.time(det.t)
-        if det.seen:
-            v.point(rv.detection(self.me), det.u, det.v)
-            v.arrow(rv.heading(self.me), det.u, det.v, 20.0 * math.cos(det.heading), 20.0 * math.sin(det.heading))
-        if self.episode is not None:
-            v.point(rv.target(self.me), self.episode.tu, self.episode.tv, radius=6.0)
-
-    def _event(self, text: str, *args) -> None:
+    def _event(self, text: str, *args, level: str = "INFO") -> None:
         """An event worth a log line and a line in the recording (claims, hand-overs, adoptions)."""
         message = text % args if args else text
-        log.info("%s", message)
-        self.viewer.text(rv.events(self.me), message)
+        log.log(logging.WARNING if level == "WARN" else logging.INFO, "%s", message)
+        if self.viewer.enabled:
+            self._warn_event(message, level)
+
+    def _warn_event(self, line: str, level: str = "WARN") -> None:
+        """An event line in the recording: the agent's events, and each refusal the rate-limited log
+        printed (bad message, refused record). May run on a Zenoh callback thread: Rerun's time is
+        per thread, so it is set here."""
+        try:
+            self.viewer.time(self.last_frame_t if self.last_frame_t > -math.inf else None)
+            self.viewer.text(rv.events(self.me), line, level=level)
+        except Exception:  # noqa: BLE001 - the viewer must never take the agent down
+            log.debug("%s: rerun logging failed", self.me, exc_info=True)
+
+    def _show(self, what: str, *args) -> None:
+        """One AgentView call; a failure there is logged (rate-limited), never raised: what the
+        viewer shows must not stop the robot's controller."""
+        try:
+            getattr(self.view, what)(*args)
+        except Exception as exc:  # noqa: BLE001
+            self.warn.warn("viewer", f"{self.me}: rerun logging failed in {what}: {exc!r}")
 
     def _periodic(self, now: float) -> None:
         self._offer_deferred()
@@ -558,6 +579,8 @@ class VisionAgent:
                 rep = self.tracker.report(max(self.last_frame_t, 0.0))
                 self.graph.update(rep)
             self.pubs["gates"].put(m.encode(rep))
+            if self.view is not None:
+                self._show("gates", rep)
         self._publish_status()
 
     def _publish_status(self, force: bool = False) -> None:
@@ -792,6 +815,8 @@ class VisionAgent:
         self.mode = {"practice": "practice", "detour": "route", "gate": "route", "goal": "goal"}[kind]
         self.episode.a = L.begin(obs.state, explore=explore)
         self._send_action(self.episode.a, rx_wall)
+        if self.view is not None:  # after the command
+            self._show("policy", L.q, tu, tv, det.heading, det.t)
         if kind in ("gate", "goal"):
             with self.lock:
                 goal = self.goal
@@ -849,10 +874,10 @@ class VisionAgent:
         if ep.kind == "practice":
             self.chooser.episode_done(ep.key, self.learner.q)
             self.practice_since_grant += 1
-        if self.viewer.enabled:
-            self.viewer.scalar(rv.learning(self.me, "episodes"), self.learner.episodes)
-            self.viewer.scalar(rv.learning(self.me, "success_rate"), self.learner.success_rate)
-            self.viewer.scalar(rv.learning(self.me, "td_error"), self.learner.last_td)
+        if self.view is not None:
+            L = self.learner
+            self._show("episode", L.episodes, L.episode_return, L.success_rate, L.epsilon(ep.explore),
+                       self.chooser.last_mission if ep.kind == "practice" else -1, L.last_td)
         if self.episodes_since_save >= self.cfg.control.publish_every_episodes:
             rec = self._snapshot_record()
             self.record = rec

@@ -2,7 +2,8 @@
 
 Sections: ``[agent]`` (identity, policy, storage, time), ``[control]`` (claiming, hand-over,
 timeouts), ``[online]`` (learning while driving, ``agent.online.OnlineConfig``), ``[detector]``
-(``agent.perception.DetectorConfig``) and ``[zenoh]`` (``protocol.session.SessionConfig``). The
+(``agent.perception.DetectorConfig``), ``[zenoh]`` (``protocol.session.SessionConfig``) and ``[view]``
+(what is logged to Rerun, ``agent.view.ViewConfig``). The
 learning problem itself (state layout, actions, reward, SARSA constants) is a preset of
 ``agent.config``. Every key is checked; an unknown key or a bad value names the file and the key.
 """
@@ -20,6 +21,7 @@ from .config import PRESETS, LearningConfig, preset, read_toml
 from .online import OnlineConfig
 from .perception import DetectorConfig
 from .policy_store import STRATEGIES
+from .view import ViewConfig
 
 
 @dataclass(frozen=True)
@@ -70,12 +72,13 @@ class AgentConfig:
     accept_pushed: bool = True  # adopt a policy pushed while running (odvs-agent policy push)
     time_scale: float = 1.0  # the world's clock speed (simulation); 1 with a real camera
     seed: int = 0
-    rerun: str = "off"  # live viewing: off | save:PATH | connect:URL (protocol.recording)
+    rerun: str = "off"  # live viewing: off | save:PATH | connect[:URL] | serve[:PORT], comma-joined (protocol.recording)
     rerun_id: str = "odvs"  # the recording id shared by every process of one run
     control: ControlConfig = field(default_factory=ControlConfig)
     online: OnlineConfig = field(default_factory=OnlineConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     zenoh: SessionConfig = field(default_factory=SessionConfig)
+    view: ViewConfig = field(default_factory=ViewConfig)  # what is logged when rerun is on
 
     def __post_init__(self) -> None:
         try:
@@ -91,11 +94,8 @@ class AgentConfig:
             raise ValueError(f"agent.adopt: {self.adopt!r}; use one of {', '.join(STRATEGIES)} or origin:<id>")
         if not self.time_scale > 0:
             raise ValueError(f"agent.time_scale: must be > 0, got {self.time_scale!r}")
-        from protocol.recording import parse_mode
-        try:
-            parse_mode(self.rerun)
-        except ValueError as exc:
-            raise ValueError(f"agent.rerun: {exc}") from None
+        from protocol.recording import check_mode
+        check_mode(self.rerun, "agent.rerun")
         if not self.adopt_wait_wall_s > 0:
             raise ValueError(f"agent.adopt_wait_wall_s: must be > 0, got {self.adopt_wait_wall_s!r}")
 
@@ -112,7 +112,8 @@ class AgentConfig:
         return Path(self.state_dir) / self.id / "policy.npz"
 
 
-_NESTED = {"control": ControlConfig, "online": OnlineConfig, "detector": DetectorConfig, "zenoh": SessionConfig}
+_NESTED = {"control": ControlConfig, "online": OnlineConfig, "detector": DetectorConfig, "zenoh": SessionConfig,
+           "view": ViewConfig}
 
 
 def _coerce(source: str, where: str, old: Any, value: Any, annotation: str) -> Any:

@@ -1,7 +1,7 @@
 """``odvs-bridge``: run the robot bridge of one robot, or operate its e-stop.
 
     odvs-bridge run --robot r1 --listen tcp/127.0.0.1:7447 [--connect E ...] [--config bridge.toml]
-                    [--time-scale 1.0] [--state-dir DIR] [--driver sim] [--json]
+                    [--time-scale 1.0] [--state-dir DIR] [--driver sim] [--rerun MODE --rerun-id ID] [--json]
     odvs-bridge estop --robot r1 --connect E [--reset] [--reason TEXT] [--by NAME] [--timeout S] [--json]
     odvs-bridge status --robot r1 --connect E [--timeout S] [--json]
 
@@ -63,11 +63,18 @@ def _valid_id(robot: str) -> bool:
 
 # --- run ---------------------------------------------------------------------------------------------
 def cmd_run(args) -> int:
+    from protocol.recording import check_mode
+
     from .config import BridgeConfig, BridgeConfigError, load_bridge_config, load_zenoh_section
     from .epochs import EpochStoreError
     from .node import BridgeConflictError, run_bridge
 
     if args.robot is not None and not _valid_id(args.robot):
+        return EXIT_USAGE
+    try:
+        check_mode(args.rerun)
+    except ValueError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
         if args.config:
@@ -102,7 +109,8 @@ def cmd_run(args) -> int:
 
     try:
         summary = run_bridge(cfg, sc, time_scale=args.time_scale, state_dir=args.state_dir,
-                             driver_kind=args.driver, stop_event=stop, on_ready=on_ready)
+                             driver_kind=args.driver, stop_event=stop, on_ready=on_ready,
+                             rerun=args.rerun, rerun_id=args.rerun_id)
     except (EpochStoreError, BridgeConflictError, RuntimeError) as exc:
         print(f"{PROG} {cfg.robot}: error: {exc}", file=sys.stderr)
         return EXIT_RUNTIME
@@ -277,6 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--time-scale", type=_positive, default=1.0, help="simulated seconds per wall second (default 1)")
     r.add_argument("--state-dir", metavar="DIR", help="where the epoch store lives (default: in memory only)")
     r.add_argument("--driver", choices=DRIVER_KINDS, default="sim", help="platform driver (default sim)")
+    r.add_argument("--rerun", metavar="MODE", default="off",
+                   help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT]")
+    r.add_argument("--rerun-id", metavar="ID", default="odvs", help="recording id shared by the processes of one run")
     r.add_argument("-v", "--verbose", action="store_true")
     r.set_defaults(func=cmd_run)
 

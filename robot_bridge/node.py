@@ -14,10 +14,25 @@ Threads and the one lock
 
 Publications use congestion DROP: a blocked publication must never stall the control loop (the
 loop is what stops the robot); LeaseState is re-published every ``heartbeat_s`` anyway.
+
+The lease log and the recording
+-------------------------------
+Every change of the lease holder (and the start) gives one INFO line on the ``odvs.bridge`` logger,
+``lease <robot>: holder <agent|none> epoch <E> (<cause>)``, written where the control loop
+publishes the LeaseState, so the lines follow the published holders exactly. With ``--rerun`` on,
+the same place logs the driver lane (``/robots/<r>/driver``, one StateChange per holder change) and
+the lease events into the shared Rerun recording (``protocol.recording``); the loop adds the
+watchdog stops, the dropped commands (at most one line per verdict per ``DROP_LINE_S`` wall
+seconds, with the count) and the velocity given to the driver (at most ``COMMAND_HZ`` per wall
+second). The viewer is only used from the control-loop thread: callbacks merely note a dropped
+command or an applied e-stop (who, why), under the lock, and only when the viewer is on. Off,
+nothing is built and rerun is never imported.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -25,6 +40,7 @@ from pathlib import Path
 from typing import Callable
 
 from protocol import keys
+from protocol import recording as rv
 from protocol.messages import Command, EStop, Forwarded, LeaseRequest, LeaseState, encode, try_decode
 from protocol.session import ScaledClock, SessionConfig, open_session, wait_for_peers
 
@@ -35,6 +51,8 @@ from .epochs import EpochStore
 
 log = logging.getLogger("odvs.bridge")
 MSGPACK = "application/msgpack"
+DROP_LINE_S = 1.0  # wall seconds between two recorded lines about dropped commands of one verdict
+COMMAND_HZ = 10.0  # at most this many recorded driver velocities per wall second
 
 
 class BridgeConflictError(RuntimeError):
@@ -63,6 +81,32 @@ class RateLimitedLog:
         self.logger.warning("%s%s", msg, f" (+{n} similar suppressed)" if n else "")
 
 
+# The robot's events in the recording, by LeaseState cause ({before}: the previous holder).
+_LEASE_TEXT = {
+    "start": "bridge of {r} started: nobody drives, epoch {e} is the highest ever granted",
+    "claim": "granted {r} to {holder} (epoch {e})",
+    "handoff": "hand-off of {r}: {before} -> {holder} (epoch {e})",
+    "release": "{before} released {r} (epoch {e})",
+    "expired": "the lease of {before} expired: no command or renew for {lease:g} s (epoch {e})",
+    "holder_left": "{before} left (its liveliness token is gone): lease revoked (epoch {e})",
+    "estop": "E-STOP latched by {by} (holder was {before}, epoch {e})",
+    "reset": "e-stop cleared by {by}: {r} is free, an agent must claim (epoch {e})",
+}
+
+
+_Drops = tuple[int, Command, str | None, int]  # (count, the last dropped Command, holder then, epoch then)
+
+
+@dataclass(frozen=True)
+class _Noted:
+    """What the recording needs from under the lock, taken once per control-loop pass."""
+
+    estops: dict[bool, EStop]  # engage -> the last applied EStop of that kind: who and why
+    watchdog_trips: int
+    holder: str | None
+    drops: dict[str, _Drops]  # verdict -> its dropped commands, due for a line
+
+
 @dataclass(frozen=True)
 class ReadyInfo:
     robot: str
@@ -76,14 +120,25 @@ class ReadyInfo:
 class BridgeNode:
     """The Zenoh edge around one ``BridgeCore``. Use through ``run_bridge``."""
 
-    def __init__(self, cfg: BridgeConfig, session, clock: ScaledClock, store: EpochStore, driver: Driver) -> None:
+    def __init__(self, cfg: BridgeConfig, session, clock: ScaledClock, store: EpochStore, driver: Driver,
+                 viewer: rv.Viewer | None = None) -> None:
         import zenoh
 
         self.cfg = cfg
         self.session = session
         self.clock = clock
         self.driver = driver
+        self.viewer = viewer if viewer is not None else rv.Viewer()
         self.core = BridgeCore(cfg, store, clock.scale, clock.now())
+        self._last_state: LeaseState | None = None  # the last LeaseState published: holder changes
+        # recording state, touched only while the viewer is on
+        self._drops: dict[str, _Drops] = {}  # verdict -> dropped since its last line (command callback)
+        self._drop_line_at: dict[str, float] = {}  # verdict -> monotonic time of its last line
+        self._estops: dict[bool, EStop] = {}  # written by the e-stop callback
+        self._trips = 0  # watchdog trips already recorded
+        self._given: tuple[float, float] | None = None  # the last velocity given to the driver
+        self._given_logged: tuple[float, float] | None = None
+        self._given_at = -math.inf  # monotonic time it was recorded
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._rl = RateLimitedLog(log)
@@ -109,6 +164,8 @@ class BridgeNode:
         self._entities.append(s.declare_subscriber(keys.command(r), self._on_command))
         self._entities.append(s.declare_subscriber(keys.estop(r), self._on_estop))
         self._token = s.liveliness().declare_token(keys.alive_bridge(r))  # held until close()
+        if self.viewer.enabled:
+            self.viewer.series_names({rv.command(r, "v"): "v (m/s)", rv.command(r, "w"): "w (rad/s)"})
 
     def _snapshot_agents(self, timeout_s: float) -> None:
         """One liveliness get (the rmw_zenoh graph-cache pattern); the subscriber is authoritative
@@ -175,6 +232,8 @@ class BridgeNode:
                 return
             with self._lock:
                 verdict = self.core.command(cmd, self.clock.now(), time.time())
+                if verdict != "accepted" and self.viewer.enabled:
+                    self._note_drop(verdict, cmd)
             if verdict == "accepted":
                 self._wake.set()
             else:
@@ -193,6 +252,8 @@ class BridgeNode:
                 return
             with self._lock:
                 applied = self.core.estop(msg, self.clock.now())
+                if applied and self.viewer.enabled:
+                    self._estops[msg.engage] = msg
             if applied:
                 log.warning("e-stop %s by %s%s", "ENGAGED" if msg.engage else "reset", msg.by or "?",
                             f": {msg.reason}" if msg.reason else "")
@@ -200,19 +261,76 @@ class BridgeNode:
         except Exception as exc:  # noqa: BLE001
             self._rl.warning("estop", f"e-stop callback failed: {exc!r}")
 
+    def _note_drop(self, verdict: str, cmd: Command) -> None:
+        """(Under the lock, viewer on.) Count a dropped command; the control loop records the line."""
+        n = self._drops[verdict][0] if verdict in self._drops else 0
+        self._drops[verdict] = (n + 1, cmd, self.core.arbiter.holder, self.core.arbiter.epoch)
+
     # --- the control loop -----------------------------------------------------------------------
-    def _publish(self, out: list) -> None:
+    def _publish(self, out: list, estops: dict[bool, EStop]) -> None:
         for msg in out:
             try:
                 if isinstance(msg, LeaseState):
                     self._state_pub.put(encode(msg))
-                    if msg.cause != "heartbeat":
-                        log.info("lease %s: epoch %d holder %s%s", msg.cause, msg.epoch, msg.holder or "none",
-                                 " E-STOP" if msg.estop else "")
                 elif isinstance(msg, Forwarded):
                     self._fwd_pub.put(encode(msg))
             except Exception as exc:  # noqa: BLE001
                 self._rl.warning("publish", f"publishing {type(msg).__name__} failed: {exc!r}")
+            if isinstance(msg, LeaseState):
+                self._lease_published(msg, estops)
+
+    def _lease_published(self, msg: LeaseState, estops: dict[bool, EStop]) -> None:
+        """The lease log line and the driver lane on a holder change; robot events on every change of
+        holder or e-stop latch (a repeated e-stop or a heartbeat changes nothing)."""
+        prev, self._last_state = self._last_state, msg
+        changed = prev is None or msg.holder != prev.holder
+        if changed:
+            log.info("lease %s: holder %s epoch %d (%s)", self.cfg.robot, msg.holder or "none", msg.epoch, msg.cause)
+        if self.viewer.enabled and (changed or msg.estop != prev.estop):
+            r = self.cfg.robot
+            es = estops.get(msg.estop)  # the EStop that latched (estop) or cleared (reset) it
+            by = "?" if es is None else (es.by or "?") + (f": {es.reason}" if es.reason else "")
+            text = _LEASE_TEXT.get(msg.cause, "lease {cause}: holder {holder} (epoch {e})").format(
+                r=r, e=msg.epoch, cause=msg.cause, holder=msg.holder or "none", lease=self.cfg.lease_s,
+                before=(prev.holder if prev is not None else None) or "none", by=by)
+            self.viewer.time()
+            if changed:
+                self.viewer.state(rv.driver(r), msg.holder)
+            self.viewer.text(rv.robot_events(r), text, "WARN" if msg.cause in ("estop", "reset") else "INFO")
+
+    def _take_noted(self, mono: float, flush: bool = False) -> _Noted:
+        """(Under the lock, viewer on.) The drop lines due (one per verdict per DROP_LINE_S, every
+        pending one when ``flush``) and the state the recording compares with its last pass."""
+        due = [k for k in self._drops if flush or mono - self._drop_line_at.get(k, -math.inf) >= DROP_LINE_S]
+        for k in due:
+            self._drop_line_at[k] = mono
+        return _Noted(dict(self._estops), self.core.motion.watchdog_trips, self.core.arbiter.holder,
+                      {k: self._drops.pop(k) for k in due})
+
+    def _record_pass(self, noted: _Noted, send: tuple[float, float] | None, mono: float) -> None:
+        """(Viewer on.) Watchdog stops, dropped commands and the velocity given to the driver."""
+        v, r = self.viewer, self.cfg.robot
+        if noted.watchdog_trips > self._trips:
+            n, self._trips = noted.watchdog_trips - self._trips, noted.watchdog_trips
+            v.time()
+            v.text(rv.robot_events(r), f"watchdog: no fresh command for {self.cfg.watchdog_s:g} s (holder "
+                                       f"{noted.holder or 'none'}): bringing {r} to rest"
+                                       + (f" ({n} trips)" if n > 1 else ""), "WARN")
+        for verdict, (n, cmd, holder, epoch) in noted.drops.items():
+            v.time()
+            v.text(rv.robot_events(r), f"{verdict}: dropped a command from {cmd.agent} epoch {cmd.epoch} seq "
+                                       f"{cmd.seq} (holder {holder or 'none'}, epoch {epoch})"
+                                       + (f" (+{n - 1} suppressed)" if n > 1 else ""), "WARN")
+        if send is not None:
+            self._given = send
+        if self._given is not None and self._given != self._given_logged and mono - self._given_at >= 1 / COMMAND_HZ:
+            self._record_given(self._given, mono)
+
+    def _record_given(self, given: tuple[float, float], mono: float) -> None:
+        self.viewer.time()
+        self.viewer.scalar(rv.command(self.cfg.robot, "v"), given[0])
+        self.viewer.scalar(rv.command(self.cfg.robot, "w"), given[1])
+        self._given_logged, self._given_at = given, mono
 
     def run(self, stop_event: threading.Event) -> None:
         period_wall = self.clock.wall(self.cfg.period_s)
@@ -228,27 +346,40 @@ class BridgeNode:
                     v, w, ok = self.core.tick(self.clock.now())
                     send = (v, w) if ok else None
                 out = self.core.take_outbox(self.clock.now(), time.time())
+                noted = self._take_noted(mono) if self.viewer.enabled else None
             if send is not None:
                 try:
                     self.driver.send(*send)
                 except Exception as exc:  # noqa: BLE001 - keep looping: the next tick retries
                     self._rl.warning("driver", f"driver send failed: {exc!r}")
-            self._publish(out)
+            self._publish(out, noted.estops if noted is not None else {})
+            if noted is not None:
+                self._record_pass(noted, send, mono)
             if due:
                 next_tick += period_wall
                 if next_tick < mono:  # fell behind (stall): no burst of catch-up ticks
                     next_tick = mono + period_wall
 
     def close(self) -> None:
-        """Zero to the driver, then undeclare everything (token first: we are leaving)."""
+        """Zero to the driver, then undeclare everything (token first: we are leaving). The recording
+        gets the pending drop lines and the final zero (the caller closes the viewer)."""
         with self._lock:
             self.core.motion.stop(self.clock.now(), immediate=True)
+            noted = self._take_noted(time.monotonic(), flush=True) if self.viewer.enabled else None
         for _ in range(3):  # DROP congestion: repeat the zero
             try:
                 self.driver.send(0.0, 0.0)
             except Exception as exc:  # noqa: BLE001
                 log.warning("final zero to the driver failed: %r", exc)
                 break
+        if noted is not None:
+            mono = time.monotonic()
+            self._record_pass(noted, None, mono)
+            if self._given_logged != (0.0, 0.0):
+                self._record_given((0.0, 0.0), mono)
+            self.viewer.time()
+            r = self.cfg.robot
+            self.viewer.text(rv.robot_events(r), f"bridge of {r} stopping: zero sent to the driver")
         if self._token is not None:
             self._token.undeclare()
             self._token = None
@@ -277,41 +408,52 @@ def _other_bridge_alive(session, robot: str, timeout_s: float) -> bool:
         return False
 
 
+def _open_viewer(mode: str, recording_id: str, robot: str) -> rv.Viewer:
+    try:
+        return rv.Viewer(mode, recording_id, process=f"bridge-{robot}")
+    except OSError as exc:  # e.g. save:PATH in a directory that cannot be made
+        raise RuntimeError(f"rerun {mode!r}: cannot open the recording: {exc}") from None
+
+
 def run_bridge(cfg: BridgeConfig, session_cfg: SessionConfig, time_scale: float = 1.0,
                state_dir: str | Path | None = None, driver_kind: str = "sim",
                stop_event: threading.Event | None = None,
                on_ready: Callable[[ReadyInfo], None] | None = None,
                driver_factory: Callable[[object, str], Driver] | None = None,
-               peer_wait_s: float = 2.0) -> dict:
+               peer_wait_s: float = 2.0, rerun: str = "off", rerun_id: str = "odvs") -> dict:
     """Run the bridge of ``cfg.robot`` until ``stop_event`` is set; return the final counters.
 
-    Raises ``EpochStoreError`` (bad state dir / store), ``RuntimeError`` (session), ``ValueError``
-    (unknown driver), ``BridgeConflictError`` (a bridge of this robot is already alive)."""
+    ``rerun``/``rerun_id``: the ``protocol.recording`` mode and the recording id shared by the
+    processes of one run (off: nothing recorded, rerun never imported). The viewer is opened once
+    no other bridge of this robot is found, and closed after the node's last log.
+
+    Raises ``EpochStoreError`` (bad state dir / store), ``RuntimeError`` (session, Rerun sink or
+    hub), ``ValueError`` (unknown driver, bad ``rerun`` mode), ``BridgeConflictError`` (a bridge of
+    this robot is already alive)."""
     stop_event = stop_event or threading.Event()
     clock = ScaledClock(time_scale)
-    store = EpochStore.in_dir(state_dir, cfg.robot)
-    try:
+    with contextlib.ExitStack() as stack:
+        store = EpochStore.in_dir(state_dir, cfg.robot)
+        stack.callback(store.close)
         session = open_session(session_cfg)
+        stack.callback(session.close)
+        if session_cfg.connect:
+            if not wait_for_peers(session, 1, peer_wait_s):
+                log.warning("no peer reached yet at %s; continuing (peers may join later)",
+                            ", ".join(session_cfg.connect))
+        if _other_bridge_alive(session, cfg.robot, 0.5):
+            raise BridgeConflictError(f"another bridge of robot {cfg.robot} is alive "
+                                      f"({keys.alive_bridge(cfg.robot)}): one arbiter per robot")
+        viewer = _open_viewer(rerun, rerun_id, cfg.robot)
+        stack.callback(viewer.close)
+        driver = driver_factory(session, cfg.robot) if driver_factory else make_driver(driver_kind, session, cfg.robot)
+        node = BridgeNode(cfg, session, clock, store, driver, viewer)
         try:
-            if session_cfg.connect:
-                if not wait_for_peers(session, 1, peer_wait_s):
-                    log.warning("no peer reached yet at %s; continuing (peers may join later)",
-                                ", ".join(session_cfg.connect))
-            if _other_bridge_alive(session, cfg.robot, 0.5):
-                raise BridgeConflictError(f"another bridge of robot {cfg.robot} is alive "
-                                          f"({keys.alive_bridge(cfg.robot)}): one arbiter per robot")
-            driver = driver_factory(session, cfg.robot) if driver_factory else make_driver(driver_kind, session, cfg.robot)
-            node = BridgeNode(cfg, session, clock, store, driver)
-            try:
-                node.start()
-                if on_ready is not None:
-                    on_ready(ReadyInfo(cfg.robot, store.highest, session_cfg.listen, session_cfg.connect,
-                                       clock.scale, str(store.path) if store.path else None))
-                node.run(stop_event)
-            finally:
-                node.close()
-            return node.summary()
+            node.start()
+            if on_ready is not None:
+                on_ready(ReadyInfo(cfg.robot, store.highest, session_cfg.listen, session_cfg.connect,
+                                   clock.scale, str(store.path) if store.path else None))
+            node.run(stop_event)
         finally:
-            session.close()
-    finally:
-        store.close()
+            node.close()
+        return node.summary()

@@ -42,7 +42,8 @@ def cmd_run(args) -> int:
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     world = load_world(args.world)
-    run = SimRunConfig(time_scale=args.time_scale, encoding=args.encoding)
+    run = SimRunConfig(time_scale=args.time_scale, encoding=args.encoding, rerun=args.rerun, rerun_id=args.rerun_id,
+                       rerun_blueprint=not args.no_rerun_blueprint)
     sc = SessionConfig(listen=tuple(args.listen or ()), connect=tuple(args.connect or ()))
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -92,6 +93,10 @@ def main(argv=None) -> int:
     r.add_argument("--duration", type=float, help="stop after this many simulated seconds")
     r.add_argument("--listen", action="append", metavar="ENDPOINT")
     r.add_argument("--connect", action="append", metavar="ENDPOINT")
+    r.add_argument("--rerun", default="off", metavar="MODE",
+                   help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (comma-joined)")
+    r.add_argument("--rerun-id", default="odvs", metavar="ID", help="recording id shared by the processes of one run")
+    r.add_argument("--no-rerun-blueprint", action="store_true", help="do not send the default viewer layout")
     r.set_defaults(func=cmd_run)
     d = sub.add_parser("demo", help="world, bridge and three agents as processes; goals across all views")
     d.add_argument("--goals", type=int, default=6, help="goals to reach (default 6)")
@@ -104,6 +109,11 @@ def main(argv=None) -> int:
     d.add_argument("--goal-timeout", type=float, default=300.0, help="simulated s per goal")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--json", action="store_true", help="one JSON summary on stdout")
+    d.add_argument("--view", choices=("hub", "files", "off"), default="hub",
+                   help="Rerun: a live hub plus one file per process (default), only the files, or nothing")
+    d.add_argument("--rerun-port", type=int, default=9876, help="the hub's gRPC port (web viewer on port + 214)")
+    d.add_argument("--rerun-bind", default="127.0.0.1",
+                   help="the hub's address; 0.0.0.0 to open the viewer from another machine")
     d.set_defaults(func=cmd_demo)
     args = p.parse_args(argv)
     try:

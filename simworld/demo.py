@@ -210,7 +210,41 @@ class Demo:
         policy = Path(a.policy) if a.policy else DEFAULT_POLICY
         if not policy.exists():
             policy = self._train_quickly()
-        with Site(self.out, self.robot, self.scale, port=a.listen_port) as site:
+        self.rerun_dir: Path | None = None
+        self.rerun_id = ""
+        hub = self._start_viewing()
+        try:
+            return self._run(a, policy, hub)
+        finally:
+            if hub is not None:
+                hub.stop()
+
+    def _start_viewing(self):
+        """``--view hub`` (default): a Rerun hub the user can open while the demo runs, and every
+        process's own file in out/demo/rerun/; ``files``: only the files; ``off``: nothing."""
+        a = self.args
+        self.rerun_dir = self.out / "rerun"
+        shutil.rmtree(self.rerun_dir, ignore_errors=True)
+        if a.view == "off":
+            self.rerun_dir = None
+            return None
+        hub = None
+        if a.view == "hub":
+            from protocol.rerun_hub import Hub
+
+            hub = Hub(port=a.rerun_port, bind=a.rerun_bind, log_path=self.out / "logs" / "rerun-hub.log")
+            (self.out / "logs").mkdir(parents=True, exist_ok=True)
+            hub.start()
+            urls = hub.urls()
+            print("\nlive view (Rerun hub, open either while the demo runs):\n"
+                  f"  native viewer: {urls['native']}\n"
+                  f"  browser:       {urls['web']}\n", file=sys.stderr, flush=True)
+        return hub
+
+    def _run(self, a, policy: Path, hub) -> dict:
+        self.rerun_id = f"odvs-demo-{time.strftime('%Y%m%d-%H%M%S')}"
+        with Site(self.out, self.robot, self.scale, port=a.listen_port, rerun_dir=self.rerun_dir,
+                  rerun_url=hub.grpc_url if hub is not None else None, rerun_id=self.rerun_id) as site:
             self.site = site
             site.start_world(a.world)
             site.start_bridge()
@@ -245,6 +279,9 @@ class Demo:
             codes = site.close()
         summary = self._summary(goals, codes, adopt)
         summary["goals_phase_sim_s"] = round(goals_wall * self.scale, 1)
+        files = sorted(str(p) for p in self.rerun_dir.glob("*.rrd")) if self.rerun_dir else []
+        summary["rerun"] = {"recording_id": self.rerun_id if self.rerun_dir else None, "files": files,
+                            "hub": hub.urls() if hub is not None else None}
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
         return summary
 
@@ -274,6 +311,8 @@ def format_summary(s: dict) -> str:
         f"detector vs ground truth: {d['px_median']:.2f} px median, {d['px_p95']:.2f} px p95; heading "
         f"{d['heading_deg_median']:.1f} deg median, {d['heading_deg_p95']:.1f} deg p95 ({d['n']} sightings)",
         f"operator rescues: {s['rescues']}",
+        *([f"recording {s['rerun']['recording_id']}: replay with: rerun {' '.join(s['rerun']['files'])}"]
+          if s.get("rerun", {}).get("files") else []),
         "CPU (fraction of one core at this time scale; per real-time second): " + ", ".join(
             f"{k} {v['core_fraction']:.2f} ({v['core_fraction_per_real_time']:.3f})" for k, v in s["cpu"].items()),
         "exit codes: " + ", ".join(f"{k} {v}" for k, v in s["exit_codes"].items()),

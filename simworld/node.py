@@ -27,11 +27,13 @@ import numpy as np
 
 from protocol import keys
 from protocol import messages as m
+from protocol import recording as rv
 from protocol.session import ScaledClock, SessionConfig, open_session
 
 from .camera import wrap_angle
 from .kinematics import unicycle_step
 from .render import Renderer, frame_message
+from .view import WorldView
 from .world import WorldConfig, camera_view, tripods
 
 log = logging.getLogger("odvs.sim")
@@ -50,12 +52,22 @@ class SimRunConfig:
     # image and the self-reflection disc hides part of it, so it is seen only with low confidence.
     rescue_blind_band_px: float = 15.0
     truth_hz: float = 20.0
+    rerun: str = "off"  # live viewing (protocol.recording): off | save:PATH | connect[:URL] | serve[:PORT]
+    rerun_id: str = "odvs"  # the recording id shared by every process of one run
+    rerun_hz: float = 5.0  # top-down map updates per simulated second
+    rerun_path_points: int = 600  # poses kept in each robot's drawn path
+    rerun_path_every: int = 5  # the path is redrawn every n-th map update (1 Hz at rerun_hz 5)
+    rerun_blueprint: bool = True  # the world sends the default layout (it knows every camera)
 
     def __post_init__(self) -> None:
         if not self.time_scale > 0:
             raise ValueError(f"sim.time_scale: must be > 0, got {self.time_scale!r}")
         if self.encoding not in ("bgr8", "jpeg"):
             raise ValueError(f"sim.encoding: bgr8 or jpeg, got {self.encoding!r}")
+        rv.check_mode(self.rerun, "sim.rerun")
+        if not (self.rerun_hz > 0 and self.rerun_path_points >= 2 and self.rerun_path_every >= 1):
+            raise ValueError(f"sim.rerun_hz must be > 0, sim.rerun_path_points >= 2 and sim.rerun_path_every >= 1, "
+                             f"got {self.rerun_hz!r}, {self.rerun_path_points!r}, {self.rerun_path_every!r}")
         for key in ("rescue_band_px", "rescue_blind_band_px"):
             if not getattr(self, key) >= 0:
                 raise ValueError(f"sim.{key}: must be >= 0, got {getattr(self, key)!r}")
@@ -206,6 +218,15 @@ def run_world(world: WorldConfig, run: SimRunConfig, zenoh_cfg: SessionConfig, s
     renderers = {cam.id: Renderer(cam, world) for cam in world.cameras}
     rng = np.random.default_rng(world.seed + 1)
     bad = {"n": 0}
+    viewer = rv.Viewer(run.rerun, run.rerun_id, "world")
+    view = WorldView(viewer, world, run.rerun_path_points, run.rerun_path_every)
+    if viewer.enabled:
+        for name, url in viewer.urls.items():
+            print(f"odvs-sim: rerun hub {name}: {url}", flush=True)
+        view.static()
+        if run.rerun_blueprint:
+            viewer.blueprint([c.id for c in world.cameras], [r.id for r in world.robots])
+    next_view = 0.0
 
     def on_cmd(sample) -> None:
         cmd, err = m.try_decode(m.WheelCommand, sample.payload.to_bytes())
@@ -267,14 +288,21 @@ def run_world(world: WorldConfig, run: SimRunConfig, zenoh_cfg: SessionConfig, s
                             next_frame[cam.id] = state.t + 1.0 / cam.fps
                 if state.t >= next_truth:
                     next_truth = state.t + 1.0 / run.truth_hz
+                    show = viewer.enabled and state.t >= next_view
+                    if show:  # on a fixed grid (no drift); skip what a stall missed
+                        next_view = max(next_view + 1.0 / run.rerun_hz, state.t)
                     for rid, pub in pubs_truth.items():
-                        pub.put(m.encode(state.truth(rid)))
+                        tr = state.truth(rid)
+                        pub.put(m.encode(tr))
+                        if show:
+                            view.update(tr)
                 wake = min(min(next_frame.values()), state.t + dt, next_truth)
                 clock.sleep(max(0.0, wake - clock.now()))
         finally:
             for sub in subs:
                 sub.undeclare()
             token.undeclare()
+            viewer.close()
         skipped = sum(late.values())
         print(f"odvs-sim: stopped at t={state.t:.1f} s; frames {sum(seq.values())} (late {skipped}); "
               f"rescues {sum(b.rescues for b in state.robots.values())}; collisions "

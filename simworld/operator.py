@@ -46,8 +46,14 @@ class Observed:
 
 
 class Site:
-    def __init__(self, workdir: Path, robot: str = "r1", time_scale: float = 1.0, port: int | None = None) -> None:
+    def __init__(self, workdir: Path, robot: str = "r1", time_scale: float = 1.0, port: int | None = None,
+                 rerun_dir: str | Path | None = None, rerun_url: str | None = None, rerun_id: str = "odvs") -> None:
+        """``rerun_dir``: every process saves its part of one recording (id ``rerun_id``) to
+        ``<rerun_dir>/<process>.rrd``; ``rerun_url``: and sends it to that hub."""
         self.workdir = Path(workdir)
+        self.rerun_dir = Path(rerun_dir) if rerun_dir else None
+        self.rerun_url = rerun_url
+        self.rerun_id = rerun_id
         (self.workdir / "logs").mkdir(parents=True, exist_ok=True)
         self.robot = robot
         self.scale = time_scale
@@ -135,6 +141,16 @@ class Site:
         ]
 
     # --- processes -------------------------------------------------------------------------------
+    def rerun_args(self, name: str) -> list[str]:
+        """The ``--rerun`` flags of process ``name`` (none when the site does not record)."""
+        sinks = []
+        if self.rerun_dir is not None:
+            self.rerun_dir.mkdir(parents=True, exist_ok=True)
+            sinks.append(f"save:{self.rerun_dir / (name + '.rrd')}")
+        if self.rerun_url:
+            sinks.append(f"connect:{self.rerun_url}")
+        return ["--rerun", ",".join(sinks), "--rerun-id", self.rerun_id] if sinks else []
+
     def zenoh_args(self) -> list[str]:
         return ["--listen", f"tcp/127.0.0.1:{free_port()}", "--connect", f"tcp/127.0.0.1:{self.port}"]
 
@@ -151,13 +167,14 @@ class Site:
 
     def start_world(self, world: str | Path, extra: list[str] = ()) -> None:
         self.spawn("world", ["simworld.cli", "run", "--world", str(world), "--time-scale", str(self.scale),
-                             *extra, *self.zenoh_args()])
+                             *self.rerun_args("world"), *extra, *self.zenoh_args()])
 
     def start_bridge(self, extra: list[str] = (), config: str | Path | None = SIM_BRIDGE_PROFILE) -> None:
         if config is not None:
             extra = ["--config", str(config), *extra]
         self.spawn("bridge", ["robot_bridge.cli", "run", "--robot", self.robot, "--time-scale", str(self.scale),
-                              "--state-dir", str(self.workdir / "state" / "bridge"), *extra, *self.zenoh_args()])
+                              "--state-dir", str(self.workdir / "state" / "bridge"), *self.rerun_args("bridge"), *extra,
+                              *self.zenoh_args()])
 
     def start_agent(self, agent: str, policy: str | Path | None = None, extra: list[str] = (), seed: int = 1,
                     config: str | Path | None = DEMO_AGENT_CONFIG) -> None:
@@ -167,7 +184,7 @@ class Site:
             argv += ["--config", str(config)]
         if policy is not None:
             argv += ["--policy", str(policy)]
-        self.spawn(f"agent-{agent}", [*argv, *extra, *self.zenoh_args()])
+        self.spawn(f"agent-{agent}", [*argv, *self.rerun_args(f"agent-{agent}"), *extra, *self.zenoh_args()])
 
     def signal(self, name: str, sig: int) -> None:
         p = self.procs[name]

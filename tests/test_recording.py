@@ -2,40 +2,50 @@
 agent's recording can be read back without a viewer (rerun.chunk.RrdReader)."""
 from __future__ import annotations
 
-import datetime
 import math
-from collections import defaultdict
+import re
+import statistics
+import time
 from pathlib import Path
 
 import pytest
 
 from protocol import recording as rv
 from simworld.operator import Site
+from simworld.world import camera_view, load_world
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def read_rrd(path) -> dict:
-    """{entity path: [(sim seconds or None, component, value), ...]} of every recording in path."""
-    from rerun.chunk import RrdReader
-    out = defaultdict(list)
-    reader = RrdReader(str(path))
-    for entry in reader.recordings():
-        for ch in reader.stream(store=entry).to_chunks():
-            for row in ch.to_record_batch().to_pylist():
-                t = row.get(rv.TIMELINE)
-                if isinstance(t, datetime.timedelta):
-                    t = t.total_seconds()
-                for k, v in row.items():
-                    if k != "rerun.controls.RowId" and k not in ch.timeline_names:
-                        out[ch.entity_path].append((t, k, v))
-    return dict(out)
+    """{entity path: [(sim seconds or None, component, value), ...]} of the recordings in path."""
+    return {e: [(r.sim, r.component, r.value) for r in rows] for e, rows in rv.read_rrd(path).items()}
 
 
-@pytest.mark.parametrize("mode", ["save", "save:", "connect", "rrd:x", "on"])
+@pytest.mark.parametrize("mode", ["save", "save:", "rrd:x", "on", "", "off,save:a.rrd", "save:a.rrd,,"])
 def test_bad_modes_are_refused_with_the_forms_that_work(mode):
     with pytest.raises(rv.ViewerModeError, match="save:PATH"):
         rv.Viewer(mode)
+
+
+@pytest.mark.parametrize("mode, why", [("connect:http://h:9876/proxy", "rerun[+]http://HOST"),
+                                       ("connect:rerun+http://h:9876", "rerun[+]http://HOST"),
+                                       ("serve:abc", "TCP port"), ("serve:0", "TCP port"),
+                                       ("serve:9876,serve:9877", "one serve")])
+def test_bad_hub_modes_say_what_is_wrong(mode, why):
+    with pytest.raises(rv.ViewerModeError, match=why):
+        rv.parse_mode(mode)
+
+
+def test_modes_parse_into_sinks():
+    assert rv.parse_mode("off") == []
+    assert rv.parse_mode("connect") == [("connect", "rerun+http://127.0.0.1:9876/proxy")]
+    assert rv.parse_mode("serve") == [("serve", "9876")]
+    assert rv.parse_mode("save:out/a.rrd, connect:rerun+http://10.0.0.5:9876/proxy") == [
+        ("save", "out/a.rrd"), ("connect", "rerun+http://10.0.0.5:9876/proxy")]
+    assert rv.save_path("connect,save:x.rrd") == "x.rrd"
+    with pytest.raises(ValueError, match="agent.rerun: "):
+        rv.check_mode("bogus", "agent.rerun")
 
 
 def test_off_does_nothing():
@@ -95,3 +105,88 @@ def test_a_live_agent_records_its_detections_and_decisions(tmp_path):
     texts = [val[0] for _, k, val in data[rv.events("va1")] if k == "TextLog:text"]
     assert any("granted control of r1" in x for x in texts), texts
     assert rv.heading("va1") in data
+
+
+LEASE_LINE = re.compile(r"lease r1: holder (\S+) epoch (\d+) \((\w+)\)$")
+
+
+def _place(site, x, y, yaw=0.0):
+    for _ in range(2):  # the first put can race the world's subscriber
+        site.place(x, y, yaw)
+        time.sleep(0.2)
+
+
+@pytest.mark.timeout(150)
+def test_the_whole_system_forms_one_recording_that_matches_the_bridges_lease_log(tmp_path):
+    """World, bridge and two agents each save their part of one recording; read back, the files
+    hold every entity of the layout, the image stream runs at its reduced rate, and the driving
+    agent's lane is exactly the bridge's lease log, in step with the agents' own grant events."""
+    rdir = tmp_path / "rerun"
+    world = load_world(ROOT / "tests" / "data" / "world_two.toml")
+    only = {"va1": (-1.0, 0.5), "va2": (8.0, 1.0)}
+    for va, (x, y) in only.items():
+        other = next(c for c in world.cameras if c.id != va)
+        assert camera_view(world.camera(va), x, y, 0.0)[0] and not camera_view(other, x, y, 0.0)[0]
+    with Site(tmp_path, time_scale=4.0, rerun_dir=rdir, rerun_id="sys-test") as site:
+        site.start_world(ROOT / "tests" / "data" / "world_two.toml")
+        site.start_bridge()
+        assert site.wait(lambda o: "odvs/alive/sim" in o.alive and "odvs/alive/bridge/r1" in o.alive, 30, "up")
+        _place(site, 2.75, 0.0)  # both views: the agents find their gate
+        for i, va in enumerate(("va1", "va2")):
+            site.start_agent(va, policy=ROOT / "docs" / "first_agent_best.npz", seed=i + 3)
+        assert site.wait(lambda o: o.leases and o.leases[-1][1].holder in ("va1", "va2") and
+                         all(a in o.status and o.status[a].frames > 60 for a in ("va1", "va2")), 60, "one drives")
+        first = site.obs.leases[-1][1].holder
+        second = "va2" if first == "va1" else "va1"
+        assert site.wait(lambda o: o.status[first].episodes >= 2, 40, f"{first} ends two episodes")
+        _place(site, *only[second])  # only the other agent sees it now: the first lets go, the other claims
+        assert site.wait(lambda o: o.leases[-1][1].holder == second, 40, f"{second} drives")
+        time.sleep(2.0)
+        codes = site.close()
+    assert all(c == 0 for c in codes.values()), codes
+    files = {p.stem: p for p in rdir.glob("*.rrd")}
+    assert set(files) == {"world", "bridge", "agent-va1", "agent-va2"}
+    from rerun.chunk import RrdReader
+    for p in files.values():
+        ids = {(e.application_id, e.recording_id) for e in RrdReader(str(p)).recordings()}
+        assert ids == {(rv.APP_ID, "sys-test")}, (p, ids)  # one recording across processes
+    data = rv.read_rrd(*files.values())
+
+    # the world's map: static geometry once, the robot at 5 Hz of simulated time
+    for name in ("cameras", "views", "tripods"):
+        rows = rv.values(data, rv.world(name), "Points2D:positions" if name != "views" else "LineStrips2D:strips")
+        assert len(rows) == 1 and rows[0].sim is None, name
+    robot = rv.values(data, rv.world("robot/r1"), "Points2D:positions")
+    gaps = [b.sim - a.sim for a, b in zip(robot, robot[1:])]
+    assert len(robot) > 50 and abs(statistics.median(gaps) - 0.2) < 0.03
+
+    for va in ("va1", "va2"):
+        images = rv.values(data, rv.image(va), "EncodedImage:blob")
+        dets = rv.values(data, rv.detection(va), "Points2D:positions")
+        assert len(images) > 10 and len(dets) > 50
+        assert bytes(images[0].value[0][:2]) == b"\xff\xd8"  # JPEG
+        assert abs(statistics.median(b.sim - a.sim for a, b in zip(images, images[1:])) - 0.5) < 0.06  # 1 in 5
+        assert len(rv.values(data, rv.ring(va), "LineStrips2D:strips")) == 1
+        assert rv.values(data, rv.heading(va), "Arrows2D:vectors")
+        assert rv.values(data, rv.track(va), "LineStrips2D:strips")
+        assert rv.values(data, rv.gates(va), "Points2D:labels")[-1].value == [f"gate to {'va2' if va == 'va1' else 'va1'}"]
+        texts = [r.value[0] for r in rv.values(data, rv.events(va), "TextLog:text")]
+        assert any(f"{va}: granted control of r1" in t for t in texts), texts
+    for name in rv.LEARNING_SERIES:
+        assert rv.values(data, rv.learning(first, name), "Scalars:scalars"), name
+    assert rv.values(data, rv.policy(first), "Arrows2D:vectors")
+
+    # who drives: the bridge's lane is its lease log, holder by holder
+    lane = [r.value[0] for r in sorted(rv.values(data, rv.driver("r1"), "StateChange:state"), key=lambda r: r.wall)]
+    log_holders = [mt.group(1) for line in (tmp_path / "logs" / "bridge.log").read_text().splitlines()
+                   if (mt := LEASE_LINE.search(line))]
+    assert [h if h != "none" else "-" for h in log_holders] == lane
+    assert lane[0] == "-" and first in lane and lane[-1] in (second, "-")
+    assert lane.index(first) < len(lane) - 1 - lane[::-1].index(second)
+    # ... and in step with the agents' own events on the shared wall timeline
+    lane_rows = sorted(rv.values(data, rv.driver("r1"), "StateChange:state"), key=lambda r: r.wall)
+    for va in ("va1", "va2"):
+        grants = [r.wall for r in rv.values(data, rv.events(va), "TextLog:text") if "granted control" in r.value[0]]
+        changes = [r.wall for r in lane_rows if r.value[0] == va]
+        for g in grants:
+            assert min(abs(g - c) for c in changes) < 0.5

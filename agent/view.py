@@ -1,0 +1,169 @@
+"""What a Vision Agent shows in the shared Rerun recording (entity paths from ``protocol.recording``).
+
+In its camera's image space (pixels): the JPEG frame every ``image_every``-th frame, the ring and
+zone circles (static), the detection with its heading, the robot's recent track, the current target,
+the gates found so far, and the greedy policy for the current target (``policy_field``). Beside it:
+learning curves per episode and the agent's events (``VisionAgent._event``).
+
+``AgentView`` is called from the frame loop *after* the command has been sent, so logging never
+delays a command; when the viewer is off, ``AgentView`` is never built (``VisionAgent`` keeps None).
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol import messages as m
+from protocol import recording as rv
+
+from .config import LearningConfig
+from .online import observe_image
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    """How much an agent logs when its viewer is on [ours]: enough to see, cheap enough to keep
+    the control loop within 5% (BENCHMARKS.md, "Rerun overhead")."""
+
+    image_every: int = 5  # log every n-th camera frame as a JPEG (2 Hz at 10 fps)
+    jpeg_quality: int = 70
+    path_points: int = 150  # detections kept in the drawn track (15 s at 10 fps)
+    policy_period_s: float = 5.0  # at most one greedy-policy picture per this many simulated seconds
+    policy_step_px: int = 32  # grid spacing of the policy picture
+
+    def __post_init__(self) -> None:
+        for key in ("image_every", "path_points", "policy_step_px"):
+            if not (isinstance(getattr(self, key), int) and getattr(self, key) >= 1):
+                raise ValueError(f"view.{key}: must be an int >= 1, got {getattr(self, key)!r}")
+        if not (isinstance(self.jpeg_quality, int) and 1 <= self.jpeg_quality <= 100):
+            raise ValueError(f"view.jpeg_quality: must be an int in [1, 100], got {self.jpeg_quality!r}")
+        if not self.policy_period_s > 0:
+            raise ValueError(f"view.policy_period_s: must be > 0, got {self.policy_period_s!r}")
+
+
+def ring_strips(lcfg: LearningConfig, cx: float, cy: float, n: int = 96) -> list[list[list[float]]]:
+    """The rim, the blind disc and every zone edge as closed circles in the image."""
+    a = np.linspace(0.0, 2.0 * math.pi, n + 1)
+    return [np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a)]).tolist() for r in lcfg.state.zone_edges_px]
+
+
+def _jog_colour(w: float, w_max: float) -> tuple[int, int, int]:
+    """White for straight on, red for w > 0, blue for w < 0 (full colour at |w| = w_max)."""
+    f = max(-1.0, min(1.0, w / w_max)) if w_max > 0 else 0.0
+    if f >= 0:
+        return 255, int(255 * (1 - f)), int(255 * (1 - f))
+    return int(255 * (1 + f)), int(255 * (1 + f)), 255
+
+
+def policy_field(q: np.ndarray, lcfg: LearningConfig, tu: float, tv: float, heading: float,
+                 cx: float = 320.0, cy: float = 240.0, step_px: int = 32, length_px: float = 22.0):
+    """The greedy action at grid points of the image, for target (tu, tv) and a robot facing
+    ``heading`` (image radians) everywhere: one arrow per point with a row in the table that has
+    been learned (not all zeros), along the heading, its length proportional to the action's speed
+    v, its colour the jog w (``_jog_colour``). Returns (origins, vectors, colours) as lists."""
+    st, acts = lcfg.state, lcfg.actions
+    v_max = max(acts.v_mps)
+    w_max = math.radians(max(abs(w) for w in acts.w_deg_s))
+    hx, hy = math.cos(heading), math.sin(heading)
+    origins, vectors, colours = [], [], []
+    half = step_px / 2.0
+    for v in np.arange(cy - st.r_rim_px + half, cy + st.r_rim_px, step_px):
+        for u in np.arange(cx - st.r_rim_px + half, cx + st.r_rim_px, step_px):
+            obs = observe_image(st, float(u), float(v), heading, tu, tv, cx, cy)
+            if obs.state >= st.lost_index or obs.d <= st.d_edges_px[0]:
+                continue
+            row = q[obs.state]
+            if not row.any():
+                continue
+            a = int(np.argmax(row))
+            speed, w = acts.pair(a)
+            k = length_px * speed / v_max
+            origins.append([float(u), float(v)])
+            vectors.append([k * hx, k * hy])
+            colours.append(_jog_colour(w, w_max))
+    return origins, vectors, colours
+
+
+class AgentView:
+    def __init__(self, viewer: rv.Viewer, me: str, lcfg: LearningConfig, cx: float, cy: float,
+                 cfg: ViewConfig | None = None) -> None:
+        self.v = viewer
+        self.me = me
+        self.lcfg = lcfg
+        self.cx, self.cy = cx, cy
+        self.cfg = cfg or ViewConfig()
+        self.track: deque = deque(maxlen=self.cfg.path_points)
+        self.frames = 0
+        self._gates: tuple = ()
+        self._target: tuple | None = None
+        self._policy_t = -math.inf
+        self.static()
+
+    def static(self) -> None:
+        strips = ring_strips(self.lcfg, self.cx, self.cy)
+        colours = [rv.COLOURS["zone"]] * (len(strips) - 1) + [rv.COLOURS["ring"]]
+        self.v.strips(rv.ring(self.me), strips, colours=colours, radius=0.6, static=True)
+        names = {rv.learning(self.me, s): f"{self.me} {s}" for s in rv.LEARNING_SERIES}
+        self.v.series_names(names)
+
+    def frame(self, image: np.ndarray, det: m.Detection) -> None:
+        """Per camera frame (after the command went out): image at a reduced rate, the sighting."""
+        v = self.v
+        v.time(det.t)
+        self.frames += 1
+        if self.frames % self.cfg.image_every == 1 or self.cfg.image_every == 1:
+            import cv2
+
+            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
+            if ok:
+                v.jpeg(rv.image(self.me), buf.tobytes())
+        if det.seen:
+            v.point(rv.detection(self.me), det.u, det.v, radius=5.0, colour=rv.COLOURS["robot"])
+            v.arrow(rv.heading(self.me), det.u, det.v, 24.0 * math.cos(det.heading), 24.0 * math.sin(det.heading),
+                    colour=rv.COLOURS["robot"])
+            self.track.append([det.u, det.v])
+            if len(self.track) >= 2 and self.frames % self.cfg.image_every == 1:
+                v.strips(rv.track(self.me), [list(self.track)], colours=[rv.COLOURS["path"]], radius=0.8)
+
+    def target(self, kind: str | None, tu: float = 0.0, tv: float = 0.0) -> None:
+        """The current target, or none (kind None) when no episode runs."""
+        new = None if kind is None else (kind, round(tu, 1), round(tv, 1))
+        if new == self._target:
+            return
+        self._target = new
+        if kind is None:
+            self.v.clear(rv.target(self.me))
+        else:
+            self.v.point(rv.target(self.me), tu, tv, radius=7.0, colour=rv.COLOURS["target"], label=kind)
+
+    def gates(self, report: m.GateReport) -> None:
+        gates = tuple((g.peer, round(g.u), round(g.v)) for g in report.gates)
+        if gates == self._gates:
+            return
+        self._gates = gates
+        if gates:
+            self.v.points(rv.gates(self.me), [[g.u, g.v] for g in report.gates], radii=[8.0] * len(gates),
+                          colours=[rv.COLOURS["gate"]] * len(gates), labels=[f"gate to {g.peer}" for g in report.gates])
+        else:
+            self.v.clear(rv.gates(self.me))
+
+    def policy(self, q: np.ndarray, tu: float, tv: float, heading: float, now: float) -> None:
+        """The greedy policy for this target, at most once per ``policy_period_s``."""
+        if now - self._policy_t < self.cfg.policy_period_s:
+            return
+        self._policy_t = now
+        origins, vectors, colours = policy_field(q, self.lcfg, tu, tv, heading, self.cx, self.cy,
+                                                 self.cfg.policy_step_px)
+        if origins:
+            self.v.arrows(rv.policy(self.me), origins, vectors, colours=colours)
+        else:
+            self.v.clear(rv.policy(self.me))
+
+    def episode(self, episodes: int, ret: float, success_rate: float, epsilon: float, mission: int,
+                td: float) -> None:
+        for name, value in (("episodes", episodes), ("return", ret), ("success_rate", success_rate),
+                            ("epsilon", epsilon), ("mission", mission), ("td_error", td)):
+            self.v.scalar(rv.learning(self.me, name), value)

@@ -1,0 +1,39 @@
+"""``odvs-agent status``'s table: every column a user needs, and hints that say what to do."""
+from __future__ import annotations
+
+from agent.live_cli import format_status
+
+
+def _agent(**kw):
+    s = {"agent": "va1", "robot": "r1", "t_wall": 1000.0, "mode": "practice", "sees_robot": True, "holder": True,
+         "epoch": 3, "policy_id": "sha256:0123456789abcdef0123", "policy_version": 4, "policy_origin": "file:x.npz",
+         "episodes": 25, "success_window": 0.8, "mission": -1, "frames": 1200, "frames_dropped": 7, "detect_ms": 0.31,
+         "peers": 2, "gates": 1, "rejected": 0, "adopted_after_s": -1.0, "goal_id": None}
+    s.update(kw)
+    return s
+
+
+def test_status_table_has_one_row_per_agent_and_the_lease():
+    data = {"alive": ["odvs/alive/va/va1", "odvs/alive/bridge/r1"],
+            "agents": {"va1": _agent(), "va2": _agent(agent="va2", holder=False, episodes=0, frames_dropped=0)},
+            "leases": {"r1": {"holder": "va1", "epoch": 3, "estop": False, "fenced": 2, "accepted": 900, "stale": 1}}}
+    text = format_status(data, now=1000.5)
+    lines = text.splitlines()
+    assert lines[0] == "robot r1: driven by va1 (epoch 3); commands accepted 900, fenced 2, stale 1"
+    assert lines[1].split() == ["agent", "mode", "sees", "drives", "policy", "ver", "episodes", "success", "peers",
+                                "gates", "detect", "frames", "dropped", "rejected"]
+    assert lines[2].split() == ["va1", "practice", "yes", "yes", "sha256:0123456789ab", "4", "25", "80.0%", "2", "1",
+                                "0.31ms", "1200", "7", "0"]
+    assert lines[3].split()[:8] == ["va2", "practice", "yes", "no", "sha256:0123456789ab", "4", "0", "-"]
+    assert lines[-1] == "also alive: odvs/alive/bridge/r1"
+
+
+def test_status_hints_say_what_to_look_at():
+    data = {"alive": [], "agents": {"va1": _agent(rejected=12, t_wall=900.0), "va2": _agent(agent="va2", mode="starting")},
+            "leases": {}}
+    text = format_status(data, now=1000.0)
+    assert "va1 refused 12 messages or records: its log names each kind" in text
+    assert "va1's last report is 100 s old" in text
+    assert "va2 is still starting" in text
+    empty = format_status({"alive": [], "agents": {}, "leases": {}})
+    assert "no agent reported; is anything running at the --connect endpoint?" in empty

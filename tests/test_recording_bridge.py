@@ -1,0 +1,325 @@
+"""The robot bridge in the shared Rerun recording: its driver lane (``/robots/<r>/driver``) follows
+the holders of the LeaseStates it publishes and the lines of its lease log, its events name the
+grants, hand-offs, releases, e-stops, watchdog stops and dropped commands (rate-limited), its command
+series is the velocity given to the driver, and off costs nothing (rerun is never imported).
+
+The bridge runs as ``run_bridge`` in a thread with ``--rerun save:...``; this test's own Zenoh session
+plays the agents. Everything is on 127.0.0.1 with free ports; every loop is bounded; every session
+is closed and the bridge thread joined.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import re
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+from protocol import keys
+from protocol import recording as rv
+from protocol.messages import Command, EStop, LeaseReply, LeaseRequest, LeaseState, decode, encode
+from protocol.session import SessionConfig, free_port, open_session, wait_for_peers
+from robot_bridge.config import BridgeConfig
+from robot_bridge.node import run_bridge
+
+REPO = Path(__file__).resolve().parents[1]
+ROBOT = "r1"
+PERIOD_S = 0.05
+LEASE_LINE = re.compile(rf"^lease {ROBOT}: holder (\S+) epoch (\d+) \((\w+)\)$")
+
+
+def wait_until(pred, timeout_s: float, step_s: float = 0.01):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(step_s)
+    return pred()
+
+
+def read_rrd(path) -> dict:
+    """{entity path: [(wall ns, component, value), ...]} in the order logged (row ids)."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    rows = defaultdict(list)
+    reader = RrdReader(str(path))
+    for entry in reader.recordings():
+        for ch in reader.stream(store=entry).to_chunks():
+            batch = ch.to_record_batch()
+            if rv.WALL_TIMELINE in batch.schema.names:  # ns timestamps: as ints (no pandas here)
+                i = batch.schema.get_field_index(rv.WALL_TIMELINE)
+                batch = batch.set_column(i, rv.WALL_TIMELINE, batch.column(i).cast(pa.int64()))
+            for row in batch.to_pylist():
+                for k, v in row.items():
+                    if k != "rerun.controls.RowId" and k not in ch.timeline_names:
+                        rows[ch.entity_path].append((row["rerun.controls.RowId"], row.get(rv.WALL_TIMELINE), k, v))
+    return {path: [(t, k, v) for _, t, k, v in sorted(items, key=lambda x: x[0])] for path, items in rows.items()}
+
+
+def component(data: dict, path: str, name: str) -> list:
+    return [(t, v) for t, k, v in data.get(path, []) if k == name]
+
+
+def distinct(seq: list) -> list:
+    """Consecutive repeats collapsed: the sequence of changes."""
+    return [x for i, x in enumerate(seq) if i == 0 or x != seq[i - 1]]
+
+
+@contextlib.contextmanager
+def bridge_in_thread(tmp_path: Path, rerun: str, cfg: BridgeConfig):
+    """``run_bridge`` in a thread on a free loopback port; yields its endpoint; stops and joins it."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    stop, ready = threading.Event(), threading.Event()
+    result: dict = {}
+
+    def main() -> None:
+        try:
+            result["summary"] = run_bridge(cfg, SessionConfig(listen=(endpoint,)), state_dir=tmp_path / "state",
+                                           stop_event=stop, on_ready=lambda info: ready.set(),
+                                           rerun=rerun, rerun_id="test-bridge")
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            result["error"] = exc
+            ready.set()
+
+    thread = threading.Thread(target=main, name="bridge", daemon=True)
+    thread.start()
+    try:
+        assert ready.wait(20.0) and "error" not in result, result
+        yield endpoint
+    finally:
+        stop.set()
+        thread.join(20.0)
+    assert not thread.is_alive(), "the bridge thread did not stop"
+    assert "error" not in result, result
+
+
+class Agents:
+    """This test's session: agents' tokens, lease requests and commands; the LeaseStates heard."""
+
+    def __init__(self, bridge_endpoint: str) -> None:
+        self.session = open_session(SessionConfig(listen=(f"tcp/127.0.0.1:{free_port()}",),
+                                                  connect=(bridge_endpoint,)))
+        self.states: list[LeaseState] = []
+        self.tokens: dict[str, object] = {}
+        self.seq: dict[str, int] = {}
+        self._sub = self.session.declare_subscriber(
+            keys.lease(ROBOT), lambda s: self.states.append(decode(LeaseState, s.payload.to_bytes())))
+        assert wait_for_peers(self.session, 1, 5.0), "the bridge's session was not reached"
+        assert wait_until(lambda: self.states, 3.0), "no LeaseState heard"
+
+    def close(self) -> None:
+        self.tokens.clear()
+        self._sub.undeclare()
+        self.session.close()
+
+    def join(self, agent: str) -> None:
+        self.tokens[agent] = self.session.liveliness().declare_token(keys.alive_agent(agent))
+
+    def leave(self, agent: str) -> None:
+        self.tokens.pop(agent).undeclare()
+
+    def request(self, agent: str, op: str, epoch: int = 0, successor: str | None = None) -> LeaseReply:
+        body = encode(LeaseRequest(robot=ROBOT, agent=agent, op=op, epoch=epoch, successor=successor))
+        replies = list(self.session.get(keys.lease_request(ROBOT), payload=body, timeout=3.0))
+        assert len(replies) == 1 and replies[0].ok is not None, f"{op}: replies {replies!r}"
+        return decode(LeaseReply, replies[0].ok.payload.to_bytes())
+
+    def claim(self, agent: str, timeout_s: float = 3.0) -> LeaseReply:
+        """Claim, retrying only while the bridge has not yet seen this agent's token."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            r = self.request(agent, "claim")
+            if r.ok or "liveliness" not in r.reason or time.monotonic() > deadline:
+                return r
+            time.sleep(0.02)
+
+    def command(self, agent: str, epoch: int, v: float, w: float) -> None:
+        self.seq[agent] = self.seq.get(agent, 0) + 1
+        now = time.time()
+        self.session.put(keys.command(ROBOT), encode(Command(robot=ROBOT, agent=agent, epoch=epoch,
+                                                             seq=self.seq[agent], v=v, w=w, t_wall=now,
+                                                             rx_wall=now)))
+
+    def drive(self, agent: str, epoch: int, v: float, w: float, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.command(agent, epoch, v, w)
+            time.sleep(PERIOD_S)
+
+    def heard(self, pred, timeout_s: float = 3.0) -> LeaseState | None:
+        """The first LeaseState heard from now on that satisfies pred."""
+        n = len(self.states)
+        return wait_until(lambda: next((m for m in self.states[n:] if pred(m)), None), timeout_s)
+
+
+def lease_log(caplog) -> list[tuple[str, int, str]]:
+    out = []
+    for rec in caplog.records:
+        m = LEASE_LINE.match(rec.getMessage()) if rec.name == "odvs.bridge" else None
+        if m:
+            out.append((m.group(1), int(m.group(2)), m.group(3)))
+    return out
+
+
+def driver_lane(data: dict) -> list[str]:
+    return [v[0] for _, v in component(data, rv.driver(ROBOT), "StateChange:state")]
+
+
+def events(data: dict, with_time: bool = False) -> list[tuple]:
+    """[(text, level)] or [(wall seconds, text, level)] of the robot's events."""
+    texts = component(data, rv.robot_events(ROBOT), "TextLog:text")
+    levels = component(data, rv.robot_events(ROBOT), "TextLog:level")
+    assert len(texts) == len(levels)
+    if with_time:
+        return [(t / 1e9, x[0], lv[0]) for (t, x), (_, lv) in zip(texts, levels)]
+    return [(x[0], lv[0]) for (_, x), (_, lv) in zip(texts, levels)]
+
+
+# --- tests --------------------------------------------------------------------------------------------------
+@pytest.mark.timeout(90)
+def test_driver_lane_events_and_commands_follow_what_the_bridge_publishes(tmp_path, caplog):
+    caplog.set_level(logging.INFO, logger="odvs.bridge")
+    rrd = tmp_path / "bridge.rrd"
+    cfg = BridgeConfig(robot=ROBOT, lease_s=3.0)  # the lease outlives the watchdog pause below by far
+    with bridge_in_thread(tmp_path, f"save:{rrd}", cfg) as endpoint:
+        agents = Agents(endpoint)
+        try:
+            agents.join("va1")
+            agents.join("va2")
+            r1 = agents.claim("va1")
+            assert r1.ok, r1
+            n_fenced, end = 0, time.monotonic() + 1.3
+            while time.monotonic() < end:  # va1 drives; va2, not the holder, is fenced all along
+                agents.command("va1", r1.epoch, 0.2, 0.4)
+                agents.command("va2", r1.epoch, -0.5, 0.0)
+                n_fenced += 1
+                time.sleep(PERIOD_S)
+            # all judged before the hand-off (a query may overtake puts: they take other threads)
+            assert agents.heard(lambda m: m.fenced >= n_fenced), "the fenced commands were not all counted"
+            h = agents.request("va1", "handoff", r1.epoch, successor="va2")
+            assert h.ok and h.holder == "va2", h
+            agents.drive("va2", h.epoch, 0.1, 0.0, 0.3)
+            time.sleep(cfg.watchdog_s + 0.3)  # silent past the watchdog, well within the lease
+            assert agents.request("va2", "release", h.epoch).ok
+            assert agents.heard(lambda m: m.cause == "heartbeat" and m.holder is None), "no heartbeat after release"
+            states = list(agents.states)
+        finally:
+            agents.close()
+    data = read_rrd(rrd)
+
+    # the driver lane is the sequence of holders published, and the lease log says the same
+    published = distinct(["-" if m.holder is None else m.holder for m in states])
+    assert published == ["-", "va1", "va2", "-"]
+    assert driver_lane(data) == published
+    assert lease_log(caplog) == [("none", 0, "start"), ("va1", r1.epoch, "claim"), ("va2", h.epoch, "handoff"),
+                                 ("none", h.epoch, "release")]
+
+    ev = events(data)
+    texts = [t for t, _ in ev]
+    assert f"granted {ROBOT} to va1 (epoch {r1.epoch})" in texts
+    assert f"hand-off of {ROBOT}: va1 -> va2 (epoch {h.epoch})" in texts
+    assert f"va2 released {ROBOT} (epoch {h.epoch})" in texts
+    assert any(t.startswith("watchdog: ") and lv == "WARN" for t, lv in ev), texts
+    fenced = [(t, x) for t, x, lv in events(data, with_time=True) if x.startswith("fenced: ") and lv == "WARN"]
+    assert 2 <= len(fenced) <= 3, fenced  # 1.3 s of drops: a line at once, one a second later, the rest
+    assert all(b - a >= 0.9 for (a, _), (b, _) in zip(fenced, fenced[1:])), fenced  # at most one a second
+    assert all(f"from va2 epoch {r1.epoch}" in x and f"(holder va1, epoch {r1.epoch})" in x for _, x in fenced)
+    reported = sum(1 + int(m.group(1)) if (m := re.search(r"\(\+(\d+) suppressed\)", x)) else 1 for _, x in fenced)
+    assert reported == states[-1].fenced == n_fenced  # every dropped command counted, none lost at exit
+
+    # the command series: the velocity given to the driver, from rest to the commands and back to rest
+    v = [(t, x[0]) for t, x in component(data, rv.command(ROBOT, "v"), "Scalars:scalars")]
+    w = [x[0] for _, x in component(data, rv.command(ROBOT, "w"), "Scalars:scalars")]
+    assert len(v) == len(w) >= 4
+    assert v[0][1] == 0.0 and v[-1][1] == 0.0 and w[-1] == 0.0
+    assert any(x == pytest.approx(0.2) for _, x in v) and any(x == pytest.approx(0.4) for x in w)
+    gaps = [(b - a) / 1e9 for (a, _), (b, _) in zip(v[:-1], v[1:-1])]  # the final zero is forced at exit
+    assert min(gaps) > 0.07, gaps  # at most 10 a second, though the ramps change it every 0.05 s tick
+
+
+@pytest.mark.timeout(90)
+def test_estop_and_holder_left_change_the_driver_lane_like_the_lease_log(tmp_path, caplog):
+    caplog.set_level(logging.INFO, logger="odvs.bridge")
+    rrd = tmp_path / "bridge.rrd"
+    with bridge_in_thread(tmp_path, f"save:{rrd}", BridgeConfig(robot=ROBOT)) as endpoint:
+        agents = Agents(endpoint)
+        try:
+            agents.join("va1")
+            agents.join("va2")
+            r1 = agents.claim("va1")
+            assert r1.ok, r1
+            for engage in (True, False):
+                msg = encode(EStop(robot=ROBOT, engage=engage, by="tester", reason="drill" if engage else ""))
+                cause = "estop" if engage else "reset"
+                heard = None
+                for _ in range(10):  # repeated until confirmed, as odvs-bridge estop does
+                    agents.session.put(keys.estop(ROBOT), msg)
+                    heard = agents.heard(lambda m: m.cause == cause, 0.3)
+                    if heard:
+                        break
+                assert heard is not None, f"no {cause} confirmed"
+            r2 = agents.claim("va2")
+            assert r2.ok and r2.epoch > r1.epoch, r2
+            agents.leave("va2")
+            assert agents.heard(lambda m: m.cause == "holder_left"), "no holder_left"
+            assert agents.heard(lambda m: m.cause == "heartbeat"), "no heartbeat after holder_left"
+            states = list(agents.states)
+        finally:
+            agents.close()
+    data = read_rrd(rrd)
+    published = distinct(["-" if m.holder is None else m.holder for m in states])
+    assert published == ["-", "va1", "-", "va2", "-"]
+    assert driver_lane(data) == published
+    log_lines = lease_log(caplog)
+    assert [("-" if h == "none" else h) for h, _, _ in log_lines] == published
+    assert [c for _, _, c in log_lines] == ["start", "claim", "estop", "claim", "holder_left"]
+    ev = events(data)
+    assert (f"E-STOP latched by tester: drill (holder was va1, epoch {r1.epoch})", "WARN") in ev
+    assert (f"e-stop cleared by tester: {ROBOT} is free, an agent must claim (epoch {r1.epoch})", "WARN") in ev
+    assert sum(1 for t, _ in ev if t.startswith("E-STOP latched")) == 1  # repeats of the engage add nothing
+    assert (f"va2 left (its liveliness token is gone): lease revoked (epoch {r2.epoch})", "INFO") in ev
+
+
+def test_a_bad_rerun_mode_is_refused_naming_the_option():
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    for mode in ("bogus", "save:", "serve:x"):
+        out = subprocess.run([sys.executable, "-m", "robot_bridge.cli", "run", "--listen",
+                              f"tcp/127.0.0.1:{free_port()}", "--rerun", mode], cwd=REPO, env=env,
+                             capture_output=True, text=True, timeout=30)
+        assert out.returncode == 2, (mode, out.stderr)
+        assert "--rerun" in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+@pytest.mark.timeout(60)
+def test_off_never_imports_rerun():
+    """The whole ``odvs-bridge run`` path with the default --rerun (off), SIGTERM once it runs."""
+    script = textwrap.dedent(f"""
+        import os, signal, sys, threading, time
+        from robot_bridge import cli
+
+        def stop_when_running():
+            deadline = time.monotonic() + 30
+            while signal.getsignal(signal.SIGTERM) is signal.SIG_DFL and time.monotonic() < deadline:
+                time.sleep(0.02)
+            time.sleep(0.5)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+        threading.Thread(target=stop_when_running, daemon=True).start()
+        rc = cli.main(["run", "--listen", "tcp/127.0.0.1:{free_port()}"])
+        print("rc", rc, "rerun imported", "rerun" in sys.modules, flush=True)
+    """)
+    out = subprocess.run([sys.executable, "-c", script], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+                         capture_output=True, text=True, timeout=45)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "rc 0 rerun imported False", out.stdout
+    assert f"lease {ROBOT}: holder none epoch 0 (start)" in out.stderr  # the lease log is there without rerun
