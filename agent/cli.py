@@ -215,9 +215,10 @@ def cmd_train(args) -> int:
         rec = _record(tr.q, cfg, episodes=tr.episodes, episodes_total=prior + tr.episodes,
                       success=ev.success_rate, tests=ev.tests, seed=args.seed, parent=parent, lineage=lineage)
         _save(args.out, rec, data, lines)
-    from .offline_view import log_training
-    _rerun_log(args, data, lines, lambda v: log_training(v, _run_name(args, cfg), tr, missions=missions.points,
-                                                         evaluation=ev))
+    from .offline_view import log_training, training_blueprint
+    run = _run_name(args, cfg)
+    _rerun_log(args, data, lines, lambda v: (log_training(v, run, tr, missions=missions.points, evaluation=ev),
+                                             v.send_blueprint(training_blueprint(run))))
     _emit(args, data, lines)
     return 0
 
@@ -283,9 +284,10 @@ def cmd_transfer(args) -> int:
                       lineage=(src.lineage + (src.policy_id,)) if copied else (),
                       notes={"adopted": res.adoption.choice, "scenario": args.scenario or ""})
         _save(args.out, rec, data, lines)
-    from .offline_view import log_training
-    _rerun_log(args, data, lines, lambda v: log_training(v, _run_name(args, cfg, "transfer-"), tr,
-                                                         missions=missions.points, evaluation=ev))
+    from .offline_view import log_training, training_blueprint
+    run = _run_name(args, cfg, "transfer-")
+    _rerun_log(args, data, lines, lambda v: (log_training(v, run, tr, missions=missions.points, evaluation=ev),
+                                             v.send_blueprint(training_blueprint(run))))
     _emit(args, data, lines)
     return 0
 

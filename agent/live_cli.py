@@ -6,6 +6,7 @@
     odvs-agent policy list            the policy records the agents hold
     odvs-agent policy pull ORIGIN     fetch one record into a policy file
     odvs-agent goal --agent VA U V    send the robot to pixel (U, V) of VA's image
+    odvs-agent hub                    a Rerun hub for live viewing (processes send to it, viewers open it)
 """
 from __future__ import annotations
 
@@ -313,6 +314,48 @@ def cmd_goal(args) -> int:
     return 0 if result.get("state") == "reached" else 1
 
 
+# --- hub -----------------------------------------------------------------------------------------
+def cmd_hub(args) -> int:
+    """A Rerun hub for a site: every process sends to it (``--rerun connect:URL``), viewers open it."""
+    from protocol.rerun_hub import Hub, HubError
+
+    hub = Hub(port=args.port, web_port=args.web_port, bind=args.bind, host=args.host, cors=tuple(args.cors or ()),
+              memory_limit=args.memory_limit)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        hub.start()
+    except HubError as exc:
+        print(f"odvs-agent hub: {exc}", file=sys.stderr)
+        return 1
+    urls = hub.urls()
+    layout = None
+    if args.agents:  # the site's layout, sent into the recording once (no world sends it on a real site)
+        from protocol import recording as rv
+        layout = rv.Viewer(f"connect:{hub.grpc_url}", args.rerun_id, "hub")
+        layout.blueprint([a for a in args.agents.split(",") if a], [r for r in args.robots.split(",") if r],
+                         world=args.world)
+        layout.flush()
+    if args.json:
+        print(json.dumps(urls, sort_keys=True), flush=True)
+    else:
+        print(f"rerun hub on {args.bind}:{hub.port} (gRPC) and :{hub.web_port} (web viewer); Ctrl-C stops it\n"
+              f"  processes send with: --rerun connect:{urls['grpc']}\n"
+              f"  native viewer:       {urls['native']}\n"
+              f"  browser:             {urls['web']}", flush=True)
+    try:
+        while not stop.wait(0.5):
+            if hub.proc is None or hub.proc.poll() is not None:
+                print("odvs-agent hub: the rerun hub exited", file=sys.stderr)
+                return 1
+    finally:
+        if layout is not None:
+            layout.close()
+        hub.stop()
+    return 0
+
+
 def add_live_commands(sub) -> None:
     r = sub.add_parser("run", help="run one Vision Agent process (one per camera machine)")
     r.add_argument("--id", help="this agent's id (default va1; also its camera's id)")
@@ -369,4 +412,19 @@ def add_live_commands(sub) -> None:
     add_zenoh_options(g)
     g.add_argument("--json", action="store_true")
     g.set_defaults(func=cmd_goal)
+
+    h = sub.add_parser("hub", help="a Rerun hub for live viewing: processes send to it, viewers open it")
+    h.add_argument("--port", type=int, default=9876, help="gRPC port the processes send to (default 9876)")
+    h.add_argument("--web-port", type=int, help="the web viewer's port (default 9090 beside 9876, else port + 1)")
+    h.add_argument("--bind", default="0.0.0.0", help="address to listen on (default 0.0.0.0: other machines too)")
+    h.add_argument("--host", help="this machine's name or address as the viewers reach it (for the printed URLs)")
+    h.add_argument("--cors", action="append", metavar="ORIGIN",
+                   help="another origin the web page may be served from (e.g. http://hub.lab:9090; repeatable)")
+    h.add_argument("--memory-limit", default="1GiB", help="what the hub buffers for late viewers (default 1GiB)")
+    h.add_argument("--agents", metavar="VA,VA,...", help="send the default layout for these agents")
+    h.add_argument("--robots", default="r1", metavar="R,R,...", help="... and these robots (default r1)")
+    h.add_argument("--world", action="store_true", help="... with the simulated world's map")
+    h.add_argument("--rerun-id", default="odvs", metavar="ID", help="the recording id the processes use (default odvs)")
+    h.add_argument("--json", action="store_true", help="print the URLs as one JSON object")
+    h.set_defaults(func=cmd_hub)
 

@@ -37,7 +37,7 @@ from .camera_source import Captured, ZenohCameraSource
 from .perception import Detector
 from .policy_file import PolicyFileError, load_policy
 from .policy_store import PolicyStore, candidate_order, load_own, save_own
-from .view import AgentView
+from .view import AgentView, ViewWorker
 from .runtime import AgentConfig
 
 log = logging.getLogger("odvs.agent")
@@ -95,6 +95,7 @@ class VisionAgent:
         # what the agent shows in the recording; None when the viewer is off (nothing is built)
         self.view = AgentView(self.viewer, self.me, self.lcfg, self.cam.cx, self.cam.cy, cfg.view) \
             if self.viewer.enabled else None
+        self.view_worker = ViewWorker(self.view, on_error=self._view_failed) if self.view is not None else None
         self.tracker = GateTracker(self.me)
         self.graph = OverlapGraph()
         self.store = PolicyStore(self.lcfg.layout_id)
@@ -187,7 +188,7 @@ class VisionAgent:
                     continue
                 held = self.store.choose(cfg.adopt, exclude=self.me)
                 if held is not None:
-                    self._adopt(held.origin, held.record)
+                    self._adopt(held.origin, held.record, join=True)
                     self._deferred = ordered
                     return
             self._deferred = ordered
@@ -237,12 +238,18 @@ class VisionAgent:
         if not ok and why != "duplicate" and not why.startswith("stale"):
             self.warn.warn("policy", f"{self.me}: {why}")
 
-    def _adopt(self, origin: str, src: PolicyRecord) -> None:
+    def _adopt(self, origin: str, src: PolicyRecord, join: bool) -> None:
+        """Adopt ``src``. ``join``: as part of joining (at start, or a zero-knowledge agent taking a
+        record that came later), which is what ``adopted_after_s`` measures; else a push while running."""
         version = 1 if self.record is None else self.record.version + 1
         rec = self._own_record(src.q, parent=src, version=version, episodes=0, success=None, tests=None,
                                notes={"adopted_from": origin})
         self._use(rec, origin=origin)
-        if self.adopted_after_s < 0:  # the join; later adoptions (a push) are not a join
+        if not join:
+            self._event("%s: adopted the pushed policy %s (%s, success %s)", self.me, origin, src.policy_id[:19],
+                        src.success)
+            return
+        if self.adopted_after_s < 0:  # the join
             self.adopted_after_s = time.time() - self.session_open_wall
         self._event("%s: adopted %s's policy %s (success %s) %.0f ms after its session opened", self.me, origin,
                     src.policy_id[:19], src.success, 1000 * self.adopted_after_s)
@@ -494,6 +501,8 @@ class VisionAgent:
                 for pub in pubs.values():
                     pub.undeclare()
                 token.undeclare()
+                if self.view_worker is not None:
+                    self.view_worker.close()
                 self.viewer.close()
         return 0
 
@@ -510,7 +519,7 @@ class VisionAgent:
                 origin, self.pending_adopt = self.pending_adopt, None
                 held = self.store.get(origin)
             if held is not None:
-                self._adopt(origin, held.record)
+                self._adopt(origin, held.record, join=self.adopted_after_s < 0 and self.policy_origin == "zero")
         if frame is None:
             if now - self.last_frame_clock > cfg.control.frame_timeout_s:
                 self._camera_gone(session, now)
@@ -564,12 +573,13 @@ class VisionAgent:
             log.debug("%s: rerun logging failed", self.me, exc_info=True)
 
     def _show(self, what: str, *args) -> None:
-        """One AgentView call; a failure there is logged (rate-limited), never raised: what the
-        viewer shows must not stop the robot's controller."""
-        try:
-            getattr(self.view, what)(*args)
-        except Exception as exc:  # noqa: BLE001
-            self.warn.warn("viewer", f"{self.me}: rerun logging failed in {what}: {exc!r}")
+        """Hand one AgentView call to the view thread (never blocks; dropped when it lags)."""
+        self.view_worker.submit(what, *args)
+
+    def _view_failed(self, what: str, exc: Exception) -> None:
+        """A failed AgentView call: logged (rate-limited), never raised. What the viewer shows must
+        not stop the robot's controller."""
+        self.warn.warn("viewer", f"{self.me}: rerun logging failed in {what}: {exc!r}")
 
     def _periodic(self, now: float) -> None:
         self._offer_deferred()
@@ -815,8 +825,8 @@ class VisionAgent:
         self.mode = {"practice": "practice", "detour": "route", "gate": "route", "goal": "goal"}[kind]
         self.episode.a = L.begin(obs.state, explore=explore)
         self._send_action(self.episode.a, rx_wall)
-        if self.view is not None:  # after the command
-            self._show("policy", L.q, tu, tv, det.heading, det.t)
+        if self.view is not None and self.view.policy_due(det.t):  # after the command
+            self._show("policy", L.q.copy(), tu, tv, det.heading, det.t)
         if kind in ("gate", "goal"):
             with self.lock:
                 goal = self.goal
@@ -852,7 +862,16 @@ class VisionAgent:
                 self.episodes_since_save += 1
             self.learner.end(0.0, terminal=False, outcome=ol.ABANDONED)
             log.debug("%s: episode abandoned: %s", self.me, why)
+            self._show_episode(self.episode)
         self.episode = None
+
+    def _show_episode(self, ep: Episode | None) -> None:
+        """One point per ended episode (any outcome, abandoned too) on each learning curve."""
+        if self.view is not None:
+            L = self.learner
+            self._show("episode", L.episodes, L.episode_return, L.success_rate,
+                       L.epsilon(ep.explore if ep is not None else False),
+                       self.chooser.last_mission if ep is not None and ep.kind == "practice" else -1, L.last_td)
 
     def _bad_target(self, kind: str, key, why: str, rx_wall: float) -> None:
         self._send(0.0, 0.0, rx_wall)
@@ -874,10 +893,7 @@ class VisionAgent:
         if ep.kind == "practice":
             self.chooser.episode_done(ep.key, self.learner.q)
             self.practice_since_grant += 1
-        if self.view is not None:
-            L = self.learner
-            self._show("episode", L.episodes, L.episode_return, L.success_rate, L.epsilon(ep.explore),
-                       self.chooser.last_mission if ep.kind == "practice" else -1, L.last_td)
+        self._show_episode(ep)
         if self.episodes_since_save >= self.cfg.control.publish_every_episodes:
             rec = self._snapshot_record()
             self.record = rec

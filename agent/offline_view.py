@@ -36,9 +36,9 @@ Entity layout (all under ``/train``, timeline ``episode`` = learning episodes; i
 
 where ``<group>`` is ``paths`` (first agent, ``<row>`` = first-agent/first/paper) or
 ``paths/before`` and ``paths/after`` (``<row>`` = transfer/T1/paper-relearn, ...). A 2D view with
-its origin at a group shows it like the PNG's path figure (image coordinates, v down). No layout is
-sent: Rerun's automatic one puts every group into one 2D view at ``/train``, where they overlap; give a
-2D view a group as its origin to see one figure.
+its origin at a group shows it like the PNG's path figure (image coordinates, v down). Experiments send
+their own layout (``experiments_blueprint``: a tab of curves per experiment, a 2D view per path
+group, so groups never overlap); a training run sends ``training_blueprint``.
 """
 from __future__ import annotations
 
@@ -328,7 +328,39 @@ def log_experiments(viewer: rv.Viewer, results: dict, cfg=None) -> dict[str, Any
         row, group = path_home(key)
         where = rv.train(row, group)
         out["paths"][where] = log_paths(viewer, where, paths, edges, cx, cy, n_omega)
+    viewer.send_blueprint(experiments_blueprint(sorted(out["curves"]), sorted(out["paths"])))
     return out
+
+
+def experiments_blueprint(runs: Sequence[str], path_groups: Sequence[str]):
+    """The experiments' layout: one tab of learning curves per experiment (first-agent, transfer,
+    control-from-zero), one tab with a 2D view per group of sample paths (so that groups never
+    overlap, as they would in Rerun's automatic layout), and the rows' summaries."""
+    import rerun.blueprint as rrb
+
+    experiments = sorted({r.split("/", 1)[0] for r in runs})
+    curves = [rrb.TimeSeriesView(origin=rv.train(e, ""), name=f"{e} curves", axis_x=rv.whole_time_axis(),
+                                 contents=[rv.train(r, "success_rate") for r in runs if r.split("/", 1)[0] == e])
+              for e in experiments]
+    paths = [rrb.Spatial2DView(origin=g, name=g.removeprefix("/train/"),
+                               visual_bounds=rrb.VisualBounds2D(x_range=[0, 640], y_range=[0, 480]))
+             for g in path_groups]
+    tabs = [*curves]
+    if paths:
+        tabs.append(rrb.Grid(*paths, name="sample paths"))
+    tabs.append(rrb.TextLogView(origin="/train", name="rows"))
+    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.BlueprintPanel(state="collapsed"),
+                         rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(state="expanded", play_state="paused"))
+
+
+def training_blueprint(run: str):
+    """One training run's layout: its curves and its summary."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(rrb.Vertical(rrb.TimeSeriesView(origin=rv.train(run, ""), name=f"{run} curves",
+                                                         axis_x=rv.whole_time_axis()),
+                                      rrb.TextLogView(origin=rv.train(run, ""), name="summary"), row_shares=[4, 1]),
+                         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
 
 
 def report(viewer: rv.Viewer) -> str:
@@ -345,5 +377,5 @@ def report(viewer: rv.Viewer) -> str:
     return "rerun: " + "; ".join(lines) if lines else "rerun: off"
 
 
-__all__ = ["MissionLog", "curve_points", "curve_row", "log_experiments", "log_paths", "log_ring",
-           "log_training", "path_home", "report", "safe_id"]
+__all__ = ["MissionLog", "curve_points", "curve_row", "experiments_blueprint", "log_experiments", "log_paths",
+           "log_ring", "log_training", "path_home", "report", "safe_id", "training_blueprint"]

@@ -5,12 +5,18 @@ zone circles (static), the detection with its heading, the robot's recent track,
 the gates found so far, and the greedy policy for the current target (``policy_field``). Beside it:
 learning curves per episode and the agent's events (``VisionAgent._event``).
 
-``AgentView`` is called from the frame loop *after* the command has been sent, so logging never
-delays a command; when the viewer is off, ``AgentView`` is never built (``VisionAgent`` keeps None).
+``AgentView`` runs on its own thread (``ViewWorker``): the frame loop only hands it a call (a few
+microseconds) after the command has been sent, so logging never delays a command, and when the
+worker falls behind, calls are dropped (counted), never queued without bound. When the viewer is
+off, neither is built (``VisionAgent`` keeps None).
 """
 from __future__ import annotations
 
+import logging
 import math
+import queue
+import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -106,6 +112,10 @@ class AgentView:
         strips = ring_strips(self.lcfg, self.cx, self.cy)
         colours = [rv.COLOURS["zone"]] * (len(strips) - 1) + [rv.COLOURS["ring"]]
         self.v.strips(rv.ring(self.me), strips, colours=colours, radius=0.6, static=True)
+        # styling once (static); per frame only positions are logged (half the cost)
+        self.v.fields(rv.detection(self.me), "points", static=True, colors=[rv.COLOURS["robot"]], radii=[5.0])
+        self.v.fields(rv.heading(self.me), "arrows", static=True, colors=[rv.COLOURS["robot"]])
+        self.v.fields(rv.track(self.me), "strips", static=True, colors=[rv.COLOURS["path"]], radii=[0.8])
         names = {rv.learning(self.me, s): f"{self.me} {s}" for s in rv.LEARNING_SERIES}
         self.v.series_names(names)
 
@@ -114,19 +124,20 @@ class AgentView:
         v = self.v
         v.time(det.t)
         self.frames += 1
-        if self.frames % self.cfg.image_every == 1 or self.cfg.image_every == 1:
+        if (self.frames - 1) % self.cfg.image_every == 0:
             import cv2
 
             ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
             if ok:
                 v.jpeg(rv.image(self.me), buf.tobytes())
         if det.seen:
-            v.point(rv.detection(self.me), det.u, det.v, radius=5.0, colour=rv.COLOURS["robot"])
-            v.arrow(rv.heading(self.me), det.u, det.v, 24.0 * math.cos(det.heading), 24.0 * math.sin(det.heading),
-                    colour=rv.COLOURS["robot"])
-            self.track.append([det.u, det.v])
-            if len(self.track) >= 2 and self.frames % self.cfg.image_every == 1:
-                v.strips(rv.track(self.me), [list(self.track)], colours=[rv.COLOURS["path"]], radius=0.8)
+            uv = np.array([[det.u, det.v]], np.float32)
+            v.fields(rv.detection(self.me), "points", positions=uv)
+            v.fields(rv.heading(self.me), "arrows", origins=uv, vectors=np.array(
+                [[24.0 * math.cos(det.heading), 24.0 * math.sin(det.heading)]], np.float32))
+            self.track.append((det.u, det.v))
+            if len(self.track) >= 2 and (self.frames - 1) % self.cfg.image_every == 0:
+                v.fields(rv.track(self.me), "strips", strips=[np.array(self.track, np.float32)])
 
     def target(self, kind: str | None, tu: float = 0.0, tv: float = 0.0) -> None:
         """The current target, or none (kind None) when no episode runs."""
@@ -150,11 +161,17 @@ class AgentView:
         else:
             self.v.clear(rv.gates(self.me))
 
-    def policy(self, q: np.ndarray, tu: float, tv: float, heading: float, now: float) -> None:
-        """The greedy policy for this target, at most once per ``policy_period_s``."""
+    def policy_due(self, now: float) -> bool:
+        """True (and the clock restarts) when a policy picture may be drawn: at most one per
+        ``policy_period_s``. Asked on the frame loop, so that the table is copied only then."""
         if now - self._policy_t < self.cfg.policy_period_s:
-            return
+            return False
         self._policy_t = now
+        return True
+
+    def policy(self, q: np.ndarray, tu: float, tv: float, heading: float, t: float) -> None:
+        """The greedy policy of table ``q`` (a copy: this runs beside the learning) for this target."""
+        self.v.time(t)
         origins, vectors, colours = policy_field(q, self.lcfg, tu, tv, heading, self.cx, self.cy,
                                                  self.cfg.policy_step_px)
         if origins:
@@ -167,3 +184,60 @@ class AgentView:
         for name, value in (("episodes", episodes), ("return", ret), ("success_rate", success_rate),
                             ("epsilon", epsilon), ("mission", mission), ("td_error", td)):
             self.v.scalar(rv.learning(self.me, name), value)
+
+
+class ViewWorker:
+    """Runs ``AgentView`` calls on one thread, fed by a bounded queue. ``submit`` never blocks: a
+    call that finds the queue full is dropped and counted (``dropped``); a call that raises is
+    counted (``failed``) and reported through ``on_error`` (rate-limited by the caller), and the
+    worker goes on. Rerun's time is per thread, so every AgentView call sets its own."""
+
+    def __init__(self, view: AgentView, capacity: int = 64, on_error=None) -> None:
+        self.view = view
+        self.on_error = on_error
+        self.dropped = 0
+        self.failed = 0
+        self.done = 0
+        self._q: queue.Queue = queue.Queue(maxsize=capacity)
+        self._thread = threading.Thread(target=self._run, name="rerun-view", daemon=True)
+        self._thread.start()
+
+    def submit(self, what: str, *args) -> None:
+        try:
+            self._q.put_nowait((what, args))
+        except queue.Full:
+            self.dropped += 1
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                self._q.task_done()
+                return
+            what, args = item
+            try:
+                getattr(self.view, what)(*args)
+                self.done += 1
+            except Exception as exc:  # noqa: BLE001 - what the viewer shows must never stop the agent
+                self.failed += 1
+                if self.on_error is not None:
+                    self.on_error(what, exc)
+                else:
+                    logging.getLogger("odvs.agent").debug("view call %s failed", what, exc_info=True)
+            finally:
+                self._q.task_done()
+
+    def drain(self, timeout_s: float = 5.0) -> bool:
+        """Wait (bounded) until every queued call has run; True if it did."""
+        end = time.monotonic() + timeout_s
+        while self._q.unfinished_tasks and time.monotonic() < end:
+            time.sleep(0.001)
+        return not self._q.unfinished_tasks
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Let the queued calls finish (bounded), then stop the thread."""
+        try:
+            self._q.put(None, timeout=timeout_s)
+        except queue.Full:
+            pass
+        self._thread.join(timeout=timeout_s)

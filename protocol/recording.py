@@ -7,7 +7,7 @@ Modes (``--rerun MODE`` on every process; several joined by commas, e.g.
 * ``save:PATH``: log into the file PATH (``.rrd``).
 * ``connect[:URL]``: send to a running hub (default ``rerun+http://127.0.0.1:9876/proxy``).
 * ``serve[:PORT]``: start a hub on this machine (``protocol.rerun_hub``; gRPC on PORT, default 9876,
-  web viewer on PORT + 214, i.e. 9090) and send to it; the process logs the URL to open. The hub
+  web viewer on 9090, or on PORT + 1 for another PORT) and send to it; the process logs the URL to open. The hub
   lives as long as the process.
 
 Processes that use the same application id (``odvs``) and recording id (``--rerun-id``, chosen by
@@ -55,7 +55,12 @@ TIMELINE = "sim"
 WALL_TIMELINE = "wall"
 EPISODE_TIMELINE = "episode"
 DEFAULT_PORT = 9876
-WEB_PORT_OFFSET = 214  # web viewer port = gRPC port + 214 (9876 -> 9090, rerun's own defaults)
+DEFAULT_WEB_PORT = 9090  # rerun's own defaults: gRPC 9876, web viewer 9090
+
+
+def web_port_for(port: int) -> int:
+    """The web viewer's port beside a hub's gRPC port: 9090 for 9876 (rerun's defaults), else port + 1."""
+    return DEFAULT_WEB_PORT if port == DEFAULT_PORT else port + 1
 
 
 def default_url(port: int = DEFAULT_PORT, host: str = "127.0.0.1") -> str:
@@ -167,7 +172,7 @@ def parse_mode(mode: str) -> list[tuple[str, str]]:
             sinks.append(("connect", url))
         elif kind == "serve":
             port = arg if sep else str(DEFAULT_PORT)
-            if not port.isdigit() or not 0 < int(port) < 65536 - WEB_PORT_OFFSET:
+            if not port.isdigit() or not 0 < int(port) < 65535:
                 raise ViewerModeError(f"rerun mode {part!r}: serve:PORT needs a TCP port number")
             sinks.append(("serve", port))
         else:
@@ -273,6 +278,14 @@ class Viewer:
             radii = None if radius is None else [radius] * len(strips)
             self._log(path, self._rr.LineStrips2D(strips, colors=colours, labels=labels, radii=radii), static)
 
+    _KINDS = {"points": "Points2D", "arrows": "Arrows2D", "strips": "LineStrips2D"}
+
+    def fields(self, path: str, kind: str, static: bool = False, **fields: Any) -> None:
+        """Only the given components of an archetype (``kind`` points | arrows | strips), e.g. the
+        styling once as static and then only positions per frame: half the cost of a full log."""
+        if self.enabled:
+            self._log(path, getattr(self._rr, self._KINDS[kind]).from_fields(**fields), static)
+
     def jpeg(self, path: str, data: bytes) -> None:
         if self.enabled:
             self._log(path, self._rr.EncodedImage(contents=bytes(data), media_type="image/jpeg"), False)
@@ -306,6 +319,11 @@ class Viewer:
         if self.enabled:
             self._rec.send_blueprint(system_blueprint(agents, robots, world))
 
+    def send_blueprint(self, bp: Any) -> None:
+        """Send another layout (a ``rerun.blueprint.Blueprint``; e.g. the offline runs' own)."""
+        if self.enabled:
+            self._rec.send_blueprint(bp)
+
     def flush(self) -> None:
         if self.enabled:
             self._rec.flush()
@@ -320,6 +338,25 @@ class Viewer:
             self.hub = None
 
 
+def whole_time_axis():
+    """A time-series x axis showing everything logged, not a window around the time cursor."""
+    import rerun.blueprint as rrb
+
+    every = rrb.TimeRangeBoundary.infinite()
+    return rrb.TimeAxis(view_range=rrb.TimeRange(start=every, end=every))
+
+
+def _log_columns():
+    """Level and text only: every message already names its agent, and the entity path column
+    would take the width the text needs."""
+    import rerun.blueprint as rrb
+    from rerun.blueprint.encodings import TextLogColumn, TextLogColumnKind
+
+    return rrb.archetypes.TextLogColumns(text_log_columns=[
+        TextLogColumn(TextLogColumnKind.EntityPath, visible=False), TextLogColumn(TextLogColumnKind.LogLevel),
+        TextLogColumn(TextLogColumnKind.Body)])
+
+
 def system_blueprint(agents: Sequence[str], robots: Sequence[str] = ("r1",), world: bool = True):
     """The layout a new user sees: the camera images in a row on top; under them the top-down world,
     who drives (state timeline), the learning curves and the event logs."""
@@ -332,18 +369,23 @@ def system_blueprint(agents: Sequence[str], robots: Sequence[str] = ("r1",), wor
     if world:
         lower.append(rrb.Spatial2DView(origin=WORLD, name="world (top-down, truth)"))
     lanes = rrb.Vertical(
-        rrb.StateTimelineView(origin="/robots", name="who drives"),
+        rrb.StateTimelineView(origin="/robots", name="who drives", time_view=whole_time_axis()),
         rrb.TimeSeriesView(origin="/robots", contents=[f"/robots/{r}/command/**" for r in robots],
-                           name="accepted command"),
+                           name="accepted command", axis_x=whole_time_axis()),
         row_shares=[1, 2],
     )
     lower.append(lanes)
-    curves = rrb.Tabs(*[rrb.TimeSeriesView(origin=f"/agents/{a}/learning", name=f"{a} learning") for a in agents]) \
-        if agents else rrb.TextDocumentView(name="no learning")
+    # one small plot per series: their scales differ too much for one plot (returns to -60, rates 0..1)
+    curves = rrb.Tabs(*[rrb.Grid(*[rrb.TimeSeriesView(origin=learning(a, s), name=s, axis_x=whole_time_axis(),
+                                                      plot_legend=rrb.PlotLegend(visible=False))
+                                   for s in LEARNING_SERIES], name=f"{a} learning", grid_columns=2)
+                        for a in agents]) if agents else rrb.TextDocumentView(name="no learning")
     lower.append(curves)
-    logs = rrb.Tabs(rrb.TextLogView(origin="/", name="all events"),
-                    *[rrb.TextLogView(origin=f"/agents/{a}/events", name=f"{a} events") for a in agents],
-                    *[rrb.TextLogView(origin=f"/robots/{r}/events", name=f"{r} bridge") for r in robots])
+    logs = rrb.Tabs(rrb.TextLogView(origin="/", name="all events", columns=_log_columns()),
+                    *[rrb.TextLogView(origin=f"/agents/{a}/events", name=f"{a} events", columns=_log_columns())
+                      for a in agents],
+                    *[rrb.TextLogView(origin=f"/robots/{r}/events", name=f"{r} bridge", columns=_log_columns())
+                      for r in robots])
     lower.append(logs)
     return rrb.Blueprint(rrb.Vertical(top, rrb.Horizontal(*lower), row_shares=[3, 2]),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
@@ -360,12 +402,13 @@ class Row(NamedTuple):
 
 
 def read_rrd(*paths) -> dict[str, list[Row]]:
-    """{entity path: rows} of every recording in the given .rrd files (rows in file order; static
-    data has no times). Uses ``rerun.chunk.RrdReader`` and pyarrow, no viewer."""
+    """{entity path: rows} of every recording in the given .rrd files, each entity's rows in the
+    order they were logged (by row id); static data has no times. Uses ``rerun.chunk.RrdReader``
+    and pyarrow, no viewer."""
     import pyarrow as pa
     from rerun.chunk import RrdReader
 
-    out: dict[str, list[Row]] = {}
+    keyed: dict[str, list] = {}
     scale = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
     for path in paths:
         reader = RrdReader(str(path))
@@ -386,12 +429,15 @@ def read_rrd(*paths) -> dict[str, list[Row]]:
                 sim = cols.get(TIMELINE, [None] * n)
                 wall = cols.get(WALL_TIMELINE, [None] * n)
                 step = cols.get(EPISODE_TIMELINE, [None] * n)
-                rows = out.setdefault(ch.entity_path, [])
+                ids = batch.column("rerun.controls.RowId").to_pylist() if "rerun.controls.RowId" in \
+                    batch.schema.names else [None] * n
+                rows = keyed.setdefault(ch.entity_path, [])
                 for i in range(n):
                     for name, values in cols.items():
                         if name not in times and values[i] is not None:
-                            rows.append(Row(sim[i], wall[i], step[i], name, values[i]))
-    return out
+                            rows.append((bytes(ids[i] or b""), len(rows), Row(sim[i], wall[i], step[i], name, values[i])))
+    # row ids grow in the order a process logged: within an entity, rows come back in that order
+    return {e: [r for _, _, r in sorted(rows, key=lambda x: (x[0], x[1]))] for e, rows in keyed.items()}
 
 
 def values(data: dict[str, list[Row]], entity: str, component: str) -> list[Row]:

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from urllib.parse import quote
 
-from .recording import WEB_PORT_OFFSET, default_url
+from .recording import default_url, web_port_for
 
 log = logging.getLogger("odvs.hub")
 
@@ -58,7 +58,7 @@ class Hub:
                  host: str | None = None, cors: tuple[str, ...] = (), memory_limit: str = "1GiB",
                  web: bool = True, log_path: str | Path | None = None) -> None:
         self.port = int(port)
-        self.web_port = int(web_port if web_port is not None else port + WEB_PORT_OFFSET)
+        self.web_port = int(web_port if web_port is not None else web_port_for(int(port)))
         self.bind = bind
         # the name viewers use to reach this machine; loopback when bound to loopback
         self.host = host or ("127.0.0.1" if bind in ("0.0.0.0", "::", "127.0.0.1") else bind)

@@ -111,7 +111,7 @@ def main(argv=None) -> int:
     d.add_argument("--json", action="store_true", help="one JSON summary on stdout")
     d.add_argument("--view", choices=("hub", "files", "off"), default="hub",
                    help="Rerun: a live hub plus one file per process (default), only the files, or nothing")
-    d.add_argument("--rerun-port", type=int, default=9876, help="the hub's gRPC port (web viewer on port + 214)")
+    d.add_argument("--rerun-port", type=int, default=9876, help="the hub's gRPC port (default 9876; the web viewer is on 9090, or on port + 1 for another port)")
     d.add_argument("--rerun-bind", default="127.0.0.1",
                    help="the hub's address; 0.0.0.0 to open the viewer from another machine")
     d.set_defaults(func=cmd_demo)

@@ -47,8 +47,7 @@ class WorldView:
         rims = [circle(c.x_m, c.y_m, c.camera.rim_floor_radius_m) for c in cams]
         blinds = [circle(c.x_m, c.y_m, c.camera.blind_floor_radius_m, 24) for c in cams]
         v.strips(rv.world("views"), rims + blinds, colours=[rv.COLOURS["view"]] * len(cams) +
-                 [rv.COLOURS["zone"]] * len(cams), labels=[f"{c.id} view" for c in cams] + [""] * len(cams),
-                 radius=0.02, static=True)
+                 [rv.COLOURS["zone"]] * len(cams), radius=0.02, static=True)  # the camera's label names it
         tps = tripods(self.world)
         v.points(rv.world("tripods"), [map_xy(t.x_m, t.y_m) for t in tps], radii=[t.radius_m for t in tps],
                  colours=[rv.COLOURS["tripod"]] * len(tps), static=True)
@@ -61,7 +60,7 @@ class WorldView:
         path = self.paths[truth.robot]
         path.append(map_xy(truth.x, truth.y))
         seen = [c.camera for c in truth.cameras if c.visible]
-        label = f"{truth.robot} (seen by {', '.join(seen) if seen else 'nobody'})"
+        label = f"{truth.robot}: seen by {', '.join(seen) if seen else 'nobody'}"
         v.point(rv.world(f"robot/{truth.robot}"), *map_xy(truth.x, truth.y), radius=0.12,
                 colour=rv.COLOURS["robot"], label=label)
         v.arrow(rv.world(f"robot/{truth.robot}/heading"), *map_xy(truth.x, truth.y),

@@ -61,3 +61,32 @@ def test_time_budget_stops_dense_compiled():
     assert B.dense_compiled_train(preset("paper"), 0, seconds=0.0)[1:] == (0, 0)
     _, ep, st = B.dense_compiled_train(preset("paper"), 0, seconds=0.05)
     assert ep >= 1 and st >= ep
+
+
+def test_viewer_overhead_smoke():
+    """``bench.viewer_overhead`` with tiny settings: it runs real agents with the viewer off and on,
+    prints the table, the on/off ratio lines and the verdict, the on-agent's recording holds JPEG
+    frames and detections (else the ratios would measure nothing), and both agents took the same
+    decisions. Timings are not asserted."""
+    import re
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+    out = subprocess.run([sys.executable, "-m", "bench.viewer_overhead", "--frames", "30", "--repeats", "1",
+                          "--loop", "40", "--breakdown", "20"], cwd=REPO, env=env, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr
+    text = out.stdout
+    rows = {line.split()[0]: line for line in text.splitlines() if re.match(r"(off|on) +30 \|", line)}
+    assert set(rows) == {"off", "on"}, text
+    ratio = re.search(r"^ratio on/off: tick mean ([0-9.]+)x .*latency p50 ([0-9.]+)x +p99 ([0-9.]+)x"
+                      r" .*CPU/tick ([0-9.]+)x", text, re.M)
+    assert ratio and all(float(x) > 0 for x in ratio.groups()), text
+    assert re.search(r"^  on: tick time (MET|MISSED) .*latency (MET|MISSED)", text, re.M), text
+    rec = re.search(r"^recording on \(.*\): (\d+) EncodedImage frames, (\d+) detections, (\d+) headings", text, re.M)
+    assert rec, text
+    images, detections, headings = map(int, rec.groups())
+    # 30 warm-up + 30 timed + 20 breakdown ticks, the robot always in view; JPEGs at a reduced rate.
+    # Back to back the agent's view thread may lag and drop calls (by design), so at most 80.
+    assert 0 < detections <= 80 and detections == headings and 0 < images <= detections, text
+    assert "-> OK" in text and "same decisions in every variant: yes" in text
+    assert "where the time goes" in text and "cv2.imencode" in text

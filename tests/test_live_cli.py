@@ -1,7 +1,19 @@
-"""``odvs-agent status``'s table: every column a user needs, and hints that say what to do."""
+"""``odvs-agent status``'s table (every column a user needs, hints that say what to do) and ``odvs-agent hub``."""
 from __future__ import annotations
 
+import json
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
 from agent.live_cli import format_status
+from protocol.session import free_port
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def _agent(**kw):
@@ -37,3 +49,26 @@ def test_status_hints_say_what_to_look_at():
     assert "va2 is still starting" in text
     empty = format_status({"alive": [], "agents": {}, "leases": {}})
     assert "no agent reported; is anything running at the --connect endpoint?" in empty
+
+
+@pytest.mark.timeout(60)
+def test_the_hub_command_prints_where_to_connect_and_stops_on_ctrl_c():
+    port, web = free_port(), free_port()
+    p = subprocess.Popen([sys.executable, "-m", "agent.cli", "hub", "--port", str(port), "--web-port", str(web),
+                          "--bind", "127.0.0.1", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         cwd=str(ROOT))
+    try:
+        urls = json.loads(p.stdout.readline())
+        assert urls["grpc"] == f"rerun+http://127.0.0.1:{port}/proxy"
+        assert urls["native"] == f"rerun --connect {urls['grpc']}"
+        assert urls["web"].startswith(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp")
+        with socket.create_connection(("127.0.0.1", port), timeout=2):
+            pass
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=15) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    with pytest.raises(OSError):  # the rerun binary went with it
+        socket.create_connection(("127.0.0.1", port), timeout=1).close()

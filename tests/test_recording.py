@@ -172,8 +172,14 @@ def test_the_whole_system_forms_one_recording_that_matches_the_bridges_lease_log
         assert rv.values(data, rv.gates(va), "Points2D:labels")[-1].value == [f"gate to {'va2' if va == 'va1' else 'va1'}"]
         texts = [r.value[0] for r in rv.values(data, rv.events(va), "TextLog:text")]
         assert any(f"{va}: granted control of r1" in t for t in texts), texts
-    for name in rv.LEARNING_SERIES:
-        assert rv.values(data, rv.learning(first, name), "Scalars:scalars"), name
+    for va in ("va1", "va2"):  # one point per ended episode, as many as the agent says it ended at exit
+        ended = int(re.search(rf"odvs-agent {va}: stopped; episodes (\d+)",
+                              (tmp_path / "logs" / f"agent-{va}.log").read_text()).group(1))
+        counts = [r.value[0] for r in rv.values(data, rv.learning(va, "episodes"), "Scalars:scalars")]
+        assert counts == list(range(1, ended + 1)), (va, counts, ended)
+        for name in rv.LEARNING_SERIES:
+            assert len(rv.values(data, rv.learning(va, name), "Scalars:scalars")) == ended, (va, name)
+    assert len(rv.values(data, rv.learning(first, "episodes"), "Scalars:scalars")) >= 2  # waited for above
     assert rv.values(data, rv.policy(first), "Arrows2D:vectors")
 
     # who drives: the bridge's lane is its lease log, holder by holder

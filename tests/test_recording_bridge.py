@@ -18,7 +18,6 @@ import sys
 import textwrap
 import threading
 import time
-from collections import defaultdict
 from pathlib import Path
 
 import pytest
@@ -47,23 +46,8 @@ def wait_until(pred, timeout_s: float, step_s: float = 0.01):
 
 
 def read_rrd(path) -> dict:
-    """{entity path: [(wall ns, component, value), ...]} in the order logged (row ids)."""
-    import pyarrow as pa
-    from rerun.chunk import RrdReader
-
-    rows = defaultdict(list)
-    reader = RrdReader(str(path))
-    for entry in reader.recordings():
-        for ch in reader.stream(store=entry).to_chunks():
-            batch = ch.to_record_batch()
-            if rv.WALL_TIMELINE in batch.schema.names:  # ns timestamps: as ints (no pandas here)
-                i = batch.schema.get_field_index(rv.WALL_TIMELINE)
-                batch = batch.set_column(i, rv.WALL_TIMELINE, batch.column(i).cast(pa.int64()))
-            for row in batch.to_pylist():
-                for k, v in row.items():
-                    if k != "rerun.controls.RowId" and k not in ch.timeline_names:
-                        rows[ch.entity_path].append((row["rerun.controls.RowId"], row.get(rv.WALL_TIMELINE), k, v))
-    return {path: [(t, k, v) for _, t, k, v in sorted(items, key=lambda x: x[0])] for path, items in rows.items()}
+    """{entity path: [(wall s, component, value), ...]} in the order logged (protocol.recording.read_rrd)."""
+    return {e: [(r.wall, r.component, r.value) for r in rows] for e, rows in rv.read_rrd(path).items()}
 
 
 def component(data: dict, path: str, name: str) -> list:
@@ -181,7 +165,7 @@ def events(data: dict, with_time: bool = False) -> list[tuple]:
     levels = component(data, rv.robot_events(ROBOT), "TextLog:level")
     assert len(texts) == len(levels)
     if with_time:
-        return [(t / 1e9, x[0], lv[0]) for (t, x), (_, lv) in zip(texts, levels)]
+        return [(t, x[0], lv[0]) for (t, x), (_, lv) in zip(texts, levels)]
     return [(x[0], lv[0]) for (_, x), (_, lv) in zip(texts, levels)]
 
 
@@ -243,7 +227,7 @@ def test_driver_lane_events_and_commands_follow_what_the_bridge_publishes(tmp_pa
     assert len(v) == len(w) >= 4
     assert v[0][1] == 0.0 and v[-1][1] == 0.0 and w[-1] == 0.0
     assert any(x == pytest.approx(0.2) for _, x in v) and any(x == pytest.approx(0.4) for x in w)
-    gaps = [(b - a) / 1e9 for (a, _), (b, _) in zip(v[:-1], v[1:-1])]  # the final zero is forced at exit
+    gaps = [b - a for (a, _), (b, _) in zip(v[:-1], v[1:-1])]  # the final zero is forced at exit
     assert min(gaps) > 0.07, gaps  # at most 10 a second, though the ramps change it every 0.05 s tick
 
 

@@ -385,6 +385,7 @@ def test_policy_push_reaches_present_and_future_agents(tmp_path):
         for a in ("va1", "va2"):
             st = status(site, a)
             assert st.policy_origin.startswith("pushed-") and st.policy_version == 2
+            assert st.adopted_after_s == -1.0  # a push while running is not a join (they began from a file)
         recs = wait_served(site, lambda r: len(r.get(origin, [])) == 2, 10.0, "both replicas serve the pushed record")
         assert all(r.policy_id == pushed.policy_id for r in recs[origin])
         for a in ("va1", "va2"):  # each agent's own new record descends from the pushed one

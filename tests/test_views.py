@@ -143,7 +143,7 @@ def test_blueprint_lays_out_every_agent_robot_and_the_world():
     views = {(v.class_identifier, v.origin) for v in _views(rv.system_blueprint(["va1", "va2"], ["r1"]).root_container)}
     for a in ("va1", "va2"):
         assert ("2D", rv.camera(a)) in views
-        assert ("TimeSeries", f"/agents/{a}/learning") in views
+        assert all(("TimeSeries", rv.learning(a, s)) in views for s in rv.LEARNING_SERIES)
         assert ("TextLog", rv.events(a)) in views
     assert ("2D", rv.WORLD) in views
     assert ("StateTimeline", "/robots") in views
@@ -170,3 +170,58 @@ def test_hub_serves_and_stops(tmp_path):
         code = hub.stop()
     assert code is not None  # it exited
     assert hub.stop() is None
+
+
+def test_the_view_worker_never_blocks_drops_when_full_and_survives_a_failing_call():
+    import threading
+    import time
+
+    from agent.view import ViewWorker
+
+    entered, gate = threading.Event(), threading.Event()
+    calls, errors = [], []
+
+    class Slow:
+        def frame(self, i):
+            entered.set()
+            gate.wait(5.0)
+            calls.append(i)
+
+        def boom(self):
+            raise RuntimeError("bad archetype")
+
+    w = ViewWorker(Slow(), capacity=3, on_error=lambda what, exc: errors.append((what, str(exc))))
+    w.submit("frame", 0)
+    assert entered.wait(5.0)  # the thread is stuck in call 0
+    t0 = time.perf_counter()
+    for i in range(1, 9):  # 3 fit in the queue, 5 are dropped
+        w.submit("frame", i)
+    w.submit("boom")  # dropped too: the queue is full
+    assert time.perf_counter() - t0 < 0.05  # submit never waited
+    assert w.dropped == 6
+    gate.set()
+    for _ in range(500):
+        if len(calls) == 4:
+            break
+        time.sleep(0.01)
+    w.submit("boom")
+    w.submit("frame", 99)
+    w.close()
+    assert calls == [0, 1, 2, 3, 99]
+    assert errors == [("boom", "bad archetype")] and w.failed == 1
+
+
+def test_an_agent_with_the_viewer_off_never_imports_rerun():
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from agent.node import VisionAgent\n"
+            "from agent.runtime import AgentConfig\n"
+            "a = VisionAgent(AgentConfig())\n"
+            "assert a.view is None and a.view_worker is None and not a.viewer.enabled\n"
+            "a.viewer.close()\n"
+            "print('rerun' in sys.modules, 'rerun_bindings' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=str(ROOT), capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "False"]
