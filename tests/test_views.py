@@ -225,3 +225,32 @@ def test_an_agent_with_the_viewer_off_never_imports_rerun():
     out = subprocess.run([sys.executable, "-c", code], cwd=str(ROOT), capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["False", "False"]
+
+
+def _cors(port: int, origin: str) -> str | None:
+    """The Access-Control-Allow-Origin the hub's gRPC-web endpoint answers a browser's preflight with."""
+    import urllib.request
+
+    req = urllib.request.Request(f"http://127.0.0.1:{port}/rerun.sdk_comms.v1alpha1.MessageProxyService/ReadMessages",
+                                 method="OPTIONS", headers={"Origin": origin, "Access-Control-Request-Method": "POST",
+                                                            "Access-Control-Request-Headers": "content-type,x-grpc-web"})
+    with urllib.request.urlopen(req, timeout=5) as r:
+        return r.headers.get("access-control-allow-origin")
+
+
+@pytest.mark.parametrize("bind", ["127.0.0.1", "0.0.0.0"])
+def test_the_hub_lets_its_own_web_page_in_and_nobody_else(tmp_path, bind):
+    """The browser loads the viewer from the web port and talks to the gRPC port: another origin, so
+    the hub must allow exactly the page's origins (a preflight is what the browser asks)."""
+    from protocol.rerun_hub import Hub
+    from protocol.session import free_port
+
+    port, web = free_port(), free_port()
+    with Hub(port=port, web_port=web, bind=bind, cors=("https://ops.example:8443",)) as hub:
+        for origin in (f"http://127.0.0.1:{web}", f"http://localhost:{web}", "https://ops.example:8443"):
+            assert _cors(hub.port, origin) == origin
+        assert _cors(hub.port, "http://evil.example:1234") is None
+        # reachable from other machines: the page under whatever name they use, on the web port only
+        lan = _cors(hub.port, f"http://camera-3.lab:{web}")
+        assert lan == (f"http://camera-3.lab:{web}" if bind == "0.0.0.0" else None)
+        assert _cors(hub.port, f"http://camera-3.lab:{web + 1}") is None
