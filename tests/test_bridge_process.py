@@ -20,24 +20,15 @@ from pathlib import Path
 import pytest
 
 from protocol import keys
-from protocol.messages import (Command, Forwarded, LeaseReply, LeaseRequest, LeaseState, WheelCommand, decode,
-                               encode)
-from protocol.session import SessionConfig, free_port, open_session, wait_for_peers
+from protocol.messages import LeaseReply, LeaseRequest, decode, encode
+from protocol.session import free_port
+
+from bridge_peers import BridgePeers as World, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = "r1"
 WATCHDOG_S, BURST_S, LEASE_S, PERIOD_S = 0.5, 0.5, 1.0, 0.05
 SLACK_S = 0.25  # scheduling noise on a shared 2-core machine
-
-
-def wait_until(pred, timeout_s: float, step_s: float = 0.01):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(step_s)
-    return pred()
 
 
 class BridgeProcess:
@@ -87,82 +78,6 @@ class BridgeProcess:
             os.kill(self.proc.pid, signal.SIGKILL)
             self.proc.wait(timeout=5)
         self._err.close()
-
-
-class World:
-    """This test's session: agents' tokens and requests, the world's view of cmd_vel, lease states."""
-
-    def __init__(self, bridge_endpoint: str) -> None:
-        self.session = open_session(SessionConfig(listen=(f"tcp/127.0.0.1:{free_port()}",),
-                                                  connect=(bridge_endpoint,)))
-        self.states: list[tuple[float, LeaseState]] = []
-        self.wheels: list[tuple[float, WheelCommand]] = []
-        self.forwarded: list[Forwarded] = []
-        self.tokens: dict[str, object] = {}
-        self.seq: dict[str, int] = {}
-        s = self.session
-        self._subs = [
-            s.declare_subscriber(keys.lease(ROBOT), lambda x: self.states.append(
-                (time.monotonic(), decode(LeaseState, x.payload.to_bytes())))),
-            s.declare_subscriber(keys.sim_cmd_vel(ROBOT), lambda x: self.wheels.append(
-                (time.monotonic(), decode(WheelCommand, x.payload.to_bytes())))),
-            s.declare_subscriber(keys.forwarded(ROBOT), lambda x: self.forwarded.append(
-                decode(Forwarded, x.payload.to_bytes()))),
-        ]
-        assert wait_for_peers(s, 1, 5.0), "the bridge's session was not reached"
-        assert self.wait_bridge_token(5.0), "no bridge liveliness token"
-        # declarations reach us before the token does; one heartbeat proves the data path too
-        assert wait_until(lambda: self.states, 3.0), "no LeaseState heard"
-
-    def wait_bridge_token(self, timeout_s: float) -> bool:
-        return bool(wait_until(lambda: any(r.ok is not None for r in self.session.liveliness().get(
-            keys.alive_bridge(ROBOT), timeout=0.5)), timeout_s, 0.05))
-
-    def close(self) -> None:
-        self.tokens.clear()
-        for sub in self._subs:
-            sub.undeclare()
-        self.session.close()
-
-    # agents -----------------------------------------------------------------------------------------
-    def join(self, agent: str) -> None:
-        self.tokens[agent] = self.session.liveliness().declare_token(keys.alive_agent(agent))
-
-    def leave(self, agent: str) -> None:
-        self.tokens.pop(agent).undeclare()
-
-    def request(self, agent: str, op: str, epoch: int = 0, successor: str | None = None,
-                payload: bytes | None = None) -> LeaseReply:
-        body = payload if payload is not None else encode(
-            LeaseRequest(robot=ROBOT, agent=agent, op=op, epoch=epoch, successor=successor))
-        replies = list(self.session.get(keys.lease_request(ROBOT), payload=body, timeout=3.0))
-        assert len(replies) == 1 and replies[0].ok is not None, f"{op}: replies {replies!r}"
-        return decode(LeaseReply, replies[0].ok.payload.to_bytes())
-
-    def claim(self, agent: str, timeout_s: float = 3.0) -> LeaseReply:
-        """Claim, retrying only while the bridge has not yet seen this agent's token."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            r = self.request(agent, "claim")
-            if r.ok or "liveliness" not in r.reason or time.monotonic() > deadline:
-                return r
-            time.sleep(0.02)
-
-    def command(self, agent: str, epoch: int, v: float, w: float) -> None:
-        self.seq[agent] = self.seq.get(agent, 0) + 1
-        now = time.time()
-        self.session.put(keys.command(ROBOT), encode(Command(robot=ROBOT, agent=agent, epoch=epoch,
-                                                             seq=self.seq[agent], v=v, w=w, t_wall=now,
-                                                             rx_wall=now - 0.01)))
-
-    def drive(self, agent: str, epoch: int, v: float, w: float, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.command(agent, epoch, v, w)
-            time.sleep(PERIOD_S)
-
-    def state_after(self, t: float, pred, timeout_s: float = 3.0) -> LeaseState | None:
-        return wait_until(lambda: next((m for (ta, m) in list(self.states) if ta >= t and pred(m)), None), timeout_s)
 
 
 @pytest.fixture

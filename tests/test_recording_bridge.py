@@ -24,25 +24,17 @@ import pytest
 
 from protocol import keys
 from protocol import recording as rv
-from protocol.messages import Command, EStop, LeaseReply, LeaseRequest, LeaseState, decode, encode
-from protocol.session import SessionConfig, free_port, open_session, wait_for_peers
+from protocol.messages import EStop, encode
+from protocol.session import SessionConfig, free_port
 from robot_bridge.config import BridgeConfig
 from robot_bridge.node import run_bridge
+
+from bridge_peers import BridgePeers as Agents
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = "r1"
 PERIOD_S = 0.05
 LEASE_LINE = re.compile(rf"^lease {ROBOT}: holder (\S+) epoch (\d+) \((\w+)\)$")
-
-
-def wait_until(pred, timeout_s: float, step_s: float = 0.01):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(step_s)
-    return pred()
 
 
 def read_rrd(path) -> dict:
@@ -85,65 +77,6 @@ def bridge_in_thread(tmp_path: Path, rerun: str, cfg: BridgeConfig):
         thread.join(20.0)
     assert not thread.is_alive(), "the bridge thread did not stop"
     assert "error" not in result, result
-
-
-class Agents:
-    """This test's session: agents' tokens, lease requests and commands; the LeaseStates heard."""
-
-    def __init__(self, bridge_endpoint: str) -> None:
-        self.session = open_session(SessionConfig(listen=(f"tcp/127.0.0.1:{free_port()}",),
-                                                  connect=(bridge_endpoint,)))
-        self.states: list[LeaseState] = []
-        self.tokens: dict[str, object] = {}
-        self.seq: dict[str, int] = {}
-        self._sub = self.session.declare_subscriber(
-            keys.lease(ROBOT), lambda s: self.states.append(decode(LeaseState, s.payload.to_bytes())))
-        assert wait_for_peers(self.session, 1, 5.0), "the bridge's session was not reached"
-        assert wait_until(lambda: self.states, 3.0), "no LeaseState heard"
-
-    def close(self) -> None:
-        self.tokens.clear()
-        self._sub.undeclare()
-        self.session.close()
-
-    def join(self, agent: str) -> None:
-        self.tokens[agent] = self.session.liveliness().declare_token(keys.alive_agent(agent))
-
-    def leave(self, agent: str) -> None:
-        self.tokens.pop(agent).undeclare()
-
-    def request(self, agent: str, op: str, epoch: int = 0, successor: str | None = None) -> LeaseReply:
-        body = encode(LeaseRequest(robot=ROBOT, agent=agent, op=op, epoch=epoch, successor=successor))
-        replies = list(self.session.get(keys.lease_request(ROBOT), payload=body, timeout=3.0))
-        assert len(replies) == 1 and replies[0].ok is not None, f"{op}: replies {replies!r}"
-        return decode(LeaseReply, replies[0].ok.payload.to_bytes())
-
-    def claim(self, agent: str, timeout_s: float = 3.0) -> LeaseReply:
-        """Claim, retrying only while the bridge has not yet seen this agent's token."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            r = self.request(agent, "claim")
-            if r.ok or "liveliness" not in r.reason or time.monotonic() > deadline:
-                return r
-            time.sleep(0.02)
-
-    def command(self, agent: str, epoch: int, v: float, w: float) -> None:
-        self.seq[agent] = self.seq.get(agent, 0) + 1
-        now = time.time()
-        self.session.put(keys.command(ROBOT), encode(Command(robot=ROBOT, agent=agent, epoch=epoch,
-                                                             seq=self.seq[agent], v=v, w=w, t_wall=now,
-                                                             rx_wall=now)))
-
-    def drive(self, agent: str, epoch: int, v: float, w: float, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.command(agent, epoch, v, w)
-            time.sleep(PERIOD_S)
-
-    def heard(self, pred, timeout_s: float = 3.0) -> LeaseState | None:
-        """The first LeaseState heard from now on that satisfies pred."""
-        n = len(self.states)
-        return wait_until(lambda: next((m for m in self.states[n:] if pred(m)), None), timeout_s)
 
 
 def lease_log(caplog) -> list[tuple[str, int, str]]:
@@ -196,7 +129,7 @@ def test_driver_lane_events_and_commands_follow_what_the_bridge_publishes(tmp_pa
             time.sleep(cfg.watchdog_s + 0.3)  # silent past the watchdog, well within the lease
             assert agents.request("va2", "release", h.epoch).ok
             assert agents.heard(lambda m: m.cause == "heartbeat" and m.holder is None), "no heartbeat after release"
-            states = list(agents.states)
+            states = agents.lease_states
         finally:
             agents.close()
     data = read_rrd(rrd)
@@ -257,7 +190,7 @@ def test_estop_and_holder_left_change_the_driver_lane_like_the_lease_log(tmp_pat
             agents.leave("va2")
             assert agents.heard(lambda m: m.cause == "holder_left"), "no holder_left"
             assert agents.heard(lambda m: m.cause == "heartbeat"), "no heartbeat after holder_left"
-            states = list(agents.states)
+            states = agents.lease_states
         finally:
             agents.close()
     data = read_rrd(rrd)

@@ -1,0 +1,109 @@
+"""A test's own Zenoh session playing the peers of a robot bridge: the agents (liveliness tokens,
+lease queries, commands) and the simulated world (the bridge's cmd_vel for the platform), and
+recording what the bridge publishes (lease states, forwarded commands). Shared by the bridge's
+process and recording tests."""
+from __future__ import annotations
+
+import time
+
+from protocol import keys
+from protocol.messages import (Command, Forwarded, LeaseReply, LeaseRequest, LeaseState, WheelCommand, decode,
+                               encode)
+from protocol.session import SessionConfig, free_port, open_session, wait_for_peers
+
+PERIOD_S = 0.05  # the agents' command period in ``drive``
+
+
+def wait_until(pred, timeout_s: float, step_s: float = 0.01):
+    """pred's first truthy value within timeout_s (bounded polling), else its last value."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(step_s)
+    return pred()
+
+
+class BridgePeers:
+    def __init__(self, bridge_endpoint: str, robot: str = "r1") -> None:
+        self.robot = robot
+        self.session = open_session(SessionConfig(listen=(f"tcp/127.0.0.1:{free_port()}",),
+                                                  connect=(bridge_endpoint,)))
+        self.states: list[tuple[float, LeaseState]] = []  # (monotonic time heard, state)
+        self.wheels: list[tuple[float, WheelCommand]] = []
+        self.forwarded: list[Forwarded] = []
+        self.tokens: dict[str, object] = {}
+        self.seq: dict[str, int] = {}
+        s = self.session
+        self._subs = [
+            s.declare_subscriber(keys.lease(robot), lambda x: self.states.append(
+                (time.monotonic(), decode(LeaseState, x.payload.to_bytes())))),
+            s.declare_subscriber(keys.sim_cmd_vel(robot), lambda x: self.wheels.append(
+                (time.monotonic(), decode(WheelCommand, x.payload.to_bytes())))),
+            s.declare_subscriber(keys.forwarded(robot), lambda x: self.forwarded.append(
+                decode(Forwarded, x.payload.to_bytes()))),
+        ]
+        assert wait_for_peers(s, 1, 5.0), "the bridge's session was not reached"
+        assert self.wait_bridge_token(5.0), "no bridge liveliness token"
+        # declarations reach us before the token does; one heartbeat proves the data path too
+        assert wait_until(lambda: self.states, 3.0), "no LeaseState heard"
+
+    @property
+    def lease_states(self) -> list[LeaseState]:
+        return [m for _, m in list(self.states)]
+
+    def wait_bridge_token(self, timeout_s: float) -> bool:
+        return bool(wait_until(lambda: any(r.ok is not None for r in self.session.liveliness().get(
+            keys.alive_bridge(self.robot), timeout=0.5)), timeout_s, 0.05))
+
+    def close(self) -> None:
+        self.tokens.clear()
+        for sub in self._subs:
+            sub.undeclare()
+        self.session.close()
+
+    # agents -----------------------------------------------------------------------------------------
+    def join(self, agent: str) -> None:
+        self.tokens[agent] = self.session.liveliness().declare_token(keys.alive_agent(agent))
+
+    def leave(self, agent: str) -> None:
+        self.tokens.pop(agent).undeclare()
+
+    def request(self, agent: str, op: str, epoch: int = 0, successor: str | None = None,
+                payload: bytes | None = None) -> LeaseReply:
+        body = payload if payload is not None else encode(
+            LeaseRequest(robot=self.robot, agent=agent, op=op, epoch=epoch, successor=successor))
+        replies = list(self.session.get(keys.lease_request(self.robot), payload=body, timeout=3.0))
+        assert len(replies) == 1 and replies[0].ok is not None, f"{op}: replies {replies!r}"
+        return decode(LeaseReply, replies[0].ok.payload.to_bytes())
+
+    def claim(self, agent: str, timeout_s: float = 3.0) -> LeaseReply:
+        """Claim, retrying only while the bridge has not yet seen this agent's token."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            r = self.request(agent, "claim")
+            if r.ok or "liveliness" not in r.reason or time.monotonic() > deadline:
+                return r
+            time.sleep(0.02)
+
+    def command(self, agent: str, epoch: int, v: float, w: float) -> None:
+        self.seq[agent] = self.seq.get(agent, 0) + 1
+        now = time.time()
+        self.session.put(keys.command(self.robot), encode(Command(
+            robot=self.robot, agent=agent, epoch=epoch, seq=self.seq[agent], v=v, w=w, t_wall=now,
+            rx_wall=now - 0.01)))
+
+    def drive(self, agent: str, epoch: int, v: float, w: float, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.command(agent, epoch, v, w)
+            time.sleep(PERIOD_S)
+
+    def state_after(self, t: float, pred, timeout_s: float = 3.0) -> LeaseState | None:
+        """The first state heard at or after monotonic time t that satisfies pred."""
+        return wait_until(lambda: next((m for (ta, m) in list(self.states) if ta >= t and pred(m)), None), timeout_s)
+
+    def heard(self, pred, timeout_s: float = 3.0) -> LeaseState | None:
+        """The first LeaseState heard from now on that satisfies pred."""
+        return self.state_after(time.monotonic(), pred, timeout_s)
