@@ -3,7 +3,11 @@
 - ``core``: the pure safety core: ``Arbiter`` (lease, epochs, fencing, e-stop), ``Motion``
   (clamp, ramp, watchdog, stop burst), ``BridgeCore`` (both, plus what to publish).
 - ``epochs``: ``EpochStore``, the durable highest granted epoch.
-- ``drivers``: ``Driver`` protocol, ``SimDriver`` (simulated platform), ``RecordingDriver``.
+- ``drivers``: ``Driver`` protocol, ``SimDriver`` (simulated platform), ``UdpDriver`` (RBP/1
+  robots over WLAN), ``RecordingDriver``; ``ros2``: ``Ros2Driver`` (rmw_zenoh, zenoh-bridge-ros2dds,
+  zenoh-pico) with its CDR codec and rmw_zenoh keys and tokens.
+- ``rbp``: the RBP/1 datagrams (command, telemetry) and sequence rules; ``emulator``: the
+  reference RBP/1 robot (``odvs-bridge emulate-robot``).
 - ``node``: ``run_bridge``, the Zenoh process around the core.
 - ``config``: ``BridgeConfig`` and its TOML loader. ``cli``: ``odvs-bridge``.
 

@@ -1,9 +1,13 @@
 """``odvs-bridge``: run the robot bridge of one robot, or operate its e-stop.
 
     odvs-bridge run --robot r1 --listen tcp/127.0.0.1:7447 [--connect E ...] [--config bridge.toml]
-                    [--time-scale 1.0] [--state-dir DIR] [--driver sim] [--rerun MODE --rerun-id ID] [--json]
+                    [--time-scale 1.0] [--state-dir DIR] [--driver sim|udp|ros2] [--robot-addr HOST:PORT]
+                    [--ros2-connect E] [--ros2-mode rmw_zenoh|plain] [--ros2-namespace NS] [--ros2-domain-id N]
+                    [--ros2-message auto|twist|twist_stamped]
+                    [--udp-ttl-ms MS] [--rerun MODE --rerun-id ID] [--json]
     odvs-bridge estop --robot r1 --connect E [--reset] [--reason TEXT] [--by NAME] [--timeout S] [--json]
     odvs-bridge status --robot r1 --connect E [--timeout S] [--json]
+    odvs-bridge emulate-robot [--listen 127.0.0.1:9000] [--telemetry-hz 20] [--json-status-every S] [--json]
 
 Exit codes: 0 success; 1 runtime failure (no bridge answered, session refused, another bridge of
 this robot alive, epoch store unusable); 2 usage error; 3 bad configuration (the message names the key).
@@ -65,7 +69,8 @@ def _valid_id(robot: str) -> bool:
 def cmd_run(args) -> int:
     from protocol.recording import check_mode
 
-    from .config import BridgeConfig, BridgeConfigError, load_bridge_config, load_zenoh_section
+    from .config import BridgeConfig, BridgeConfigError, load_bridge_config, load_ros2_section, load_zenoh_section
+    from .drivers import make_driver
     from .epochs import EpochStoreError
     from .node import BridgeConflictError, run_bridge
 
@@ -76,14 +81,22 @@ def cmd_run(args) -> int:
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    overrides = {"robot": args.robot, "driver": args.driver, "udp_ttl_ms": args.udp_ttl_ms}
+    if args.robot_addr is not None:
+        overrides["udp_host"], overrides["udp_port"] = args.robot_addr
     try:
         if args.config:
-            cfg = load_bridge_config(args.config, robot=args.robot)
+            cfg = load_bridge_config(args.config, **overrides)
             zsec = load_zenoh_section(args.config)
         else:
-            cfg = BridgeConfig(robot=args.robot or "r1")
+            cfg = BridgeConfig(**{"robot": "r1", **{k: v for k, v in overrides.items() if v is not None}})
             zsec = {}
         sc = _session_config(args, zsec)
+        ros2 = None
+        if cfg.driver == "ros2":
+            ros2 = load_ros2_section(args.config, mode=args.ros2_mode, namespace=args.ros2_namespace,
+                                     domain_id=args.ros2_domain_id, message=args.ros2_message,
+                                     connect=tuple(args.ros2_connect) if args.ros2_connect else None)
     except (BridgeConfigError, _ConfigError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_CONFIG
@@ -109,8 +122,9 @@ def cmd_run(args) -> int:
 
     try:
         summary = run_bridge(cfg, sc, time_scale=args.time_scale, state_dir=args.state_dir,
-                             driver_kind=args.driver, stop_event=stop, on_ready=on_ready,
-                             rerun=args.rerun, rerun_id=args.rerun_id)
+                             stop_event=stop, on_ready=on_ready,
+                             rerun=args.rerun, rerun_id=args.rerun_id,
+                             driver_factory=(lambda s, r: make_driver("ros2", s, r, cfg, ros2)) if ros2 else None)
     except (EpochStoreError, BridgeConflictError, RuntimeError) as exc:
         print(f"{PROG} {cfg.robot}: error: {exc}", file=sys.stderr)
         return EXIT_RUNTIME
@@ -246,6 +260,63 @@ def cmd_status(args) -> int:
     return EXIT_OK
 
 
+# --- emulate-robot: the reference RBP/1 robot -----------------------------------------------------------
+EMULATOR = f"{PROG} emulate-robot"
+
+
+def _emulator_status(emu, st) -> dict:
+    return {"event": "status", "t_wall": emu.wall(st.t), "x": st.x, "y": st.y, "yaw": st.yaw, "v": st.v,
+            "w": st.w, "estopped": st.estopped, "watchdog_stopped": st.watchdog_stopped, "fault": st.fault,
+            "ack_seq": st.last_seq or 0, "moving": st.moving,
+            "rest_since_wall": None if st.rest_since is None else emu.wall(st.rest_since),
+            "peer": None if st.peer is None else f"{st.peer[0]}:{st.peer[1]}", **st.counters}
+
+
+def cmd_emulate_robot(args) -> int:
+    from .emulator import RobotEmulator
+
+    stop = threading.Event()
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    emu = RobotEmulator(args.listen, telemetry_hz=args.telemetry_hz)
+    try:
+        emu.start()
+    except OSError as exc:
+        print(f"{EMULATOR}: error: cannot listen on udp {args.listen[0]}:{args.listen[1]}: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
+    host, port = emu.address
+    try:
+        _emit(args, f"{EMULATOR}: ready (RBP/1 on udp/{host}:{port}, telemetry {args.telemetry_hz:g} Hz)",
+              {"event": "ready", "host": host, "port": port, "telemetry_hz": args.telemetry_hz})
+        every = args.json_status_every
+        next_status = time.monotonic() + every if every else None
+        while not stop.is_set():
+            if next_status is None:
+                stop.wait(1.0)
+                continue
+            stop.wait(max(0.0, next_status - time.monotonic()))
+            if stop.is_set():
+                break
+            print(json.dumps(_emulator_status(emu, emu.state())), flush=True)
+            next_status += every
+            if next_status < time.monotonic():
+                next_status = time.monotonic() + every
+    finally:
+        emu.stop()
+    st = emu.state()
+    c = st.counters
+    text = (f"{EMULATOR}: stopped (accepted {c['accepted']}, restarts {c['restarts']}, stale {c['stale']}; dropped "
+            + ", ".join(f"{r} {c[r]}" for r in ("length", "magic", "version", "crc", "value"))
+            + f"; ttl_stops {c['ttl_stops']}, estops {c['estops']}, clears {c['clears']}; telemetry "
+              f"{c['telemetry_sent']}; pose x {st.x:.3f} y {st.y:.3f} yaw {st.yaw:.3f})")
+    _emit(args, text, {**_emulator_status(emu, st), "event": "stopped"})
+    return EXIT_OK
+
+
 # --- argument parsing -------------------------------------------------------------------------------
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # usage errors exit 2 (argparse's own convention, kept explicit)
@@ -262,6 +333,37 @@ def _positive(text: str) -> float:
     if not value > 0 or value != value or value == float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
     return value
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return value
+
+
+def _udp_addr(allow_port_0: bool):
+    def parse(text: str) -> tuple[str, int]:
+        from .rbp import parse_addr
+
+        try:
+            host, port = parse_addr(text, "address")
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        if port == 0 and not allow_port_0:
+            raise argparse.ArgumentTypeError(f"port 0 in {text!r}: give the robot's port")
+        return host, port
+    return parse
+
+
+def _int_arg(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -284,7 +386,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--config", metavar="FILE", help="bridge TOML ([bridge] and optional [zenoh] tables)")
     r.add_argument("--time-scale", type=_positive, default=1.0, help="simulated seconds per wall second (default 1)")
     r.add_argument("--state-dir", metavar="DIR", help="where the epoch store lives (default: in memory only)")
-    r.add_argument("--driver", choices=DRIVER_KINDS, default="sim", help="platform driver (default sim)")
+    r.add_argument("--driver", choices=DRIVER_KINDS, default=None,
+                   help="platform driver: sim (default, or the config's), udp (an RBP/1 robot) or ros2 "
+                        "(a ROS 2 robot over rmw_zenoh or a plain cmd_vel key; the [ros2] table)")
+    r.add_argument("--ros2-connect", action="append", default=None, metavar="ENDPOINT",
+                   help="the ROS 2 robot's Zenoh router, e.g. tcp/192.168.1.20:7447 (repeatable; ros2.connect)")
+    r.add_argument("--ros2-mode", choices=("rmw_zenoh", "plain"), default=None,
+                   help="rmw_zenoh (ROS 2 with rmw_zenoh) or plain (zenoh-bridge-ros2dds, zenoh-pico); ros2.mode")
+    r.add_argument("--ros2-namespace", default=None, metavar="NS", help="the robot's ROS namespace (ros2.namespace)")
+    r.add_argument("--ros2-domain-id", type=_int_arg, default=None, metavar="N", help="ROS_DOMAIN_ID (ros2.domain_id)")
+    r.add_argument("--ros2-message", choices=("auto", "twist", "twist_stamped"), default=None,
+                   help="cmd_vel type: auto (read it from the robot's subscription) or fixed (ros2.message)")
+    r.add_argument("--robot-addr", type=_udp_addr(False), default=None, metavar="HOST:PORT",
+                   help="the RBP/1 robot's UDP address (driver udp; bridge.udp_host and udp_port)")
+    r.add_argument("--udp-ttl-ms", type=_int_arg, default=None, metavar="MS",
+                   help="TTL of each RBP/1 datagram on the robot (default 300; bridge.udp_ttl_ms)")
     r.add_argument("--rerun", metavar="MODE", default="off",
                    help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT]")
     r.add_argument("--rerun-id", metavar="ID", default="odvs", help="recording id shared by the processes of one run")
@@ -303,6 +419,15 @@ def build_parser() -> argparse.ArgumentParser:
     zenoh_opts(s, need_connect=True)
     s.add_argument("--timeout", type=_positive, default=3.0, help="wall seconds to wait (default 3)")
     s.set_defaults(func=cmd_status)
+
+    m = sub.add_parser("emulate-robot", help="run a reference RBP/1 robot on UDP (tests, firmware authors)")
+    m.add_argument("--listen", type=_udp_addr(True), default=("127.0.0.1", 9000), metavar="HOST:PORT",
+                   help="UDP address to bind (default 127.0.0.1:9000; port 0 picks a free one, shown in the ready line)")
+    m.add_argument("--telemetry-hz", type=_positive, default=20.0, help="telemetry rate (default 20)")
+    m.add_argument("--json-status-every", type=_non_negative, default=0.0, metavar="S",
+                   help="print the robot's state as a JSON line every S wall seconds (default 0: never)")
+    m.add_argument("--json", action="store_true", help="print the ready and stopped lines as JSON")
+    m.set_defaults(func=cmd_emulate_robot)
     return p
 
 

@@ -128,6 +128,7 @@ class BridgeNode:
         self.session = session
         self.clock = clock
         self.driver = driver
+        self._driver_estop = getattr(driver, "estop", None)  # optional: estop(latched) every pass
         self.viewer = viewer if viewer is not None else rv.Viewer()
         self.core = BridgeCore(cfg, store, clock.scale, clock.now())
         self._last_state: LeaseState | None = None  # the last LeaseState published: holder changes
@@ -347,6 +348,12 @@ class BridgeNode:
                     send = (v, w) if ok else None
                 out = self.core.take_outbox(self.clock.now(), time.time())
                 noted = self._take_noted(mono) if self.viewer.enabled else None
+                latched = self.core.arbiter.estop
+            if self._driver_estop is not None:  # a platform with its own e-stop latch (RBP/1)
+                try:
+                    self._driver_estop(latched)
+                except Exception as exc:  # noqa: BLE001
+                    self._rl.warning("driver_estop", f"driver e-stop failed: {exc!r}")
             if send is not None:
                 try:
                     self.driver.send(*send)
@@ -416,7 +423,7 @@ def _open_viewer(mode: str, recording_id: str, robot: str) -> rv.Viewer:
 
 
 def run_bridge(cfg: BridgeConfig, session_cfg: SessionConfig, time_scale: float = 1.0,
-               state_dir: str | Path | None = None, driver_kind: str = "sim",
+               state_dir: str | Path | None = None, driver_kind: str | None = None,
                stop_event: threading.Event | None = None,
                on_ready: Callable[[ReadyInfo], None] | None = None,
                driver_factory: Callable[[object, str], Driver] | None = None,
@@ -424,7 +431,8 @@ def run_bridge(cfg: BridgeConfig, session_cfg: SessionConfig, time_scale: float 
     """Run the bridge of ``cfg.robot`` until ``stop_event`` is set; return the final counters.
 
     ``rerun``/``rerun_id``: the ``protocol.recording`` mode and the recording id shared by the
-    processes of one run (off: nothing recorded, rerun never imported). The viewer is opened once
+    processes of one run (off: nothing recorded, rerun never imported). ``driver_kind`` overrides
+    ``cfg.driver`` (``driver_factory`` overrides both). The viewer is opened once
     no other bridge of this robot is found, and closed after the node's last log.
 
     Raises ``EpochStoreError`` (bad state dir / store), ``RuntimeError`` (session, Rerun sink or
@@ -446,7 +454,8 @@ def run_bridge(cfg: BridgeConfig, session_cfg: SessionConfig, time_scale: float 
                                       f"({keys.alive_bridge(cfg.robot)}): one arbiter per robot")
         viewer = _open_viewer(rerun, rerun_id, cfg.robot)
         stack.callback(viewer.close)
-        driver = driver_factory(session, cfg.robot) if driver_factory else make_driver(driver_kind, session, cfg.robot)
+        driver = driver_factory(session, cfg.robot) if driver_factory else \
+            make_driver(driver_kind or cfg.driver, session, cfg.robot, cfg)
         node = BridgeNode(cfg, session, clock, store, driver, viewer)
         try:
             node.start()

@@ -1,0 +1,47 @@
+# Override for a LAN of machines: host networking for the odvs processes.
+#
+#   docker compose -f docker/compose.yaml -f docker/compose.host.yaml up -d --no-deps va2
+#
+# Each machine runs its own service(s) only (--no-deps), in the host's network namespace: the
+# process listens on the machine's LAN address, so the endpoints it gossips are the ones other
+# machines reach, and multicast scouting can work (it cannot through a Docker bridge network).
+# Set per machine, in docker/.env (compose reads it) or the shell:
+#   ODVS_HOST_IP    this machine's LAN address (default 127.0.0.1: every service on this one host)
+#   ODVS_CONNECT    the seeds: any running process or router, e.g. tcp/192.168.10.11:7447
+#   ODVS_MULTICAST  1: the agents also scout by multicast (name the interface in agent.toml)
+# Each service keeps the port of README's "one process per machine" example (world 7447, bridge
+# 7448, va1-va3 7449-7451), so several of them may share a host. The hub and the router keep
+# their bridge network and published ports. docs/deployment.md, "The Docker way".
+
+services:
+  world:
+    network_mode: host
+    environment:
+      ODVS_LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7447
+
+  bridge:
+    network_mode: host
+    environment:
+      ODVS_LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7448
+      ODVS_CONNECT: ${ODVS_CONNECT:-tcp/127.0.0.1:7447}
+
+  va1:
+    network_mode: host
+    environment:
+      ODVS_LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7449
+      ODVS_CONNECT: ${ODVS_CONNECT:-tcp/127.0.0.1:7447}
+      ODVS_MULTICAST: ${ODVS_MULTICAST:-0}
+
+  va2:
+    network_mode: host
+    environment:
+      ODVS_LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7450
+      ODVS_CONNECT: ${ODVS_CONNECT:-tcp/127.0.0.1:7447}
+      ODVS_MULTICAST: ${ODVS_MULTICAST:-0}
+
+  va3:
+    network_mode: host
+    environment:
+      ODVS_LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7451
+      ODVS_CONNECT: ${ODVS_CONNECT:-tcp/127.0.0.1:7447}
+      ODVS_MULTICAST: ${ODVS_MULTICAST:-0}
