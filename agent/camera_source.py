@@ -6,15 +6,19 @@ the wall time at which it arrived (frame-to-command latency starts there). ``tak
 returns the newest image not yet taken, or None when none arrived in time; older unread images
 are dropped and counted, because an agent must act on the present, not on a queue.
 
-``ZenohCameraSource`` reads the simulated cameras (``odvs/cam/<id>/frame``). Real devices, video
-files and network streams (OpenCV ``VideoCapture``) come later behind the same interface.
+``ZenohCameraSource`` reads the simulated cameras (``odvs/cam/<id>/frame``);
+``agent.video_source.VideoCaptureSource`` reads a camera device, a video file or a network stream
+through OpenCV's ``VideoCapture``. ``CaptureConfig`` (the ``[camera]`` section of an agent's
+configuration) says which, ``open_source`` opens it, and ``locate_ring`` finds the mirror ring in
+the first frames (``agent.ring_finder``) when the agent is told to (``ring = "auto"``).
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
@@ -22,6 +26,7 @@ from protocol import keys
 from protocol import messages as m
 
 from .perception import image_of
+from .ring_finder import Ring, RingNotFound, find_ring_frames
 
 
 @dataclass(frozen=True)
@@ -43,15 +48,16 @@ class CameraSource(Protocol):
 
 class LatestFrame:
     """A one-slot mailbox: the newest item replaces an unread one (counted as dropped). Its ``put``
-    only stores bytes, so a Zenoh callback never blocks the session on a slow agent."""
+    only stores the item (bytes from Zenoh, a ``Captured`` from a capture thread), so a producer
+    never blocks on a slow agent."""
 
     def __init__(self) -> None:
         self._cv = threading.Condition()
-        self._item: tuple[bytes, float] | None = None
+        self._item: tuple[Any, float] | None = None
         self.received = 0
         self.dropped = 0
 
-    def put(self, data: bytes) -> None:
+    def put(self, data: Any) -> None:
         with self._cv:
             if self._item is not None:
                 self.dropped += 1
@@ -59,7 +65,7 @@ class LatestFrame:
             self.received += 1
             self._cv.notify()
 
-    def take(self, timeout: float) -> tuple[bytes, float] | None:
+    def take(self, timeout: float) -> tuple[Any, float] | None:
         with self._cv:
             if self._item is None:
                 self._cv.wait(timeout)
@@ -100,3 +106,118 @@ class ZenohCameraSource:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+# --- which source: the [camera] section of an agent's configuration -----------------------------------
+SOURCE_KINDS = ("zenoh", "device", "file", "url")
+
+
+def parse_source(spec: str) -> tuple[str, str]:
+    """``"zenoh"`` | ``"device:N"`` (or ``device:/dev/videoN``) | ``"file:PATH"`` | ``"url:URL"`` (rtsp://,
+    http(s):// MJPEG, anything OpenCV's FFMPEG backend opens) -> (kind, target). A ValueError names
+    the forms otherwise."""
+    forms = 'use "zenoh", "device:N", "file:PATH" or "url:rtsp://..." (or http://...)'
+    if not isinstance(spec, str):
+        raise ValueError(f"camera.source: must be a string, got {spec!r}; {forms}")
+    if spec == "zenoh":
+        return "zenoh", ""
+    kind, sep, target = spec.partition(":")
+    if not sep or kind not in SOURCE_KINDS or kind == "zenoh":
+        raise ValueError(f"camera.source: {spec!r} is not a source; {forms}")
+    if not target:
+        raise ValueError(f"camera.source: {spec!r} names no {kind}; {forms}")
+    if kind == "device" and not (target.isdigit() or target.startswith("/dev/")):
+        raise ValueError(f"camera.source: {spec!r}: a device is an index (device:0) or a path (device:/dev/video0)")
+    if kind == "url" and "://" not in target:
+        raise ValueError(f"camera.source: {spec!r}: a URL has a scheme (url:rtsp://HOST/PATH, url:http://HOST/video.mjpg)")
+    return kind, target
+
+
+def _finite(x: object) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """Where an agent's frames come from and where its ring is [ours] (the ``[camera]`` section).
+
+    ``ring = "config"``: the ring's centre is the learning preset's camera (cx, cy), the image centre;
+    ``"auto"``: it is measured in the first ``ring_frames`` frames (``agent.ring_finder``) before the
+    agent drives, and the states, the detector and the viewer use the measured centre."""
+
+    source: str = "zenoh"  # zenoh | device:N | file:PATH | url:URL
+    fps: float = 0.0  # file: play at this rate (0: the file's own); device: ask the camera for it (0: its default)
+    loop: bool = False  # file: start again at its end (else the source is exhausted there)
+    ring: str = "config"  # config | auto
+    ring_frames: int = 10  # frames the ring is measured in (the median of their estimates)
+    ring_timeout_s: float = 10.0  # wall seconds to wait for those frames
+    ring_tolerance_px: float = 12.0  # a measured radius this far from the state layout's rim is warned about
+    open_timeout_s: float = 5.0  # url: bound on opening the stream and on each read (wall seconds)
+    reconnect: int = 5  # device/url: reopen attempts in a row after the stream fails, then it is exhausted
+    reconnect_wait_s: float = 1.0  # wall seconds between reopen attempts
+
+    def __post_init__(self) -> None:
+        kind, _ = parse_source(self.source)
+        if not (_finite(self.fps) and self.fps >= 0):
+            raise ValueError(f"camera.fps: must be a number >= 0, got {self.fps!r}")
+        if self.fps > 0 and kind not in ("file", "device"):
+            raise ValueError(f"camera.fps: applies to a file: or device: source, not to {self.source!r} "
+                             f"(its rate is the sender's)")
+        if not isinstance(self.loop, bool):
+            raise ValueError(f"camera.loop: must be true or false, got {self.loop!r}")
+        if self.loop and kind != "file":
+            raise ValueError(f"camera.loop: only a file: source can loop, the source is {self.source!r}")
+        if self.ring not in ("config", "auto"):
+            raise ValueError(f"camera.ring: 'config' (the preset's cx, cy) or 'auto' (measured), got {self.ring!r}")
+        if not (isinstance(self.ring_frames, int) and not isinstance(self.ring_frames, bool)
+                and 1 <= self.ring_frames <= 1000):
+            raise ValueError(f"camera.ring_frames: must be an int in [1, 1000], got {self.ring_frames!r}")
+        for key in ("ring_timeout_s", "ring_tolerance_px", "open_timeout_s", "reconnect_wait_s"):
+            if not (_finite(getattr(self, key)) and getattr(self, key) > 0):
+                raise ValueError(f"camera.{key}: must be a number > 0, got {getattr(self, key)!r}")
+        if not (isinstance(self.reconnect, int) and not isinstance(self.reconnect, bool) and self.reconnect >= 0):
+            raise ValueError(f"camera.reconnect: must be an int >= 0, got {self.reconnect!r}")
+
+    @property
+    def kind(self) -> str:
+        return parse_source(self.source)[0]
+
+
+def open_source(cfg: CaptureConfig, session, camera: str, size: tuple[int, int] = (640, 480),
+                clock: Callable[[], float] | None = None) -> CameraSource:
+    """The camera source ``cfg`` names: Zenoh frames of ``camera`` over ``session``, or an OpenCV
+    capture (frames resized to ``size``, times on ``clock``). An OpenCV source that cannot be opened
+    raises ``agent.video_source.VideoSourceError`` (a ValueError) naming it and what to check."""
+    if cfg.kind == "zenoh":
+        return ZenohCameraSource(session, camera)
+    from .video_source import VideoCaptureSource
+    return VideoCaptureSource(cfg.source, fps=cfg.fps, loop=cfg.loop, size=size, clock=clock,
+                              reconnect=cfg.reconnect, reconnect_wait_s=cfg.reconnect_wait_s,
+                              open_timeout_s=cfg.open_timeout_s)
+
+
+def locate_ring(source: CameraSource, frames: int = 10, timeout_s: float = 10.0, **kw) -> Ring:
+    """The mirror ring measured in the next ``frames`` frames of ``source`` (``find_ring_frames``; keyword
+    arguments go to ``find_ring``). Frames that do not decode are skipped. Raises RingNotFound (a
+    ValueError) when no frame arrives within ``timeout_s`` wall seconds or the frames show no ring."""
+    deadline = time.monotonic() + timeout_s
+    images: list[np.ndarray] = []
+    refused = 0
+    while len(images) < frames:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        try:
+            got = source.take(timeout=min(0.2, left))
+        except ValueError:
+            refused += 1
+            continue
+        if got is not None:
+            images.append(got.image)
+        elif getattr(source, "exhausted", False):
+            break
+    if not images:
+        why = "the source ended" if getattr(source, "exhausted", False) else f"none arrived in {timeout_s:g} s"
+        raise RingNotFound(f"cannot find the ring: no frame to measure it in ({why}"
+                           f"{f'; {refused} refused' if refused else ''}); is the camera source sending?")
+    return find_ring_frames(images, **kw)

@@ -55,6 +55,21 @@ def _client_session(args) -> SessionConfig:
 
 
 # --- run ----------------------------------------------------------------------------------------------
+def capture_from_args(args, base):
+    """The [camera] section with the ``run`` flags applied (--source, --fps, --loop, --ring, --ring-frames);
+    a bad combination is a ValueError naming the key (camera.fps, camera.loop, ...)."""
+    kw = {k: v for k, v in (("source", args.source), ("fps", args.fps), ("ring", args.ring),
+                            ("ring_frames", args.ring_frames)) if v is not None}
+    if args.loop:
+        kw["loop"] = True
+    if not kw:
+        return base
+    try:
+        return replace(base, **kw)
+    except ValueError as exc:
+        raise ValueError(f"odvs-agent run: {exc}") from None
+
+
 def cmd_run(args) -> int:
     from .node import VisionAgent
     from .runtime import AgentConfig, load_agent_config
@@ -70,6 +85,7 @@ def cmd_run(args) -> int:
         cfg = replace(cfg, online=replace(cfg.online, learn=False))
     if args.no_practice:
         cfg = replace(cfg, control=replace(cfg.control, practice=False))
+    cfg = replace(cfg, capture=capture_from_args(args, cfg.capture))
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     stop = threading.Event()
@@ -373,6 +389,14 @@ def add_live_commands(sub) -> None:
     r.add_argument("--rerun", metavar="MODE", help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (comma-joined)")
     r.add_argument("--rerun-id", metavar="ID", help="recording id shared by the processes of one run")
     r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    c = r.add_argument_group("camera source ([camera] section)")
+    c.add_argument("--source", metavar="SRC", help="zenoh (default: the simulator or a camera bridge) | device:N | "
+                   "file:PATH | url:rtsp://... or url:http://... (OpenCV VideoCapture)")
+    c.add_argument("--fps", type=float, help="file: play at this rate (default the file's); device: ask for it")
+    c.add_argument("--loop", action="store_true", help="file: start again at its end")
+    c.add_argument("--ring", choices=("config", "auto"),
+                   help="the ring's centre: config (the preset's cx, cy; default) or auto (measured in the first frames)")
+    c.add_argument("--ring-frames", type=int, metavar="N", help="frames the ring is measured in (default 10)")
     add_zenoh_options(r)
     r.set_defaults(func=cmd_run)
 

@@ -18,7 +18,7 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +33,9 @@ from protocol.session import ScaledClock, open_session, wait_for_peers
 from .handover import GateTracker, OverlapGraph, preferred, should_hand_off
 from . import online as ol
 from .online import OnlineLearner, PracticeChooser, classify_lost, observe_image, step_outcome
-from .camera_source import Captured, ZenohCameraSource
+from .camera_source import Captured, locate_ring, open_source
 from .perception import Detector
+from .ring_finder import Ring
 from .policy_file import PolicyFileError, load_policy
 from .policy_store import PolicyStore, candidate_order, load_own, save_own
 from .view import AgentView, ViewWorker
@@ -83,7 +84,11 @@ class VisionAgent:
         self.me = cfg.id
         self.lcfg = cfg.learning
         self.st = self.lcfg.state
+        # The image ring's centre (cx, cy) every image-space quantity is measured from (states, zones,
+        # the detector's ring, the view): the preset camera's, or measured (``[camera] ring = "auto"``,
+        # ``_use_ring``) in the first frames before the agent drives.
         self.cam = self.lcfg.camera
+        self.ring: Ring | None = None  # the measured ring (ring = "auto")
         self.clock = ScaledClock(cfg.time_scale)
         self.lock = threading.RLock()
         self.detector = Detector(cfg.detector)
@@ -92,10 +97,12 @@ class VisionAgent:
         self.warn = RateLimitedLog(log, echo=self._warn_event if self.viewer.enabled else None)
         for name, url in self.viewer.urls.items():
             print(f"odvs-agent {self.me}: rerun hub {name}: {url}", flush=True)
-        # what the agent shows in the recording; None when the viewer is off (nothing is built)
-        self.view = AgentView(self.viewer, self.me, self.lcfg, self.cam.cx, self.cam.cy, cfg.view) \
-            if self.viewer.enabled else None
-        self.view_worker = ViewWorker(self.view, on_error=self._view_failed) if self.view is not None else None
+        # what the agent shows in the recording; None when the viewer is off (nothing is built). With a
+        # measured ring it is built once the ring is known (it draws the ring at construction).
+        self.view: AgentView | None = None
+        self.view_worker: ViewWorker | None = None
+        if cfg.capture.ring == "config":
+            self._build_view()
         self.tracker = GateTracker(self.me)
         self.graph = OverlapGraph()
         self.store = PolicyStore(self.lcfg.layout_id)
@@ -142,6 +149,46 @@ class VisionAgent:
         self._deferred: list[tuple[str, bytes]] = []
         self._last_gates_t = -math.inf
         self._last_status_wall = 0.0
+
+    # ==================================================================== the image ring
+    def _build_view(self) -> None:
+        if self.viewer.enabled:
+            self.view = AgentView(self.viewer, self.me, self.lcfg, self.cam.cx, self.cam.cy, self.cfg.view)
+            self.view_worker = ViewWorker(self.view, on_error=self._view_failed)
+
+    def _use_ring(self, ring: Ring) -> None:
+        """Measure everything in the image from ``ring``'s centre: states and zones, the detector's ring
+        (radius: the measured rim, at most the configured ``detector.r_rim_px``), practice targets, gate
+        depths and the view. Called before any callback or frame loop runs."""
+        cfg = self.cfg
+        self.ring = ring
+        self.cam = ring
+        self.detector = Detector(replace(cfg.detector, cx=ring.cx, cy=ring.cy,
+                                         r_rim_px=min(ring.r, cfg.detector.r_rim_px)))
+        self.tracker = GateTracker(self.me, cx=ring.cx, cy=ring.cy)
+        self.chooser = PracticeChooser(self.lcfg, cfg.online, cfg.seed, ring.cx, ring.cy)
+        self._build_view()
+        self._event("%s: %s", self.me, ring.describe())
+        rim = self.st.r_rim_px
+        if abs(ring.r - rim) > cfg.capture.ring_tolerance_px:
+            self._event("%s: the measured rim (%.1f px) differs from the state layout's rim (%.0f px) by more than "
+                        "camera.ring_tolerance_px = %g: the zones do not fit this camera's ring", self.me, ring.r,
+                        rim, cfg.capture.ring_tolerance_px, level="WARN")
+
+    def _open_frames(self, session) -> None:
+        """Open the camera source ([camera] source) and, with ring = "auto", measure the ring in its
+        first frames. A source that cannot be opened or shows no ring raises a ValueError."""
+        c = self.cfg.capture
+        size = (self.lcfg.camera.width_px, self.lcfg.camera.height_px)
+        self.frames = open_source(c, session, self.cfg.camera_id, size=size, clock=self.clock.now)
+        if c.kind != "zenoh":
+            log.info("%s: camera source %s", self.me, self.frames.describe())
+        if c.ring == "auto":
+            try:
+                self._use_ring(locate_ring(self.frames, c.ring_frames, c.ring_timeout_s))
+            except BaseException:
+                self.frames.close()
+                raise
 
     # ==================================================================== policy: start, adopt, save
     def _own_record(self, q: np.ndarray, *, parent: PolicyRecord | None, version: int, episodes: int,
@@ -448,6 +495,9 @@ class VisionAgent:
             self.session_open_wall = time.time()
             if cfg.zenoh.connect:
                 wait_for_peers(session, 1, 2.0)
+            self._open_frames(session)
+            if self.ring is not None:
+                self.session_open_wall = time.time()  # the join (adopted_after_s) starts after measuring the ring
             token = session.liveliness().declare_token(keys.alive_agent(self.me))  # held until exit
             subs = [
                 session.liveliness().declare_subscriber(keys.ALL_ALIVE_AGENTS, self._on_alive, history=True),
@@ -458,7 +508,6 @@ class VisionAgent:
                 session.declare_subscriber(keys.goal_status(cfg.robot), self._on_goal_status),
                 session.declare_subscriber(keys.ALL_POLICIES, self._on_policy),
             ]
-            self.frames = ZenohCameraSource(session, cfg.camera_id)
             self._start_policy(session)
             queryable = session.declare_queryable(keys.ALL_POLICIES, self._on_policy_query, complete=False)
             pubs = {

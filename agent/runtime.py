@@ -2,8 +2,10 @@
 
 Sections: ``[agent]`` (identity, policy, storage, time), ``[control]`` (claiming, hand-over,
 timeouts), ``[online]`` (learning while driving, ``agent.online.OnlineConfig``), ``[detector]``
-(``agent.perception.DetectorConfig``), ``[zenoh]`` (``protocol.session.SessionConfig``) and ``[view]``
-(what is logged to Rerun, ``agent.view.ViewConfig``). The
+(``agent.perception.DetectorConfig``), ``[zenoh]`` (``protocol.session.SessionConfig``), ``[view]``
+(what is logged to Rerun, ``agent.view.ViewConfig``) and ``[camera]`` (where the frames come from and
+where the mirror ring is: ``agent.camera_source.CaptureConfig``, the field ``AgentConfig.capture``;
+``agent.camera`` stays the camera's id). The
 learning problem itself (state layout, actions, reward, SARSA constants) is a preset of
 ``agent.config``. Every key is checked; an unknown key or a bad value names the file and the key.
 """
@@ -17,6 +19,7 @@ from typing import Any
 from protocol.keys import check_id
 from protocol.session import SessionConfig
 
+from .camera_source import CaptureConfig
 from .config import PRESETS, LearningConfig, preset, read_toml
 from .online import OnlineConfig
 from .perception import DetectorConfig
@@ -79,6 +82,7 @@ class AgentConfig:
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     zenoh: SessionConfig = field(default_factory=SessionConfig)
     view: ViewConfig = field(default_factory=ViewConfig)  # what is logged when rerun is on
+    capture: CaptureConfig = field(default_factory=CaptureConfig)  # the [camera] section: source and ring
 
     def __post_init__(self) -> None:
         try:
@@ -113,7 +117,10 @@ class AgentConfig:
 
 
 _NESTED = {"control": ControlConfig, "online": OnlineConfig, "detector": DetectorConfig, "zenoh": SessionConfig,
-           "view": ViewConfig}
+           "view": ViewConfig, "camera": CaptureConfig}
+# TOML section -> AgentConfig field, where they differ ([camera] is ``capture``: ``agent.camera`` is the id)
+_FIELD = {"camera": "capture"}
+_NESTED_FIELDS = {_FIELD.get(s, s) for s in _NESTED}
 
 
 def _coerce(source: str, where: str, old: Any, value: Any, annotation: str) -> Any:
@@ -138,8 +145,9 @@ def _apply(obj: Any, values: dict, source: str, section: str) -> Any:
     known = {f.name: f for f in dataclasses.fields(obj)}
     kw = {}
     for key, value in values.items():
-        if key not in known or key in _NESTED:
-            names = sorted(k for k in known if k not in _NESTED)
+        nested = _NESTED_FIELDS if section == "agent" else ()
+        if key not in known or key in nested:
+            names = sorted(k for k in known if k not in nested)
             raise ValueError(f"{source}: unknown key {section}.{key}; known: {', '.join(names)}")
         kw[key] = _coerce(source, f"{section}.{key}", getattr(obj, key), value, str(known[key].type))
     try:
@@ -158,7 +166,8 @@ def agent_config_from_dict(data: dict, base: AgentConfig | None = None, source: 
         if not isinstance(values, dict):
             raise ValueError(f"{source}: [{section}] must be a table")
         if section in _NESTED:
-            changes[section] = _apply(getattr(cfg, section), values, source, section)
+            name = _FIELD.get(section, section)
+            changes[name] = _apply(getattr(cfg, name), values, source, section)
     if "agent" in data:
         cfg = _apply(cfg, data["agent"], source, "agent")
     try:

@@ -3,6 +3,8 @@
     odvs-sim camera [--height M] [--xi XI] [--g PX] [--json]   the pixel <-> floor map of a camera
     odvs-sim run --world FILE [--time-scale S] --listen E --connect E   the world process
     odvs-sim demo [--goals N] [--time-scale S] [--listen-port P] [--json]   the whole system
+    odvs-sim record-video --world FILE --camera va1 --seconds S --out PATH [--fps 10] [--centre-offset=DX,DY]
+                                                   one camera's frames as a video file, ground truth beside it
 """
 from __future__ import annotations
 
@@ -76,6 +78,34 @@ def cmd_demo(args) -> int:
     return 0 if ok else 1
 
 
+def _offset(text: str) -> tuple[float, float]:
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        return float(parts[0]), float(parts[1])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected DX,DY (two numbers, pixels), got {text!r}") from None
+
+
+def cmd_record_video(args) -> int:
+    from .video import record_video, truth_path
+    from .world import load_world
+
+    world = load_world(args.world)
+    truth = record_video(world, args.camera, args.seconds, args.out, fps=args.fps, centre_offset=args.centre_offset,
+                         fourcc=args.fourcc, speed_mps=args.speed, seed=args.seed)
+    summary = {"video": str(args.out), "truth": str(truth_path(args.out)), "frames": truth["frames"],
+               "fps": truth["fps"], "fourcc": truth["fourcc"], "ring": truth["ring"]}
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+    else:
+        ring = truth["ring"]
+        print(f"wrote {args.out}: {truth['frames']} frames of camera {truth['camera']} at {truth['fps']:g} fps "
+              f"({truth['fourcc']}), ring centre ({ring['cx']:g}, {ring['cy']:g}); ground truth in {summary['truth']}")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="odvs-sim", description="The simulated world.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -115,6 +145,20 @@ def main(argv=None) -> int:
     d.add_argument("--rerun-bind", default="127.0.0.1",
                    help="the hub's address; 0.0.0.0 to open the viewer from another machine")
     d.set_defaults(func=cmd_demo)
+    v = sub.add_parser("record-video", help="render one camera's frames (the robot driving a circle) into a video file")
+    v.add_argument("--world", default=str(DEFAULT_WORLD), help="world file (TOML; default the demo world)")
+    v.add_argument("--camera", default="va1", help="the camera to record (default va1)")
+    v.add_argument("--seconds", type=float, required=True, help="length of the video (simulated seconds)")
+    v.add_argument("--out", required=True, metavar="PATH", help="the video file (.avi for the default MJPG); "
+                   "the ground truth goes to PATH with the suffix .json")
+    v.add_argument("--fps", type=float, default=10.0, help="frame rate (default 10)")
+    v.add_argument("--centre-offset", type=_offset, default=(0.0, 0.0), metavar="DX,DY",
+                   help="shift the image so the ring's centre moves by DX,DY px (negative: --centre-offset=-3,4)")
+    v.add_argument("--fourcc", default="MJPG", help="codec (default MJPG; this OpenCV build has no H.264)")
+    v.add_argument("--speed", type=float, default=0.4, help="the robot's speed on its circle, m/s (default 0.4)")
+    v.add_argument("--seed", type=int, help="image noise seed (default the world's)")
+    v.add_argument("--json", action="store_true", help="print a JSON summary")
+    v.set_defaults(func=cmd_record_video)
     args = p.parse_args(argv)
     try:
         return args.func(args)

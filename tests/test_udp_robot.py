@@ -173,8 +173,9 @@ def test_driver_moves_the_robot_and_hears_its_telemetry(emu):
     finally:
         d.close()
     assert not d._reader.is_alive()
-    s = emu.state()
-    assert s.v == 0.0 and s.counters["accepted"] == d.seq  # close sent a stop
+    # close sent a stop: UDP is asynchronous, so wait (bounded) for the emulator to have taken it
+    s = wait_until(lambda: (st := emu.state()).v == 0.0 and st.counters["accepted"] == d.seq and st, 2.0)
+    assert s and s.v == 0.0 and s.counters["accepted"] == d.seq, emu.state()
     with pytest.raises(RuntimeError, match="after close"):
         d.send(0.1, 0.0)
 
