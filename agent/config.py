@@ -295,12 +295,25 @@ def preset(name: str) -> LearningConfig:
 _SECTIONS = {f.name: f for f in dataclasses.fields(LearningConfig) if f.name != "name"}
 
 
+def _list_item(source: str, where: str, old: tuple, value: Any) -> Any:
+    """One item of a list field, checked against the kind of the default's items (numbers stay
+    numbers: a str or bool among floats is an error naming the key, not a TypeError later)."""
+    if old and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in old):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{source}: {where} must be a list of numbers, got item {value!r}")
+        return float(value) if any(isinstance(x, float) for x in old) else value
+    return value
+
+
 def config_from_dict(data: dict, base: LearningConfig | None = None, source: str = "config") -> LearningConfig:
     """Apply a nested dict (as read from TOML) onto a preset; every unknown key or bad value is an
     error naming the key. ``preset = "NAME"`` at the top level chooses the base."""
     data = dict(data)
     if "preset" in data:
-        base = preset(str(data.pop("preset")))
+        try:
+            base = preset(str(data.pop("preset")))
+        except ValueError as e:
+            raise ValueError(f"{source}: preset: {e}") from None
     cfg = base or preset("paper")
     changes: dict[str, Any] = {}
     if "name" in data:
@@ -320,7 +333,7 @@ def config_from_dict(data: dict, base: LearningConfig | None = None, source: str
             if isinstance(old, tuple):
                 if not isinstance(value, list):
                     raise ValueError(f"{source}: {section}.{key} must be a list")
-                value = tuple(value)
+                value = tuple(_list_item(source, f"{section}.{key}", old, v) for v in value)
             elif isinstance(old, bool):
                 if not isinstance(value, bool):
                     raise ValueError(f"{source}: {section}.{key} must be true or false, got {value!r}")
@@ -331,7 +344,7 @@ def config_from_dict(data: dict, base: LearningConfig | None = None, source: str
             kw[key] = value
         try:
             changes[section] = replace(current, **kw)
-        except ValueError as e:
+        except (TypeError, ValueError) as e:
             raise ValueError(f"{source}: {e}") from None
     try:
         return replace(cfg, **changes)
@@ -343,11 +356,16 @@ def read_toml(path: str | Path) -> dict:
     """A TOML file as a dict; a missing or malformed file is a ValueError naming it."""
     path = Path(path)
     try:
-        return tomllib.loads(path.read_text())
+        text = path.read_bytes().decode("utf-8")
+        return tomllib.loads(text)
     except FileNotFoundError:
         raise ValueError(f"{path}: no such configuration file") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML: {e}") from None
+    except OSError as e:  # a directory, no permission, ...
+        raise ValueError(f"{path}: cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not valid TOML: not UTF-8 ({e.reason} at byte {e.start})") from None
+    except (ValueError, RecursionError) as e:  # TOMLDecodeError; int() of > 4300 digits; deep nesting
+        raise ValueError(f"{path}: not valid TOML: {type(e).__name__}: {str(e)[:200]}") from None
 
 
 def load_config(path: str | Path) -> LearningConfig:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -163,7 +164,40 @@ def load_own(path: Path, layout: str) -> PolicyRecord | None:
 
 def save_own(path: Path, rec: PolicyRecord) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_dead_temp_files(path)
     save_policy(path, rec)
+
+
+def remove_dead_temp_files(path: Path) -> int:
+    """Delete the temp files (``.<name>.<pid>.<hex>.tmp``, ``policy_file.save_policy``) that a
+    process killed mid-save left beside ``path``: only those whose writer is no longer alive, so a
+    save running in another live process is never touched. They are never read (loading takes
+    only ``path``), but an agent that keeps crashing would otherwise fill its state folder."""
+    removed = 0
+    prefix = f".{path.name}."
+    for tmp in path.parent.glob(f"{prefix}*.tmp"):
+        pid_text = tmp.name[len(prefix):].split(".", 1)[0]
+        if not pid_text.isdigit():
+            continue
+        pid = int(pid_text)
+        if pid == os.getpid() or _alive(pid):
+            continue
+        try:
+            tmp.unlink()
+            removed += 1
+        except OSError:
+            pass
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def finite_or(value: float | None, default: float) -> float:

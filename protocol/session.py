@@ -31,12 +31,13 @@ class SessionConfig:
             raise ValueError(f"zenoh.mode: expected peer, client or router, got {self.mode!r}")
         for name in ("listen", "connect"):
             value = getattr(self, name)
-            if isinstance(value, str) or not all(isinstance(e, str) and "/" in e for e in value):
+            if isinstance(value, str) or not isinstance(value, (list, tuple)) or \
+                    not all(isinstance(e, str) and "/" in e for e in value):
                 raise ValueError(f"zenoh.{name}: expected a list of endpoints like 'tcp/127.0.0.1:7447', got {value!r}")
             object.__setattr__(self, name, tuple(value))
         if self.mode == "client" and not self.connect:
             raise ValueError("zenoh.connect: a client needs at least one router endpoint")
-        if not isinstance(self.lease_ms, int) or self.lease_ms < 0:
+        if isinstance(self.lease_ms, bool) or not isinstance(self.lease_ms, int) or self.lease_ms < 0:
             raise ValueError(f"zenoh.lease_ms: expected an int >= 0, got {self.lease_ms!r}")
 
 

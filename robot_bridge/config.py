@@ -152,8 +152,8 @@ def _read_toml(path: str | Path) -> dict[str, Any]:
         raise BridgeConfigError(f"{path}: no such configuration file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise BridgeConfigError(f"{path}: cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise BridgeConfigError(f"{path}: not valid TOML: {exc}") from None
+    except (ValueError, RecursionError) as exc:  # TOMLDecodeError; int() of > 4300 digits; deep nesting
+        raise BridgeConfigError(f"{path}: not valid TOML: {type(exc).__name__}: {str(exc)[:200]}") from None
     for top, value in data.items():
         if top not in ("bridge", "zenoh", "ros2"):
             raise BridgeConfigError(f"{path}: unknown key {top} (expected the tables [bridge], [zenoh] and [ros2])")

@@ -282,8 +282,10 @@ def load_world(path: str | Path) -> WorldConfig:
             data = tomllib.load(fh)
     except OSError as exc:
         raise ValueError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path.name}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path.name}: not valid TOML (not UTF-8: {exc.reason} at byte {exc.start})") from None
+    except (ValueError, RecursionError) as exc:  # TOMLDecodeError; int() of > 4300 digits; deep nesting
+        raise ValueError(f"{path.name}: not valid TOML ({type(exc).__name__}: {str(exc)[:200]})") from None
     return world_from_dict(data, path.name)
 
 

@@ -211,6 +211,8 @@ class _Reader:
         self.pos += n
         if raw[-1] != 0:
             raise CdrStringError(f"{self.what}: {field} is not NUL-terminated")
+        if 0 in raw[:-1]:  # a ROS string cannot hold NUL (the encoder refuses it too)
+            raise CdrStringError(f"{self.what}: {field} contains a NUL before its terminator")
         try:
             return raw[:-1].decode("utf-8")
         except UnicodeDecodeError as exc:

@@ -216,8 +216,9 @@ def parse_token(key: str) -> GraphEntity:
         raise TokenError(f"{key!r}: {len(parts)} chunks, a graph token has at least 9")
     if any(not p for p in parts):
         raise TokenError(f"{key!r}: empty chunk")
-    if not parts[1].isdigit():
-        raise TokenError(f"{key!r}: domain {parts[1]!r} is not a number")
+    # ASCII digits only ("²".isdigit() is True, int() refuses it) and bounded (int() refuses > 4300 digits)
+    if not (parts[1].isascii() and parts[1].isdigit()) or len(parts[1]) > 9:
+        raise TokenError(f"{key!r}: domain {parts[1][:20]!r} is not a number (0-999999999)")
     kind = parts[5]
     if kind not in ENTITY_KINDS:
         raise TokenError(f"{key!r}: entity kind {kind!r} is not one of {', '.join(ENTITY_KINDS)}")
