@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 OUT    ?= out
 
-.PHONY: venv demo test experiment experiment-quick bench clean
+.PHONY: venv demo test experiment experiment-quick bench reliability clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -36,6 +36,13 @@ experiment-quick: venv
 
 bench: venv
 	$(PY) -m bench.learning_throughput
+
+# Every fault, crash and hostile-input scenario of docs/reliability.md, with their measured figures
+# printed (-s); so far the ones on loopback (~3 minutes). They also run in `make test`.
+reliability: venv
+	$(PY) -m pytest -q -s tests/test_system_control.py tests/test_bridge_process.py tests/test_udp_robot.py \
+	    tests/test_ros2_zenoh.py tests/test_save_crash.py tests/test_fuzz_decoders.py tests/test_fuzz_configs.py \
+	    tests/test_system_agents.py
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache
