@@ -14,7 +14,7 @@ from protocol.session import SessionConfig, free_port, open_session, wait_for_pe
 PERIOD_S = 0.05  # the agents' command period in ``drive``
 
 
-def wait_until(pred, timeout_s: float, step_s: float = 0.01):
+def wait_until(pred, timeout_s: float = 3.0, step_s: float = 0.01):
     """pred's first truthy value within timeout_s (bounded polling), else its last value."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

@@ -28,6 +28,8 @@ from robot_bridge.ros2 import cdr
 from robot_bridge.ros2 import rmw_zenoh as rz
 from robot_bridge.ros2.driver import Ros2Config, Ros2ConfigError, Ros2Driver, make_ros2_driver
 
+from bridge_peers import wait_until
+
 pytestmark = pytest.mark.timeout(60)
 TWIST_KEY = rz.topic_key(0, "/cmd_vel", rz.TopicType(rz.TWIST, rz.TWIST.rihs01))
 STAMPED_KEY = rz.topic_key(0, "/cmd_vel", rz.TopicType(rz.TWIST_STAMPED, rz.TWIST_STAMPED.rihs01))
@@ -35,14 +37,6 @@ ODOM_KEY = rz.topic_key(0, "/odom", rz.TopicType(rz.ODOMETRY, rz.ODOMETRY.rihs01
 QUICK = dict(detect_timeout_s=0.5)
 
 
-def wait_until(pred, timeout_s: float = 3.0, step_s: float = 0.01):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(step_s)
-    return pred()
 
 
 @dataclass(frozen=True)

@@ -32,19 +32,13 @@ from robot_bridge.config import BridgeConfig, BridgeConfigError, load_bridge_con
 from robot_bridge.drivers import DRIVER_KINDS, UdpDriver, make_driver
 from robot_bridge.emulator import RobotEmulator, RobotModel
 
+from bridge_peers import wait_until
+
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
 SLACK_S = 0.25  # scheduling noise on a shared 2-core machine
 
 
-def wait_until(pred, timeout_s: float, step_s: float = 0.01):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(step_s)
-    return pred()
 
 
 def cmd(seq: int, flags: int = rbp.ENABLE, ttl_ms: int = 300, vx: float = 0.0, wz: float = 0.0) -> bytes:
