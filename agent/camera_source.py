@@ -73,7 +73,21 @@ class LatestFrame:
             return item
 
 
-class ZenohCameraSource:
+class _Mailboxed:
+    """The counters of a source that keeps its newest frame in ``self._box`` (a ``LatestFrame``)."""
+
+    _box: LatestFrame
+
+    @property
+    def received(self) -> int:
+        return self._box.received
+
+    @property
+    def dropped(self) -> int:
+        return self._box.dropped
+
+
+class ZenohCameraSource(_Mailboxed):
     """Frames of one camera published over Zenoh (the simulator, or a camera bridge).
 
     A frame that does not decode or validate is refused with a ``ValueError`` naming the
@@ -83,14 +97,6 @@ class ZenohCameraSource:
         self.camera = camera
         self._box = LatestFrame()
         self._sub = session.declare_subscriber(keys.frame(camera), lambda s: self._box.put(s.payload.to_bytes()))
-
-    @property
-    def received(self) -> int:
-        return self._box.received
-
-    @property
-    def dropped(self) -> int:
-        return self._box.dropped
 
     def take(self, timeout: float) -> Captured | None:
         item = self._box.take(timeout)

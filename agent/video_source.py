@@ -42,7 +42,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .camera_source import Captured, LatestFrame, parse_source
+from .camera_source import Captured, LatestFrame, _Mailboxed, parse_source
 
 __all__ = ["VideoCaptureSource", "VideoSourceError", "to_agent_image"]
 
@@ -83,7 +83,7 @@ def to_agent_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
-class VideoCaptureSource:
+class VideoCaptureSource(_Mailboxed):
     """A camera source over ``cv2.VideoCapture`` (see the module's doc)."""
 
     def __init__(self, spec: str, *, fps: float = 0.0, loop: bool = False, size: tuple[int, int] = (640, 480),
@@ -139,14 +139,6 @@ class VideoCaptureSource:
         self._thread.start()
 
     # --- the CameraSource interface -----------------------------------------------------------------
-    @property
-    def received(self) -> int:
-        return self._box.received
-
-    @property
-    def dropped(self) -> int:
-        return self._box.dropped
-
     @property
     def exhausted(self) -> bool:
         """No frame will come any more (end of file, a stream that did not come back, closed)."""

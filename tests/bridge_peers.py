@@ -4,6 +4,8 @@ recording what the bridge publishes (lease states, forwarded commands). Shared b
 process and recording tests."""
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
 
 from protocol import keys
@@ -107,3 +109,32 @@ class BridgePeers:
     def heard(self, pred, timeout_s: float = 3.0) -> LeaseState | None:
         """The first LeaseState heard from now on that satisfies pred."""
         return self.state_after(time.monotonic(), pred, timeout_s)
+
+
+@contextlib.contextmanager
+def bridge_in_thread(cfg, session_cfg, **run_kwargs):
+    """``robot_bridge.node.run_bridge(cfg, session_cfg, **run_kwargs)`` in a thread: waits for its
+    ready callback, yields a dict that gets the bridge's ``summary`` once it has stopped, then stops
+    and joins it (bounded); an exception in the bridge fails the test."""
+    from robot_bridge.node import run_bridge
+
+    stop, ready, result = threading.Event(), threading.Event(), {}
+
+    def main() -> None:
+        try:
+            result["summary"] = run_bridge(cfg, session_cfg, stop_event=stop, on_ready=lambda info: ready.set(),
+                                           **run_kwargs)
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            result["error"] = exc
+            ready.set()
+
+    thread = threading.Thread(target=main, name="bridge", daemon=True)
+    thread.start()
+    try:
+        assert ready.wait(20.0) and "error" not in result, result
+        yield result
+    finally:
+        stop.set()
+        thread.join(20.0)
+    assert not thread.is_alive(), "the bridge thread did not stop"
+    assert "error" not in result, result

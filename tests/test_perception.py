@@ -12,19 +12,9 @@ import pytest
 from agent.perception import Detector, DetectorConfig, Sighting, image_of
 from protocol.messages import Frame
 from simworld.render import Renderer, frame_message
-from simworld.world import DEMO_WORLD, camera_view, load_world, to_world
+from simworld.world import camera_view, to_world
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def demo():
-    return load_world(DEMO_WORLD)
-
-
-@pytest.fixture(scope="module")
-def renderers(demo):
-    return {p.id: Renderer(p, demo) for p in demo.cameras}
 
 
 def _angle(a: float) -> float:

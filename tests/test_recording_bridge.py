@@ -16,7 +16,6 @@ import re
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from pathlib import Path
 
@@ -27,9 +26,8 @@ from protocol import recording as rv
 from protocol.messages import EStop, encode
 from protocol.session import SessionConfig, free_port
 from robot_bridge.config import BridgeConfig
-from robot_bridge.node import run_bridge
 
-from bridge_peers import BridgePeers as Agents
+from bridge_peers import BridgePeers as Agents, bridge_in_thread as run_in_thread
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = "r1"
@@ -53,30 +51,11 @@ def distinct(seq: list) -> list:
 
 @contextlib.contextmanager
 def bridge_in_thread(tmp_path: Path, rerun: str, cfg: BridgeConfig):
-    """``run_bridge`` in a thread on a free loopback port; yields its endpoint; stops and joins it."""
+    """``run_bridge`` in a thread on a free loopback port, recording with ``rerun``; yields its endpoint."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    stop, ready = threading.Event(), threading.Event()
-    result: dict = {}
-
-    def main() -> None:
-        try:
-            result["summary"] = run_bridge(cfg, SessionConfig(listen=(endpoint,)), state_dir=tmp_path / "state",
-                                           stop_event=stop, on_ready=lambda info: ready.set(),
-                                           rerun=rerun, rerun_id="test-bridge")
-        except BaseException as exc:  # noqa: BLE001 - reported by the test
-            result["error"] = exc
-            ready.set()
-
-    thread = threading.Thread(target=main, name="bridge", daemon=True)
-    thread.start()
-    try:
-        assert ready.wait(20.0) and "error" not in result, result
+    with run_in_thread(cfg, SessionConfig(listen=(endpoint,)), state_dir=tmp_path / "state", rerun=rerun,
+                       rerun_id="test-bridge"):
         yield endpoint
-    finally:
-        stop.set()
-        thread.join(20.0)
-    assert not thread.is_alive(), "the bridge thread did not stop"
-    assert "error" not in result, result
 
 
 def lease_log(caplog) -> list[tuple[str, int, str]]:

@@ -13,20 +13,10 @@ import pytest
 from agent.ring_finder import Ring, RingNotFound, find_ring, find_ring_frames, fit_circle
 from simworld.render import Renderer
 from simworld.video import shift_image
-from simworld.world import DEMO_WORLD, load_world, to_world
+from simworld.world import to_world
 
 REPO = Path(__file__).resolve().parents[1]
 OFFSETS = [(0, 0), (7, -4), (-12, 9), (3.5, -2.25), (12, 12)]
-
-
-@pytest.fixture(scope="module")
-def demo():
-    return load_world(DEMO_WORLD)
-
-
-@pytest.fixture(scope="module")
-def renderers(demo):
-    return {p.id: Renderer(p, demo) for p in demo.cameras}
 
 
 def _frame(demo, renderer, rng, frac=0.6, az=0.4, shift=(0, 0)):

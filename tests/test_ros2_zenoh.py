@@ -12,7 +12,6 @@ Free ports, bounded loops (every wait has a deadline), every session closed, thr
 from __future__ import annotations
 
 import contextlib
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,12 +22,11 @@ from protocol import keys
 from protocol.messages import Command, LeaseReply, LeaseRequest, decode, encode
 from protocol.session import SessionConfig, free_port, open_session, wait_for_peers
 from robot_bridge.config import BridgeConfig
-from robot_bridge.node import run_bridge
 from robot_bridge.ros2 import cdr
 from robot_bridge.ros2 import rmw_zenoh as rz
 from robot_bridge.ros2.driver import Ros2Config, Ros2ConfigError, Ros2Driver, make_ros2_driver
 
-from bridge_peers import wait_until
+from bridge_peers import bridge_in_thread, wait_until
 
 pytestmark = pytest.mark.timeout(60)
 TWIST_KEY = rz.topic_key(0, "/cmd_vel", rz.TopicType(rz.TWIST, rz.TWIST.rihs01))
@@ -334,22 +332,9 @@ def test_the_bridge_stops_the_ros2_robot_when_its_holder_hangs_or_dies(router, r
     holder drives, then stops sending (hangs: its token stays) or closes its session (dies). The
     robot's last twist must become zero, and no non-zero twist may follow the zeros."""
     _, endpoint = router
-    stop, ready, result = threading.Event(), threading.Event(), {}
     cfg = Ros2Config(**QUICK)
-
-    def main() -> None:
-        try:
-            result["summary"] = run_bridge(BridgeConfig(robot=ROBOT), SessionConfig(mode="client", connect=(endpoint,)),
-                                           state_dir=None, stop_event=stop, on_ready=lambda info: ready.set(),
-                                           driver_factory=lambda session, robot_id: Ros2Driver(session, cfg))
-        except BaseException as exc:  # noqa: BLE001 - reported below
-            result["error"] = exc
-            ready.set()
-
-    thread = threading.Thread(target=main, name="bridge", daemon=True)
-    thread.start()
-    try:
-        assert ready.wait(20.0) and "error" not in result, result
+    with bridge_in_thread(BridgeConfig(robot=ROBOT), SessionConfig(mode="client", connect=(endpoint,)),
+                          state_dir=None, driver_factory=lambda session, robot_id: Ros2Driver(session, cfg)) as result:
         agent = open_session(SessionConfig(mode="client", connect=(endpoint,)))
         closed = False
         try:
@@ -383,11 +368,6 @@ def test_the_bridge_stops_the_ros2_robot_when_its_holder_hangs_or_dies(router, r
         finally:
             if not closed:
                 agent.close()
-    finally:
-        stop.set()
-        thread.join(20.0)
-    assert not thread.is_alive(), "the bridge thread did not stop"
-    assert "error" not in result, result
     assert robot.received[-1].twist() == cdr.Twist()
     summary = result["summary"]
     assert summary["accepted"] >= 10

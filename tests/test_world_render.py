@@ -10,18 +10,8 @@ import pytest
 from protocol.messages import Frame
 from simworld.camera import CameraConfig
 from simworld.render import FLOOR_GREY, Renderer, frame_message
-from simworld.world import (DEMO_WORLD, CameraPose, RobotSpec, WorldConfig, camera_view, load_world,
+from simworld.world import (CameraPose, RobotSpec, WorldConfig, camera_view, load_world,
                             to_camera, to_world, tripods, views_overlap, world_from_dict)
-
-
-@pytest.fixture(scope="module")
-def demo():
-    return load_world(DEMO_WORLD)
-
-
-@pytest.fixture(scope="module")
-def renderers(demo):
-    return {p.id: Renderer(p, demo) for p in demo.cameras}
 
 
 def _demo_dict():
