@@ -30,6 +30,8 @@ def add_zenoh_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--listen", action="append", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (repeatable)")
     g.add_argument("--connect", action="append", metavar="ENDPOINT", help="a peer or router to join (repeatable)")
     g.add_argument("--multicast", action="store_true", help="multicast scouting on (a camera LAN)")
+    g.add_argument("--lease-ms", type=int, metavar="MS",
+                   help="Zenoh link lease: a hung or cut-off peer is noticed after this long (see docs/reliability.md)")
 
 
 def session_from_args(args, base: SessionConfig | None = None) -> SessionConfig:
@@ -43,6 +45,8 @@ def session_from_args(args, base: SessionConfig | None = None) -> SessionConfig:
         kw["connect"] = tuple(args.connect)
     if args.multicast:
         kw["multicast"] = True
+    if getattr(args, "lease_ms", None) is not None:
+        kw["lease_ms"] = args.lease_ms
     return replace(sc, **kw) if kw else sc
 
 

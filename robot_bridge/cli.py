@@ -41,6 +41,8 @@ def _session_config(args, zenoh_section: dict | None = None):
         z["connect"] = args.connect
     if getattr(args, "mode", None):
         z["mode"] = args.mode
+    if getattr(args, "lease_ms", None) is not None:
+        z["lease_ms"] = args.lease_ms
     try:
         return SessionConfig(mode=z.get("mode", "peer"), listen=tuple(z.get("listen", ())),
                              connect=tuple(z.get("connect", ())), multicast=bool(z.get("multicast", False)),
@@ -379,6 +381,8 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", required=need_connect,
                        help="Zenoh endpoint to connect to (repeatable)")
         s.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode (default peer)")
+        s.add_argument("--lease-ms", type=int, default=None, metavar="MS",
+                       help="Zenoh link lease: a hung or cut-off peer is noticed after this long")
         s.add_argument("--json", action="store_true", help="print JSON objects instead of text lines")
 
     r = sub.add_parser("run", help="run the bridge of one robot")

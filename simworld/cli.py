@@ -46,7 +46,12 @@ def cmd_run(args) -> int:
     world = load_world(args.world)
     run = SimRunConfig(time_scale=args.time_scale, encoding=args.encoding, rerun=args.rerun, rerun_id=args.rerun_id,
                        rerun_blueprint=not args.no_rerun_blueprint)
-    sc = SessionConfig(listen=tuple(args.listen or ()), connect=tuple(args.connect or ()))
+    try:
+        sc = SessionConfig(listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
+                           **({} if args.lease_ms is None else {"lease_ms": args.lease_ms}))
+    except ValueError as exc:
+        print(f"odvs-sim run: {exc}", file=sys.stderr)
+        return 2
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -123,6 +128,7 @@ def main(argv=None) -> int:
     r.add_argument("--duration", type=float, help="stop after this many simulated seconds")
     r.add_argument("--listen", action="append", metavar="ENDPOINT")
     r.add_argument("--connect", action="append", metavar="ENDPOINT")
+    r.add_argument("--lease-ms", type=int, metavar="MS", help="Zenoh link lease (hang detection time)")
     r.add_argument("--rerun", default="off", metavar="MODE",
                    help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (comma-joined)")
     r.add_argument("--rerun-id", default="odvs", metavar="ID", help="recording id shared by the processes of one run")
