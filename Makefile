@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 OUT    ?= out
 
-.PHONY: venv demo test experiment experiment-quick bench reliability clean
+.PHONY: venv sysdeps demo test experiment experiment-quick bench reliability clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -18,12 +18,22 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# The multi-host tests (network namespaces) need nftables for random packet loss. As root on a
+# Debian-like machine it is installed here when missing; elsewhere those tests skip with a reason.
+sysdeps:
+	@if [ "$$(id -u)" = 0 ] && ! command -v nft >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing nftables (for the network-fault tests)"; \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nftables >/dev/null 2>&1 || \
+	    { apt-get update -qq >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nftables >/dev/null 2>&1; } || \
+	    echo "nftables could not be installed: the packet-loss tests will skip"; \
+	fi
+
 # The main job: world, bridge and three Vision Agents as separate processes (Zenoh peer mode on
 # 127.0.0.1), goals across all three views, a live status line and a summary (~5 minutes).
 demo: venv
 	$(VENV)/bin/odvs-sim demo --out $(OUT)/demo
 
-test: venv
+test: venv sysdeps
 	$(PY) -m pytest -q
 
 # The paper-scale experiments behind docs/results.md (about 15-25 minutes on 2 cores).

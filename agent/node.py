@@ -37,33 +37,68 @@ from .camera_source import Captured, locate_ring, open_source
 from .perception import Detector
 from .ring_finder import Ring
 from .policy_file import PolicyFileError, load_policy
-from .policy_store import PolicyStore, candidate_order, load_own, save_own
+from .policy_store import PolicyStore, candidate_order, load_own, peek_header, save_own
 from .view import AgentView, ViewWorker
 from .runtime import AgentConfig
 
 log = logging.getLogger("odvs.agent")
 
 
-class RateLimitedLog:
-    """Logs the first few occurrences of each kind of problem, then every 100th: a hostile or
-    broken peer cannot flood the log, and nothing is hidden (counts are in the status)."""
+@dataclass(frozen=True)
+class LogLimits:
+    """How often the agent writes a line about one kind of refused message."""
 
-    def __init__(self, logger: logging.Logger, echo=None) -> None:
+    burst: int = 3  # the first this many refusals of a kind are each logged
+    interval_s: float = 5.0  # after that, at most one line per kind per this many wall seconds
+
+
+class RateLimitedLog:
+    """Logs the first ``burst`` occurrences of each kind of problem, then at most one line per kind
+    every ``interval_s`` wall seconds, saying how many were suppressed since the last line: a hostile
+    or broken peer cannot flood the log, and nothing is hidden (every refusal is counted, per kind in
+    ``counts`` and in total in the status's ``rejected``; ``flush`` logs what is still pending)."""
+
+    def __init__(self, logger: logging.Logger, echo=None, limits: LogLimits = LogLimits(),
+                 clock=time.monotonic) -> None:
         self.logger = logger
         self.echo = echo  # also called with each line that is logged (the recording's event log)
+        self.limits = limits
+        self.clock = clock
         self.counts: dict[str, int] = {}
+        self._last_line: dict[str, float] = {}  # kind -> clock time of its last line
+        self._suppressed: dict[str, int] = {}  # kind -> refusals since its last line, not logged
+        self._lock = threading.Lock()  # callbacks of several Zenoh threads share it
 
     def warn(self, kind: str, text: str) -> None:
-        n = self.counts.get(kind, 0) + 1
-        self.counts[kind] = n
-        if n <= 3 or n % 100 == 0:
-            self.logger.warning("%s (%s #%d)", text, kind, n)
-            if self.echo is not None:
-                self.echo(f"{text} ({kind} #{n})")
+        now = self.clock()
+        with self._lock:
+            n = self.counts.get(kind, 0) + 1
+            self.counts[kind] = n
+            if n > self.limits.burst and now - self._last_line.get(kind, -math.inf) < self.limits.interval_s:
+                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+                return
+            skipped = self._suppressed.pop(kind, 0)
+            self._last_line[kind] = now
+        line = f"{text} ({kind} #{n}" + (f"; {skipped} more suppressed" if skipped else "") + ")"
+        self.logger.warning("%s", line)
+        if self.echo is not None:
+            self.echo(line)
+
+    def flush(self) -> None:
+        """One line per kind with suppressed refusals still unreported, then the totals by kind."""
+        with self._lock:
+            pending, self._suppressed = self._suppressed, {}
+            counts = dict(self.counts)
+        for kind, skipped in sorted(pending.items()):
+            self.logger.warning("%d more %s refusals suppressed (%d in all)", skipped, kind, counts[kind])
+        if counts:
+            self.logger.info("refused messages by kind: %s",
+                             ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
 
     @property
     def total(self) -> int:
-        return sum(self.counts.values())
+        with self._lock:
+            return sum(self.counts.values())
 
 
 @dataclass
@@ -228,7 +263,7 @@ class VisionAgent:
             while ordered:
                 origin, data = ordered.pop(0)
                 with self.lock:
-                    ok, why = self.store.offer(origin, data)
+                    ok, why = self._offer(origin, data)
                 if not ok and why != "duplicate":
                     if not why.startswith("stale"):
                         self.warn.warn("policy", f"{self.me}: {why}")
@@ -281,7 +316,7 @@ class VisionAgent:
             return
         origin, data = self._deferred.pop(0)
         with self.lock:
-            ok, why = self.store.offer(origin, data)
+            ok, why = self._offer(origin, data)
         if not ok and why != "duplicate" and not why.startswith("stale"):
             self.warn.warn("policy", f"{self.me}: {why}")
 
@@ -380,7 +415,13 @@ class VisionAgent:
         if err is not None:
             self.warn.warn("detection", f"{self.me}: refused a detection on {sample.key_expr}: {err}")
             return
-        if det.agent == self.me or keys.agent_of_key(str(sample.key_expr)) != det.agent or det.robot != self.cfg.robot:
+        key_agent = keys.agent_of_key(str(sample.key_expr))
+        if key_agent == self.me:
+            return  # its own detection (it keeps its own locally), or a forgery of it: ignored
+        if key_agent != det.agent or det.robot != self.cfg.robot:
+            self.warn.warn("detection", f"{self.me}: refused a detection on {sample.key_expr}: "
+                                        + ("it names robot " + det.robot if key_agent == det.agent else
+                                           f"it names agent {det.agent}"))
             return
         with self.lock:
             self.peer_dets[det.agent] = det
@@ -391,21 +432,33 @@ class VisionAgent:
         if err is not None or keys.agent_of_key(str(sample.key_expr)) != rep.agent:
             self.warn.warn("gates", f"{self.me}: refused a gate report on {sample.key_expr}: {err or 'sender mismatch'}")
             return
+        if rep.agent == self.me:
+            return  # its own report (applied locally when made), or a forgery of it: ignored
         with self.lock:
             self.graph.update(rep)
 
     def _on_lease(self, sample) -> None:
         st, err = m.try_decode(m.LeaseState, sample.payload.to_bytes())
         if err is not None or st.robot != self.cfg.robot:
-            self.warn.warn("lease", f"{self.me}: refused a lease state: {err or 'other robot'}")
+            self.warn.warn("lease", f"{self.me}: refused a lease state: {err or 'other robot ' + st.robot}")
             return
+        now = self.clock.now()
         with self.lock:
-            if self.lease is not None and st.epoch < self.lease.epoch:
-                return  # an older state arriving late
+            if st.holder is not None and st.holder != self.me and st.holder not in self.alive:
+                # The bridge grants only to agents with a liveliness token: a holder nobody sees is
+                # a forgery (or a state about an agent that has already left).
+                self.warn.warn("lease", f"{self.me}: refused a lease state naming holder {st.holder}, "
+                                        f"which has no liveliness token")
+                return
+            if self.lease is not None and st.epoch < self.lease.epoch and now - self.lease_rx <= self.lease_s:
+                # An older state arriving late. Only while the newer one is recent: a (forged)
+                # future epoch stops being the floor after one lease_s without confirmation, so one
+                # bad message cannot make this agent deaf to its bridge for good.
+                return
             if st.holder == self.me and self.lease is not None and self.lease.holder not in (None, self.me):
                 self.came_from = self.lease.holder  # handed over by that agent
             self.lease = st
-            self.lease_rx = self.clock.now()
+            self.lease_rx = now
             if st.holder == self.me:
                 self.my_epoch = st.epoch
 
@@ -420,7 +473,8 @@ class VisionAgent:
 
     def _on_goal_status(self, sample) -> None:
         gs, err = m.try_decode(m.GoalStatus, sample.payload.to_bytes())
-        if err is not None:
+        if err is not None or gs.robot != self.cfg.robot:
+            self.warn.warn("goal_status", f"{self.me}: refused a goal status: {err or 'other robot ' + gs.robot}")
             return
         if gs.state in ("reached", "failed", "unreachable"):
             with self.lock:
@@ -428,12 +482,43 @@ class VisionAgent:
                 if self.goal is not None and self.goal.goal_id == gs.goal_id:
                     self.goal = None
 
+    def _origin_mismatch(self, origin: str, data: bytes) -> str | None:
+        """Why a wire record cannot belong to ``origin`` (None: it may). An agent's record names
+        that agent (``agent``); a pushed record's origin is derived from its ``policy_id``. Both
+        fields are covered by the digest, so checking the peeked (unverified) header here and
+        verifying the whole record in ``PolicyStore.offer`` afterwards is sound."""
+        header = peek_header(data)
+        if header is None:
+            return None  # not even a map: offer() names the problem
+        if origin.startswith("pushed-"):
+            try:
+                if keys.pushed_origin(header.get("policy_id")) == origin:
+                    return None
+            except keys.BadIdError:
+                return None  # a bad policy_id: offer() names the problem
+            return f"refused record on odvs/policy/{origin}: its policy_id does not give that origin"
+        if header.get("agent") != origin:
+            shown = repr(header.get("agent"))[:70]
+            return f"refused record on odvs/policy/{origin}: it was made by agent {shown}"
+        return None
+
+    def _offer(self, origin: str, data: bytes) -> tuple[bool, str]:
+        """(Under the lock.) ``store.offer`` after the origin check (a valid record replayed
+        under another origin's key is refused and counted like any bad record)."""
+        why = self._origin_mismatch(origin, data)
+        if why is not None:
+            return False, why
+        return self.store.offer(origin, data)
+
     def _on_policy(self, sample) -> None:
         origin = keys.origin_of_policy_key(str(sample.key_expr))
-        if origin is None or origin == self.me:
+        if origin is None:
+            self.warn.warn("policy", f"{self.me}: refused a record on {str(sample.key_expr)[:100]}: not a policy key")
             return
+        if origin == self.me:
+            return  # its own record (held locally), or a forgery of it: ignored
         with self.lock:
-            ok, why = self.store.offer(origin, sample.payload.to_bytes())
+            ok, why = self._offer(origin, sample.payload.to_bytes())
             if not ok:
                 if why != "duplicate":
                     self.warn.warn("policy", f"{self.me}: {why}")
@@ -540,6 +625,7 @@ class VisionAgent:
                     self._tick(session)
             finally:
                 self._shutdown(session)
+                self.warn.flush()  # the suppressed refusals and the counts by kind, once
                 stop.set()
                 saver_stop.set()
                 saver.join(timeout=10.0)
@@ -681,8 +767,9 @@ class VisionAgent:
     def _fresh_peers(self, t: float) -> dict[str, m.Detection]:
         c = self.cfg.control
         with self.lock:
+            # |t - d.t|: a detection stamped in the future (a forgery, or a clock far off) is not fresh
             return {a: d for a, d in self.peer_dets.items()
-                    if a in self.alive and d.seen and d.confidence >= c.min_confidence and t - d.t <= c.fresh_s}
+                    if a in self.alive and d.seen and d.confidence >= c.min_confidence and abs(t - d.t) <= c.fresh_s}
 
     def _route(self, src: str, goal: m.Goal | None) -> list[str] | None:
         if goal is None:

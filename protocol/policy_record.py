@@ -41,6 +41,19 @@ One msgpack map: ``schema``, ``policy_id``, the header fields, ``shape`` ([n_sta
 ``dtype`` (``"<f8"``) and ``body`` (msgpack *bin*: zlib stream of ``q_bytes``). Decoding is strict:
 no missing or extra keys, exact types, bounded sizes (including the decompressed size, so a zlib
 bomb cannot exhaust memory), finite table values, and a verified digest.
+
+Signature (optional, ``signature``)
+-----------------------------------
+A pushed record may carry one more key, ``signature``: a map of exactly ``alg`` (``"ed25519"``),
+``key_id`` (16 lowercase hex digits naming the signing key) and ``sig`` (bin, 64 bytes), an Ed25519
+signature over ``b"odvs-policy-signature/1\n" + policy_id`` (``protocol.security``). It is a
+property of the container, not of the record: it is **outside the digest** (the policy_id it signs
+covers every other field and every table bit), so signing does not change a record's id, and the
+``.npz`` file form has no signature. ``decode_record`` accepts and checks its shape but does not
+verify it; ``decode_signed_record`` also returns it, and the verifier (an agent configured with
+the site's public key) refuses pushed records that are unsigned or whose signature does not verify
+(``UnsignedRecordError``, ``BadSignatureError``). The schema stays ``odvs-policy/1``: an unsigned
+record is byte-for-byte what it was before signatures existed.
 """
 from __future__ import annotations
 
@@ -72,6 +85,11 @@ __all__ = [
     "MalformedRecordError",
     "DigestMismatchError",
     "LayoutMismatchError",
+    "SignatureError",
+    "UnsignedRecordError",
+    "BadSignatureError",
+    "RecordSignature",
+    "SIGNATURE_ALG",
     "make_record",
     "compute_policy_id",
     "verify_digest",
@@ -80,6 +98,7 @@ __all__ = [
     "record_from_header",
     "encode_record",
     "decode_record",
+    "decode_signed_record",
 ]
 
 SCHEMA: Final = "odvs-policy/1"
@@ -106,6 +125,10 @@ HEADER_FIELDS: Final[tuple[str, ...]] = (
 )
 _RECORD_KEYS: Final = frozenset(("schema", "policy_id", *HEADER_FIELDS))
 _WIRE_KEYS: Final = _RECORD_KEYS | {"shape", "dtype", "body"}
+_SIGNED_WIRE_KEYS: Final = _WIRE_KEYS | {"signature"}
+SIGNATURE_ALG: Final = "ed25519"
+_SIGNATURE_KEYS: Final = frozenset(("alg", "key_id", "sig"))
+_KEY_ID_RE: Final = re.compile(r"[0-9a-f]{16}\Z")
 
 NoteValue: TypeAlias = str | int | float | bool | None
 
@@ -137,6 +160,47 @@ class DigestMismatchError(PolicyRecordError):
 
 class LayoutMismatchError(PolicyRecordError):
     """The record is valid but its state/action layout is not the one the caller uses."""
+
+
+class SignatureError(PolicyRecordError):
+    """The record is valid but its signature is missing where one is required, or does not verify."""
+
+
+class UnsignedRecordError(SignatureError):
+    """A record that must be signed (a pushed one, on an agent that requires signed pushes) is not."""
+
+
+class BadSignatureError(SignatureError):
+    """The signature is by an unknown key, does not verify, or the record is under a wrong origin."""
+
+
+@dataclass(frozen=True)
+class RecordSignature:
+    """The ``signature`` field of a wire record: Ed25519 over the policy_id (see the module docstring)."""
+
+    alg: str
+    key_id: str
+    sig: bytes
+
+    def __post_init__(self) -> None:
+        if self.alg != SIGNATURE_ALG:
+            raise MalformedRecordError(f"field 'signature.alg': expected {SIGNATURE_ALG!r}, got {_show(self.alg)}")
+        if not isinstance(self.key_id, str) or not _KEY_ID_RE.match(self.key_id):
+            raise MalformedRecordError(f"field 'signature.key_id': expected 16 lowercase hex digits, got "
+                                       f"{_show(self.key_id)}")
+        if not isinstance(self.sig, bytes) or len(self.sig) != 64:
+            shown = f"{len(self.sig)} bytes" if isinstance(self.sig, bytes) else _type_name(self.sig)
+            raise MalformedRecordError(f"field 'signature.sig': expected bin of 64 bytes, got {shown}")
+
+    def to_wire(self) -> dict[str, Any]:
+        return {"alg": self.alg, "key_id": self.key_id, "sig": self.sig}
+
+
+def _signature(value: object) -> RecordSignature:
+    if not isinstance(value, dict):
+        raise MalformedRecordError(f"field 'signature': expected a map, got {_type_name(value)}")
+    _check_keys(value, _SIGNATURE_KEYS)
+    return RecordSignature(value["alg"], value["key_id"], value["sig"])
 
 
 def _show(value: object, limit: int = 80) -> str:
@@ -532,12 +596,15 @@ def record_from_header(header: Mapping[Any, Any], q: np.ndarray) -> PolicyRecord
 # -------------------------------------------------------------------------------------- wire form
 
 
-def encode_record(rec: PolicyRecord) -> bytes:
-    """The msgpack wire form of ``rec`` (see the module docstring). Does not re-verify the digest."""
+def encode_record(rec: PolicyRecord, signature: RecordSignature | None = None) -> bytes:
+    """The msgpack wire form of ``rec`` (see the module docstring), with ``signature`` when given.
+    Does not re-verify the digest, nor the signature."""
     message = header_of(rec)
     message["shape"] = list(rec.shape)
     message["dtype"] = DTYPE
     message["body"] = zlib.compress(rec.q.astype(DTYPE, copy=False).tobytes(order="C"))
+    if signature is not None:
+        message["signature"] = signature.to_wire()
     return msgpack.packb(message, use_bin_type=True, use_single_float=False)
 
 
@@ -593,8 +660,16 @@ def decode_record(
     """Parse and fully verify a wire-form record; raise a PolicyRecordError subclass otherwise.
 
     Meant for untrusted input (network peers): every size is bounded before allocation, and no
-    exception other than PolicyRecordError escapes for any byte string.
+    exception other than PolicyRecordError escapes for any byte string. A ``signature`` field is
+    checked for shape only (``decode_signed_record`` returns it for verification).
     """
+    return decode_signed_record(data, max_bytes, max_cells=max_cells)[0]
+
+
+def decode_signed_record(
+    data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, *, max_cells: int = DEFAULT_MAX_CELLS
+) -> tuple[PolicyRecord, RecordSignature | None]:
+    """``decode_record``, and the record's signature (None when it has none), not yet verified."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise MalformedRecordError(f"record: expected bytes, got {_type_name(data)}")
     data = bytes(data)
@@ -604,11 +679,12 @@ def decode_record(
     if not isinstance(message, dict):
         raise MalformedRecordError(f"record: expected a msgpack map, got {_type_name(message)}")
     _check_schema(message)
-    _check_keys(message, _WIRE_KEYS)
+    _check_keys(message, _SIGNED_WIRE_KEYS if "signature" in message else _WIRE_KEYS)
+    sig = _signature(message["signature"]) if "signature" in message else None
     if message["dtype"] != DTYPE:
         raise MalformedRecordError(f"field 'dtype': expected {DTYPE!r}, got {_show(message['dtype'])}")
     rows, cols = _shape(message["shape"], max_cells)
     raw = _inflate(message["body"], rows * cols * 8)
     q = np.frombuffer(raw, dtype=DTYPE).reshape(rows, cols)
     header = {key: message[key] for key in _RECORD_KEYS}
-    return record_from_header(header, q)
+    return record_from_header(header, q), sig

@@ -4,6 +4,11 @@ Zenoh is imported inside the functions, so ``protocol`` stays importable (and it
 without zenoh installed. Rules from ZENOH_NOTES.md applied here: never a bare ``zenoh.Config()``;
 mode, listen and connect endpoints and multicast scouting are always set explicitly;
 ``scouting/delay`` is 0 so ``open()`` does not sit out 500 ms.
+
+Security (``docs/security.md``): with ``tls_dir`` (a node directory written by ``odvs-site``) or the
+three ``tls_*`` files, every link is mutual TLS (``transport/link/tls``, only the ``tls`` link
+protocol, every endpoint ``tls/...``) and the site's access control (``acl``, by default the node
+directory's ``acl.json5``) is loaded. Plain TCP without certificates stays the default.
 """
 from __future__ import annotations
 
@@ -25,6 +30,12 @@ class SessionConfig:
     multicast_interface: str = "auto"
     lease_ms: int = 0  # transport/link/tx/lease (0: Zenoh's default 10 s); hang detection time
     extra: tuple[tuple[str, Any], ...] = field(default=())  # further (key, value) json5 inserts
+    # mutual TLS and access control (docs/security.md); all empty: plain TCP, no ACL
+    tls_dir: str = ""  # a node directory of odvs-site: ca.pem, cert.pem, key.pem (and acl.json5)
+    tls_ca: str = ""  # the site CA certificate (default <tls_dir>/ca.pem)
+    tls_cert: str = ""  # this node's certificate (default <tls_dir>/cert.pem)
+    tls_key: str = ""  # this node's private key (default <tls_dir>/key.pem)
+    acl: str = ""  # the site ACL (json5); default <tls_dir>/acl.json5 when it exists; "off": none
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client", "router"):
@@ -39,6 +50,52 @@ class SessionConfig:
             raise ValueError("zenoh.connect: a client needs at least one router endpoint")
         if isinstance(self.lease_ms, bool) or not isinstance(self.lease_ms, int) or self.lease_ms < 0:
             raise ValueError(f"zenoh.lease_ms: expected an int >= 0, got {self.lease_ms!r}")
+        for name in ("tls_dir", "tls_ca", "tls_cert", "tls_key", "acl"):
+            if not isinstance(getattr(self, name), str):
+                raise ValueError(f"zenoh.{name}: expected a path string, got {getattr(self, name)!r}")
+        explicit = [n for n in ("tls_ca", "tls_cert", "tls_key") if getattr(self, n)]
+        if explicit and not self.tls_dir and len(explicit) != 3:
+            missing = sorted({"tls_ca", "tls_cert", "tls_key"} - set(explicit))
+            raise ValueError(f"zenoh.{', zenoh.'.join(missing)}: mutual TLS needs the CA, the certificate and "
+                             f"the key (or zenoh.tls_dir)")
+        if self.tls:
+            for name in ("listen", "connect"):
+                plain = [e for e in getattr(self, name) if not e.startswith("tls/")]
+                if plain:
+                    raise ValueError(f"zenoh.{name}: with TLS every endpoint is tls/HOST:PORT, got {plain[0]!r}")
+        elif self.acl and self.acl != "off":
+            raise ValueError("zenoh.acl: the ACL's subjects are certificate names: it needs TLS "
+                             "(zenoh.tls_dir or zenoh.tls_ca/tls_cert/tls_key)")
+
+    @property
+    def tls(self) -> bool:
+        """True when this session runs mutual TLS."""
+        return bool(self.tls_dir or self.tls_ca)
+
+    def tls_files(self):
+        """The CA, certificate and key files (``protocol.security.TlsFiles``), or None without TLS."""
+        if not self.tls:
+            return None
+        from pathlib import Path
+
+        from .security import NODE_CA, NODE_CERT, NODE_KEY, TlsFiles
+        d = Path(self.tls_dir) if self.tls_dir else None
+        return TlsFiles(self.tls_ca or str(d / NODE_CA), self.tls_cert or str(d / NODE_CERT),
+                        self.tls_key or str(d / NODE_KEY))
+
+    def acl_path(self) -> str | None:
+        """The ACL file this session loads, or None."""
+        if self.acl == "off":
+            return None
+        if self.acl:
+            return self.acl
+        if self.tls_dir:
+            from pathlib import Path
+
+            from .security import NODE_ACL
+            p = Path(self.tls_dir) / NODE_ACL
+            return str(p) if p.is_file() else None
+        return None
 
 
 def zenoh_config(sc: SessionConfig):
@@ -55,6 +112,15 @@ def zenoh_config(sc: SessionConfig):
     if sc.lease_ms:
         conf.insert_json5("transport/link/tx/lease", str(sc.lease_ms))
         conf.insert_json5("transport/link/tx/keep_alive", "4")
+    files = sc.tls_files()
+    if files is not None:
+        from .security import load_acl, tls_config
+        files.check()
+        conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+        conf.insert_json5("transport/link/tls", json.dumps(tls_config(files)))
+        acl = sc.acl_path()
+        if acl is not None:
+            conf.insert_json5("access_control", json.dumps(load_acl(acl)))
     for key, value in sc.extra:
         conf.insert_json5(key, json.dumps(value))
     return conf
@@ -64,8 +130,9 @@ def open_session(sc: SessionConfig):
     """Open a session; raise ``RuntimeError`` naming the endpoints when Zenoh refuses."""
     import zenoh
 
+    conf = zenoh_config(sc)  # a bad TLS or ACL file raises its own error (protocol.security.SecurityError)
     try:
-        return zenoh.open(zenoh_config(sc))
+        return zenoh.open(conf)
     except Exception as exc:  # zenoh raises ZError with the Rust message
         raise RuntimeError(f"cannot open a Zenoh session (mode {sc.mode}, listen {list(sc.listen)}, "
                            f"connect {list(sc.connect)}): {exc}") from None

@@ -31,6 +31,7 @@ from .config import BridgeConfig
 from .epochs import EpochStore, EpochStoreError
 
 CAUSES = ("start", "claim", "handoff", "release", "expired", "holder_left", "estop", "reset")
+LEASE_OPS = ("claim", "renew", "release", "handoff")
 VERDICTS = ("accepted", "fenced", "out_of_order", "stale", "estop", "bad_request")
 COUNTERS = ("accepted", "fenced", "stale", "out_of_order", "estop_dropped", "bad_request")
 _VERDICT_COUNTER = {"accepted": "accepted", "fenced": "fenced", "out_of_order": "out_of_order",
@@ -71,6 +72,9 @@ class Arbiter:
         self.estop_reason = ""
         self.last_seq = -1  # highest accepted seq of the current epoch
         self.counters = {name: 0 for name in COUNTERS}
+        # Well-formed lease requests that were refused (not the holder, wrong epoch, held by another,
+        # no liveliness token, e-stop), by op: a forger guessing ids and epochs shows up here.
+        self.refused = {op: 0 for op in LEASE_OPS}
         self._events: list[LeaseEvent] = []
         self._record("start", None, now, detail=f"highest epoch ever granted {store.highest}")
 
@@ -128,7 +132,15 @@ class Arbiter:
         return self._reply(False, reason)
 
     def handle(self, req: LeaseRequest, now: float, alive: set[str] | frozenset[str]) -> LeaseReply:
-        """Apply one lease request; the reply tells the lease after it (epoch, holder)."""
+        """Apply one lease request; the reply tells the lease after it (epoch, holder). A refusal
+        of a well-formed request for this robot is counted in ``refused[op]``."""
+        bad_before = self.counters["bad_request"]
+        reply = self._handle(req, now, alive)
+        if not reply.ok and self.counters["bad_request"] == bad_before and req.op in self.refused:
+            self.refused[req.op] += 1
+        return reply
+
+    def _handle(self, req: LeaseRequest, now: float, alive: set[str] | frozenset[str]) -> LeaseReply:
         self.tick(now)
         if req.robot != self.cfg.robot:
             return self.refuse(f"this is the bridge of robot {self.cfg.robot}, not {req.robot}")

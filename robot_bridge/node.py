@@ -80,6 +80,13 @@ class RateLimitedLog:
             self._last[topic] = now
         self.logger.warning("%s%s", msg, f" (+{n} similar suppressed)" if n else "")
 
+    def flush(self) -> None:
+        """One line per topic whose suppressed lines were never reported (at exit)."""
+        with self._lock:
+            pending, self._suppressed = self._suppressed, {}
+        for topic, n in sorted(pending.items()):
+            self.logger.warning("%d more %s lines suppressed", n, topic)
+
 
 # The robot's events in the recording, by LeaseState cause ({before}: the previous holder).
 _LEASE_TEXT = {
@@ -218,6 +225,9 @@ class BridgeNode:
                     self._rl.warning("bad_request", f"refused a malformed lease request: {err}")
                 elif reply.ok:
                     log.debug("%s %s -> ok epoch %d", req.agent, req.op, reply.epoch)
+                else:
+                    self._rl.warning(f"lease_{req.op}", f"refused a lease {req.op} from {req.agent} "
+                                                       f"(epoch {req.epoch}): {reply.reason}")
                 query.reply(query.key_expr, encode(reply), encoding=MSGPACK)
                 self._wake.set()
             except Exception as exc:  # noqa: BLE001
@@ -387,6 +397,10 @@ class BridgeNode:
             self.viewer.time()
             r = self.cfg.robot
             self.viewer.text(rv.robot_events(r), f"bridge of {r} stopping: zero sent to the driver")
+        self._rl.flush()
+        summary = self.summary()
+        log.info("counters: %s", ", ".join(f"{k} {v}" for k, v in summary.items()
+                                          if k not in ("robot", "epoch", "holder", "estop")))
         if self._token is not None:
             self._token.undeclare()
             self._token = None
@@ -405,7 +419,9 @@ class BridgeNode:
         with self._lock:
             a = self.core.arbiter
             return {"robot": self.cfg.robot, "epoch": a.epoch, "holder": a.holder, "estop": a.estop,
-                    "watchdog_trips": self.core.motion.watchdog_trips, **a.counters}
+                    "watchdog_trips": self.core.motion.watchdog_trips, **a.counters,
+                    "lease_refused": sum(a.refused.values()),
+                    **{f"refused_{op}": n for op, n in a.refused.items()}}
 
 
 def _other_bridge_alive(session, robot: str, timeout_s: float) -> bool:

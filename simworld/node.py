@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,11 @@ class SimRunConfig:
     # image and the self-reflection disc hides part of it, so it is seen only with low confidence.
     rescue_blind_band_px: float = 15.0
     truth_hz: float = 20.0
+    # A wheel command whose t_wall is further than this from the world's wall clock (scaled to
+    # simulated seconds, either way) is refused as stale: a replayed old command (0: no check).
+    cmd_max_age_s: float = 0.3
+    log_burst: int = 3  # the first refusals of each kind are each logged ...
+    log_interval_s: float = 5.0  # ... then at most one line per kind per this many wall seconds
     rerun: str = "off"  # live viewing (protocol.recording): off | save:PATH | connect[:URL] | serve[:PORT]
     rerun_id: str = "odvs"  # the recording id shared by every process of one run
     rerun_hz: float = 5.0  # top-down map updates per simulated second
@@ -68,7 +74,10 @@ class SimRunConfig:
         if not (self.rerun_hz > 0 and self.rerun_path_points >= 2 and self.rerun_path_every >= 1):
             raise ValueError(f"sim.rerun_hz must be > 0, sim.rerun_path_points >= 2 and sim.rerun_path_every >= 1, "
                              f"got {self.rerun_hz!r}, {self.rerun_path_points!r}, {self.rerun_path_every!r}")
-        for key in ("rescue_band_px", "rescue_blind_band_px"):
+        if not self.log_burst >= 0 or not self.log_interval_s >= 0:
+            raise ValueError(f"sim.log_burst and sim.log_interval_s: must be >= 0, got {self.log_burst!r}, "
+                             f"{self.log_interval_s!r}")
+        for key in ("rescue_band_px", "rescue_blind_band_px", "cmd_max_age_s"):
             if not getattr(self, key) >= 0:
                 raise ValueError(f"sim.{key}: must be >= 0, got {getattr(self, key)!r}")
         for key in ("platform_ttl_s", "rescue_after_s", "truth_hz"):
@@ -91,6 +100,49 @@ class RobotBody:
         self.cmd_seq = -1
 
 
+class Refusals:
+    """Refused messages, counted by kind, logged without flooding: the first ``burst`` of a kind
+    each get a line, then at most one line per kind per ``interval_s`` wall seconds saying how many
+    were suppressed in between. Thread-safe (several Zenoh callback threads)."""
+
+    def __init__(self, logger: logging.Logger, burst: int, interval_s: float, clock=time.monotonic) -> None:
+        self.logger = logger
+        self.burst = burst
+        self.interval_s = interval_s
+        self.clock = clock
+        self.counts: dict[str, int] = {}
+        self._last_line: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def refuse(self, kind: str, text: str) -> None:
+        now = self.clock()
+        with self._lock:
+            n = self.counts.get(kind, 0) + 1
+            self.counts[kind] = n
+            if n > self.burst and now - self._last_line.get(kind, -math.inf) < self.interval_s:
+                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+                return
+            skipped = self._suppressed.pop(kind, 0)
+            self._last_line[kind] = now
+        self.logger.warning("world: %s (%s #%d%s)", text, kind, n, f"; {skipped} more suppressed" if skipped else "")
+
+    def flush(self) -> None:
+        with self._lock:
+            pending, self._suppressed = self._suppressed, {}
+        for kind, skipped in sorted(pending.items()):
+            self.logger.warning("world: %d more %s refusals suppressed", skipped, kind)
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self.counts.values())
+
+    def summary(self) -> str:
+        with self._lock:
+            return ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items())) or "none"
+
+
 class World:
     """The world's state and its step; no Zenoh here, so tests can drive it directly."""
 
@@ -111,6 +163,23 @@ class World:
             body.v_cmd, body.w_cmd, body.cmd_t = cmd.v, cmd.w, now
             body.cmd_seq = cmd.seq
             return True
+
+    def judge(self, cmd: m.WheelCommand, now: float, now_wall: float) -> str:
+        """The platform's own checks on a decoded wheel command: "ok", or why it is refused:
+        "other_robot" (no such robot here), "stale" (t_wall further than ``cmd_max_age_s``
+        simulated seconds from now, either way: a replay of an old command), "out_of_order" (seq
+        not above the last applied one while that one is still live; a restarted driver starts a
+        new count only after the platform has stopped on its TTL)."""
+        with self.lock:
+            body = self.robots.get(cmd.robot)
+            if body is None:
+                return "other_robot"
+            limit = self.run.cmd_max_age_s
+            if limit > 0 and abs(now_wall - cmd.t_wall) * self.run.time_scale > limit:
+                return "stale"
+            if cmd.seq <= body.cmd_seq and now - body.cmd_t <= self.run.platform_ttl_s:
+                return "out_of_order"
+            return "ok"
 
     def place(self, robot: str, x: float, y: float, yaw: float) -> bool:
         with self.lock:
@@ -217,7 +286,7 @@ def run_world(world: WorldConfig, run: SimRunConfig, zenoh_cfg: SessionConfig, s
     state = World(world, run)
     renderers = {cam.id: Renderer(cam, world) for cam in world.cameras}
     rng = np.random.default_rng(world.seed + 1)
-    bad = {"n": 0}
+    refusals = Refusals(log, run.log_burst, run.log_interval_s)
     viewer = rv.Viewer(run.rerun, run.rerun_id, "world")
     view = WorldView(viewer, world, run.rerun_path_points, run.rerun_path_every)
     if viewer.enabled:
@@ -229,21 +298,30 @@ def run_world(world: WorldConfig, run: SimRunConfig, zenoh_cfg: SessionConfig, s
     next_view = 0.0
 
     def on_cmd(sample) -> None:
-        cmd, err = m.try_decode(m.WheelCommand, sample.payload.to_bytes())
-        if err is not None:
-            bad["n"] += 1
-            if bad["n"] <= 3 or bad["n"] % 100 == 0:
-                log.warning("world: refused a wheel command: %s (#%d)", err, bad["n"])
-            return
-        state.command(cmd, state.t)
+        try:
+            cmd, err = m.try_decode(m.WheelCommand, sample.payload.to_bytes())
+            if err is not None:
+                refusals.refuse("cmd_vel_malformed", f"refused a wheel command: {err}")
+                return
+            verdict = state.judge(cmd, state.t, time.time())
+            if verdict != "ok":
+                refusals.refuse(f"cmd_vel_{verdict}", f"refused a wheel command for {cmd.robot} seq {cmd.seq} "
+                                                      f"({verdict})")
+                return
+            state.command(cmd, state.t)
+        except Exception as exc:  # noqa: BLE001 - a callback must never die
+            refusals.refuse("cmd_vel_error", f"wheel command callback failed: {exc!r}")
 
     def on_control(sample) -> None:
-        ctl, err = m.try_decode(m.SimControl, sample.payload.to_bytes())
-        if err is not None:
-            bad["n"] += 1
-            log.warning("world: refused a control request: %s", err)
-            return
-        state.place(ctl.robot, ctl.x, ctl.y, ctl.yaw)
+        try:
+            ctl, err = m.try_decode(m.SimControl, sample.payload.to_bytes())
+            if err is not None:
+                refusals.refuse("control_malformed", f"refused a control request: {err}")
+                return
+            if not state.place(ctl.robot, ctl.x, ctl.y, ctl.yaw):
+                refusals.refuse("control_other_robot", f"refused a control request for robot {ctl.robot}")
+        except Exception as exc:  # noqa: BLE001
+            refusals.refuse("control_error", f"control callback failed: {exc!r}")
 
     with open_session(zenoh_cfg) as session:
         token = session.liveliness().declare_token(keys.ALIVE_SIM)
@@ -303,8 +381,10 @@ def run_world(world: WorldConfig, run: SimRunConfig, zenoh_cfg: SessionConfig, s
                 sub.undeclare()
             token.undeclare()
             viewer.close()
+        refusals.flush()
         skipped = sum(late.values())
         print(f"odvs-sim: stopped at t={state.t:.1f} s; frames {sum(seq.values())} (late {skipped}); "
               f"rescues {sum(b.rescues for b in state.robots.values())}; collisions "
-              f"{sum(b.collisions for b in state.robots.values())}; bad messages {bad['n']}", flush=True)
+              f"{sum(b.collisions for b in state.robots.values())}; bad messages {refusals.total} "
+              f"({refusals.summary()})", flush=True)
     return 0

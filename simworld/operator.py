@@ -47,15 +47,23 @@ class Observed:
 
 class Site:
     def __init__(self, workdir: Path, robot: str = "r1", time_scale: float = 1.0, port: int | None = None,
-                 rerun_dir: str | Path | None = None, rerun_url: str | None = None, rerun_id: str = "odvs") -> None:
+                 rerun_dir: str | Path | None = None, rerun_url: str | None = None, rerun_id: str = "odvs",
+                 robots: tuple[str, ...] | None = None, watch_detections: bool = True) -> None:
         """``rerun_dir``: every process saves its part of one recording (id ``rerun_id``) to
-        ``<rerun_dir>/<process>.rrd``; ``rerun_url``: and sends it to that hub."""
+        ``<rerun_dir>/<process>.rrd``; ``rerun_url``: and sends it to that hub.
+
+        ``robots``: every robot of the site (default just ``robot``); lease states, accepted
+        commands, goal reports and ground truth of all of them land in the same ``Observed`` lists
+        (each message names its robot). ``watch_detections`` False: do not subscribe to the agents'
+        detections at all (with many agents, decoding them would cost the operator a core)."""
         self.workdir = Path(workdir)
         self.rerun_dir = Path(rerun_dir) if rerun_dir else None
         self.rerun_url = rerun_url
         self.rerun_id = rerun_id
         (self.workdir / "logs").mkdir(parents=True, exist_ok=True)
         self.robot = robot
+        self.robots = tuple(robots) if robots else (robot,)
+        self.watch_detections = watch_detections
         self.scale = time_scale
         self.port = port or free_port()
         self.obs = Observed()
@@ -128,17 +136,22 @@ class Site:
             if o.keep_detections:
                 o.detections.append(msg)
 
-        s, r = self.session, self.robot
+        s = self.session
         self._subs = [
             s.liveliness().declare_subscriber(keys.ALL_ALIVE, on_alive, history=True),
             s.declare_subscriber(keys.ALL_STATUS, store(m.AgentStatus, on_status)),
-            s.declare_subscriber(keys.lease(r), store(m.LeaseState, lambda x: o.leases.append((time.time(), x)))),
-            s.declare_subscriber(keys.forwarded(r), store(m.Forwarded, o.forwarded.append)),
-            s.declare_subscriber(keys.goal_status(r), store(m.GoalStatus, o.goal_status.append)),
-            s.declare_subscriber(keys.sim_truth(r), store(m.Truth, o.truth.append)),
-            s.declare_subscriber(keys.ALL_DETECTIONS, store(m.Detection, on_det)),
-            s.declare_subscriber(keys.ALL_GATES, store(m.GateReport, lambda x: o.gates.__setitem__(x.agent, x))),
         ]
+        for r in self.robots:
+            self._subs += [
+                s.declare_subscriber(keys.lease(r), store(m.LeaseState, lambda x: o.leases.append((time.time(), x)))),
+                s.declare_subscriber(keys.forwarded(r), store(m.Forwarded, o.forwarded.append)),
+                s.declare_subscriber(keys.goal_status(r), store(m.GoalStatus, o.goal_status.append)),
+                s.declare_subscriber(keys.sim_truth(r), store(m.Truth, o.truth.append)),
+            ]
+        if self.watch_detections:
+            self._subs.append(s.declare_subscriber(keys.ALL_DETECTIONS, store(m.Detection, on_det)))
+        self._subs.append(s.declare_subscriber(keys.ALL_GATES, store(m.GateReport,
+                                                                     lambda x: o.gates.__setitem__(x.agent, x))))
 
     # --- processes -------------------------------------------------------------------------------
     def rerun_args(self, name: str) -> list[str]:
@@ -169,16 +182,22 @@ class Site:
         self.spawn("world", ["simworld.cli", "run", "--world", str(world), "--time-scale", str(self.scale),
                              *self.rerun_args("world"), *extra, *self.zenoh_args()])
 
-    def start_bridge(self, extra: list[str] = (), config: str | Path | None = SIM_BRIDGE_PROFILE) -> None:
+    def start_bridge(self, extra: list[str] = (), config: str | Path | None = SIM_BRIDGE_PROFILE,
+                     robot: str | None = None) -> None:
+        """The bridge of ``robot`` (default the site's robot: process "bridge"; another robot's
+        bridge is process "bridge-<robot>", with its own state directory)."""
         if config is not None:
             extra = ["--config", str(config), *extra]
-        self.spawn("bridge", ["robot_bridge.cli", "run", "--robot", self.robot, "--time-scale", str(self.scale),
-                              "--state-dir", str(self.workdir / "state" / "bridge"), *self.rerun_args("bridge"), *extra,
-                              *self.zenoh_args()])
+        name = "bridge" if robot is None else f"bridge-{robot}"
+        self.spawn(name, ["robot_bridge.cli", "run", "--robot", robot or self.robot, "--time-scale", str(self.scale),
+                          "--state-dir", str(self.workdir / "state" / name), *self.rerun_args(name), *extra,
+                          *self.zenoh_args()])
 
     def start_agent(self, agent: str, policy: str | Path | None = None, extra: list[str] = (), seed: int = 1,
-                    config: str | Path | None = DEMO_AGENT_CONFIG) -> None:
-        argv = ["agent.cli", "run", "--id", agent, "--robot", self.robot, "--state-dir", str(self.workdir / "state"),
+                    config: str | Path | None = DEMO_AGENT_CONFIG, robot: str | None = None) -> None:
+        """Agent ``agent`` (process "agent-<agent>") driving ``robot`` (default the site's robot)."""
+        argv = ["agent.cli", "run", "--id", agent, "--robot", robot or self.robot,
+                "--state-dir", str(self.workdir / "state"),
                 "--time-scale", str(self.scale), "--seed", str(seed)]
         if config is not None:
             argv += ["--config", str(config)]
@@ -215,8 +234,10 @@ class Site:
             return None
 
     def stop_all(self) -> dict[str, int | None]:
-        order = [n for n in self.procs if n.startswith("agent")] + [n for n in self.procs if n == "bridge"] + \
-                [n for n in self.procs if not n.startswith("agent") and n != "bridge"]
+        def bridge(n: str) -> bool:
+            return n == "bridge" or n.startswith("bridge-")
+        order = [n for n in self.procs if n.startswith("agent")] + [n for n in self.procs if bridge(n)] + \
+                [n for n in self.procs if not n.startswith("agent") and not bridge(n)]
         codes = {}
         for name in order:
             if self.procs[name].returncode is not None and name in codes:
@@ -251,27 +272,34 @@ class Site:
     def wait_peers(self, n: int = 1, timeout: float = 5.0) -> bool:
         return wait_for_peers(self.session, n, timeout)
 
-    def place(self, x: float, y: float, yaw: float) -> None:
+    def place(self, x: float, y: float, yaw: float, robot: str | None = None) -> None:
         import zenoh
-        self.session.put(keys.sim_control(self.robot), m.encode(m.SimControl(robot=self.robot, op="place", x=x, y=y,
-                                                                             yaw=math.remainder(yaw, 2 * math.pi))),
+        r = robot or self.robot
+        self.session.put(keys.sim_control(r), m.encode(m.SimControl(robot=r, op="place", x=x, y=y,
+                                                                    yaw=math.remainder(yaw, 2 * math.pi))),
                          congestion_control=zenoh.CongestionControl.BLOCK)
 
-    def send_goal(self, goal_id: str, agent: str, u: float, v: float) -> None:
+    def send_goal(self, goal_id: str, agent: str, u: float, v: float, robot: str | None = None) -> None:
         import zenoh
-        self.session.put(keys.goal(self.robot), m.encode(m.Goal(robot=self.robot, goal_id=goal_id, agent=agent,
-                                                                u=u, v=v, t_wall=time.time())),
+        r = robot or self.robot
+        self.session.put(keys.goal(r), m.encode(m.Goal(robot=r, goal_id=goal_id, agent=agent,
+                                                       u=u, v=v, t_wall=time.time())),
                          congestion_control=zenoh.CongestionControl.BLOCK)
 
-    def cancel_goal(self, goal_id: str, detail: str = "operator timeout") -> None:
+    def cancel_goal(self, goal_id: str, detail: str = "operator timeout", robot: str | None = None) -> None:
         import zenoh
-        self.session.put(keys.goal_status(self.robot), m.encode(m.GoalStatus(
-            robot=self.robot, goal_id=goal_id, agent="operator", state="failed", next_agent=None,
+        r = robot or self.robot
+        self.session.put(keys.goal_status(r), m.encode(m.GoalStatus(
+            robot=r, goal_id=goal_id, agent="operator", state="failed", next_agent=None,
             t_wall=time.time(), detail=detail)), congestion_control=zenoh.CongestionControl.BLOCK)
 
-    def holder(self) -> str | None:
+    def holder(self, robot: str | None = None) -> str | None:
+        """The holder in the newest lease state (of ``robot``; default: of any robot, as with one)."""
         with self.obs.lock:
-            return self.obs.leases[-1][1].holder if self.obs.leases else None
+            for _, st in reversed(self.obs.leases):
+                if robot is None or st.robot == robot:
+                    return st.holder
+            return None
 
     def edges(self, min_samples: int = 3) -> set[tuple[str, str]]:
         with self.obs.lock:

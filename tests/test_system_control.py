@@ -172,3 +172,82 @@ def test_a_goal_in_another_agents_view_is_reached_by_a_hand_over(tmp_path):
         assert violations == 0
         # the robot is at the goal on the floor: within 4 px of va2's image there is a few cm
         assert math.hypot(truth.x - goal_xy[0], truth.y - goal_xy[1]) < 0.25
+
+
+def _seen_by(o, agent: str, since: int = 0) -> bool:
+    """Did ``agent``'s latest detection (after index ``since``) see the robot?"""
+    for d in reversed(o.detections[since:]):
+        if d.agent == agent:
+            return d.seen
+    return False
+
+
+def test_a_holder_killed_mid_route_is_replaced_by_an_agent_that_sees_the_robot_and_the_route_completes(tmp_path):
+    """Issue 6, process faults: SIGKILL of the driving agent in the middle of a route. The route
+    goes from va1's view to a goal only va2 sees; va1 is killed while it still drives and va2
+    already sees the robot (before the hand-over). The robot must come to rest within the
+    watchdog, va2 must take control by itself, and the goal must still be reached."""
+    world = load_world(WORLD)
+    goal_xy = (8.0, 1.0)  # only va2 sees it
+    assert not camera_view(world.camera("va1"), *goal_xy, 0.0)[0]
+    visible, u, v, _ = camera_view(world.camera("va2"), *goal_xy, 0.0)
+    assert visible
+    start = (-1.5, 0.5)  # only va1 sees it
+    assert camera_view(world.camera("va1"), *start, 0.0)[0] and not camera_view(world.camera("va2"), *start, 0.0)[0]
+    with Site(tmp_path, time_scale=SCALE) as site:
+        _up(site)
+        for i, va in enumerate(("va1", "va2")):
+            site.start_agent(va, policy=POLICY, seed=i + 11)
+        assert site.wait(lambda o: ("va1", "va2") in site.edges(), 120, "the gate va1-va2 found")
+        # Bring the robot back into va1's view (the lease follows it there), then route it to va2.
+        # (an agent may be driving it: the robot moves on at once, so any pose near the spot counts)
+        n_truth = len(site.obs.truth)
+        for _ in range(2):
+            site.place(*start, 0.0)
+            time.sleep(0.2)
+        assert site.wait(lambda o: any(math.hypot(t.x - start[0], t.y - start[1]) < 0.05 for t in o.truth[n_truth:]),
+                         10, "robot placed")
+        assert site.wait(lambda o: _holder(o) == "va1", 30, "va1 holds the robot in its own view")
+        n_det = len(site.obs.detections)
+        site.send_goal("g1", "va2", u, v)
+        # The moment: va1 still drives and va2 already sees the robot on its way to the gate.
+        assert site.wait(lambda o: _holder(o) == "va1" and _seen_by(o, "va2", n_det) and len(o.forwarded) > 0
+                         and o.forwarded[-1].agent == "va1", 60, "va1 driving, robot in va2's view")
+        site.expect_exit("agent-va1")
+        site.signal("agent-va1", signal.SIGKILL)
+        wall_kill = time.time()
+        with site.obs.lock:
+            t_kill, v_kill = site.obs.truth[-1].t, site.obs.truth[-1].v
+            n_truth, n_fwd, n_lease = len(site.obs.truth), len(site.obs.forwarded), len(site.obs.leases)
+            epoch_killed = site.obs.leases[-1][1].epoch
+        reached = site.wait(lambda o: any(g.goal_id == "g1" and g.state == "reached" for g in o.goal_status), 90,
+                            "goal reached after the kill", check_procs=False)
+        with site.obs.lock:
+            statuses = [(g.agent, g.state) for g in site.obs.goal_status if g.goal_id == "g1"]
+            after = [x for _, x in site.obs.leases[n_lease:] if x.cause != "heartbeat"]
+            truth_after = site.obs.truth[n_truth:]
+            fwd_after = site.obs.forwarded[n_fwd:]
+            violations = controller_violations(site.obs.forwarded)
+            truth = site.obs.truth[-1]
+        assert reached, statuses
+        assert ("va2", "reached") in statuses
+        # The bridge revoked va1's lease (its token went with the process), then va2 claimed it.
+        assert after and after[0].cause == "holder_left" and after[0].holder is None, [(x.cause, x.holder) for x in after]
+        grants = [x for x in after if x.holder is not None]
+        assert grants and {x.holder for x in grants} == {"va2"} and grants[0].epoch > epoch_killed
+        # Nothing from va1 accepted once its lease was gone; exactly one controller throughout.
+        assert all(f.agent == "va2" for f in fwd_after if f.epoch > epoch_killed)
+        assert not [f for f in fwd_after if f.agent == "va1" and f.t_wall > wall_kill + 0.05]
+        assert violations == 0
+        # The robot came to rest within the watchdog (0.5 s sim, + ramp, + one truth period, + up to
+        # one frame between va1's last command and the kill).
+        rest = next((t.t for t in truth_after if t.v == 0.0 and t.w == 0.0), None)
+        first_va2 = next((f for f in fwd_after if f.agent == "va2"), None)
+        assert rest is not None, "the robot never came to rest after the kill"
+        assert rest - t_kill <= 0.5 + 0.1 + 0.05 + 0.1 + 0.05, f"robot still moving {rest - t_kill:.2f} s after the kill"
+        takeover_wall = first_va2.t_wall - wall_kill if first_va2 is not None else float("nan")
+        assert math.hypot(truth.x - goal_xy[0], truth.y - goal_xy[1]) < 0.25
+        print(f"holder killed mid-route at v={v_kill:.2f} m/s: robot at rest {rest - t_kill:.3f} s sim after the kill; "
+              f"va2's first accepted command (v={first_va2.v_req:.2f}, w={first_va2.w_req:.2f}) came "
+              f"{takeover_wall * SCALE:.3f} s sim after it; va2 claimed "
+              f"(epoch {grants[0].epoch} > {epoch_killed}); goal reached at x={truth.x:.2f} y={truth.y:.2f}")

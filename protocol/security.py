@@ -1,0 +1,684 @@
+"""Who may do what on an odvs site: the site authority, node certificates, the Zenoh access
+control per role, the TLS fragment of a node, and Ed25519 signatures on pushed policy records.
+
+The pieces (``docs/security.md`` explains the threat model and how to deploy them):
+
+* **Site authority** (``create_authority``): a CA (ECDSA P-256 key and self-signed certificate)
+  that signs every node's certificate, and a separate Ed25519 key pair that signs pushed policy
+  records. The CA key and the signing key are the site's secrets; nodes hold only the public parts.
+* **Node certificates** (``issue_node``): the node's name is the certificate's CN (and the Zenoh ACL
+  subject), its role is in the OU and in the site description (``site.json``), and its addresses are
+  SANs (IP and DNS), so ``verify_name_on_connect`` holds on every link.
+* **Access control** (``acl_config``): one default-deny ACL for the whole site, generated from the
+  site description. Every node loads it and enforces it on its own **ingress**: what a remote may
+  put, declare, query or reply, decided by the remote's certificate CN. Egress is allowed (a rogue
+  peer controls its own egress anyway; honest receivers are the enforcement points).
+* **TLS fragment** (``tls_config``): the ``transport/link/tls`` table of a node, mutual TLS on.
+* **Signed pushes** (``sign_policy`` / ``PushVerifier``): the signature covers the record's
+  ``policy_id`` (the sha256 of the whole record, ``protocol.policy_record``), so the table and every
+  header field are covered; it travels in the wire form's ``signature`` field, outside the digest.
+
+Pure functions build the plain data (certificates as PEM bytes, the ACL as a dict); writing files
+(``write_*``) is separate, with key files 0600 and an existing authority never overwritten unless
+asked. ``cryptography`` is imported here only, so the rest of ``protocol`` does not need it.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import ipaddress
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final, Iterable
+
+from . import keys
+from .policy_record import (
+    BadSignatureError,
+    PolicyRecord,
+    RecordSignature,
+    SIGNATURE_ALG,
+    UnsignedRecordError,
+)
+
+ROLES: Final = ("agent", "bridge", "world", "viewer", "operator")
+ROLE_HELP: Final = {
+    "agent": "a Vision Agent: claims leases, commands the robot, publishes its own detections, gates, status "
+             "and policy record",
+    "bridge": "the robot bridge of one robot: grants leases, publishes lease states and forwarded commands, "
+              "drives the (simulated) platform",
+    "world": "the simulated world or a camera driver: publishes frames and ground truth",
+    "viewer": "reads everything (subscribes, lists policies), writes nothing",
+    "operator": "a viewer that may also push signed policies, send goals, e-stop and place the simulated robot",
+}
+
+# File names inside a site directory (``odvs-site init``).
+SITE_FILE: Final = "site.json"
+CA_CERT: Final = "ca.pem"
+CA_KEY: Final = "ca.key"
+SIGN_KEY: Final = "policy_signing.key"
+SIGN_PUB: Final = "policy_signing.pub"
+ACL_FILE: Final = "acl.json5"
+NODES_DIR: Final = "nodes"
+# ... and inside one node's directory (everything that node needs, copied to its machine)
+NODE_CERT: Final = "cert.pem"
+NODE_KEY: Final = "key.pem"
+NODE_CA: Final = "ca.pem"
+NODE_ACL: Final = "acl.json5"
+NODE_SIGN_PUB: Final = "policy_signing.pub"
+
+SIGNED_DOMAIN: Final = b"odvs-policy-signature/1\n"  # domain separation: this key signs nothing else
+ACL_MESSAGES: Final = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                       "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
+_NAME_RE: Final = re.compile(r"[A-Za-z0-9_-]{1,64}\Z")
+
+
+class SecurityError(ValueError):
+    """A refusal of this module: bad site description, unusable key or certificate file, a file that
+    would be overwritten. The message names the file, node or field."""
+
+
+# ------------------------------------------------------------------------------ site description
+@dataclass(frozen=True)
+class SiteNode:
+    """One node of the site. ``name`` is its certificate CN; for an agent it is the agent id, for a
+    bridge ``robot`` names the robot it owns. ``ips``/``dns``: the addresses its certificate covers."""
+
+    name: str
+    role: str
+    robot: str | None = None
+    ips: tuple[str, ...] = ()
+    dns: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not _NAME_RE.match(self.name):
+            raise SecurityError(f"node name {self.name!r:.80}: use 1-64 characters from A-Z a-z 0-9 _ -")
+        if self.role not in ROLES:
+            raise SecurityError(f"node {self.name}: role {self.role!r:.40} is not one of {', '.join(ROLES)}")
+        if self.role == "bridge":
+            if self.robot is None:
+                raise SecurityError(f"node {self.name}: a bridge needs the robot it owns")
+            keys.check_id("robot", self.robot)
+        elif self.robot is not None:
+            raise SecurityError(f"node {self.name}: only a bridge names a robot (role {self.role})")
+        if self.role == "agent" and self.name.startswith("pushed-"):
+            raise SecurityError(f"node {self.name}: the prefix pushed- is reserved for pushed policy origins")
+        ips = []
+        for ip in self.ips:
+            try:
+                ips.append(str(ipaddress.ip_address(ip)))
+            except ValueError:
+                raise SecurityError(f"node {self.name}: {ip!r:.60} is not an IP address") from None
+        object.__setattr__(self, "ips", tuple(ips))
+        for name in self.dns:
+            if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9.-]{1,253}", name):
+                raise SecurityError(f"node {self.name}: {name!r:.60} is not a DNS name")
+        object.__setattr__(self, "dns", tuple(self.dns))
+        if not self.ips and not self.dns:
+            raise SecurityError(f"node {self.name}: give at least one IP address or DNS name for its certificate")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "role": self.role, "robot": self.robot, "ips": list(self.ips),
+                "dns": list(self.dns)}
+
+
+@dataclass(frozen=True)
+class Site:
+    """The site description: its name and its nodes (``site.json``); the ACL is generated from it."""
+
+    name: str
+    nodes: tuple[SiteNode, ...]
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not _NAME_RE.match(self.name):
+            raise SecurityError(f"site name {self.name!r:.80}: use 1-64 characters from A-Z a-z 0-9 _ -")
+        seen: set[str] = set()
+        owners: dict[str, str] = {}
+        for n in self.nodes:
+            if n.name in seen:
+                raise SecurityError(f"site {self.name}: node {n.name} appears twice")
+            seen.add(n.name)
+            if n.role == "bridge":
+                if n.robot in owners:
+                    raise SecurityError(f"site {self.name}: robot {n.robot} has two bridges ({owners[n.robot]}, {n.name})")
+                owners[n.robot] = n.name
+        object.__setattr__(self, "nodes", tuple(self.nodes))
+
+    def node(self, name: str) -> SiteNode:
+        for n in self.nodes:
+            if n.name == name:
+                return n
+        raise SecurityError(f"site {self.name}: no node {name!r:.80} (known: {', '.join(n.name for n in self.nodes)})")
+
+    def with_node(self, node: SiteNode) -> "Site":
+        return Site(self.name, (*self.nodes, node))
+
+    def of_role(self, role: str) -> list[SiteNode]:
+        return [n for n in self.nodes if n.role == role]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"site": self.name, "nodes": [n.to_dict() for n in self.nodes]}
+
+
+def site_from_dict(data: Any, source: str = "site description") -> Site:
+    if not isinstance(data, dict) or set(data) != {"site", "nodes"} or not isinstance(data["nodes"], list):
+        raise SecurityError(f"{source}: expected an object with exactly 'site' and 'nodes' (a list)")
+    nodes = []
+    for i, item in enumerate(data["nodes"]):
+        if not isinstance(item, dict) or not {"name", "role"} <= set(item) or \
+                not set(item) <= {"name", "role", "robot", "ips", "dns"}:
+            raise SecurityError(f"{source}: nodes[{i}]: expected name, role and optionally robot, ips, dns")
+        if not all(isinstance(item.get(k, []), list) for k in ("ips", "dns")):
+            raise SecurityError(f"{source}: nodes[{i}]: ips and dns must be lists")
+        try:
+            nodes.append(SiteNode(item["name"], item["role"], item.get("robot"), tuple(item.get("ips", [])),
+                                  tuple(item.get("dns", []))))
+        except (SecurityError, keys.BadIdError) as exc:
+            raise SecurityError(f"{source}: nodes[{i}]: {exc}") from None
+    return Site(data["site"], tuple(nodes))
+
+
+def default_site(name: str, agents: Iterable[str], robots: Iterable[str], ips: Iterable[str] = ("127.0.0.1",),
+                 dns: Iterable[str] = (), world: bool = True, viewers: Iterable[str] = ("viewer",),
+                 operators: Iterable[str] = ("operator",)) -> Site:
+    """The usual site: the given agents, one bridge ``bridge-<robot>`` per robot, a world, a viewer
+    and an operator, every certificate covering the same addresses (one machine, or a test)."""
+    ips, dns = tuple(ips), tuple(dns)
+    nodes = [SiteNode(a, "agent", None, ips, dns) for a in agents]
+    nodes += [SiteNode(f"bridge-{r}", "bridge", r, ips, dns) for r in robots]
+    if world:
+        nodes.append(SiteNode("world", "world", None, ips, dns))
+    nodes += [SiteNode(v, "viewer", None, ips, dns) for v in viewers]
+    nodes += [SiteNode(o, "operator", None, ips, dns) for o in operators]
+    return Site(name, tuple(nodes))
+
+
+# ---------------------------------------------------------------------------- keys and certificates
+@dataclass(frozen=True)
+class AuthorityConfig:
+    """Lifetimes of what ``odvs-site`` creates."""
+
+    ca_days: int = 3650  # the site CA (rotate by creating a new site authority)
+    node_days: int = 730  # a node certificate (re-issue with ``odvs-site issue NODE --force``)
+    backdate_s: int = 300  # notBefore this far in the past: clocks of a LAN are never exactly equal
+
+    def __post_init__(self) -> None:
+        for name in ("ca_days", "node_days"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise SecurityError(f"authority.{name}: expected an int >= 1, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class Authority:
+    """The site's secrets and their public halves, as PEM bytes."""
+
+    site: str
+    ca_key_pem: bytes
+    ca_cert_pem: bytes
+    sign_key_pem: bytes
+    sign_pub_pem: bytes
+
+
+@dataclass(frozen=True)
+class NodeCredentials:
+    node: SiteNode
+    key_pem: bytes
+    cert_pem: bytes
+
+
+def _x509():
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec, ed25519
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+    return x509, hashes, serialization, ec, ed25519, ExtendedKeyUsageOID, NameOID
+
+
+def _key_pem(key) -> bytes:
+    _, _, serialization, *_ = _x509()
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+
+
+def create_authority(site: str, cfg: AuthorityConfig = AuthorityConfig(), now: _dt.datetime | None = None) -> Authority:
+    """A new CA and a new policy-signing key pair for ``site``."""
+    x509, hashes, serialization, ec, ed25519, _, NameOID = _x509()
+    now = now or _dt.datetime.now(_dt.timezone.utc)
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"odvs site {site}"),
+                      x509.NameAttribute(NameOID.COMMON_NAME, f"odvs-site-ca-{site}")])
+    ski = x509.SubjectKeyIdentifier.from_public_key(key.public_key())
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - _dt.timedelta(seconds=cfg.backdate_s))
+            .not_valid_after(now + _dt.timedelta(days=cfg.ca_days))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False, key_encipherment=False,
+                                         data_encipherment=False, key_agreement=False, key_cert_sign=True,
+                                         crl_sign=True, encipher_only=False, decipher_only=False), critical=True)
+            .add_extension(ski, critical=False)
+            .sign(key, hashes.SHA256()))
+    sign = ed25519.Ed25519PrivateKey.generate()
+    pub = sign.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    return Authority(site, _key_pem(key), cert.public_bytes(serialization.Encoding.PEM), _key_pem(sign), pub)
+
+
+def issue_node(auth: Authority, node: SiteNode, cfg: AuthorityConfig = AuthorityConfig(),
+               now: _dt.datetime | None = None) -> NodeCredentials:
+    """A key and a certificate for ``node``, signed by the site CA: CN = node name, OU = role,
+    SANs = its IPs and DNS names, usable as TLS server and client (a peer is both)."""
+    x509, hashes, serialization, ec, _, EKU, NameOID = _x509()
+    now = now or _dt.datetime.now(_dt.timezone.utc)
+    ca_key = serialization.load_pem_private_key(auth.ca_key_pem, password=None)
+    ca_cert = x509.load_pem_x509_certificate(auth.ca_cert_pem)
+    key = ec.generate_private_key(ec.SECP256R1())
+    subject = x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"odvs site {auth.site}"),
+                         x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, node.role),
+                         x509.NameAttribute(NameOID.COMMON_NAME, node.name)])
+    sans = [x509.IPAddress(ipaddress.ip_address(ip)) for ip in node.ips] + [x509.DNSName(d) for d in node.dns]
+    cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(ca_cert.subject)
+            .public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - _dt.timedelta(seconds=cfg.backdate_s))
+            .not_valid_after(min(now + _dt.timedelta(days=cfg.node_days), ca_cert.not_valid_after_utc))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
+                                         data_encipherment=False, key_agreement=True, key_cert_sign=False,
+                                         crl_sign=False, encipher_only=False, decipher_only=False), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([EKU.SERVER_AUTH, EKU.CLIENT_AUTH]), critical=False)
+            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    return NodeCredentials(node, _key_pem(key), cert.public_bytes(serialization.Encoding.PEM))
+
+
+def describe_certificate(pem: bytes) -> dict[str, Any]:
+    """CN, OU, issuer CN, SANs and validity of a PEM certificate (for printing and tests)."""
+    x509, _, _, _, _, _, NameOID = _x509()
+    try:
+        cert = x509.load_pem_x509_certificate(pem)
+    except ValueError as exc:
+        raise SecurityError(f"not a PEM certificate: {exc}") from None
+
+    def attr(name, oid):
+        got = name.get_attributes_for_oid(oid)
+        return got[0].value if got else None
+    try:
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        sans = [f"IP:{v}" for v in san.get_values_for_type(x509.IPAddress)] + \
+               [f"DNS:{v}" for v in san.get_values_for_type(x509.DNSName)]
+    except x509.ExtensionNotFound:
+        sans = []
+    return {"cn": attr(cert.subject, NameOID.COMMON_NAME), "ou": attr(cert.subject, NameOID.ORGANIZATIONAL_UNIT_NAME),
+            "issuer": attr(cert.issuer, NameOID.COMMON_NAME), "sans": sans,
+            "not_after": cert.not_valid_after_utc.isoformat(), "serial": format(cert.serial_number, "x")}
+
+
+# ------------------------------------------------------------------------------- policy signatures
+def _load_private(pem: bytes, what: str):
+    _, _, serialization, _, ed25519, _, _ = _x509()
+    try:
+        key = serialization.load_pem_private_key(pem, password=None)
+    except (ValueError, TypeError) as exc:
+        raise SecurityError(f"{what}: not an unencrypted PEM private key ({exc})") from None
+    if not isinstance(key, ed25519.Ed25519PrivateKey):
+        raise SecurityError(f"{what}: expected an Ed25519 key (odvs-site init writes {SIGN_KEY}), "
+                            f"got {type(key).__name__}")
+    return key
+
+
+def _load_public(pem: bytes, what: str):
+    _, _, serialization, _, ed25519, _, _ = _x509()
+    try:
+        key = serialization.load_pem_public_key(pem)
+    except (ValueError, TypeError) as exc:
+        raise SecurityError(f"{what}: not a PEM public key ({exc})") from None
+    if not isinstance(key, ed25519.Ed25519PublicKey):
+        raise SecurityError(f"{what}: expected an Ed25519 public key (odvs-site init writes {SIGN_PUB}), "
+                            f"got {type(key).__name__}")
+    return key
+
+
+def key_id(public_key) -> str:
+    """A short name of a signing key: the first 16 hex digits of sha256 of its 32 raw bytes."""
+    _, _, serialization, *_ = _x509()
+    raw = public_key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+    return hashlib.sha256(raw).hexdigest()[:16]
+
+
+def signed_message(policy_id: str) -> bytes:
+    """The bytes a signature covers: a domain tag and the record's policy_id (which covers the rest)."""
+    return SIGNED_DOMAIN + policy_id.encode("ascii")
+
+
+def sign_policy(sign_key_pem: bytes, rec: PolicyRecord, what: str = "signing key") -> RecordSignature:
+    key = _load_private(sign_key_pem, what)
+    return RecordSignature(SIGNATURE_ALG, key_id(key.public_key()), key.sign(signed_message(rec.policy_id)))
+
+
+def load_signing_key_file(path: str | Path) -> bytes:
+    path = Path(path)
+    try:
+        pem = path.read_bytes()
+    except OSError as exc:
+        raise SecurityError(f"{path}: cannot read the signing key: {exc.strerror or exc}") from None
+    _load_private(pem, str(path))
+    return pem
+
+
+class PushVerifier:
+    """The check an agent applies to a record before storing it (``PolicyStore(verifier=...)``).
+
+    Pushed records (origin ``pushed-...``) must carry a valid signature by one of the site keys
+    (``require_signed``), and their origin must be the one their policy_id names, so a signed record
+    cannot be replayed under another origin. A record of any origin that carries a signature must
+    verify: a wrong signature is never ignored. Raises ``UnsignedRecordError`` or ``BadSignatureError``
+    (both ``PolicyRecordError``), so refusals go down the store's ordinary refusal path."""
+
+    def __init__(self, public_keys_pem: Iterable[bytes], require_signed: bool = True) -> None:
+        self.keys = {}
+        for i, pem in enumerate(public_keys_pem):
+            k = _load_public(pem, f"site public key #{i + 1}")
+            self.keys[key_id(k)] = k
+        if require_signed and not self.keys:
+            raise SecurityError("signed pushes are required but no site public key is given")
+        self.require_signed = require_signed
+
+    @classmethod
+    def from_files(cls, paths: Iterable[str | Path], require_signed: bool = True) -> "PushVerifier":
+        pems = []
+        for p in paths:
+            try:
+                pems.append(Path(p).read_bytes())
+            except OSError as exc:
+                raise SecurityError(f"{p}: cannot read the site public key: {exc.strerror or exc}") from None
+        try:
+            return cls(pems, require_signed)
+        except SecurityError as exc:
+            raise SecurityError(f"{', '.join(map(str, paths))}: {exc}") from None
+
+    def check(self, origin: str, rec: PolicyRecord, sig: RecordSignature | None) -> None:
+        pushed = origin.startswith("pushed-")
+        if pushed and origin != keys.pushed_origin(rec.policy_id):
+            raise BadSignatureError(f"pushed record under origin {origin}, but its policy_id names "
+                                    f"{keys.pushed_origin(rec.policy_id)}")
+        if sig is None:
+            if pushed and self.require_signed:
+                raise UnsignedRecordError(f"pushed record {rec.policy_id[:19]} is not signed; this agent accepts "
+                                          f"only pushes signed with the site key")
+            return
+        key = self.keys.get(sig.key_id)
+        if key is None:
+            raise BadSignatureError(f"record {rec.policy_id[:19]} is signed by an unknown key {sig.key_id} "
+                                    f"(site keys: {', '.join(sorted(self.keys)) or 'none'})")
+        from cryptography.exceptions import InvalidSignature
+        try:
+            key.verify(sig.sig, signed_message(rec.policy_id))
+        except InvalidSignature:
+            raise BadSignatureError(f"record {rec.policy_id[:19]}: the signature by key {sig.key_id} does not "
+                                    f"verify (altered record or forged signature)") from None
+
+
+# ------------------------------------------------------------------------------------------ ACL
+def _rule(rid: str, messages: Iterable[str], key_exprs: Iterable[str], flows=("ingress",),
+          permission: str = "allow") -> dict[str, Any]:
+    return {"id": rid, "messages": list(messages), "flows": list(flows), "permission": permission,
+            "key_exprs": sorted(set(key_exprs))}
+
+
+R = keys.ROOT
+_READ_ALL = (f"{R}/**",)
+
+
+def acl_config(site: Site) -> dict[str, Any]:
+    """The ``access_control`` table for every node of ``site`` (default deny).
+
+    Every node enforces it on its ingress, against the remote's certificate CN:
+    a role's rules list what a node of that role may **send** (put, declare a token, a queryable,
+    query, reply) and what it may **read** (declare subscribers, liveliness subscribers and queries).
+    Per-node rules bind an agent to its own keys (detections, gates, status, its policy origin, its
+    token) and a bridge to its own robot's keys. Egress is allowed for everyone.
+    """
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+
+    def subject(sid: str, names: list[str]) -> None:
+        subjects.append({"id": sid, "cert_common_names": sorted(names)})
+
+    # Egress: every node may send to everyone; what a receiver accepts is its own ingress decision.
+    rules.append(_rule("egress-all", ACL_MESSAGES, ("**",), flows=("egress",)))
+    subjects.append({"id": "any-node"})  # no criteria: matches every (already CA-verified) link
+    policies.append({"id": "egress", "rules": ["egress-all"], "subjects": ["any-node"]})
+
+    read_tokens = ("declare_liveliness_subscriber", "liveliness_query")
+    # ---- shared role rules
+    rules += [
+        # agents: their view of the others, and the shared control keys
+        _rule("agent-read", ("declare_subscriber",),
+              (keys.ALL_DETECTIONS, keys.ALL_GATES, keys.ALL_STATUS, f"{R}/robot/*/lease/state",
+               f"{R}/robot/*/goal", f"{R}/robot/*/goal_status", keys.ALL_POLICIES, f"{R}/cam/*/frame")),
+        _rule("agent-presence", read_tokens, (f"{R}/alive/**",)),
+        _rule("agent-control", ("query",), (f"{R}/robot/*/lease/request",)),
+        _rule("agent-command", ("put",), (f"{R}/robot/*/cmd", f"{R}/robot/*/goal_status")),
+        # agents serve every record they hold (re-serving pushed and peers' records to late joiners):
+        # which is why pushed records are signed
+        _rule("agent-policies", ("declare_queryable", "query", "reply"), (keys.ALL_POLICIES,)),
+        # viewers and operators read everything and list policies
+        _rule("viewer-read", ("declare_subscriber", *read_tokens), _READ_ALL),
+        _rule("viewer-policies", ("query",), (keys.ALL_POLICIES,)),
+        # operators: goals, e-stops, placing the simulated robot, pushed policies, cancelling goals
+        _rule("operator-act", ("put",),
+              (f"{R}/robot/*/goal", f"{R}/robot/*/estop", f"{R}/sim/robot/*/control", f"{R}/robot/*/goal_status",
+               f"{R}/policy/pushed-$*")),
+        # the world: frames and truth out; wheel commands and placements in
+        _rule("world-publish", ("put",), (f"{R}/cam/*/frame", f"{R}/sim/robot/*/truth")),
+        _rule("world-token", ("liveliness_token",), (keys.ALIVE_SIM,)),
+        _rule("world-read", ("declare_subscriber",), (f"{R}/sim/robot/*/cmd_vel", f"{R}/sim/robot/*/control")),
+    ]
+    role_rules = {"agent": ["agent-read", "agent-presence", "agent-control", "agent-command", "agent-policies"],
+                  "viewer": ["viewer-read", "viewer-policies"],
+                  "operator": ["viewer-read", "viewer-policies", "operator-act"],
+                  "world": ["world-publish", "world-token", "world-read"]}
+    for role, rids in role_rules.items():
+        names = [n.name for n in site.of_role(role)]
+        if names:
+            subject(f"role-{role}", names)
+            policies.append({"id": f"role-{role}", "rules": rids, "subjects": [f"role-{role}"]})
+
+    # ---- per-node rules: an agent's own keys, a bridge's own robot
+    for n in site.of_role("agent"):
+        a = n.name
+        rules.append(_rule(f"own-{a}", ("put",), (keys.detection(a), keys.gates(a), keys.status(a), keys.policy(a))))
+        rules.append(_rule(f"token-{a}", ("liveliness_token",), (keys.alive_agent(a),)))
+        subject(f"node-{a}", [a])
+        policies.append({"id": f"node-{a}", "rules": [f"own-{a}", f"token-{a}"], "subjects": [f"node-{a}"]})
+    for n in site.of_role("bridge"):
+        r = n.robot
+        rules += [
+            _rule(f"bridge-{r}-publish", ("put",), (keys.lease(r), keys.forwarded(r), keys.sim_cmd_vel(r))),
+            _rule(f"bridge-{r}-grant", ("declare_queryable", "reply"), (keys.lease_request(r),)),
+            _rule(f"bridge-{r}-token", ("liveliness_token",), (keys.alive_bridge(r),)),
+            _rule(f"bridge-{r}-read", ("declare_subscriber",), (keys.command(r), keys.estop(r))),
+            _rule(f"bridge-{r}-presence", read_tokens, (keys.ALL_ALIVE_AGENTS, keys.alive_bridge(r))),
+        ]
+        subject(f"node-{n.name}", [n.name])
+        policies.append({"id": f"node-{n.name}", "rules": [f"bridge-{r}-{x}" for x in
+                                                           ("publish", "grant", "token", "read", "presence")],
+                         "subjects": [f"node-{n.name}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def check_acl(acl: Any, source: str = "acl") -> dict[str, Any]:
+    """Refuse an ``access_control`` table that would silently enforce nothing (ZENOH_NOTES: an
+    enabled ACL with an empty subject list opens without enforcement), or is not a table at all."""
+    if not isinstance(acl, dict):
+        raise SecurityError(f"{source}: expected an access_control object, got {type(acl).__name__}")
+    if acl.get("enabled") is not True:
+        raise SecurityError(f"{source}: 'enabled' is not true: this ACL would enforce nothing")
+    for part in ("rules", "subjects", "policies"):
+        if not isinstance(acl.get(part), list) or not acl[part]:
+            raise SecurityError(f"{source}: '{part}' is empty or missing: Zenoh would open without enforcing it")
+    if acl.get("default_permission") not in ("allow", "deny"):
+        raise SecurityError(f"{source}: default_permission must be allow or deny, got {acl.get('default_permission')!r}")
+    return acl
+
+
+def acl_text(acl: dict[str, Any]) -> str:
+    """The ACL as JSON5 (plain JSON, which is JSON5) for ``acl.json5``."""
+    return json.dumps(check_acl(acl), indent=2) + "\n"
+
+
+def load_acl(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SecurityError(f"{path}: cannot read the ACL: {exc.strerror or exc}") from None
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        raise SecurityError(f"{path}: not JSON (odvs-site writes the ACL as plain JSON, a subset of JSON5): "
+                            f"{exc}") from None
+    if isinstance(data, dict) and "access_control" in data and len(data) == 1:
+        data = data["access_control"]
+    return check_acl(data, str(path))
+
+
+# ------------------------------------------------------------------------------------ TLS fragment
+@dataclass(frozen=True)
+class TlsFiles:
+    """The three files of a node's TLS identity (``SessionConfig.tls_*``)."""
+
+    ca: str
+    cert: str
+    key: str
+
+    @classmethod
+    def in_dir(cls, node_dir: str | Path) -> "TlsFiles":
+        d = Path(node_dir)
+        return cls(str(d / NODE_CA), str(d / NODE_CERT), str(d / NODE_KEY))
+
+    def check(self) -> None:
+        for what, p in (("CA certificate", self.ca), ("certificate", self.cert), ("private key", self.key)):
+            if not Path(p).is_file():
+                raise SecurityError(f"TLS {what} {p}: no such file (odvs-site init/issue writes it)")
+
+
+def tls_config(files: TlsFiles) -> dict[str, Any]:
+    """The ``transport/link/tls`` table: mutual TLS, the node's certificate on both ends of a link
+    (a peer both listens and connects), the server name checked against the certificate's SANs,
+    and a link closed when a certificate expires."""
+    return {"root_ca_certificate": files.ca, "listen_private_key": files.key, "listen_certificate": files.cert,
+            "connect_private_key": files.key, "connect_certificate": files.cert, "enable_mtls": True,
+            "verify_name_on_connect": True, "close_link_on_expiration": True}
+
+
+# ---------------------------------------------------------------------------------------- files
+@dataclass
+class Written:
+    """What a write step wrote (for printing): (path, description)."""
+
+    files: list[tuple[str, str]] = field(default_factory=list)
+
+    def add(self, path: Path, what: str) -> None:
+        self.files.append((str(path), what))
+
+
+def _write(path: Path, data: bytes, mode: int, force: bool, out: Written, what: str) -> None:
+    """Write ``data`` with ``mode`` from the start (a key is never world-readable, not even briefly)."""
+    if path.exists() and not force:
+        raise SecurityError(f"{path}: exists; not overwritten (use --force to replace it)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+    try:
+        os.fchmod(fd, mode)
+        os.write(fd, data)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    out.add(path, what)
+
+
+def write_authority(site_dir: str | Path, auth: Authority, site: Site, force: bool = False) -> Written:
+    """The authority's files: CA key (0600) and certificate, signing key (0600) and public key, and
+    the site description. An existing authority is never replaced unless ``force``."""
+    d = Path(site_dir)
+    out = Written()
+    if not force:
+        existing = [p for p in (CA_KEY, CA_CERT, SIGN_KEY, SITE_FILE) if (d / p).exists()]
+        if existing:
+            raise SecurityError(f"{d}: a site authority exists already ({', '.join(existing)}); "
+                                f"not overwritten (use --force to create a new one: every node then needs new files)")
+    d.mkdir(parents=True, exist_ok=True)
+    os.chmod(d, 0o700)
+    _write(d / CA_KEY, auth.ca_key_pem, 0o600, force, out, "site CA private key (secret; keep off the nodes)")
+    _write(d / CA_CERT, auth.ca_cert_pem, 0o644, force, out, "site CA certificate")
+    _write(d / SIGN_KEY, auth.sign_key_pem, 0o600, force, out, "policy-signing private key (secret; operators only)")
+    _write(d / SIGN_PUB, auth.sign_pub_pem, 0o644, force, out, "policy-signing public key (agents verify with it)")
+    write_site(d, site, out, force=True)
+    return out
+
+
+def write_site(site_dir: str | Path, site: Site, out: Written | None = None, force: bool = True) -> Written:
+    out = out or Written()
+    _write(Path(site_dir) / SITE_FILE, (json.dumps(site.to_dict(), indent=2) + "\n").encode(), 0o644, force, out,
+           "site description (nodes and roles)")
+    return out
+
+
+def write_acl(site_dir: str | Path, site: Site, out: Written | None = None) -> Written:
+    """The site ACL at the top and in every node's directory (regenerated whenever a node is added)."""
+    out = out or Written()
+    text = acl_text(acl_config(site)).encode()
+    d = Path(site_dir)
+    _write(d / ACL_FILE, text, 0o644, True, out, "Zenoh access control (default deny, per role)")
+    for n in site.nodes:
+        if (d / NODES_DIR / n.name).is_dir():
+            _write(d / NODES_DIR / n.name / NODE_ACL, text, 0o644, True, out, f"ACL copy for {n.name}")
+    return out
+
+
+def write_node(site_dir: str | Path, auth: Authority, creds: NodeCredentials, force: bool = False,
+               out: Written | None = None) -> Written:
+    """``nodes/<name>/``: key (0600), certificate, the CA certificate and the signing public key."""
+    out = out or Written()
+    nd = Path(site_dir) / NODES_DIR / creds.node.name
+    nd.mkdir(parents=True, exist_ok=True)
+    os.chmod(nd, 0o700)
+    _write(nd / NODE_KEY, creds.key_pem, 0o600, force, out, f"{creds.node.name} private key")
+    _write(nd / NODE_CERT, creds.cert_pem, 0o644, force, out,
+           f"{creds.node.name} certificate (CN {creds.node.name}, role {creds.node.role}, "
+           f"SAN {', '.join([*creds.node.ips, *creds.node.dns])})")
+    _write(nd / NODE_CA, auth.ca_cert_pem, 0o644, True, out, "site CA certificate (copy)")
+    _write(nd / NODE_SIGN_PUB, auth.sign_pub_pem, 0o644, True, out, "policy-signing public key (copy)")
+    return out
+
+
+def read_site(site_dir: str | Path) -> Site:
+    p = Path(site_dir) / SITE_FILE
+    try:
+        data = json.loads(p.read_text())
+    except OSError as exc:
+        raise SecurityError(f"{p}: cannot read the site description ({exc.strerror or exc}); "
+                            f"create a site with odvs-site init") from None
+    except ValueError as exc:
+        raise SecurityError(f"{p}: not JSON: {exc}") from None
+    return site_from_dict(data, str(p))
+
+
+def read_authority(site_dir: str | Path) -> Authority:
+    d = Path(site_dir)
+    site = read_site(d)
+    parts = []
+    for name in (CA_KEY, CA_CERT, SIGN_KEY, SIGN_PUB):
+        try:
+            parts.append((d / name).read_bytes())
+        except OSError as exc:
+            raise SecurityError(f"{d / name}: cannot read ({exc.strerror or exc}); is {d} a site directory "
+                                f"(odvs-site init)?") from None
+    return Authority(site.name, *parts)

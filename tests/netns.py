@@ -1,0 +1,310 @@
+"""Several hosts on one machine: network namespaces on a switch, with cuts, loss and delay.
+
+One ``Net`` is a small LAN that a test creates and deletes again:
+
+- a **switch** namespace holding a Linux bridge ``br0``;
+- one namespace per **host**, with ``lo`` up and ``eth0`` (a veth whose other end is a port of
+  ``br0``) at its own address ``10.77.<subnet>.<i>/24``;
+- an **observer** port: a veth from the namespace of the test process itself into the switch, at
+  ``10.77.<subnet>.254``, so the test's own Zenoh session (``Site``) sits on the switch side and
+  sees every host without being cut, delayed or dropped with them.
+
+Faults, each undone by ``heal`` / ``clear``:
+
+- ``cut(host)``: the host's ``eth0`` goes down (its cable pulled); ``heal(host)`` brings it back;
+- ``loss(host, percent)``: nftables drops that share of the packets leaving and/or entering
+  ``eth0`` at random (``numgen random``), in an ``inet`` table of the host's namespace;
+- ``delay(host, ms)``: a ``tests.delay_relay`` process inside the host, and nftables ``redirect``
+  rules there (``nat`` output and prerouting hooks), so that **every** TCP connection the host
+  opens to the LAN and every one opened to it goes through the relay, which holds each chunk
+  ``ms`` in each direction. The relay marks its own sockets (``SO_MARK``) and the rules skip
+  marked packets. Zenoh's gossip cannot route around it: the rules act on addresses, not on
+  endpoints in configuration. Only connections opened after ``delay`` are redirected (NAT acts
+  on a connection's first packet), so impair a host before starting its processes.
+
+Every name starts with ``NetConfig.prefix`` (``odvs-nf``) and a per-``Net`` suffix; ``down`` deletes
+all of it and is safe to call twice or after a half-made ``up``. ``unavailable()`` says why this
+cannot run here (not root, no ``ip`` or ``nft``), for ``pytest.skip``.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class NetError(RuntimeError):
+    """A namespace command failed; the message names the command and what it printed."""
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Names, addresses and bounds of one test LAN."""
+
+    prefix: str = "odvs-nf"  # every namespace name starts with this
+    net16: str = "10.77"  # the /16 this project's network-fault tests own
+    subnet: int = 1  # 10.77.<subnet>.0/24 for this LAN
+    observer: bool = True  # give the test process an address on the switch (10.77.<subnet>.254)
+    observer_index: int = 254
+    cmd_timeout_s: float = 10.0  # each ip / nft command
+    relay_port: int = 7999  # where a delay relay listens inside its host
+    relay_mark: int = 0x77  # SO_MARK of the relay's own connections (the redirect rules skip them)
+    relay_ready_s: float = 10.0  # how long to wait for a relay to listen
+    loss_table: str = "odvs_nf_loss"
+    delay_table: str = "odvs_nf_delay"
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.subnet <= 255:
+            raise ValueError(f"NetConfig.subnet: expected 0..255, got {self.subnet}")
+        if not self.prefix.startswith("odvs-nf"):
+            raise ValueError(f"NetConfig.prefix: must start with odvs-nf, got {self.prefix!r}")
+
+
+def unavailable() -> str | None:
+    """Why network namespaces cannot be made here, or None when they can."""
+    if os.geteuid() != 0:
+        return "network namespaces need root"
+    for tool in ("ip", "nft"):
+        if shutil.which(tool) is None:
+            return f"`{tool}` is not installed (iproute2 / nftables)"
+    return None
+
+
+def _check_host(name: str) -> None:
+    if not (name.isascii() and name.replace("-", "").isalnum() and 1 <= len(name) <= 12):
+        raise ValueError(f"host name: 1-12 characters from [A-Za-z0-9-], got {name!r}")
+
+
+@dataclass
+class _Host:
+    name: str
+    ns: str
+    addr: str
+    port: str  # its port on the switch's bridge
+    relay: subprocess.Popen | None = None
+    relay_log: Path | None = None
+    faults: set = field(default_factory=set)
+
+
+class Net:
+    """A switch and ``hosts`` (names), all in namespaces named ``<prefix><suffix>-<host>``."""
+
+    def __init__(self, hosts: list[str], suffix: str, cfg: NetConfig = NetConfig(), workdir: Path | None = None):
+        if len(set(hosts)) != len(hosts) or not hosts or len(hosts) > 200:
+            raise ValueError(f"hosts: 1-200 distinct names, got {hosts!r}")
+        for h in hosts:
+            _check_host(h)
+        if not (suffix.isascii() and suffix.isalnum() and 1 <= len(suffix) <= 10):
+            raise ValueError(f"suffix: 1-10 letters or digits, got {suffix!r}")
+        self.cfg = cfg
+        self.suffix = suffix
+        self.workdir = Path(workdir) if workdir else Path("/tmp") / f"{cfg.prefix}{suffix}"
+        base = f"{cfg.net16}.{cfg.subnet}"
+        self.switch = f"{cfg.prefix}{suffix}-sw"
+        self.hosts = {h: _Host(h, f"{cfg.prefix}{suffix}-{h}", f"{base}.{i}", f"p{i}")
+                      for i, h in enumerate(hosts, start=1)}
+        self.observer_addr = f"{base}.{cfg.observer_index}" if cfg.observer else None
+        self._observer_if = f"nfo{suffix}"[:15]  # in the test process's namespace
+        self._made: list[str] = []
+
+    # --- commands --------------------------------------------------------------------------------
+    def _run(self, argv: list[str], check: bool = True, input: str | None = None) -> subprocess.CompletedProcess:
+        try:
+            r = subprocess.run(argv, capture_output=True, text=True, timeout=self.cfg.cmd_timeout_s, input=input)
+        except subprocess.TimeoutExpired:
+            raise NetError(f"{' '.join(argv)}: no answer within {self.cfg.cmd_timeout_s} s") from None
+        if check and r.returncode != 0:
+            raise NetError(f"{' '.join(argv)}: exit {r.returncode}: {r.stderr.strip()}")
+        return r
+
+    def _ip(self, *args: str) -> None:
+        self._run(["ip", *args])
+
+    def nft(self, host: str, script: str) -> None:
+        """Load an nftables script (``nft -f -``) in the host's namespace."""
+        self._run(["ip", "netns", "exec", self.ns(host), "nft", "-f", "-"], input=script)
+
+    # --- life ------------------------------------------------------------------------------------
+    def up(self) -> "Net":
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        try:
+            self._ip("netns", "add", self.switch)
+            self._made.append(self.switch)
+            self._ip("-n", self.switch, "link", "add", "br0", "type", "bridge")
+            self._ip("-n", self.switch, "link", "set", "br0", "up")
+            for h in self.hosts.values():
+                self._ip("netns", "add", h.ns)
+                self._made.append(h.ns)
+                self._ip("link", "add", "name", "eth0", "netns", h.ns, "type", "veth", "peer", "name", h.port,
+                         "netns", self.switch)
+                self._ip("-n", h.ns, "link", "set", "lo", "up")
+                self._ip("-n", h.ns, "addr", "add", f"{h.addr}/24", "dev", "eth0")
+                self._ip("-n", h.ns, "link", "set", "eth0", "up")
+                self._ip("-n", self.switch, "link", "set", h.port, "master", "br0")
+                self._ip("-n", self.switch, "link", "set", h.port, "up")
+            if self.observer_addr:
+                self._ip("link", "add", "name", self._observer_if, "type", "veth", "peer", "name", "obs",
+                         "netns", self.switch)
+                self._ip("-n", self.switch, "link", "set", "obs", "master", "br0")
+                self._ip("-n", self.switch, "link", "set", "obs", "up")
+                self._ip("addr", "add", f"{self.observer_addr}/24", "dev", self._observer_if)
+                self._ip("link", "set", self._observer_if, "up")
+        except BaseException:
+            self.down()
+            raise
+        return self
+
+    def down(self) -> None:
+        """Stop the relays this Net started (by PID) and delete every namespace and link it made."""
+        for h in self.hosts.values():
+            self._stop_relay(h)
+        if self.observer_addr:
+            self._run(["ip", "link", "del", self._observer_if], check=False)
+        for ns in reversed(self._made):
+            self._run(["ip", "netns", "del", ns], check=False)
+        self._made = []
+
+    def __enter__(self) -> "Net":
+        return self.up()
+
+    def __exit__(self, *exc) -> None:
+        self.down()
+
+    # --- hosts -----------------------------------------------------------------------------------
+    def _host(self, host: str) -> _Host:
+        try:
+            return self.hosts[host]
+        except KeyError:
+            raise ValueError(f"unknown host {host!r}; this net has {', '.join(self.hosts)}") from None
+
+    def ns(self, host: str) -> str:
+        return self._host(host).ns
+
+    def addr(self, host: str) -> str:
+        return self._host(host).addr
+
+    def exec_prefix(self, host: str) -> list[str]:
+        """``ip netns exec NS``: it execs the command, so the PID stays the process's."""
+        return ["ip", "netns", "exec", self.ns(host)]
+
+    def run(self, host: str, argv: list[str], **popen_kw) -> subprocess.Popen:
+        """Start ``argv`` inside ``host``. The caller ends it by its PID (``Popen``)."""
+        return subprocess.Popen([*self.exec_prefix(host), *argv], **popen_kw)
+
+    def python(self, host: str, args: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:
+        """``python ARGS`` of this venv inside ``host``, stdout and stderr to ``log``, repo on the path."""
+        env = dict(os.environ if env is None else env)
+        env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+        env["PYTHONUNBUFFERED"] = "1"
+        with open(log, "a") as f:  # the child holds its own descriptor
+            return self.run(host, [sys.executable, *args], stdout=f, stderr=subprocess.STDOUT, cwd=str(ROOT), env=env)
+
+    # --- faults ----------------------------------------------------------------------------------
+    def cut(self, host: str) -> None:
+        """Pull the host's cable: its ``eth0`` goes down; nothing it sends or is sent arrives."""
+        self._ip("-n", self.ns(host), "link", "set", "eth0", "down")
+        self._host(host).faults.add("cut")
+
+    def heal(self, host: str) -> None:
+        self._ip("-n", self.ns(host), "link", "set", "eth0", "up")
+        self._host(host).faults.discard("cut")
+
+    def loss(self, host: str, percent: float, direction: str = "both") -> None:
+        """Drop ``percent`` % of the packets leaving (``out``), entering (``in``) or both, on
+        ``eth0``, at random (nftables ``numgen random``; resolution 0.1 %)."""
+        if not 0 <= percent <= 100:
+            raise ValueError(f"loss: percent in [0, 100], got {percent!r}")
+        if direction not in ("in", "out", "both"):
+            raise ValueError(f"loss: direction in, out or both, got {direction!r}")
+        h, t = self._host(host), self.cfg.loss_table
+        per_mille = int(round(percent * 10))
+        rules = []
+        if direction in ("out", "both"):
+            rules.append(f"chain out {{ type filter hook output priority 0; "
+                         f"oifname \"eth0\" numgen random mod 1000 < {per_mille} counter drop; }}")
+        if direction in ("in", "both"):
+            rules.append(f"chain in {{ type filter hook input priority 0; "
+                         f"iifname \"eth0\" numgen random mod 1000 < {per_mille} counter drop; }}")
+        self._clear_table(host, "inet", t)
+        self.nft(host, f"table inet {t} {{\n" + "\n".join(rules) + "\n}\n")
+        h.faults.add("loss")
+
+    def dropped(self, host: str) -> int:
+        """Packets the loss rules of ``host`` dropped so far."""
+        r = self._run(["ip", "netns", "exec", self.ns(host), "nft", "list", "table", "inet", self.cfg.loss_table],
+                      check=False)
+        return sum(int(w.split()[0]) for w in r.stdout.split("packets ")[1:]) if r.returncode == 0 else 0
+
+    def delay(self, host: str, delay_ms: float, jitter_ms: float = 0.0) -> None:
+        """Put every TCP connection to or from ``host`` through a relay that adds ``delay_ms``
+        (+- ``jitter_ms``) in each direction (see the module docstring)."""
+        h, c = self._host(host), self.cfg
+        self._stop_relay(h)
+        h.relay_log = self.workdir / f"relay-{host}.log"
+        h.relay_log.write_text("")
+        h.relay = self.python(host, ["-m", "tests.delay_relay", "--listen", f"0.0.0.0:{c.relay_port}", "--to",
+                                     "original", "--delay-ms", str(delay_ms), "--jitter-ms", str(jitter_ms),
+                                     "--mark", str(c.relay_mark)], h.relay_log)
+        deadline = time.monotonic() + c.relay_ready_s
+        while "relay: listening" not in h.relay_log.read_text():
+            if h.relay.poll() is not None or time.monotonic() > deadline:
+                log = h.relay_log.read_text()
+                self._stop_relay(h)
+                raise NetError(f"the delay relay in {host} did not start: {log[-500:]}")
+            time.sleep(0.02)
+        net = f"{c.net16}.{self.cfg.subnet}.0/24"
+        self._clear_table(host, "ip", c.delay_table)
+        self.nft(host, f"""table ip {c.delay_table} {{
+  chain out {{ type nat hook output priority -100;
+    meta mark != {c.relay_mark} ip daddr {net} ip daddr != {h.addr} tcp dport != {c.relay_port} redirect to :{c.relay_port}; }}
+  chain pre {{ type nat hook prerouting priority -100;
+    iifname "eth0" ip daddr {h.addr} tcp dport != {c.relay_port} redirect to :{c.relay_port}; }}
+}}
+""")
+        h.faults.add("delay")
+
+    def relayed(self, host: str) -> list[tuple[str, str]]:
+        """(source, destination) of every connection the host's relay forwarded so far."""
+        h = self._host(host)
+        if h.relay_log is None or not h.relay_log.exists():
+            return []
+        out = []
+        for line in h.relay_log.read_text().splitlines():
+            if line.startswith("relay: conn ") and " -> " in line:
+                src, dst = line[len("relay: conn "):].split(" -> ", 1)
+                out.append((src.strip(), dst.strip()))
+        return out
+
+    def clear(self, host: str) -> None:
+        """Undo ``loss`` and ``delay`` on the host (a cut is undone by ``heal``)."""
+        h = self._host(host)
+        self._clear_table(host, "inet", self.cfg.loss_table)
+        self._clear_table(host, "ip", self.cfg.delay_table)
+        self._stop_relay(h)
+        h.faults -= {"loss", "delay"}
+
+    def _clear_table(self, host: str, family: str, table: str) -> None:
+        self._run(["ip", "netns", "exec", self.ns(host), "nft", "delete", "table", family, table], check=False)
+
+    def _stop_relay(self, h: _Host) -> None:
+        if h.relay is not None:
+            if h.relay.poll() is None:
+                h.relay.terminate()
+                try:
+                    h.relay.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    h.relay.kill()
+                    h.relay.wait(timeout=5)
+            h.relay = None
+
+
+def leftovers(prefix: str = NetConfig.prefix) -> list[str]:
+    """Namespaces with this prefix that exist now (a test asserts it left none)."""
+    r = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, timeout=10)
+    return [line.split()[0] for line in r.stdout.splitlines() if line.startswith(prefix)]
