@@ -310,12 +310,10 @@ class LoadRun:
     def _drain(self) -> None:
         """Take what the site's callbacks stored (and empty its lists, so a long run stays small)."""
         o = self.site.obs
-        with o.lock:
-            fwd, o.forwarded = o.forwarded, []
-            leases, o.leases = o.leases, []
-            gs, o.goal_status = o.goal_status, []
-            o.truth = o.truth[-len(self.robot_ids):]
-            o.detections = []
+        with o.lock:  # in place: the callbacks hold bound ``append`` methods of these lists
+            fwd, leases, gs = list(o.forwarded), list(o.leases), list(o.goal_status)
+            del o.forwarded[:], o.leases[:], o.goal_status[:], o.detections[:]
+            del o.truth[:-len(self.robot_ids)]
         for f in fwd:
             self.forwarded[f.robot].append(f)
             k = (f.robot, f.epoch)

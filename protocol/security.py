@@ -682,3 +682,39 @@ def read_authority(site_dir: str | Path) -> Authority:
             raise SecurityError(f"{d / name}: cannot read ({exc.strerror or exc}); is {d} a site directory "
                                 f"(odvs-site init)?") from None
     return Authority(site.name, *parts)
+
+
+# ---------------------------------------------------------------------- detached signature files
+SIGNATURE_FILE_SCHEMA: Final = "odvs-policy-signature/1"
+
+
+def write_signature_file(path: str | Path, policy_id: str, sig: RecordSignature, out: Written | None = None,
+                         force: bool = False) -> Written:
+    """A detached signature (JSON): ``odvs-site sign-policy`` writes it, ``policy push --signature`` reads it."""
+    out = out or Written()
+    data = {"schema": SIGNATURE_FILE_SCHEMA, "policy_id": policy_id, "alg": sig.alg, "key_id": sig.key_id,
+            "sig": sig.sig.hex()}
+    _write(Path(path), (json.dumps(data, indent=2) + "\n").encode(), 0o644, force, out,
+           f"signature of {policy_id[:19]} by key {sig.key_id}")
+    return out
+
+
+def read_signature_file(path: str | Path, policy_id: str) -> RecordSignature:
+    """The signature in ``path``, which must be for ``policy_id``."""
+    from .policy_record import MalformedRecordError
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise SecurityError(f"{path}: cannot read the signature file: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise SecurityError(f"{path}: not JSON: {exc}") from None
+    want = {"schema", "policy_id", "alg", "key_id", "sig"}
+    if not isinstance(data, dict) or set(data) != want or data["schema"] != SIGNATURE_FILE_SCHEMA:
+        raise SecurityError(f"{path}: not an {SIGNATURE_FILE_SCHEMA} file (odvs-site sign-policy writes one)")
+    if data["policy_id"] != policy_id:
+        raise SecurityError(f"{path}: signs {str(data['policy_id'])[:19]}, not this policy ({policy_id[:19]})")
+    try:
+        return RecordSignature(data["alg"], data["key_id"], bytes.fromhex(str(data["sig"])))
+    except (ValueError, MalformedRecordError) as exc:
+        raise SecurityError(f"{path}: {exc}") from None

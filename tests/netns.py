@@ -56,6 +56,9 @@ class NetConfig:
     relay_port: int = 7999  # where a delay relay listens inside its host
     relay_mark: int = 0x77  # SO_MARK of the relay's own connections (the redirect rules skip them)
     relay_ready_s: float = 10.0  # how long to wait for a relay to listen
+    # each process gets its own empty /dev/shm (a private mount namespace), as on separate machines:
+    # otherwise Zenoh moves messages over 3 KB through shared memory, past the delay and the loss
+    private_shm: bool = True
     loss_table: str = "odvs_nf_loss"
     delay_table: str = "odvs_nf_delay"
 
@@ -194,7 +197,11 @@ class Net:
         return ["ip", "netns", "exec", self.ns(host)]
 
     def run(self, host: str, argv: list[str], **popen_kw) -> subprocess.Popen:
-        """Start ``argv`` inside ``host``. The caller ends it by its PID (``Popen``)."""
+        """Start ``argv`` inside ``host``. The caller ends it by its PID (``Popen``): ``ip netns
+        exec``, ``unshare`` and ``sh -c 'exec ...'`` all exec, so the PID is the process's."""
+        if self.cfg.private_shm:
+            argv = ["unshare", "--mount", "--propagation", "private", "sh", "-c",
+                    'mount -t tmpfs -o size=64m tmpfs /dev/shm && exec "$@"', "sh", *argv]
         return subprocess.Popen([*self.exec_prefix(host), *argv], **popen_kw)
 
     def python(self, host: str, args: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:
@@ -308,3 +315,50 @@ def leftovers(prefix: str = NetConfig.prefix) -> list[str]:
     """Namespaces with this prefix that exist now (a test asserts it left none)."""
     r = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, timeout=10)
     return [line.split()[0] for line in r.stdout.splitlines() if line.startswith(prefix)]
+
+
+class NetSite:
+    """``simworld.operator.Site`` with each process in its own host of a ``Net``.
+
+    The site's own session (the observer, which every process seeds from) listens on the Net's
+    observer address; each process listens on ``tcp/<its host's address>:<zenoh_port>`` and is given
+    ``--lease-ms``. ``hosts`` maps a process name of the site (``world``, ``bridge``, ``agent-va1``)
+    to a host of the Net. Everything else (observation, waiting, stopping by PID) is Site's.
+    """
+
+    def __new__(cls, *args, **kwargs):  # subclass Site lazily: importing this module needs no zenoh
+        from simworld.operator import Site
+
+        class _NetSite(Site):
+            def __init__(self, workdir, net: Net, hosts: dict[str, str], lease_ms: int, zenoh_port: int = 7447,
+                         **site_kw) -> None:
+                if net.observer_addr is None:
+                    raise ValueError("NetSite needs a Net with an observer address")
+                super().__init__(workdir, **site_kw)
+                self.net, self.hosts, self.lease_ms, self.zenoh_port = net, dict(hosts), int(lease_ms), zenoh_port
+
+            def __enter__(self):
+                from protocol.session import SessionConfig, open_session
+
+                self.session = open_session(SessionConfig(listen=(f"tcp/{self.net.observer_addr}:{self.port}",),
+                                                          lease_ms=self.lease_ms))
+                self._subscribe()
+                return self
+
+            def zenoh_args(self) -> list[str]:
+                return []  # per host, in spawn
+
+            def endpoint(self, name: str) -> str:
+                return f"tcp/{self.net.addr(self.hosts[name])}:{self.zenoh_port}"
+
+            def spawn(self, name: str, argv: list[str]):
+                if name not in self.hosts:
+                    raise ValueError(f"NetSite: no host for process {name!r}; hosts: {sorted(self.hosts)}")
+                argv = [*argv, "--listen", self.endpoint(name), "--connect",
+                        f"tcp/{self.net.observer_addr}:{self.port}", "--lease-ms", str(self.lease_ms)]
+                p = self.net.python(self.hosts[name], ["-m", *argv], self.workdir / "logs" / f"{name}.log")
+                self.procs[name] = p
+                self.started_wall[name] = time.time()
+                return p
+
+        return _NetSite(*args, **kwargs)

@@ -395,3 +395,15 @@ def test_the_bridge_reads_its_ros2_table_and_refuses_a_bad_key_by_name(tmp_path)
                          text=True, timeout=60)
     assert out.returncode == 3, out.stderr
     assert "ros2.conect" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_a_huge_hostile_token_gives_a_short_error_that_still_names_it():
+    from robot_bridge.ros2.rmw_zenoh import TokenError, parse_token
+
+    for key in ("@ros2_lv/0/" + "x" * 100_000, "@ros2_lv/0/z/1/2/" + "Q" * 50_000 + "/e/ns/node",
+                "other/" + "y" * 100_000):
+        with pytest.raises(TokenError) as info:
+            parse_token(key)
+        text = str(info.value)
+        assert len(text) < 400, len(text)
+        assert text.startswith(repr(key)[:40])

@@ -207,29 +207,36 @@ class GraphEntity:
     qos: str = ""
 
 
+def _shown(value: object, limit: int = 120) -> str:
+    """repr() of a peer-given value, cut to ``limit`` characters (a hostile key can be megabytes)."""
+    text = repr(str(value))
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def parse_token(key: str) -> GraphEntity:
     """Parse an rmw_zenoh liveliness key (raises ``TokenError`` naming what is wrong)."""
     parts = str(key).split("/")
+    shown = _shown(key)
     if parts[0] != ADMIN_SPACE:
-        raise TokenError(f"{key!r}: not under {ADMIN_SPACE}/")
+        raise TokenError(f"{shown}: not under {ADMIN_SPACE}/")
     if len(parts) < 9:
-        raise TokenError(f"{key!r}: {len(parts)} chunks, a graph token has at least 9")
+        raise TokenError(f"{shown}: {len(parts)} chunks, a graph token has at least 9")
     if any(not p for p in parts):
-        raise TokenError(f"{key!r}: empty chunk")
+        raise TokenError(f"{shown}: empty chunk")
     # ASCII digits only ("²".isdigit() is True, int() refuses it) and bounded (int() refuses > 4300 digits)
     if not (parts[1].isascii() and parts[1].isdigit()) or len(parts[1]) > 9:
-        raise TokenError(f"{key!r}: domain {parts[1][:20]!r} is not a number (0-999999999)")
+        raise TokenError(f"{shown}: domain {parts[1][:20]!r} is not a number (0-999999999)")
     kind = parts[5]
     if kind not in ENTITY_KINDS:
-        raise TokenError(f"{key!r}: entity kind {kind!r} is not one of {', '.join(ENTITY_KINDS)}")
+        raise TokenError(f"{shown}: entity kind {_shown(kind)} is not one of {', '.join(ENTITY_KINDS)}")
     base = dict(domain_id=int(parts[1]), zid=parts[2], node_id=parts[3], entity_id=parts[4], kind=kind,
                 enclave=demangle(parts[6]), namespace=demangle(parts[7]), node_name=demangle(parts[8]))
     if kind == "NN":
         if len(parts) != 9:
-            raise TokenError(f"{key!r}: a node token has 9 chunks, not {len(parts)}")
+            raise TokenError(f"{shown}: a node token has 9 chunks, not {len(parts)}")
         return GraphEntity(**base)
     if len(parts) != 13:
-        raise TokenError(f"{key!r}: a {kind} token has 13 chunks, not {len(parts)}")
+        raise TokenError(f"{shown}: a {kind} token has 13 chunks, not {len(parts)}")
     return GraphEntity(**base, topic=demangle(parts[9]), dds_type=parts[10], type_hash=parts[11], qos=parts[12])
 
 
