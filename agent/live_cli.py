@@ -21,7 +21,8 @@ from dataclasses import replace
 
 from protocol import keys
 from protocol import messages as m
-from protocol.session import SessionConfig, open_session, settle_peers
+from protocol.session import (SessionConfig, add_tls_options, check_security_files, open_session, settle_peers,
+                              tls_overrides)
 
 
 def add_zenoh_options(p: argparse.ArgumentParser) -> None:
@@ -32,6 +33,7 @@ def add_zenoh_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--multicast", action="store_true", help="multicast scouting on (a camera LAN)")
     g.add_argument("--lease-ms", type=int, metavar="MS",
                    help="Zenoh link lease: a hung or cut-off peer is noticed after this long (see docs/reliability.md)")
+    add_tls_options(g)
 
 
 def session_from_args(args, base: SessionConfig | None = None) -> SessionConfig:
@@ -47,7 +49,10 @@ def session_from_args(args, base: SessionConfig | None = None) -> SessionConfig:
         kw["multicast"] = True
     if getattr(args, "lease_ms", None) is not None:
         kw["lease_ms"] = args.lease_ms
-    return replace(sc, **kw) if kw else sc
+    kw.update(tls_overrides(args))
+    sc = replace(sc, **kw) if kw else sc
+    check_security_files(sc)
+    return sc
 
 
 def _client_session(args) -> SessionConfig:
@@ -90,6 +95,8 @@ def cmd_run(args) -> int:
     if args.no_practice:
         cfg = replace(cfg, control=replace(cfg.control, practice=False))
     cfg = replace(cfg, capture=capture_from_args(args, cfg.capture))
+    if args.site_public_key is not None:
+        cfg = replace(cfg, security=replace(cfg.security, site_public_key=args.site_public_key))
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     stop = threading.Event()
@@ -264,6 +271,7 @@ def cmd_policy_push(args) -> int:
     layout = preset(args.preset).layout_id
     rec = load_policy(args.file, expected_layout=layout)
     origin = keys.pushed_origin(rec.policy_id)
+    signature = push_signature(args, rec)
     sc = _client_session(args)
     held_by: set[str] = set()
     with open_session(sc) as session:
@@ -273,19 +281,34 @@ def cmd_policy_push(args) -> int:
                   session.liveliness().get(keys.ALL_ALIVE_AGENTS, timeout=1.0) if r.ok is not None}
         agents.discard(None)
         time.sleep(0.05)  # let declarations propagate before the first put (ZENOH_NOTES)
-        session.put(keys.policy(origin), encode_record(rec), congestion_control=zenoh.CongestionControl.BLOCK,
+        session.put(keys.policy(origin), encode_record(rec, signature), congestion_control=zenoh.CongestionControl.BLOCK,
                     priority=zenoh.Priority.DATA_LOW)
         deadline = time.monotonic() + args.wait_s
         while time.monotonic() < deadline and not (agents and agents <= held_by):
             origins = collect_agent_policies(session, 0.5)
             held_by |= {a for a, o in origins.items() if o == origin}  # reports arrive ~1/s per agent
     ok = bool(agents) and agents <= held_by  # no agent: nobody stores the record, it would be lost
-    data = {"origin": origin, "policy_id": rec.policy_id, "agents": sorted(agents), "adopted_by": sorted(held_by)}
+    data = {"origin": origin, "policy_id": rec.policy_id, "agents": sorted(agents), "adopted_by": sorted(held_by),
+            "signed_by": signature.key_id if signature else None}
     print(json.dumps(data, sort_keys=True) if args.json else
-          f"pushed {args.file} as {origin} ({rec.policy_id[:19]}); agents present: {len(agents)}, "
+          f"pushed {args.file} as {origin} ({rec.policy_id[:19]}"
+          f"{', signed by key ' + signature.key_id if signature else ', unsigned'}); agents present: {len(agents)}, "
           f"adopted by: {', '.join(sorted(held_by)) or 'none yet'}"
           + ("" if agents else " -- no agent is running: nothing stores the record; push again when one is"))
     return 0 if ok else 1
+
+
+def push_signature(args, rec):
+    """The signature a push carries: made now with ``--sign-key``, or read from ``--signature``
+    (``odvs-site sign-policy``); None for an unsigned push (agents that require signed pushes refuse it)."""
+    from protocol import security
+    if args.sign_key and args.signature:
+        raise ValueError("give --sign-key or --signature, not both")
+    if args.sign_key:
+        return security.sign_policy(security.load_signing_key_file(args.sign_key), rec, what=args.sign_key)
+    if args.signature:
+        return security.read_signature_file(args.signature, rec.policy_id)
+    return None
 
 
 def collect_agent_policies(session, listen_s: float) -> dict[str, str | None]:
@@ -393,6 +416,8 @@ def add_live_commands(sub) -> None:
     r.add_argument("--rerun", metavar="MODE", help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (comma-joined)")
     r.add_argument("--rerun-id", metavar="ID", help="recording id shared by the processes of one run")
     r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    r.add_argument("--site-public-key", metavar="PEM", help="accept pushed policies only when signed by this site "
+                   "key (security.site_public_key; default the --tls-dir's policy_signing.pub, 'off': none)")
     c = r.add_argument_group("camera source ([camera] section)")
     c.add_argument("--source", metavar="SRC", help="zenoh (default: the simulator or a camera bridge) | device:N | "
                    "file:PATH | url:rtsp://... or url:http://... (OpenCV VideoCapture)")
@@ -416,6 +441,9 @@ def add_live_commands(sub) -> None:
     pp.add_argument("file", metavar="FILE")
     pp.add_argument("--preset", default="paper", help="the agents' learning preset (layout check)")
     pp.add_argument("--wait-s", type=float, default=5.0, help="how long to wait for the agents to adopt it")
+    pp.add_argument("--sign-key", metavar="KEY", help="sign the record with the site's policy-signing key "
+                    "(policy_signing.key); agents with the site's public key accept only signed pushes")
+    pp.add_argument("--signature", metavar="SIG", help="a signature file made by odvs-site sign-policy")
     add_zenoh_options(pp)
     pp.add_argument("--json", action="store_true")
     pp.set_defaults(func=cmd_policy_push)

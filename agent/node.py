@@ -140,7 +140,7 @@ class VisionAgent:
             self._build_view()
         self.tracker = GateTracker(self.me)
         self.graph = OverlapGraph()
-        self.store = PolicyStore(self.lcfg.layout_id)
+        self.store = PolicyStore(self.lcfg.layout_id, verifier=cfg.push_verifier())
         self.alive: set[str] = set()
         self.peer_dets: dict[str, m.Detection] = {}
         self.lease: m.LeaseState | None = None

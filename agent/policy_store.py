@@ -8,6 +8,10 @@ to adopt. Rules:
   has this agent's layout; a refused record never touches what is stored;
 * per origin, a record replaces the stored one only when its ``version`` is higher (a replayed or
   older record is refused as stale; the same id again is a harmless duplicate);
+* with a ``verifier`` (``protocol.security.PushVerifier``: an agent configured with the site's
+  public key), a pushed record must carry a valid site signature, and any signature must verify,
+  before it is stored, hence before it can be adopted or re-served; refusals are counted
+  (``refused``, and ``refused_signature`` for these) and reported like every other refusal;
 * the agent's own table goes to disk with ``agent.policy_file.save_policy`` (temporary file,
   fsync, rename), so a crash mid-write leaves the previous file or the new one, never half.
 """
@@ -18,13 +22,16 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 from protocol.policy_record import (
     DEFAULT_MAX_BYTES,
     PolicyRecord,
     PolicyRecordError,
+    RecordSignature,
+    SignatureError,
     check_layout,
-    decode_record,
+    decode_signed_record,
     encode_record,
 )
 
@@ -51,22 +58,37 @@ def rank_key(rec: PolicyRecord) -> tuple:
     return (round(success, 6), rec.success_tests or 0, rec.episodes_total, rec.created_unix, rec.policy_id)
 
 
+class RecordVerifier(Protocol):
+    """What ``PolicyStore`` asks before storing a record from the network: raise a
+    ``PolicyRecordError`` (``SignatureError``) to refuse it (``protocol.security.PushVerifier``)."""
+
+    def check(self, origin: str, rec: PolicyRecord, sig: RecordSignature | None) -> None: ...
+
+
 class PolicyStore:
-    def __init__(self, layout: str, max_bytes: int = DEFAULT_MAX_BYTES) -> None:
+    def __init__(self, layout: str, max_bytes: int = DEFAULT_MAX_BYTES,
+                 verifier: RecordVerifier | None = None) -> None:
         self.layout = layout
         self.max_bytes = max_bytes
+        self.verifier = verifier
         self._held: dict[str, Held] = {}
         self.refused = 0
+        self.refused_signature = 0  # of ``refused``: unsigned pushes, bad or unknown signatures
         self.stale = 0
 
     # --- records from the network ------------------------------------------------------------
     def offer(self, origin: str, data: bytes) -> tuple[bool, str]:
-        """Validate and maybe store a wire record from ``origin``. Returns (stored, why)."""
+        """Validate (and, with a verifier, check the signature of) a wire record from ``origin``;
+        store it when it passes and is newer. Returns (stored, why)."""
         try:
-            rec = decode_record(data, self.max_bytes)
+            rec, sig = decode_signed_record(data, self.max_bytes)
             check_layout(rec, self.layout)
+            if self.verifier is not None:
+                self.verifier.check(origin, rec, sig)
         except PolicyRecordError as exc:
             self.refused += 1
+            if isinstance(exc, SignatureError):
+                self.refused_signature += 1
             return False, f"refused record from {origin}: {exc}"
         return self._keep(origin, rec, bytes(data))
 

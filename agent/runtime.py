@@ -3,7 +3,8 @@
 Sections: ``[agent]`` (identity, policy, storage, time), ``[control]`` (claiming, hand-over,
 timeouts), ``[online]`` (learning while driving, ``agent.online.OnlineConfig``), ``[detector]``
 (``agent.perception.DetectorConfig``), ``[zenoh]`` (``protocol.session.SessionConfig``), ``[view]``
-(what is logged to Rerun, ``agent.view.ViewConfig``) and ``[camera]`` (where the frames come from and
+(what is logged to Rerun, ``agent.view.ViewConfig``), ``[security]`` (signed pushed policies,
+``SecurityConfig``) and ``[camera]`` (where the frames come from and
 where the mirror ring is: ``agent.camera_source.CaptureConfig``, the field ``AgentConfig.capture``;
 ``agent.camera`` stays the camera's id). The
 learning problem itself (state layout, actions, reward, SARSA constants) is a preset of
@@ -62,6 +63,32 @@ class ControlConfig:
 
 
 @dataclass(frozen=True)
+class SecurityConfig:
+    """Which pushed policy records the agent accepts (docs/security.md). With the site's public key
+    (``odvs-site init`` writes ``policy_signing.pub``), a pushed record must be signed by the site key
+    and a record carrying a signature must verify; refusals are counted in ``rejected``."""
+
+    site_public_key: str = ""  # PEM path; "": the one in zenoh.tls_dir when it holds one; "off": none
+    require_signed_push: bool = True  # with a key: refuse unsigned pushed records (false: verify only signed ones)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.site_public_key, str):
+            raise ValueError(f"security.site_public_key: expected a path, got {self.site_public_key!r}")
+
+    def key_path(self, zenoh: SessionConfig) -> str | None:
+        """The public key file in force, or None (no verification)."""
+        if self.site_public_key == "off":
+            return None
+        if self.site_public_key:
+            return self.site_public_key
+        if zenoh.tls_dir:
+            from protocol.security import NODE_SIGN_PUB
+            p = Path(zenoh.tls_dir) / NODE_SIGN_PUB
+            return str(p) if p.is_file() else None
+        return None
+
+
+@dataclass(frozen=True)
 class AgentConfig:
     id: str = "va1"
     robot: str = "r1"
@@ -81,6 +108,7 @@ class AgentConfig:
     online: OnlineConfig = field(default_factory=OnlineConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     zenoh: SessionConfig = field(default_factory=SessionConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)  # signed pushed policies
     view: ViewConfig = field(default_factory=ViewConfig)  # what is logged when rerun is on
     capture: CaptureConfig = field(default_factory=CaptureConfig)  # the [camera] section: source and ring
 
@@ -103,6 +131,15 @@ class AgentConfig:
         if not self.adopt_wait_wall_s > 0:
             raise ValueError(f"agent.adopt_wait_wall_s: must be > 0, got {self.adopt_wait_wall_s!r}")
 
+    def push_verifier(self):
+        """The ``PolicyStore`` verifier (``protocol.security.PushVerifier``), or None without a site key.
+        An unreadable or wrong key file raises ``SecurityError`` naming it: the agent does not start."""
+        path = self.security.key_path(self.zenoh)
+        if path is None:
+            return None
+        from protocol.security import PushVerifier
+        return PushVerifier.from_files([path], self.security.require_signed_push)
+
     @property
     def camera_id(self) -> str:
         return self.camera or self.id
@@ -117,7 +154,7 @@ class AgentConfig:
 
 
 _NESTED = {"control": ControlConfig, "online": OnlineConfig, "detector": DetectorConfig, "zenoh": SessionConfig,
-           "view": ViewConfig, "camera": CaptureConfig}
+           "security": SecurityConfig, "view": ViewConfig, "camera": CaptureConfig}
 # TOML section -> AgentConfig field, where they differ ([camera] is ``capture``: ``agent.camera`` is the id)
 _FIELD = {"camera": "capture"}
 _NESTED_FIELDS = {_FIELD.get(s, s) for s in _NESTED}

@@ -182,16 +182,20 @@ def site_from_dict(data: Any, source: str = "site description") -> Site:
 
 def default_site(name: str, agents: Iterable[str], robots: Iterable[str], ips: Iterable[str] = ("127.0.0.1",),
                  dns: Iterable[str] = (), world: bool = True, viewers: Iterable[str] = ("viewer",),
-                 operators: Iterable[str] = ("operator",)) -> Site:
+                 operators: Iterable[str] = ("operator",), node_dns: bool = False) -> Site:
     """The usual site: the given agents, one bridge ``bridge-<robot>`` per robot, a world, a viewer
-    and an operator, every certificate covering the same addresses (one machine, or a test)."""
+    and an operator, every certificate covering the same addresses (one machine, or a test).
+    ``node_dns``: also each node's own name as a DNS SAN (containers reached by service name)."""
     ips, dns = tuple(ips), tuple(dns)
-    nodes = [SiteNode(a, "agent", None, ips, dns) for a in agents]
-    nodes += [SiteNode(f"bridge-{r}", "bridge", r, ips, dns) for r in robots]
+
+    def node(n: str, role: str, robot: str | None = None) -> SiteNode:
+        return SiteNode(n, role, robot, ips, (*dns, n) if node_dns else dns)
+    nodes = [node(a, "agent") for a in agents]
+    nodes += [node(f"bridge-{r}", "bridge", r) for r in robots]
     if world:
-        nodes.append(SiteNode("world", "world", None, ips, dns))
-    nodes += [SiteNode(v, "viewer", None, ips, dns) for v in viewers]
-    nodes += [SiteNode(o, "operator", None, ips, dns) for o in operators]
+        nodes.append(node("world", "world"))
+    nodes += [node(v, "viewer") for v in viewers]
+    nodes += [node(o, "operator") for o in operators]
     return Site(name, tuple(nodes))
 
 
@@ -718,3 +722,34 @@ def read_signature_file(path: str | Path, policy_id: str) -> RecordSignature:
         return RecordSignature(data["alg"], data["key_id"], bytes.fromhex(str(data["sig"])))
     except (ValueError, MalformedRecordError) as exc:
         raise SecurityError(f"{path}: {exc}") from None
+
+
+# ------------------------------------------------------------------------- reading an ACL back
+def acl_decision(acl: dict[str, Any], cn: str, message: str, key: str, flow: str = "ingress") -> str:
+    """What ``acl`` decides for a ``message`` on ``key`` from (ingress) or to (egress) a remote whose
+    certificate CN is ``cn``: "allow" or "deny". Zenoh's documented precedence: an explicit deny
+    beats an explicit allow, which beats ``default_permission``; a rule applies when the message's
+    key is *included* in one of its key expressions. This is a model for reviewing and testing the
+    generated ACL; ``tests/test_security.py`` checks that live Zenoh sessions agree with it."""
+    import zenoh
+
+    if message not in ACL_MESSAGES or flow not in ("ingress", "egress"):
+        raise SecurityError(f"acl_decision: unknown message {message!r} or flow {flow!r}")
+    subjects = {s["id"] for s in acl["subjects"]
+                if "cert_common_names" not in s or cn in s["cert_common_names"]}
+    rules = {r["id"]: r for r in acl["rules"]}
+    ke = zenoh.KeyExpr(key)
+    verdicts = set()
+    for pol in acl["policies"]:
+        if not subjects.intersection(pol["subjects"]):
+            continue
+        for rid in pol["rules"]:
+            r = rules[rid]
+            if message in r["messages"] and flow in r.get("flows", ("ingress", "egress")) and \
+                    any(zenoh.KeyExpr(k).includes(ke) for k in r["key_exprs"]):
+                verdicts.add(r["permission"])
+    if "deny" in verdicts:
+        return "deny"
+    if "allow" in verdicts:
+        return "allow"
+    return acl["default_permission"]

@@ -98,6 +98,40 @@ class SessionConfig:
         return None
 
 
+TLS_FIELDS = ("tls_dir", "tls_ca", "tls_cert", "tls_key", "acl")
+
+
+def add_tls_options(g) -> None:
+    """The mutual TLS and access control flags (docs/security.md), the same on every odvs command;
+    ``g`` is an argparse parser or argument group. ``tls_overrides(args)`` reads them back."""
+    g.add_argument("--tls-dir", metavar="DIR", default=None,
+                   help="this node's directory from odvs-site (ca.pem, cert.pem, key.pem, acl.json5): mutual TLS "
+                        "on tls/ endpoints, the site ACL enforced")
+    g.add_argument("--tls-ca", metavar="PEM", default=None, help="the site CA certificate (default <tls-dir>/ca.pem)")
+    g.add_argument("--tls-cert", metavar="PEM", default=None, help="this node's certificate (default <tls-dir>/cert.pem)")
+    g.add_argument("--tls-key", metavar="PEM", default=None, help="this node's private key (default <tls-dir>/key.pem)")
+    g.add_argument("--acl", metavar="JSON5", default=None, help="the site ACL (default <tls-dir>/acl.json5; 'off': none)")
+
+
+def tls_overrides(args) -> dict[str, str]:
+    """The ``SessionConfig`` fields that the TLS flags in ``args`` set (only those given)."""
+    return {name: getattr(args, name) for name in TLS_FIELDS if getattr(args, name, None) is not None}
+
+
+def check_security_files(sc: SessionConfig) -> None:
+    """Raise ``protocol.security.SecurityError`` (a ValueError naming the file) when a TLS file is
+    missing or the ACL does not load or would enforce nothing; nothing without TLS. The CLIs call it
+    while reading their configuration, so such a mistake is a configuration error, not a crash."""
+    files = sc.tls_files()
+    if files is None:
+        return
+    from .security import load_acl
+    files.check()
+    acl = sc.acl_path()
+    if acl is not None:
+        load_acl(acl)
+
+
 def zenoh_config(sc: SessionConfig):
     import zenoh
 

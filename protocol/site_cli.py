@@ -1,6 +1,6 @@
 """``odvs-site``: the site authority (mutual TLS certificates, access control, policy signing).
 
-    odvs-site init --dir site --agents va1,va2,va3 --robots r1 --ip 127.0.0.1 [--dns HOST] [--site NAME]
+    odvs-site init --dir site --agents va1,va2,va3 --robots r1 --ip 127.0.0.1 [--dns HOST] [--node-dns] [--site NAME]
                    [--viewers viewer] [--operators operator] [--no-world] [--force] [--json]
     odvs-site issue NODE --role agent|bridge|world|viewer|operator [--robot R] --ip A [--dns H] --dir site [--force]
     odvs-site acl --dir site [--print]            regenerate acl.json5 from site.json (and every node's copy)
@@ -43,7 +43,7 @@ def _print_written(args, written: S.Written, extra: dict | None = None) -> None:
 def cmd_init(args) -> int:
     site = S.default_site(args.site, _names(args.agents), _names(args.robots), args.ip or ["127.0.0.1"],
                           args.dns or [], world=not args.no_world, viewers=_names(args.viewers),
-                          operators=_names(args.operators))
+                          operators=_names(args.operators), node_dns=args.node_dns)
     auth = S.create_authority(site.name)
     written = S.write_authority(args.dir, auth, site, force=args.force)
     for node in site.nodes:
@@ -133,6 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--ip", action="append", metavar="ADDR", help="IP address in every certificate (repeatable; "
                    "default 127.0.0.1)")
     i.add_argument("--dns", action="append", metavar="NAME", help="DNS name in every certificate (repeatable)")
+    i.add_argument("--node-dns", action="store_true", help="also each node's name as a DNS name in its certificate "
+                   "(containers that reach each other by service name)")
     i.add_argument("--viewers", default="viewer", metavar="NAME,...", help="viewer nodes (default viewer)")
     i.add_argument("--operators", default="operator", metavar="NAME,...", help="operator nodes (default operator)")
     i.add_argument("--no-world", action="store_true", help="no simulated world node (a real site)")

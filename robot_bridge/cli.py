@@ -32,7 +32,7 @@ def _emit(args, text: str, obj: dict) -> None:
 
 
 def _session_config(args, zenoh_section: dict | None = None):
-    from protocol.session import SessionConfig
+    from protocol.session import TLS_FIELDS, SessionConfig, check_security_files, tls_overrides
 
     z = dict(zenoh_section or {})
     if args.listen:
@@ -43,11 +43,14 @@ def _session_config(args, zenoh_section: dict | None = None):
         z["mode"] = args.mode
     if getattr(args, "lease_ms", None) is not None:
         z["lease_ms"] = args.lease_ms
+    z.update(tls_overrides(args))
     try:
-        return SessionConfig(mode=z.get("mode", "peer"), listen=tuple(z.get("listen", ())),
-                             connect=tuple(z.get("connect", ())), multicast=bool(z.get("multicast", False)),
-                             multicast_interface=z.get("multicast_interface", "auto"),
-                             lease_ms=z.get("lease_ms", 0))
+        sc = SessionConfig(mode=z.get("mode", "peer"), listen=tuple(z.get("listen", ())),
+                           connect=tuple(z.get("connect", ())), multicast=bool(z.get("multicast", False)),
+                           multicast_interface=z.get("multicast_interface", "auto"),
+                           lease_ms=z.get("lease_ms", 0), **{k: z[k] for k in TLS_FIELDS if k in z})
+        check_security_files(sc)
+        return sc
     except ValueError as exc:
         raise _ConfigError(str(exc)) from None
 
@@ -369,6 +372,8 @@ def _int_arg(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from protocol.session import add_tls_options
+
     from .drivers import DRIVER_KINDS
 
     p = _Parser(prog=PROG, description="The robot bridge: lease arbiter, watchdog, limits, e-stop, drivers.")
@@ -383,6 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode (default peer)")
         s.add_argument("--lease-ms", type=int, default=None, metavar="MS",
                        help="Zenoh link lease: a hung or cut-off peer is noticed after this long")
+        add_tls_options(s)
         s.add_argument("--json", action="store_true", help="print JSON objects instead of text lines")
 
     r = sub.add_parser("run", help="run the bridge of one robot")

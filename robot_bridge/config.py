@@ -22,6 +22,7 @@ TOML layout (every key optional; an unknown table or key is refused by name)::
     connect = []
     multicast = false
     lease_ms = 0
+    tls_dir = "site/nodes/bridge-r1"   # optional: mutual TLS + the site ACL (docs/security.md)
 """
 from __future__ import annotations
 
@@ -141,7 +142,8 @@ class BridgeConfig:
 
 
 _BRIDGE_KEYS = {f.name for f in dataclasses.fields(BridgeConfig)}
-_ZENOH_KEYS = {"mode", "listen", "connect", "multicast", "multicast_interface", "lease_ms"}
+_ZENOH_KEYS = {"mode", "listen", "connect", "multicast", "multicast_interface", "lease_ms",
+               "tls_dir", "tls_ca", "tls_cert", "tls_key", "acl"}  # the last five: docs/security.md
 
 
 def _read_toml(path: str | Path) -> dict[str, Any]:
@@ -202,4 +204,6 @@ def load_zenoh_section(path: str | Path) -> dict[str, Any]:
             raise BridgeConfigError(f"{path}: unknown key zenoh.{k}")
         if k in ("listen", "connect") and not (isinstance(v, list) and all(isinstance(e, str) for e in v)):
             raise BridgeConfigError(f"{path}: zenoh.{k}: expected a list of endpoint strings, got {v!r}")
+        if k in ("tls_dir", "tls_ca", "tls_cert", "tls_key", "acl") and not isinstance(v, str):
+            raise BridgeConfigError(f"{path}: zenoh.{k}: expected a path string, got {v!r}")
     return dict(data)

@@ -78,14 +78,14 @@ class RateLimitedLog:
                 return
             n = self._suppressed.pop(topic, 0)
             self._last[topic] = now
-        self.logger.warning("%s%s", msg, f" (+{n} similar suppressed)" if n else "")
+        self.logger.warning("%s%s [%s]", msg, f" (+{n} similar suppressed)" if n else "", topic)
 
     def flush(self) -> None:
         """One line per topic whose suppressed lines were never reported (at exit)."""
         with self._lock:
             pending, self._suppressed = self._suppressed, {}
         for topic, n in sorted(pending.items()):
-            self.logger.warning("%d more %s lines suppressed", n, topic)
+            self.logger.warning("%d more %s lines suppressed [%s]", n, topic, topic)
 
 
 # The robot's events in the recording, by LeaseState cause ({before}: the previous holder).

@@ -37,7 +37,7 @@ def cmd_run(args) -> int:
     import signal
     import threading
 
-    from protocol.session import SessionConfig
+    from protocol.session import SessionConfig, check_security_files, tls_overrides
 
     from .node import SimRunConfig, run_world
     from .world import load_world
@@ -48,7 +48,8 @@ def cmd_run(args) -> int:
                        rerun_blueprint=not args.no_rerun_blueprint)
     try:
         sc = SessionConfig(listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
-                           **({} if args.lease_ms is None else {"lease_ms": args.lease_ms}))
+                           **({} if args.lease_ms is None else {"lease_ms": args.lease_ms}), **tls_overrides(args))
+        check_security_files(sc)
     except ValueError as exc:
         print(f"odvs-sim run: {exc}", file=sys.stderr)
         return 2
@@ -112,6 +113,8 @@ def cmd_record_video(args) -> int:
 
 
 def main(argv=None) -> int:
+    from protocol.session import add_tls_options
+
     p = argparse.ArgumentParser(prog="odvs-sim", description="The simulated world.")
     sub = p.add_subparsers(dest="command", required=True)
     c = sub.add_parser("camera", help="print a camera's pixel <-> floor map")
@@ -129,6 +132,7 @@ def main(argv=None) -> int:
     r.add_argument("--listen", action="append", metavar="ENDPOINT")
     r.add_argument("--connect", action="append", metavar="ENDPOINT")
     r.add_argument("--lease-ms", type=int, metavar="MS", help="Zenoh link lease (hang detection time)")
+    add_tls_options(r)
     r.add_argument("--rerun", default="off", metavar="MODE",
                    help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (comma-joined)")
     r.add_argument("--rerun-id", default="odvs", metavar="ID", help="recording id shared by the processes of one run")

@@ -55,7 +55,8 @@ class SimRunConfig:
     truth_hz: float = 20.0
     # A wheel command whose t_wall is further than this from the world's wall clock (scaled to
     # simulated seconds, either way) is refused as stale: a replayed old command (0: no check).
-    cmd_max_age_s: float = 0.3
+    # Generous on purpose: it catches replays, not slow links (the bridge bounds command age).
+    cmd_max_age_s: float = 1.0
     log_burst: int = 3  # the first refusals of each kind are each logged ...
     log_interval_s: float = 5.0  # ... then at most one line per kind per this many wall seconds
     rerun: str = "off"  # live viewing (protocol.recording): off | save:PATH | connect[:URL] | serve[:PORT]

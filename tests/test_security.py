@@ -1,0 +1,626 @@
+"""Who may do what, shown on live Zenoh sessions on 127.0.0.1 (docs/security.md).
+
+* ``odvs-site`` creates a site authority, node certificates and the ACL, with safe file modes,
+  and never overwrites an authority by accident.
+* A peer without a certificate (plain TCP, TLS without a client certificate, a certificate from
+  another CA) gets **no link** to a mutual-TLS peer, while a certified peer does (the control).
+* Per role, denials **happen**: a mesh of honest nodes (each loading the site ACL, as deployed)
+  and rogue sessions that hold a valid certificate of some role but load **no** ACL (a hostile peer
+  controls its own egress). Each case sends the forbidden action from the rogue and the same action
+  from the right role, waits for the allowed one to arrive, and then checks that the forbidden one
+  did not. An ACL with an empty subject list is shown to enforce nothing, which is why
+  ``check_acl`` refuses it.
+* The generated ACL covers every key builder of ``protocol/keys.py`` with the writers the protocol
+  table names (a model, ``acl_decision``, that the live cases above agree with).
+* The whole system (world, bridge, two agents as processes) runs with mTLS + ACL and the robot is
+  driven; a viewer-certified rogue cannot inject commands, an agent-certified one can (the limit).
+"""
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import math
+import json
+import os
+import stat
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from protocol import keys
+from protocol import messages as m
+from protocol import security as S
+from protocol import site_cli
+from protocol.session import SessionConfig, free_port, open_session, wait_for_peers, zenoh_config
+
+pytestmark = pytest.mark.timeout(120)
+
+ROOT = Path(__file__).resolve().parent.parent
+AGENTS = ("va1", "va2", "va3")
+HONEST = ("va1", "va2", "va3", "bridge-r1", "world", "viewer", "operator")
+ROGUES = {"rogue-viewer": "viewer", "rogue-va1": "va1", "rogue-va2": "va2"}  # session -> the certificate it holds
+LINK_WAIT_S = 5.0  # bound for a link that should come up (they take ~10-100 ms here)
+NO_LINK_WAIT_S = 1.5  # how long a refused peer is watched for a link that must not appear
+ARRIVE_S = 2.0  # bound for an allowed sample to arrive
+AFTER_S = 0.3  # after the allowed one arrived, how much longer a forbidden one is waited for
+SETTLE_S = 0.2  # after declaring a subscriber, before the first put (ZENOH_NOTES)
+
+
+# ------------------------------------------------------------------------------------ fixtures
+@pytest.fixture(scope="module")
+def site_dir(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("site") / "site"
+    code = site_cli.main(["init", "--dir", str(d), "--site", "test", "--agents", ",".join(AGENTS),
+                          "--robots", "r1", "--ip", "127.0.0.1", "--json"])
+    assert code == 0
+    return d
+
+
+def node_dir(site_dir: Path, name: str) -> str:
+    return str(site_dir / S.NODES_DIR / name)
+
+
+def _tls_session(site_dir: Path, name: str, listen=(), connect=(), acl: bool = True):
+    return open_session(SessionConfig(listen=tuple(listen), connect=tuple(connect), tls_dir=node_dir(site_dir, name),
+                                      acl="" if acl else "off"))
+
+
+def _peers(session) -> int:
+    return len(list(session.info.peers_zid()))
+
+
+def _wait(cond, timeout: float, step: float = 0.01) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(step)
+    return cond()
+
+
+@pytest.fixture(scope="module")
+def mesh(site_dir):
+    """Every honest node of the site (ACL loaded) and three rogues (a valid certificate, no ACL),
+    all linked to each other over mutual TLS: {name: session}."""
+    sessions: dict = {}
+    try:
+        seed_port = free_port()
+        seed = f"tls/127.0.0.1:{seed_port}"
+        sessions["bridge-r1"] = _tls_session(site_dir, "bridge-r1", listen=[seed])
+        for name in HONEST[:3] + HONEST[4:]:
+            sessions[name] = _tls_session(site_dir, name, listen=[f"tls/127.0.0.1:{free_port()}"], connect=[seed])
+        for name, cert in ROGUES.items():
+            sessions[name] = _tls_session(site_dir, cert, listen=[f"tls/127.0.0.1:{free_port()}"], connect=[seed],
+                                          acl=False)
+        n = len(sessions) - 1
+        assert _wait(lambda: all(_peers(s) >= n for s in sessions.values()), 20.0), \
+            {k: _peers(s) for k, s in sessions.items()}
+        yield sessions
+    finally:
+        for s in sessions.values():
+            s.close()
+
+
+def _deliveries(mesh, receiver: str, key: str, sends: list[tuple[str, str]], allowed: set[str]) -> set[str]:
+    """Subscribe ``receiver`` to ``key``; each (sender, key) of ``sends`` puts its sender's name; wait
+    until every ``allowed`` sender arrived (bounded), then ``AFTER_S`` more. Returns who arrived."""
+    got: set[str] = set()
+    lock = threading.Lock()
+
+    def on(sample):
+        with lock:
+            got.add(sample.payload.to_bytes().decode())
+    sub = mesh[receiver].declare_subscriber(key, on)
+    try:
+        time.sleep(SETTLE_S)
+        for sender, k in sends:
+            mesh[sender].put(k, sender.encode())
+        with lock:
+            pass
+        _wait(lambda: allowed <= got, ARRIVE_S)
+        time.sleep(AFTER_S)
+    finally:
+        sub.undeclare()
+    with lock:
+        return set(got)
+
+
+# -------------------------------------------------------------------------- the site authority
+def test_init_writes_a_ca_node_certificates_the_acl_and_the_signing_key_with_safe_modes(site_dir):
+    for name in (S.CA_KEY, S.SIGN_KEY):
+        assert stat.S_IMODE(os.stat(site_dir / name).st_mode) == 0o600, name
+    for name in HONEST:
+        nd = site_dir / S.NODES_DIR / name
+        assert stat.S_IMODE(os.stat(nd / S.NODE_KEY).st_mode) == 0o600
+        assert {p.name for p in nd.iterdir()} == {S.NODE_KEY, S.NODE_CERT, S.NODE_CA, S.NODE_ACL, S.NODE_SIGN_PUB}
+        info = S.describe_certificate((nd / S.NODE_CERT).read_bytes())
+        assert info["cn"] == name and info["sans"] == ["IP:127.0.0.1"] and info["issuer"] == "odvs-site-ca-test"
+    roles = {n["name"]: n["role"] for n in json.loads((site_dir / S.SITE_FILE).read_text())["nodes"]}
+    assert roles == {"va1": "agent", "va2": "agent", "va3": "agent", "bridge-r1": "bridge", "world": "world",
+                     "viewer": "viewer", "operator": "operator"}
+    # the node certificate is signed by the site CA (the chain TLS will check)
+    from cryptography import x509
+    ca = x509.load_pem_x509_certificate((site_dir / S.CA_CERT).read_bytes())
+    x509.load_pem_x509_certificate((site_dir / S.NODES_DIR / "va1" / S.NODE_CERT).read_bytes()) \
+        .verify_directly_issued_by(ca)
+    # the ACL file loads and is the generated one
+    assert S.load_acl(site_dir / S.ACL_FILE) == S.acl_config(S.read_site(site_dir))
+
+
+def test_init_never_overwrites_an_authority_without_force(tmp_path, capsys):
+    d = tmp_path / "s"
+    assert site_cli.main(["init", "--dir", str(d), "--agents", "va1", "--robots", "r1"]) == 0
+    out = capsys.readouterr().out
+    assert f"wrote {d / S.CA_KEY}" in out and "policy_signing.key" in out
+    ca_before = (d / S.CA_CERT).read_bytes()
+    assert site_cli.main(["init", "--dir", str(d), "--agents", "va1", "--robots", "r1"]) == 1
+    err = capsys.readouterr().err
+    assert "a site authority exists already" in err and "--force" in err
+    assert (d / S.CA_CERT).read_bytes() == ca_before
+    assert site_cli.main(["init", "--dir", str(d), "--agents", "va1", "--robots", "r1", "--force"]) == 0
+    assert (d / S.CA_CERT).read_bytes() != ca_before
+
+
+def test_issue_adds_a_node_and_regenerates_every_acl_copy(tmp_path, capsys):
+    d = tmp_path / "s"
+    assert site_cli.main(["init", "--dir", str(d), "--agents", "va1", "--robots", "r1"]) == 0
+    assert S.acl_decision(S.load_acl(d / S.NODES_DIR / "va1" / S.NODE_ACL), "va9", "put", keys.detection("va9")) == "deny"
+    assert site_cli.main(["issue", "va9", "--role", "agent", "--ip", "127.0.0.2", "--dns", "cam9.lab",
+                          "--dir", str(d)]) == 0
+    info = S.describe_certificate((d / S.NODES_DIR / "va9" / S.NODE_CERT).read_bytes())
+    assert info["cn"] == "va9" and info["ou"] == "agent" and info["sans"] == ["IP:127.0.0.2", "DNS:cam9.lab"]
+    for node in ("va1", "va9"):  # the older node's copy changed too
+        acl = S.load_acl(d / S.NODES_DIR / node / S.NODE_ACL)
+        assert S.acl_decision(acl, "va9", "put", keys.detection("va9")) == "allow"
+    capsys.readouterr()
+    assert site_cli.main(["issue", "va9", "--role", "agent", "--ip", "127.0.0.2", "--dir", str(d)]) == 1
+    assert "already" in capsys.readouterr().err
+    assert site_cli.main(["issue", "b2", "--role", "bridge", "--ip", "127.0.0.1", "--dir", str(d)]) == 1
+    assert "a bridge needs the robot it owns" in capsys.readouterr().err
+    assert site_cli.main(["issue", "x", "--role", "agent", "--ip", "not-an-ip", "--dir", str(d)]) == 1
+    assert "is not an IP address" in capsys.readouterr().err
+    assert site_cli.main(["issue", "x", "--role", "agent", "--ip", "127.0.0.1", "--dir", str(tmp_path / "no")]) == 1
+    assert "odvs-site init" in capsys.readouterr().err
+
+
+def test_session_config_refuses_plain_endpoints_with_tls_and_an_acl_without_tls(site_dir):
+    with pytest.raises(ValueError, match="with TLS every endpoint is tls/"):
+        SessionConfig(listen=("tcp/127.0.0.1:7447",), tls_dir=node_dir(site_dir, "va1"))
+    with pytest.raises(ValueError, match="needs TLS"):
+        SessionConfig(listen=("tcp/127.0.0.1:7447",), acl=str(site_dir / S.ACL_FILE))
+    with pytest.raises(ValueError, match="tls_cert, zenoh.tls_key"):
+        SessionConfig(tls_ca=str(site_dir / S.CA_CERT))
+    with pytest.raises(S.SecurityError, match="no such file"):
+        zenoh_config(SessionConfig(listen=("tls/127.0.0.1:7447",), tls_dir=str(site_dir / "nope")))
+    sc = SessionConfig(listen=("tls/127.0.0.1:7447",), tls_dir=node_dir(site_dir, "va1"))
+    assert sc.acl_path() == str(site_dir / S.NODES_DIR / "va1" / S.NODE_ACL)
+    assert SessionConfig(listen=("tls/127.0.0.1:7447",), tls_dir=node_dir(site_dir, "va1"), acl="off").acl_path() is None
+    assert SessionConfig().tls_files() is None  # plain TCP stays the default
+
+
+def test_an_acl_that_would_enforce_nothing_is_refused(tmp_path, site_dir):
+    acl = S.acl_config(S.read_site(site_dir))
+    for broken in ({**acl, "subjects": []}, {**acl, "policies": []}, {**acl, "enabled": False}):
+        with pytest.raises(S.SecurityError, match="enforc"):
+            S.check_acl(broken)
+    with pytest.raises(S.SecurityError, match="expected an access_control object"):
+        S.check_acl([])
+    p = tmp_path / "acl.json5"
+    p.write_text(json.dumps({**acl, "subjects": []}))
+    with pytest.raises(S.SecurityError, match="empty"):
+        zenoh_config(SessionConfig(listen=("tls/127.0.0.1:1",), tls_dir=node_dir(site_dir, "va1"), acl=str(p)))
+
+
+def test_every_process_kind_takes_the_tls_files_and_the_acl_from_its_config(site_dir, tmp_path):
+    """The agent's [zenoh]/[security] sections, the bridge's [zenoh] table and the CLI flags all reach
+    SessionConfig; a missing file is a configuration error naming it."""
+    import argparse
+
+    from agent.live_cli import session_from_args
+    from agent.runtime import load_agent_config
+    from robot_bridge.cli import _ConfigError, _session_config
+    from robot_bridge.config import load_zenoh_section
+    nd = node_dir(site_dir, "va1")
+    agent_toml = tmp_path / "agent.toml"
+    agent_toml.write_text(f'[zenoh]\nlisten = ["tls/127.0.0.1:7447"]\ntls_dir = "{nd}"\n'
+                          f'[security]\nrequire_signed_push = true\n')
+    cfg = load_agent_config(agent_toml)
+    assert cfg.zenoh.tls_files() == S.TlsFiles.in_dir(nd) and cfg.push_verifier() is not None
+    bridge_toml = tmp_path / "bridge.toml"
+    bnd = node_dir(site_dir, "bridge-r1")
+    bridge_toml.write_text(f'[zenoh]\nlisten = ["tls/127.0.0.1:7447"]\ntls_dir = "{bnd}"\nacl = "off"\n')
+    none = argparse.Namespace(listen=[], connect=[], mode=None, lease_ms=None, tls_dir=None, tls_ca=None,
+                              tls_cert=None, tls_key=None, acl=None, multicast=False)
+    sc = _session_config(none, load_zenoh_section(bridge_toml))
+    assert sc.tls_files() == S.TlsFiles.in_dir(bnd) and sc.acl_path() is None
+    with pytest.raises(_ConfigError, match="no such file"):
+        _session_config(argparse.Namespace(**{**vars(none), "tls_dir": str(tmp_path)}), load_zenoh_section(bridge_toml))
+    flags = argparse.Namespace(**{**vars(none), "connect": ["tls/127.0.0.1:7447"], "tls_dir": nd})
+    assert session_from_args(flags).acl_path() == str(Path(nd) / S.NODE_ACL)
+    with pytest.raises(S.SecurityError, match="no such file"):
+        session_from_args(argparse.Namespace(**{**vars(flags), "tls_key": str(tmp_path / "nokey.pem")}))
+
+
+# --------------------------------------------------------------------------- who may connect
+def test_a_peer_without_a_site_certificate_gets_no_link_while_a_certified_one_does(site_dir, tmp_path):
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    rogue = S.create_authority("rogue")  # another CA, issuing a certificate with a site node's name
+    S.write_node(tmp_path, rogue, S.issue_node(rogue, S.SiteNode("va1", "agent", None, ("127.0.0.1",))))
+    imp = tmp_path / S.NODES_DIR / "va1"
+    got: list[bytes] = []
+    with _tls_session(site_dir, "bridge-r1", listen=[ep]) as target:
+        sub = target.declare_subscriber("odvs/robot/r1/cmd", lambda s: got.append(s.payload.to_bytes()))
+        attempts = {
+            "plain tcp": SessionConfig(connect=(f"tcp/127.0.0.1:{port}",)),
+            "tls, no client certificate": SessionConfig(connect=(ep,), extra=(
+                ("transport/link/tls", {"root_ca_certificate": str(site_dir / S.CA_CERT)}),)),
+            "tls, certificate of another CA": SessionConfig(connect=(ep,), tls_ca=str(site_dir / S.CA_CERT),
+                                                            tls_cert=str(imp / S.NODE_CERT), tls_key=str(imp / S.NODE_KEY),
+                                                            acl="off"),
+        }
+        for what, sc in attempts.items():
+            with open_session(sc) as s:
+                linked = wait_for_peers(s, 1, NO_LINK_WAIT_S)
+                s.put("odvs/robot/r1/cmd", what.encode())
+                time.sleep(0.1)
+            assert not linked, f"{what}: got a link to the mTLS peer"
+        assert _peers(target) == 0 and got == []
+        # the control: a certified agent links and its command arrives
+        with _tls_session(site_dir, "va1", connect=[ep]) as ok:
+            assert wait_for_peers(ok, 1, LINK_WAIT_S)
+            time.sleep(SETTLE_S)
+            ok.put("odvs/robot/r1/cmd", b"va1")
+            assert _wait(lambda: got == [b"va1"], ARRIVE_S), got
+        sub.undeclare()
+
+
+def test_a_server_certificate_must_name_the_address_dialled(site_dir, tmp_path):
+    """``verify_name_on_connect``: a node whose certificate covers 127.0.0.2 only is refused when
+    dialled at 127.0.0.1, and accepted at 127.0.0.2 (the SANs are part of the identity)."""
+    auth = S.read_authority(site_dir)
+    S.write_node(tmp_path, auth, S.issue_node(auth, S.SiteNode("bridge-r1", "bridge", "r1", ("127.0.0.2",))))
+    srv_dir = tmp_path / S.NODES_DIR / "bridge-r1"
+    for host, expect in (("127.0.0.1", False), ("127.0.0.2", True)):
+        ep = f"tls/{host}:{free_port(host)}"
+        srv = SessionConfig(listen=(ep,), tls_dir=str(srv_dir), acl="off")
+        with open_session(srv), _tls_session(site_dir, "va1", connect=[ep], acl=False) as cli:
+            assert wait_for_peers(cli, 1, LINK_WAIT_S if expect else NO_LINK_WAIT_S) is expect, host
+
+
+# ------------------------------------------------------------------- who may do what (denials)
+def test_only_agents_command_the_robot(mesh):
+    got = _deliveries(mesh, "bridge-r1", keys.command("r1"),
+                      [("rogue-viewer", keys.command("r1")), ("va1", keys.command("r1"))], {"va1"})
+    assert got == {"va1"}
+
+
+def test_only_the_operator_e_stops_and_sends_goals(mesh):
+    assert _deliveries(mesh, "bridge-r1", keys.estop("r1"),
+                       [("rogue-va1", keys.estop("r1")), ("rogue-viewer", keys.estop("r1")),
+                        ("operator", keys.estop("r1"))], {"operator"}) == {"operator"}
+    assert _deliveries(mesh, "va3", keys.goal("r1"),
+                       [("rogue-viewer", keys.goal("r1")), ("rogue-va2", keys.goal("r1")),
+                        ("operator", keys.goal("r1"))], {"operator"}) == {"operator"}
+
+
+def test_only_the_bridge_publishes_lease_states(mesh):
+    got = _deliveries(mesh, "va3", keys.lease("r1"),
+                      [("rogue-va1", keys.lease("r1")), ("rogue-viewer", keys.lease("r1")),
+                       ("bridge-r1", keys.lease("r1"))], {"bridge-r1"})
+    assert got == {"bridge-r1"}
+
+
+def test_an_agent_publishes_only_its_own_policy_record_and_only_the_operator_pushes(mesh):
+    pushed = "odvs/policy/pushed-0123456789ab"
+    got = _deliveries(mesh, "va3", keys.ALL_POLICIES,
+                      [("rogue-va2", keys.policy("va1")), ("rogue-viewer", keys.policy("va1")),
+                       ("rogue-va2", pushed), ("va1", keys.policy("va1"))], {"va1"})
+    assert got == {"va1"}
+    assert _deliveries(mesh, "va3", pushed, [("rogue-va1", pushed), ("operator", pushed)],
+                       {"operator"}) == {"operator"}
+
+
+def test_an_agent_publishes_detections_only_under_its_own_id(mesh):
+    got = _deliveries(mesh, "va3", keys.ALL_DETECTIONS,
+                      [("rogue-va2", keys.detection("va1")), ("rogue-viewer", keys.detection("va2")),
+                       ("va1", keys.detection("va1"))], {"va1"})
+    assert got == {"va1"}
+
+
+def test_a_viewer_cannot_claim_a_lease_and_only_the_bridge_grants(mesh):
+    def grant(query):
+        with query:
+            query.reply(keys.lease_request("r1"), b"bridge-r1")
+
+    def forged(query):
+        with query:
+            query.reply(keys.lease_request("r1"), b"rogue-va2")
+    qs = [mesh["bridge-r1"].declare_queryable(keys.lease_request("r1"), grant),
+          mesh["rogue-va2"].declare_queryable(keys.lease_request("r1"), forged)]
+    try:
+        time.sleep(SETTLE_S)
+
+        def ask(who):
+            return sorted(r.ok.payload.to_bytes().decode() for r in
+                          mesh[who].get(keys.lease_request("r1"), target=zenoh.QueryTarget.ALL,
+                                        consolidation=zenoh.ConsolidationMode.NONE, timeout=1.0) if r.ok is not None)
+        # the bridge drops the viewer's query (the two rogues load no ACL: they do talk to each other)
+        assert "bridge-r1" not in ask("rogue-viewer")
+        assert ask("va1") == ["bridge-r1"]  # an agent's claim is answered, by the bridge only
+    finally:
+        for q in qs:
+            q.undeclare()
+
+
+def test_no_agent_may_subscribe_to_ground_truth(mesh):
+    got: dict[str, int] = {"viewer": 0, "rogue-va1": 0}
+    lock = threading.Lock()
+
+    def counter(name):
+        def on(_):
+            with lock:
+                got[name] += 1
+        return on
+    subs = [mesh[name].declare_subscriber(keys.sim_truth("r1"), counter(name)) for name in got]
+    try:
+        time.sleep(SETTLE_S)
+        for _ in range(5):
+            mesh["world"].put(keys.sim_truth("r1"), b"truth")
+        _wait(lambda: got["viewer"] == 5, ARRIVE_S)
+        time.sleep(AFTER_S)
+    finally:
+        for s in subs:
+            s.undeclare()
+    assert got == {"viewer": 5, "rogue-va1": 0}
+
+
+def test_presence_tokens_are_bound_to_their_node_and_a_leave_still_arrives(mesh):
+    seen: set[str] = set()
+    left: set[str] = set()
+    lock = threading.Lock()
+
+    def on(sample):
+        with lock:
+            (seen if sample.kind == zenoh.SampleKind.PUT else left).add(str(sample.key_expr))
+    tokens = [mesh["rogue-viewer"].liveliness().declare_token(keys.alive_agent("va2")),
+              mesh["rogue-va2"].liveliness().declare_token(keys.alive_bridge("r1")),
+              mesh["va1"].liveliness().declare_token(keys.alive_agent("va1"))]
+    sub = mesh["va3"].liveliness().declare_subscriber(keys.ALL_ALIVE, on, history=True)
+    try:
+        _wait(lambda: keys.alive_agent("va1") in seen, ARRIVE_S)
+        time.sleep(AFTER_S)
+        with lock:
+            assert seen == {keys.alive_agent("va1")}
+        tokens.pop().undeclare()  # the leave the bridge revokes a lease on (holder_left) gets through
+        assert _wait(lambda: keys.alive_agent("va1") in left, ARRIVE_S)
+    finally:
+        sub.undeclare()
+        for t in tokens:
+            t.undeclare()
+
+
+def _put_arrives(site_dir, acl: dict, sender: str) -> bool:
+    """Does ``sender``'s put on the command key reach a session that loads ``acl`` as it is?"""
+    ep = f"tls/127.0.0.1:{free_port()}"
+    got: list[bytes] = []
+    target_sc = SessionConfig(listen=(ep,), tls_dir=node_dir(site_dir, "bridge-r1"), acl="off",
+                              extra=(("access_control", acl),))
+    with open_session(target_sc) as target, _tls_session(site_dir, sender, connect=[ep], acl=False) as peer:
+        sub = target.declare_subscriber(keys.command("r1"), lambda s: got.append(s.payload.to_bytes()))
+        assert wait_for_peers(peer, 1, LINK_WAIT_S)
+        time.sleep(SETTLE_S)
+        peer.put(keys.command("r1"), sender.encode())
+        _wait(lambda: got, ARRIVE_S)
+        sub.undeclare()
+    return bool(got)
+
+
+def test_an_acl_with_an_empty_subject_list_applies_none_of_its_rules(site_dir):
+    """Why ``check_acl`` refuses such an ACL: Zenoh opens with it, logs a warning and applies only
+    ``default_permission``. Under "allow" a deny rule is then silently inert; under "deny" every
+    allow rule is, and the site's own traffic is cut."""
+    deny_viewer = {"id": "no-viewer-commands", "messages": ["put"], "flows": ["ingress"], "permission": "deny",
+                   "key_exprs": [keys.command("r1")]}
+    with_subject = {"enabled": True, "default_permission": "allow", "rules": [deny_viewer],
+                    "subjects": [{"id": "viewers", "cert_common_names": ["viewer"]}],
+                    "policies": [{"id": "p", "rules": ["no-viewer-commands"], "subjects": ["viewers"]}]}
+    assert not _put_arrives(site_dir, with_subject, "viewer")  # the rule works with a subject ...
+    assert _put_arrives(site_dir, {**with_subject, "subjects": [], "policies": []}, "viewer")  # ... and not without
+    site_acl = S.acl_config(S.read_site(site_dir))
+    assert _put_arrives(site_dir, site_acl, "va1")  # the site ACL lets an agent command ...
+    assert not _put_arrives(site_dir, {**site_acl, "subjects": [], "policies": []}, "va1")  # ... not without subjects
+
+
+# ------------------------------------------------------------------- coverage of protocol/keys.py
+# Who may write each key (put, token, queryable/reply or query), from the table in protocol/README.md.
+def _expected_writers(site: S.Site) -> list[tuple[str, str, set[str]]]:
+    agents = {n.name for n in site.of_role("agent")}
+    op = {n.name for n in site.of_role("operator")}
+    world = {n.name for n in site.of_role("world")}
+    bridge = {n.name for n in site.of_role("bridge")}
+    a, r = "va1", "r1"
+    return [
+        ("alive_agent", "liveliness_token", keys.alive_agent(a), {a}),
+        ("alive_bridge", "liveliness_token", keys.alive_bridge(r), bridge),
+        ("ALIVE_SIM", "liveliness_token", keys.ALIVE_SIM, world),
+        ("frame", "put", keys.frame("va2"), world),
+        ("detection", "put", keys.detection(a), {a}),
+        ("gates", "put", keys.gates(a), {a}),
+        ("status", "put", keys.status(a), {a}),
+        ("lease_request", "query", keys.lease_request(r), agents),
+        ("lease_request", "declare_queryable", keys.lease_request(r), bridge),
+        ("lease_request", "reply", keys.lease_request(r), bridge),
+        ("lease", "put", keys.lease(r), bridge),
+        ("command", "put", keys.command(r), agents),
+        ("forwarded", "put", keys.forwarded(r), bridge),
+        ("estop", "put", keys.estop(r), op),
+        ("goal", "put", keys.goal(r), op),
+        ("goal_status", "put", keys.goal_status(r), agents | op),
+        ("sim_cmd_vel", "put", keys.sim_cmd_vel(r), bridge),
+        ("sim_truth", "put", keys.sim_truth(r), world),
+        ("sim_truth", "declare_subscriber", keys.sim_truth(r), {n.name for n in site.nodes if n.role != "agent"}
+         - bridge - world),
+        ("sim_control", "put", keys.sim_control(r), op),
+        ("policy", "put", keys.policy(a), {a}),
+        ("pushed_origin", "put", keys.policy(keys.pushed_origin("sha256:" + "ab" * 32)), op),
+        ("ALL_POLICIES", "reply", keys.policy(a), agents),
+    ]
+
+
+def test_the_acl_names_the_writers_of_every_key_of_protocol_keys(site_dir):
+    site = S.read_site(site_dir)
+    acl = S.acl_config(site)
+    table = _expected_writers(site)
+    builders = {name for name, f in inspect.getmembers(keys, inspect.isfunction)
+                if f.__module__ == keys.__name__ and name not in ("check_id", "agent_of_alive_key", "agent_of_key",
+                                                                  "origin_of_policy_key")}
+    constants = {name for name in dir(keys) if name.isupper() and isinstance(getattr(keys, name), str)
+                 and getattr(keys, name).startswith(keys.ROOT + "/") and "*" not in getattr(keys, name)}
+    assert builders | constants <= {row[0] for row in table}, "a key of protocol/keys.py has no ACL expectation"
+    names = [n.name for n in site.nodes] + ["stranger"]
+    for what, message, key, writers in table:
+        allowed = {cn for cn in names if S.acl_decision(acl, cn, message, key) == "allow"}
+        assert allowed == writers, f"{what}: {message} on {key}: allowed {sorted(allowed)}, expected {sorted(writers)}"
+    # and every message type from a CN the site does not know is denied everywhere (default deny)
+    for message in S.ACL_MESSAGES:
+        assert S.acl_decision(acl, "stranger", message, "odvs/robot/r1/cmd") == "deny"
+        assert S.acl_decision(acl, "stranger", message, "odvs/robot/r1/cmd", flow="egress") == "allow"
+
+
+# ------------------------------------------------------------------------------ the whole system
+class TlsSite:
+    """``simworld.operator.Site`` with every process on mutual TLS + the site ACL: the operator's
+    observing session is the ``operator`` node, each process gets its node's ``--tls-dir``."""
+
+    NODE_OF = {"world": "world", "bridge": "bridge-r1"}
+
+    @staticmethod
+    def make(workdir: Path, site_dir: Path, **kw):
+        from simworld.operator import Site
+
+        class _Site(Site):
+            def __enter__(self):
+                self.session = open_session(SessionConfig(listen=(f"tls/127.0.0.1:{self.port}",),
+                                                          tls_dir=node_dir(site_dir, "operator")))
+                self._subscribe()
+                return self
+
+            def zenoh_args(self):
+                return ["--listen", f"tls/127.0.0.1:{free_port()}", "--connect", f"tls/127.0.0.1:{self.port}"]
+
+            def spawn(self, name, argv):
+                node = TlsSite.NODE_OF.get(name, name.removeprefix("agent-"))
+                return super().spawn(name, [*argv, "--tls-dir", node_dir(site_dir, node)])
+        return _Site(workdir, **kw)
+
+
+SYSTEM_WORLD = ROOT / "tests" / "data" / "world_two.toml"
+SYSTEM_POLICY = ROOT / "docs" / "first_agent_best.npz"
+SYSTEM_SCALE = 4.0
+SYSTEM_PLACE = (2.75, 0.0, 0.5)  # seen by both va1 and va2 (tests/test_system_control.py)
+INJECT_SEQ = 10**12  # far above any real sequence number: an injected command is recognisable
+
+
+@pytest.mark.slow
+def test_the_system_runs_on_mtls_with_the_acl_and_only_agents_can_inject_commands(site_dir, tmp_path):
+    with TlsSite.make(tmp_path, site_dir, time_scale=SYSTEM_SCALE) as site:
+        site.start_world(SYSTEM_WORLD)
+        site.start_bridge()
+        assert site.wait(lambda o: keys.ALIVE_SIM in o.alive and keys.alive_bridge("r1") in o.alive, 30,
+                         "world + bridge on mTLS")
+        for _ in range(2):  # the first placement can race the world's subscriber declaration
+            site.place(*SYSTEM_PLACE)
+            time.sleep(0.2)
+        assert site.wait(lambda o: o.truth and abs(o.truth[-1].x - SYSTEM_PLACE[0]) < 0.05, 10, "robot placed")
+        for i, va in enumerate(("va1", "va2")):
+            site.start_agent(va, policy=SYSTEM_POLICY, seed=i + 1)
+        assert site.wait(lambda o: sum(1 for f in o.forwarded if f.agent in ("va1", "va2")) > 20, 40,
+                         "an agent driving the robot over mTLS")
+        with site.obs.lock:
+            start = site.obs.truth[-1]
+            holder, epoch = site.obs.leases[-1][1].holder, site.obs.leases[-1][1].epoch
+        assert holder in ("va1", "va2")
+        assert site.wait(lambda o: math.hypot(o.truth[-1].x - start.x, o.truth[-1].y - start.y) > 0.02, 20,
+                         "the robot moving")
+
+        def inject(cert: str, seq0: int) -> int:
+            """Commands under the holder's id and epoch from a rogue with ``cert`` (no ACL of its own);
+            returns how many of them the bridge accepted."""
+            with _tls_session(site_dir, cert, connect=[f"tls/127.0.0.1:{site.port}"], acl=False) as rogue:
+                assert wait_for_peers(rogue, 1, LINK_WAIT_S)
+                time.sleep(0.3)  # gossip links it to the bridge too
+                for k in range(10):
+                    with site.obs.lock:
+                        ls = site.obs.leases[-1][1]
+                    cmd = m.Command(robot="r1", agent=ls.holder or holder, epoch=max(ls.epoch, 1), seq=seq0 + k,
+                                    v=0.0, w=0.0, t_wall=time.time(), rx_wall=time.time())
+                    rogue.put(keys.command("r1"), m.encode(cmd))
+                    time.sleep(0.05)
+                time.sleep(0.5)
+            with site.obs.lock:
+                return sum(1 for f in site.obs.forwarded if seq0 <= f.seq < seq0 + 10)
+        assert inject("viewer", INJECT_SEQ) == 0  # a viewer certificate: dropped by the bridge's ACL
+        # the limit of a key-based ACL: an agent certificate may command, whatever agent id it claims
+        # (docs/security.md, "What is not covered")
+        accepted_from_agent_cert = inject("va2" if holder == "va1" else "va1", 2 * INJECT_SEQ)
+        print(f"injected commands accepted: viewer cert 0/10, other agent's cert {accepted_from_agent_cert}/10")
+        assert accepted_from_agent_cert > 0
+        with site.obs.lock:
+            assert site.obs.bad == 0
+
+
+# --------------------------------------------------------------------------- what it costs (bench)
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    links: int = 10  # link set-ups timed per mode
+    messages: int = 1000  # puts timed per mode
+    gap_s: float = 0.0005  # between puts (no flood: latency, not throughput)
+    payload: int = 64  # bytes per put (a command is ~120)
+
+
+@pytest.mark.skipif(os.environ.get("ODVS_LONG") != "1", reason="benchmark: set ODVS_LONG=1 to run it")
+def test_bench_link_setup_and_latency_of_tcp_mtls_and_mtls_with_acl(site_dir):
+    """Prints link set-up time and one-way put latency (p50, p99) for plain TCP, mutual TLS, and
+    mutual TLS with the site ACL on both ends. Asserts only that everything arrived."""
+    import statistics
+    cfg = BenchConfig()
+
+    def pair(mode: str, port: int):
+        if mode == "tcp":
+            return (SessionConfig(listen=(f"tcp/127.0.0.1:{port}",)), SessionConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+        ep = f"tls/127.0.0.1:{port}"
+        acl = "" if mode == "mtls+acl" else "off"
+        return (SessionConfig(listen=(ep,), tls_dir=node_dir(site_dir, "bridge-r1"), acl=acl),
+                SessionConfig(connect=(ep,), tls_dir=node_dir(site_dir, "va1"), acl=acl))
+    rows = {}
+    for mode in ("tcp", "mtls", "mtls+acl"):
+        setups = []
+        for _ in range(cfg.links):
+            srv, cli = pair(mode, free_port())
+            with open_session(srv):
+                t0 = time.perf_counter()
+                with open_session(cli) as c:
+                    assert wait_for_peers(c, 1, LINK_WAIT_S)
+                    setups.append(time.perf_counter() - t0)
+        srv, cli = pair(mode, free_port())
+        lat: list[float] = []
+        with open_session(srv) as s, open_session(cli) as c:
+            assert wait_for_peers(c, 1, LINK_WAIT_S)
+            sub = s.declare_subscriber(keys.command("r1"), lambda x: lat.append(
+                time.perf_counter() - float(x.payload.to_bytes()[:24].decode())))
+            time.sleep(SETTLE_S)
+            for _ in range(cfg.messages):
+                c.put(keys.command("r1"), f"{time.perf_counter():<24.9f}".encode().ljust(cfg.payload, b" "))
+                time.sleep(cfg.gap_s)
+            _wait(lambda: len(lat) >= cfg.messages, ARRIVE_S)
+            sub.undeclare()
+        assert len(lat) == cfg.messages, f"{mode}: {len(lat)} of {cfg.messages} arrived"
+        lat.sort()
+        rows[mode] = (statistics.median(setups), lat[len(lat) // 2], lat[int(len(lat) * 0.99)])
+    print(f"\n{'mode':<10} {'link set-up p50':>16} {'latency p50':>12} {'latency p99':>12}")
+    for mode, (setup, p50, p99) in rows.items():
+        print(f"{mode:<10} {setup * 1e3:>13.1f} ms {p50 * 1e3:>9.3f} ms {p99 * 1e3:>9.3f} ms")
