@@ -551,7 +551,7 @@ class VisionAgent:
         req = m.LeaseRequest(robot=self.cfg.robot, agent=self.me, op=op, epoch=self.my_epoch if op != "claim" else 0,
                              successor=successor, reason=reason)
         try:
-            replies = session.get(keys.lease_request(self.cfg.robot), payload=m.encode(req),
+            replies = session.get(keys.lease_request(self.cfg.robot, self.me), payload=m.encode(req),
                                   timeout=self.cfg.control.request_timeout_wall_s)
             for reply in replies:
                 if reply.ok is None:
@@ -598,7 +598,7 @@ class VisionAgent:
             pubs = {
                 "det": session.declare_publisher(keys.detection(self.me), congestion_control=z.CongestionControl.DROP,
                                                  priority=z.Priority.DATA_HIGH, express=True),
-                "cmd": session.declare_publisher(keys.command(cfg.robot), congestion_control=z.CongestionControl.DROP,
+                "cmd": session.declare_publisher(keys.command(cfg.robot, self.me), congestion_control=z.CongestionControl.DROP,
                                                  priority=z.Priority.REAL_TIME, express=True),
                 "gates": session.declare_publisher(keys.gates(self.me), congestion_control=z.CongestionControl.BLOCK,
                                                    priority=z.Priority.DATA),

@@ -84,9 +84,16 @@ def agent_of_key(key: str) -> str | None:
 
 
 # --- one robot: the bridge's keys ----------------------------------------------------------------
-def lease_request(robot: str) -> str:
-    """Queryable of the robot's bridge: claim, renew, release, hand-off."""
-    return f"{ROOT}/robot/{check_id('robot', robot)}/lease/request"
+def lease_request(robot: str, agent: str) -> str:
+    """Where ``agent`` asks the robot's bridge for the lease (claim, renew, release, hand-off).
+    The asking agent's id is in the key, so an access-control rule can bind it to that agent's
+    certificate; the bridge refuses a request whose payload names another agent."""
+    return f"{ROOT}/robot/{check_id('robot', robot)}/lease/request/{check_id('agent', agent)}"
+
+
+def lease_requests(robot: str) -> str:
+    """The bridge's queryable: every agent's lease requests for one robot."""
+    return f"{ROOT}/robot/{check_id('robot', robot)}/lease/request/*"
 
 
 def lease(robot: str) -> str:
@@ -94,8 +101,33 @@ def lease(robot: str) -> str:
     return f"{ROOT}/robot/{check_id('robot', robot)}/lease/state"
 
 
-def command(robot: str) -> str:
-    return f"{ROOT}/robot/{check_id('robot', robot)}/cmd"
+def command(robot: str, agent: str) -> str:
+    """Velocity commands of one agent to one robot (the agent's id in the key, as for lease requests)."""
+    return f"{ROOT}/robot/{check_id('robot', robot)}/cmd/{check_id('agent', agent)}"
+
+
+def commands(robot: str) -> str:
+    """The bridge's subscription: every agent's commands to one robot."""
+    return f"{ROOT}/robot/{check_id('robot', robot)}/cmd/*"
+
+
+def _robot_leaf_agent(key: object, leaf: tuple[str, ...]) -> tuple[str, str] | None:
+    parts = str(key).split("/")
+    n = len(leaf)
+    if len(parts) == 4 + n and parts[:2] == [ROOT, "robot"] and tuple(parts[3:3 + n]) == leaf and \
+            _ID_RE.match(parts[2]) and _ID_RE.match(parts[-1]):
+        return parts[2], parts[-1]
+    return None
+
+
+def of_command_key(key: object) -> tuple[str, str] | None:
+    """(robot, agent) of an ``odvs/robot/<r>/cmd/<agent>`` key, or None for any other shape."""
+    return _robot_leaf_agent(key, ("cmd",))
+
+
+def of_lease_request_key(key: object) -> tuple[str, str] | None:
+    """(robot, agent) of an ``odvs/robot/<r>/lease/request/<agent>`` key, or None (a wildcard, say)."""
+    return _robot_leaf_agent(key, ("lease", "request"))
 
 
 def forwarded(robot: str) -> str:

@@ -442,7 +442,8 @@ def acl_config(site: Site) -> dict[str, Any]:
     Every node enforces it on its ingress, against the remote's certificate CN:
     a role's rules list what a node of that role may **send** (put, declare a token, a queryable,
     query, reply) and what it may **read** (declare subscribers, liveliness subscribers and queries).
-    Per-node rules bind an agent to its own keys (detections, gates, status, its policy origin, its
+    Per-node rules bind an agent to its own keys (detections, gates, status, its policy origin, its commands
+    and lease requests (their keys end with its id), its
     token) and a bridge to its own robot's keys. Egress is allowed for everyone.
     """
     rules: list[dict[str, Any]] = []
@@ -465,8 +466,8 @@ def acl_config(site: Site) -> dict[str, Any]:
               (keys.ALL_DETECTIONS, keys.ALL_GATES, keys.ALL_STATUS, f"{R}/robot/*/lease/state",
                f"{R}/robot/*/goal", f"{R}/robot/*/goal_status", keys.ALL_POLICIES, f"{R}/cam/*/frame")),
         _rule("agent-presence", read_tokens, (f"{R}/alive/**",)),
-        _rule("agent-control", ("query",), (f"{R}/robot/*/lease/request",)),
-        _rule("agent-command", ("put",), (f"{R}/robot/*/cmd", f"{R}/robot/*/goal_status")),
+        # (lease requests and commands carry the agent's id in their keys: per-agent rules below)
+        _rule("agent-command", ("put",), (f"{R}/robot/*/goal_status",)),
         # agents serve every record they hold (re-serving pushed and peers' records to late joiners):
         # which is why pushed records are signed
         _rule("agent-policies", ("declare_queryable", "query", "reply"), (keys.ALL_POLICIES,)),
@@ -482,7 +483,7 @@ def acl_config(site: Site) -> dict[str, Any]:
         _rule("world-token", ("liveliness_token",), (keys.ALIVE_SIM,)),
         _rule("world-read", ("declare_subscriber",), (f"{R}/sim/robot/*/cmd_vel", f"{R}/sim/robot/*/control")),
     ]
-    role_rules = {"agent": ["agent-read", "agent-presence", "agent-control", "agent-command", "agent-policies"],
+    role_rules = {"agent": ["agent-read", "agent-presence", "agent-command", "agent-policies"],
                   "viewer": ["viewer-read", "viewer-policies"],
                   "operator": ["viewer-read", "viewer-policies", "operator-act"],
                   "world": ["world-publish", "world-token", "world-read"]}
@@ -495,17 +496,20 @@ def acl_config(site: Site) -> dict[str, Any]:
     # ---- per-node rules: an agent's own keys, a bridge's own robot
     for n in site.of_role("agent"):
         a = n.name
-        rules.append(_rule(f"own-{a}", ("put",), (keys.detection(a), keys.gates(a), keys.status(a), keys.policy(a))))
+        rules.append(_rule(f"own-{a}", ("put",), (keys.detection(a), keys.gates(a), keys.status(a), keys.policy(a),
+                                                   f"{R}/robot/*/cmd/{a}")))
+        rules.append(_rule(f"control-{a}", ("query",), (f"{R}/robot/*/lease/request/{a}",)))
         rules.append(_rule(f"token-{a}", ("liveliness_token",), (keys.alive_agent(a),)))
         subject(f"node-{a}", [a])
-        policies.append({"id": f"node-{a}", "rules": [f"own-{a}", f"token-{a}"], "subjects": [f"node-{a}"]})
+        policies.append({"id": f"node-{a}", "rules": [f"own-{a}", f"control-{a}", f"token-{a}"],
+                         "subjects": [f"node-{a}"]})
     for n in site.of_role("bridge"):
         r = n.robot
         rules += [
             _rule(f"bridge-{r}-publish", ("put",), (keys.lease(r), keys.forwarded(r), keys.sim_cmd_vel(r))),
-            _rule(f"bridge-{r}-grant", ("declare_queryable", "reply"), (keys.lease_request(r),)),
+            _rule(f"bridge-{r}-grant", ("declare_queryable", "reply"), (keys.lease_requests(r),)),
             _rule(f"bridge-{r}-token", ("liveliness_token",), (keys.alive_bridge(r),)),
-            _rule(f"bridge-{r}-read", ("declare_subscriber",), (keys.command(r), keys.estop(r))),
+            _rule(f"bridge-{r}-read", ("declare_subscriber",), (keys.commands(r), keys.estop(r))),
             _rule(f"bridge-{r}-presence", read_tokens, (keys.ALL_ALIVE_AGENTS, keys.alive_bridge(r))),
         ]
         subject(f"node-{n.name}", [n.name])

@@ -55,6 +55,18 @@ DROP_LINE_S = 1.0  # wall seconds between two recorded lines about dropped comma
 COMMAND_HZ = 10.0  # at most this many recorded driver velocities per wall second
 
 
+
+def _key_mismatch(key_ids: tuple[str, str] | None, robot: str, agent: str, what: str) -> str | None:
+    """Why a command or lease request must be refused because its key does not name the robot and
+    the agent its payload names (None: they agree). The agent's id is in the key so that the site's
+    access control can bind it to that agent's certificate; the payload must then say the same."""
+    if key_ids is None:
+        return f"a {what} on a key without an agent id"
+    if key_ids != (robot, agent):
+        return (f"a {what} from {agent!r} for {robot!r} sent on the key of {key_ids[1]!r} for {key_ids[0]!r} "
+                f"(the agent in the payload must be the one in the key)")
+    return None
+
 class BridgeConflictError(RuntimeError):
     """Another bridge of the same robot is alive on the network."""
 
@@ -168,8 +180,8 @@ class BridgeNode:
         s, r = self.session, self.cfg.robot
         self._entities.append(s.liveliness().declare_subscriber(keys.ALL_ALIVE_AGENTS, self._on_alive, history=True))
         self._snapshot_agents(snapshot_timeout_s)
-        self._entities.append(s.declare_queryable(keys.lease_request(r), self._on_query))
-        self._entities.append(s.declare_subscriber(keys.command(r), self._on_command))
+        self._entities.append(s.declare_queryable(keys.lease_requests(r), self._on_query))
+        self._entities.append(s.declare_subscriber(keys.commands(r), self._on_command))
         self._entities.append(s.declare_subscriber(keys.estop(r), self._on_estop))
         self._token = s.liveliness().declare_token(keys.alive_bridge(r))  # held until close()
         if self.viewer.enabled:
@@ -216,6 +228,10 @@ class BridgeNode:
             try:
                 payload = query.payload
                 req, err = (None, "empty payload") if payload is None else try_decode(LeaseRequest, payload.to_bytes())
+                if req is not None:
+                    err = _key_mismatch(keys.of_lease_request_key(query.key_expr), req.robot, req.agent, "lease request")
+                    if err is not None:
+                        req = None
                 with self._lock:
                     if req is None:
                         reply = self.core.arbiter.refuse(f"bad lease request: {err}")
@@ -236,6 +252,10 @@ class BridgeNode:
     def _on_command(self, sample) -> None:
         try:
             cmd, err = try_decode(Command, sample.payload.to_bytes())
+            if cmd is not None:
+                err = _key_mismatch(keys.of_command_key(sample.key_expr), cmd.robot, cmd.agent, "command")
+                if err is not None:
+                    cmd = None
             if cmd is None:
                 with self._lock:
                     self.core.arbiter.count("bad_request")

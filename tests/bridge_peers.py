@@ -76,7 +76,7 @@ class BridgePeers:
                 payload: bytes | None = None) -> LeaseReply:
         body = payload if payload is not None else encode(
             LeaseRequest(robot=self.robot, agent=agent, op=op, epoch=epoch, successor=successor))
-        replies = list(self.session.get(keys.lease_request(self.robot), payload=body, timeout=3.0))
+        replies = list(self.session.get(keys.lease_request(self.robot, agent), payload=body, timeout=3.0))
         assert len(replies) == 1 and replies[0].ok is not None, f"{op}: replies {replies!r}"
         return decode(LeaseReply, replies[0].ok.payload.to_bytes())
 
@@ -92,7 +92,7 @@ class BridgePeers:
     def command(self, agent: str, epoch: int, v: float, w: float) -> None:
         self.seq[agent] = self.seq.get(agent, 0) + 1
         now = time.time()
-        self.session.put(keys.command(self.robot), encode(Command(
+        self.session.put(keys.command(self.robot, agent), encode(Command(
             robot=self.robot, agent=agent, epoch=epoch, seq=self.seq[agent], v=v, w=w, t_wall=now,
             rx_wall=now - 0.01)))
 

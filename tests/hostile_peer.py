@@ -227,12 +227,13 @@ class HostilePeer:
             self._since_pause = 0
             time.sleep(self.cfg.pause_s)
 
-    def _send(self, family: str, verdict: str, key: str, payloads, repeat: int | None = None) -> int:
+    def _send(self, family: str, verdict: str, key, payloads, repeat: int | None = None) -> int:
+        """Put each payload ``repeat`` times on ``key`` (a key, or a function of the payload)."""
         payloads = list(payloads)
         n = 0
         for _ in range(self.cfg.repeat if repeat is None else repeat):
             for p in payloads:
-                self._put(key, p)
+                self._put(key(p) if callable(key) else key, p)
                 n += 1
         self.expected.setdefault(family, Counter())[verdict] += n
         self.sent[family] += n
@@ -365,10 +366,21 @@ class HostilePeer:
                 pass
         self.tokens = []
 
-    def lease_request(self, payload: bytes | None) -> m.LeaseReply | None:
-        """One get on the bridge's queryable; its decoded reply (None: no or bad reply)."""
+    def _as_agent(self, payload: bytes | None, cls) -> str:
+        """The agent whose key a payload goes on: the one it names (the bridge checks that key and
+        payload agree), or a made-up id for what does not decode."""
+        msg, _ = (None, None) if payload is None else m.try_decode(cls, payload)
+        return msg.agent if msg is not None else "hostile1"
+
+    def command_key(self, payload: bytes) -> str:
+        return keys.command(self.robot, self._as_agent(payload, m.Command))
+
+    def lease_request(self, payload: bytes | None, as_agent: str | None = None) -> m.LeaseReply | None:
+        """One get on the bridge's queryable, on the key of ``as_agent`` (default: the agent the
+        request names); its decoded reply (None: no or bad reply)."""
         kw = {} if payload is None else {"payload": payload}
-        replies = self.session.get(keys.lease_request(self.robot), timeout=self.cfg.query_timeout_s, **kw)
+        key = keys.lease_request(self.robot, as_agent or self._as_agent(payload, m.LeaseRequest))
+        replies = self.session.get(key, timeout=self.cfg.query_timeout_s, **kw)
         for r in replies:
             if r.ok is not None:
                 rep, err = m.try_decode(m.LeaseReply, r.ok.payload.to_bytes())
@@ -415,6 +427,11 @@ class HostilePeer:
             sent += 1
             granted += bool(rep is not None and rep.ok)
             self.expected["lease_requests"]["bad_request"] += 1
+        for _ in range(self.cfg.request_repeat):  # the holder's own valid renew, on another agent's key
+            rep = self.lease_request(m.encode(req(agent=holder, op="renew", epoch=epoch)), as_agent=other)
+            sent += 1
+            granted += bool(rep is not None and rep.ok)
+            self.expected["lease_requests"]["bad_request"] += 1
         self.sent["lease_requests"] += sent
         return sent, granted
 
@@ -446,18 +463,21 @@ class HostilePeer:
         last = self._forwarded_of(epoch)
         c = self._command(agent=holder, epoch=epoch)
         stale_epochs = [epoch - 1, 1] if epoch >= 2 else []  # epoch 1 has no past
-        self._send("commands", "bad_request", keys.command(self.robot),
+        self._send("commands", "bad_request", self.command_key,
                    [*mutants(c).values(), m.encode(replace_msg(c, robot="r9"))])
-        self._send("commands", "fenced", keys.command(self.robot), [
+        self._send("commands", "fenced", self.command_key, [
             m.encode(replace_msg(c, agent=other, seq=10**9)), m.encode(replace_msg(c, agent="ghost1", seq=10**9)),
             *[m.encode(replace_msg(c, epoch=e, seq=10**9)) for e in stale_epochs],
             m.encode(replace_msg(c, epoch=epoch + FUTURE, seq=10**9)), m.encode(replace_msg(c, epoch=2**62, seq=10**9)),
             m.encode(replace_msg(c, agent=other, v=99.0, w=-99.0, seq=10**9))])
         # replays: the holder's own last accepted seq (and lower) again, with a fresh stamp
-        self._send("commands", "out_of_order", keys.command(self.robot),
+        self._send("commands", "out_of_order", self.command_key,
                    [m.encode(replace_msg(c, seq=s, t_wall=time.time())) for s in (last.seq, max(last.seq - 1, 0), 0)])
         now = time.time()
-        self._send("commands", "stale", keys.command(self.robot),
+        # the holder's id, epoch and next seq, on another agent's key: the key must name the sender
+        self._send("commands", "bad_request", keys.command(self.robot, other),
+                   [m.encode(replace_msg(c, seq=last.seq + 1, t_wall=time.time()))])
+        self._send("commands", "stale", self.command_key,
                    [m.encode(replace_msg(c, seq=2**62, t_wall=now - 3600.0)),
                     m.encode(replace_msg(c, seq=2**62, t_wall=now + 3600.0))])
         return self._family_total("commands", before)
@@ -542,7 +562,7 @@ class HostilePeer:
         last = self.last_forwarded()
         seq = (last.seq if last is not None and last.epoch == st.epoch else 0) + seq_ahead
         cmd = self._command(agent=st.holder, epoch=st.epoch, seq=seq)
-        self._put(keys.command(self.robot), m.encode(cmd))
+        self._put(keys.command(self.robot, cmd.agent), m.encode(cmd))
         self.sent["forged"] += 1
         return cmd
 

@@ -276,11 +276,14 @@ def test_malformed_requests_and_commands_are_refused_not_fatal(bridge, world):
     no_succ = world.request("va1", "claim", payload=encode(LeaseRequest(robot=ROBOT, agent="va1", op="claim"))[:-3])
     assert not no_succ.ok
     wrong_robot = world.request("va1", "claim", payload=encode(LeaseRequest(robot="r2", agent="va1", op="claim")))
-    assert not wrong_robot.ok and "not r2" in wrong_robot.reason
-    replies = list(world.session.get(keys.lease_request(ROBOT), timeout=3.0))  # no payload at all
+    assert not wrong_robot.ok and "'r2'" in wrong_robot.reason
+    world.join("va2")
+    in_anothers_name = world.request("va1", "claim", payload=encode(LeaseRequest(robot=ROBOT, agent="va2", op="claim")))
+    assert not in_anothers_name.ok and "must be the one in the key" in in_anothers_name.reason
+    replies = list(world.session.get(keys.lease_request(ROBOT, "va1"), timeout=3.0))  # no payload at all
     assert len(replies) == 1 and not decode(LeaseReply, replies[0].ok.payload.to_bytes()).ok
     for payload in (b"", b"\xc1", encode(LeaseRequest(robot=ROBOT, agent="va1", op="claim"))):
-        world.session.put(keys.command(ROBOT), payload)
+        world.session.put(keys.command(ROBOT, "va1"), payload)
         world.session.put(keys.estop(ROBOT), payload)
     assert world.claim("va1").ok  # still alive and answering
     assert bridge.proc.poll() is None
@@ -295,10 +298,8 @@ def test_restart_keeps_epochs_increasing_sigterm_exits_0_with_zero(tmp_path, pro
     try:
         w.join("va1")
         w.join("va2")
-        r = w.claim("va1")
-        h = w.request("va1", "handoff", r.epoch, successor="va2")
-        assert r.ok and h.ok and h.epoch > r.epoch
-        # a second bridge of the same robot is refused (state dir held, and its token is seen)
+        # A second bridge of the same robot is refused (state dir held, and its token is seen). First,
+        # as these take seconds under load: longer than a lease, which would expire before the commands.
         other = BridgeProcess(tmp_path, "--state-dir", str(tmp_path / "other"), connect=b1.endpoint,
                               wait_ready=False)
         procs.append(other)
@@ -307,13 +308,16 @@ def test_restart_keeps_epochs_increasing_sigterm_exits_0_with_zero(tmp_path, pro
         same_dir = BridgeProcess(tmp_path, "--state-dir", str(state), wait_ready=False)
         procs.append(same_dir)
         assert same_dir.proc.wait(timeout=20) == 1 and "another running bridge" in same_dir.stderr()
+        r = w.claim("va1")
+        h = w.request("va1", "handoff", r.epoch, successor="va2")
+        assert r.ok and h.ok and h.epoch > r.epoch
 
         # SIGTERM while the robot moves: exit 0, the last thing the world hears is a zero
         end = time.monotonic() + 0.4
         while time.monotonic() < end:
             w.command("va2", h.epoch, 0.3, 0.5)
             time.sleep(PERIOD_S)
-        assert w.wheels[-1][1].v > 0
+        assert w.wheels[-1][1].v > 0, b1.stderr()[-3000:]
         t0 = time.perf_counter()
         assert b1.terminate() == 0
         print(f"\nSIGTERM -> exit in {time.perf_counter() - t0:.3f} s")

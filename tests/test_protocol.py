@@ -641,9 +641,9 @@ BUILDERS = {
     keys.status: "odvs/va/{}/status",
     keys.alive_agent: "odvs/alive/va/{}",
     keys.alive_bridge: "odvs/alive/bridge/{}",
-    keys.lease_request: "odvs/robot/{}/lease/request",
+    keys.lease_requests: "odvs/robot/{}/lease/request/*",
     keys.lease: "odvs/robot/{}/lease/state",
-    keys.command: "odvs/robot/{}/cmd",
+    keys.commands: "odvs/robot/{}/cmd/*",
     keys.forwarded: "odvs/robot/{}/forwarded",
     keys.estop: "odvs/robot/{}/estop",
     keys.goal: "odvs/robot/{}/goal",
@@ -661,8 +661,35 @@ GOOD_IDS = ["a", "0", "x" * 64, "va-1", "VA_2", "-", "_", "cam-01_east"]
 def test_builders_cover_every_public_key_function():
     public = {n for n, f in vars(keys).items() if callable(f) and not n.startswith("_")
               and getattr(f, "__module__", "") == keys.__name__ and not isinstance(f, type)}
-    parsers = {"check_id", "agent_of_alive_key", "agent_of_key", "origin_of_policy_key", "pushed_origin"}
-    assert public - parsers == {f.__name__ for f in BUILDERS}
+    parsers = {"check_id", "agent_of_alive_key", "agent_of_key", "origin_of_policy_key", "pushed_origin",
+               "of_command_key", "of_lease_request_key"}
+    assert public - parsers == {f.__name__ for f in BUILDERS} | {f.__name__ for f in BUILDERS2}
+
+
+# (robot, agent) keys: the agent's id is in the key, so the ACL can bind it to its certificate
+BUILDERS2 = {keys.lease_request: ("odvs/robot/{}/lease/request/{}", keys.of_lease_request_key),
+             keys.command: ("odvs/robot/{}/cmd/{}", keys.of_command_key)}
+
+
+@pytest.mark.parametrize("builder", list(BUILDERS2), ids=lambda f: f.__name__)
+def test_robot_agent_keys_are_exact_refuse_bad_ids_in_either_place_and_parse_back(builder):
+    pattern, parse = BUILDERS2[builder]
+    for robot, agent in zip(GOOD_IDS, reversed(GOOD_IDS)):
+        key = builder(robot, agent)
+        assert key == pattern.format(robot, agent)
+        assert parse(key) == (robot, agent)
+    for bad in BAD_IDS:
+        with pytest.raises(keys.BadIdError, match="1-64 characters"):
+            builder(bad, "va1")
+        with pytest.raises(keys.BadIdError, match="1-64 characters"):
+            builder("r1", bad)
+    wildcard = pattern.format("r1", "*")
+    others = [wildcard, pattern.format("r1", "va1") + "/x", pattern.format("r1", ""), pattern.format("*", "va1"),
+              pattern.format("r1", "va1").replace("odvs/", "odvx/", 1), "odvs/robot/r1", "", 5]
+    for other in others:
+        assert parse(other) is None, other
+    assert keys.of_command_key(keys.lease_request("r1", "va1")) is None
+    assert keys.of_lease_request_key(keys.command("r1", "va1")) is None
 
 
 @pytest.mark.parametrize("builder", list(BUILDERS), ids=lambda f: f.__name__)
@@ -685,7 +712,10 @@ def test_property_builders_and_parsers_agree(ident):
     for builder, pattern in BUILDERS.items():
         key = builder(ident)
         assert key.split("/") == pattern.format(ident).split("/")
-        assert key.split("/").count(ident) >= 1 and "*" not in key and "$" not in key
+        assert key.split("/").count(ident) >= 1 and "$" not in key
+        assert "*" not in key or builder in (keys.commands, keys.lease_requests)  # the bridge's subscriptions
+    for builder, (pattern, parse) in BUILDERS2.items():
+        assert parse(builder(ident, "va1")) == (ident, "va1") and parse(builder("r1", ident)) == ("r1", ident)
     assert keys.agent_of_alive_key(keys.alive_agent(ident)) == ident
     for leaf in (keys.detection, keys.gates, keys.status):
         assert keys.agent_of_key(leaf(ident)) == ident

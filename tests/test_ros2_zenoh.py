@@ -321,7 +321,7 @@ ROBOT = "r1"
 
 def request(session, agent: str, op: str, epoch: int = 0) -> LeaseReply:
     body = encode(LeaseRequest(robot=ROBOT, agent=agent, op=op, epoch=epoch))
-    replies = list(session.get(keys.lease_request(ROBOT), payload=body, timeout=3.0))
+    replies = list(session.get(keys.lease_request(ROBOT, agent), payload=body, timeout=3.0))
     assert len(replies) == 1 and replies[0].ok is not None, replies
     return decode(LeaseReply, replies[0].ok.payload.to_bytes())
 
@@ -347,7 +347,7 @@ def test_the_bridge_stops_the_ros2_robot_when_its_holder_hangs_or_dies(router, r
             while time.monotonic() < end:  # drive at 20 Hz
                 seq += 1
                 now = time.time()
-                agent.put(keys.command(ROBOT), encode(Command(robot=ROBOT, agent="va1", epoch=reply.epoch, seq=seq,
+                agent.put(keys.command(ROBOT, "va1"), encode(Command(robot=ROBOT, agent="va1", epoch=reply.epoch, seq=seq,
                                                               v=0.3, w=0.5, t_wall=now, rx_wall=now)))
                 time.sleep(0.05)
             assert any(r.twist().v > 0.2 for r in robot.received), "the robot never moved"

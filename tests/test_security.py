@@ -253,7 +253,7 @@ def test_a_peer_without_a_site_certificate_gets_no_link_while_a_certified_one_do
     imp = tmp_path / S.NODES_DIR / "va1"
     got: list[bytes] = []
     with _tls_session(site_dir, "bridge-r1", listen=[ep]) as target:
-        sub = target.declare_subscriber("odvs/robot/r1/cmd", lambda s: got.append(s.payload.to_bytes()))
+        sub = target.declare_subscriber(keys.commands("r1"), lambda s: got.append(s.payload.to_bytes()))
         attempts = {
             "plain tcp": SessionConfig(connect=(f"tcp/127.0.0.1:{port}",)),
             "tls, no client certificate": SessionConfig(connect=(ep,), extra=(
@@ -265,7 +265,7 @@ def test_a_peer_without_a_site_certificate_gets_no_link_while_a_certified_one_do
         for what, sc in attempts.items():
             with open_session(sc) as s:
                 linked = wait_for_peers(s, 1, NO_LINK_WAIT_S)
-                s.put("odvs/robot/r1/cmd", what.encode())
+                s.put(keys.command("r1", "va1"), what.encode())
                 time.sleep(0.1)
             assert not linked, f"{what}: got a link to the mTLS peer"
         assert _peers(target) == 0 and got == []
@@ -273,7 +273,7 @@ def test_a_peer_without_a_site_certificate_gets_no_link_while_a_certified_one_do
         with _tls_session(site_dir, "va1", connect=[ep]) as ok:
             assert wait_for_peers(ok, 1, LINK_WAIT_S)
             time.sleep(SETTLE_S)
-            ok.put("odvs/robot/r1/cmd", b"va1")
+            ok.put(keys.command("r1", "va1"), b"va1")
             assert _wait(lambda: got == [b"va1"], ARRIVE_S), got
         sub.undeclare()
 
@@ -292,10 +292,11 @@ def test_a_server_certificate_must_name_the_address_dialled(site_dir, tmp_path):
 
 
 # ------------------------------------------------------------------- who may do what (denials)
-def test_only_agents_command_the_robot(mesh):
-    got = _deliveries(mesh, "bridge-r1", keys.command("r1"),
-                      [("rogue-viewer", keys.command("r1")), ("va1", keys.command("r1"))], {"va1"})
-    assert got == {"va1"}
+def test_only_agents_command_the_robot_each_on_its_own_key(mesh):
+    got = _deliveries(mesh, "bridge-r1", keys.commands("r1"),
+                      [("rogue-viewer", keys.command("r1", "va1")), ("rogue-va2", keys.command("r1", "va1")),
+                       ("rogue-viewer", keys.command("r1", "va2")), ("va1", keys.command("r1", "va1"))], {"va1"})
+    assert got == {"va1"}  # a viewer cannot command at all, and va2 cannot command as va1
 
 
 def test_only_the_operator_e_stops_and_sends_goals(mesh):
@@ -334,22 +335,23 @@ def test_an_agent_publishes_detections_only_under_its_own_id(mesh):
 def test_a_viewer_cannot_claim_a_lease_and_only_the_bridge_grants(mesh):
     def grant(query):
         with query:
-            query.reply(keys.lease_request("r1"), b"bridge-r1")
+            query.reply(query.key_expr, b"bridge-r1")
 
     def forged(query):
         with query:
-            query.reply(keys.lease_request("r1"), b"rogue-va2")
-    qs = [mesh["bridge-r1"].declare_queryable(keys.lease_request("r1"), grant),
-          mesh["rogue-va2"].declare_queryable(keys.lease_request("r1"), forged)]
+            query.reply(query.key_expr, b"rogue-va2")
+    qs = [mesh["bridge-r1"].declare_queryable(keys.lease_requests("r1"), grant),
+          mesh["rogue-va2"].declare_queryable(keys.lease_requests("r1"), forged)]
     try:
         time.sleep(SETTLE_S)
 
-        def ask(who):
+        def ask(who, as_agent="va1"):
             return sorted(r.ok.payload.to_bytes().decode() for r in
-                          mesh[who].get(keys.lease_request("r1"), target=zenoh.QueryTarget.ALL,
+                          mesh[who].get(keys.lease_request("r1", as_agent), target=zenoh.QueryTarget.ALL,
                                         consolidation=zenoh.ConsolidationMode.NONE, timeout=1.0) if r.ok is not None)
         # the bridge drops the viewer's query (the two rogues load no ACL: they do talk to each other)
         assert "bridge-r1" not in ask("rogue-viewer")
+        assert "bridge-r1" not in ask("rogue-va2")  # va2's certificate cannot ask in va1's name
         assert ask("va1") == ["bridge-r1"]  # an agent's claim is answered, by the bridge only
     finally:
         for q in qs:
@@ -410,10 +412,10 @@ def _put_arrives(site_dir, acl: dict, sender: str) -> bool:
     target_sc = SessionConfig(listen=(ep,), tls_dir=node_dir(site_dir, "bridge-r1"), acl="off",
                               extra=(("access_control", acl),))
     with open_session(target_sc) as target, _tls_session(site_dir, sender, connect=[ep], acl=False) as peer:
-        sub = target.declare_subscriber(keys.command("r1"), lambda s: got.append(s.payload.to_bytes()))
+        sub = target.declare_subscriber(keys.commands("r1"), lambda s: got.append(s.payload.to_bytes()))
         assert wait_for_peers(peer, 1, LINK_WAIT_S)
         time.sleep(SETTLE_S)
-        peer.put(keys.command("r1"), sender.encode())
+        peer.put(keys.command("r1", sender if sender.startswith("va") else "va1"), sender.encode())
         _wait(lambda: got, ARRIVE_S)
         sub.undeclare()
     return bool(got)
@@ -424,7 +426,7 @@ def test_an_acl_with_an_empty_subject_list_applies_none_of_its_rules(site_dir):
     ``default_permission``. Under "allow" a deny rule is then silently inert; under "deny" every
     allow rule is, and the site's own traffic is cut."""
     deny_viewer = {"id": "no-viewer-commands", "messages": ["put"], "flows": ["ingress"], "permission": "deny",
-                   "key_exprs": [keys.command("r1")]}
+                   "key_exprs": [keys.commands("r1")]}
     with_subject = {"enabled": True, "default_permission": "allow", "rules": [deny_viewer],
                     "subjects": [{"id": "viewers", "cert_common_names": ["viewer"]}],
                     "policies": [{"id": "p", "rules": ["no-viewer-commands"], "subjects": ["viewers"]}]}
@@ -451,11 +453,13 @@ def _expected_writers(site: S.Site) -> list[tuple[str, str, set[str]]]:
         ("detection", "put", keys.detection(a), {a}),
         ("gates", "put", keys.gates(a), {a}),
         ("status", "put", keys.status(a), {a}),
-        ("lease_request", "query", keys.lease_request(r), agents),
-        ("lease_request", "declare_queryable", keys.lease_request(r), bridge),
-        ("lease_request", "reply", keys.lease_request(r), bridge),
+        ("lease_request", "query", keys.lease_request(r, a), {a}),
+        ("lease_requests", "declare_queryable", keys.lease_requests(r), bridge),
+        ("lease_request", "reply", keys.lease_request(r, a), bridge),
         ("lease", "put", keys.lease(r), bridge),
-        ("command", "put", keys.command(r), agents),
+        ("command", "put", keys.command(r, a), {a}),
+        ("commands", "declare_subscriber", keys.commands(r), bridge | {n.name for n in site.nodes
+                                                                      if n.role in ("viewer", "operator")}),
         ("forwarded", "put", keys.forwarded(r), bridge),
         ("estop", "put", keys.estop(r), op),
         ("goal", "put", keys.goal(r), op),
@@ -477,7 +481,8 @@ def test_the_acl_names_the_writers_of_every_key_of_protocol_keys(site_dir):
     table = _expected_writers(site)
     builders = {name for name, f in inspect.getmembers(keys, inspect.isfunction)
                 if f.__module__ == keys.__name__ and name not in ("check_id", "agent_of_alive_key", "agent_of_key",
-                                                                  "origin_of_policy_key")}
+                                                                  "origin_of_policy_key", "of_command_key",
+                                                                  "of_lease_request_key") and not name.startswith("_")}
     constants = {name for name in dir(keys) if name.isupper() and isinstance(getattr(keys, name), str)
                  and getattr(keys, name).startswith(keys.ROOT + "/") and "*" not in getattr(keys, name)}
     assert builders | constants <= {row[0] for row in table}, "a key of protocol/keys.py has no ACL expectation"
@@ -487,8 +492,8 @@ def test_the_acl_names_the_writers_of_every_key_of_protocol_keys(site_dir):
         assert allowed == writers, f"{what}: {message} on {key}: allowed {sorted(allowed)}, expected {sorted(writers)}"
     # and every message type from a CN the site does not know is denied everywhere (default deny)
     for message in S.ACL_MESSAGES:
-        assert S.acl_decision(acl, "stranger", message, "odvs/robot/r1/cmd") == "deny"
-        assert S.acl_decision(acl, "stranger", message, "odvs/robot/r1/cmd", flow="egress") == "allow"
+        assert S.acl_decision(acl, "stranger", message, keys.command("r1", "va1")) == "deny"
+        assert S.acl_decision(acl, "stranger", message, keys.command("r1", "va1"), flow="egress") == "allow"
 
 
 # ------------------------------------------------------------------------------ the whole system
@@ -547,9 +552,9 @@ def test_the_system_runs_on_mtls_with_the_acl_and_only_agents_can_inject_command
         assert site.wait(lambda o: math.hypot(o.truth[-1].x - start.x, o.truth[-1].y - start.y) > 0.02, 20,
                          "the robot moving")
 
-        def inject(cert: str, seq0: int) -> int:
-            """Commands under the holder's id and epoch from a rogue with ``cert`` (no ACL of its own);
-            returns how many of them the bridge accepted."""
+        def inject(cert: str, seq0: int, on_own_key: bool = False) -> int:
+            """Commands under the holder's id and epoch from a rogue with ``cert`` (no ACL of its own),
+            on the holder's command key (or on ``cert``'s own); how many the bridge accepted."""
             with _tls_session(site_dir, cert, connect=[f"tls/127.0.0.1:{site.port}"], acl=False) as rogue:
                 assert wait_for_peers(rogue, 1, LINK_WAIT_S)
                 time.sleep(0.3)  # gossip links it to the bridge too
@@ -558,17 +563,19 @@ def test_the_system_runs_on_mtls_with_the_acl_and_only_agents_can_inject_command
                         ls = site.obs.leases[-1][1]
                     cmd = m.Command(robot="r1", agent=ls.holder or holder, epoch=max(ls.epoch, 1), seq=seq0 + k,
                                     v=0.0, w=0.0, t_wall=time.time(), rx_wall=time.time())
-                    rogue.put(keys.command("r1"), m.encode(cmd))
+                    rogue.put(keys.command("r1", cert if on_own_key else cmd.agent), m.encode(cmd))
                     time.sleep(0.05)
                 time.sleep(0.5)
             with site.obs.lock:
                 return sum(1 for f in site.obs.forwarded if seq0 <= f.seq < seq0 + 10)
+        other = "va2" if holder == "va1" else "va1"
         assert inject("viewer", INJECT_SEQ) == 0  # a viewer certificate: dropped by the bridge's ACL
-        # the limit of a key-based ACL: an agent certificate may command, whatever agent id it claims
-        # (docs/security.md, "What is not covered")
-        accepted_from_agent_cert = inject("va2" if holder == "va1" else "va1", 2 * INJECT_SEQ)
-        print(f"injected commands accepted: viewer cert 0/10, other agent's cert {accepted_from_agent_cert}/10")
-        assert accepted_from_agent_cert > 0
+        # another agent's certificate on the holder's key: dropped by the ACL (the key names the agent)
+        assert inject(other, 2 * INJECT_SEQ) == 0
+        # ... and on its own key, in the holder's name: dropped by the bridge (key and payload differ)
+        assert inject(other, 3 * INJECT_SEQ, on_own_key=True) == 0
+        print("injected commands accepted: viewer cert 0/10, other agent's cert on the holder's key 0/10, "
+              "on its own key in the holder's name 0/10")
         with site.obs.lock:
             assert site.obs.bad == 0
 
@@ -610,11 +617,11 @@ def test_bench_link_setup_and_latency_of_tcp_mtls_and_mtls_with_acl(site_dir):
         lat: list[float] = []
         with open_session(srv) as s, open_session(cli) as c:
             assert wait_for_peers(c, 1, LINK_WAIT_S)
-            sub = s.declare_subscriber(keys.command("r1"), lambda x: lat.append(
+            sub = s.declare_subscriber(keys.commands("r1"), lambda x: lat.append(
                 time.perf_counter() - float(x.payload.to_bytes()[:24].decode())))
             time.sleep(SETTLE_S)
             for _ in range(cfg.messages):
-                c.put(keys.command("r1"), f"{time.perf_counter():<24.9f}".encode().ljust(cfg.payload, b" "))
+                c.put(keys.command("r1", "va1"), f"{time.perf_counter():<24.9f}".encode().ljust(cfg.payload, b" "))
                 time.sleep(cfg.gap_s)
             _wait(lambda: len(lat) >= cfg.messages, ARRIVE_S)
             sub.undeclare()

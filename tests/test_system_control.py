@@ -91,7 +91,7 @@ def test_a_frozen_holder_is_fenced_and_after_resuming_sends_nothing_accepted(tmp
             # what the frozen agent would send if it woke up believing it still drove
             stale = m.Command(robot="r1", agent=frozen, epoch=old_epoch, seq=10**6, v=0.5, w=0.0,
                               t_wall=time.time(), rx_wall=time.time())
-            site.session.put(keys.command("r1"), m.encode(stale), congestion_control=zenoh.CongestionControl.BLOCK)
+            site.session.put(keys.command("r1", frozen), m.encode(stale), congestion_control=zenoh.CongestionControl.BLOCK)
             assert site.wait(lambda o: o.leases[-1][1].fenced > fenced_before, 5, "the stale command counted")
         finally:
             site.signal(f"agent-{frozen}", signal.SIGCONT)

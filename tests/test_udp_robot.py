@@ -178,6 +178,8 @@ def test_replayed_and_older_datagrams_are_dropped_and_counted(emu, raw):
     d = UdpDriver(*emu.address)
     try:
         drive(d, 0.2, 0.0, 0.15)
+        while d.seq < 8:  # (a loaded machine sends fewer in 0.15 s) enough history for the replays below
+            drive(d, 0.2, 0.0, 0.02)
         last = d.seq
         for seq in (last, last - 1, last - 5, 2):  # a duplicate and replays, reversing the robot
             raw.sendto(cmd(seq, vx=-0.5), emu.address)
