@@ -48,11 +48,14 @@ bench: venv
 	$(PY) -m bench.learning_throughput
 
 # Every fault, crash and hostile-input scenario of docs/reliability.md, with their measured figures
-# printed (-s); so far the ones on loopback (~3 minutes). They also run in `make test`.
-reliability: venv
+# printed (-s; ~6 minutes). They also run in `make test`. The network-fault tests need root.
+# The long runs behind some rows are scripts, listed in docs/reliability.md (bench.netfault, bench.load,
+# bench.soak).
+reliability: venv sysdeps
 	$(PY) -m pytest -q -s tests/test_system_control.py tests/test_bridge_process.py tests/test_udp_robot.py \
 	    tests/test_ros2_zenoh.py tests/test_save_crash.py tests/test_fuzz_decoders.py tests/test_fuzz_configs.py \
-	    tests/test_system_agents.py
+	    tests/test_system_agents.py tests/test_netns_faults.py tests/test_hostile_peer.py tests/test_security.py \
+	    tests/test_signed_push.py tests/test_load_smoke.py
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

@@ -28,7 +28,13 @@ class SessionConfig:
     connect: tuple[str, ...] = ()  # seeds; gossip links every peer once one link exists
     multicast: bool = False  # multicast scouting: off unless a LAN wants it
     multicast_interface: str = "auto"
-    lease_ms: int = 0  # transport/link/tx/lease (0: Zenoh's default 10 s); hang detection time
+    # transport/link/tx/lease: a hung or cut-off peer (no FIN: SIGSTOP, power cut, WLAN drop) is
+    # noticed after this long (0: Zenoh's default, 10 s). 1000 ms measured in network namespaces
+    # (docs/network-faults.md): detection 0.95-1.15 s; under 10 % loss + 100 ms round trip about one
+    # spurious drop per 2 minutes (500 ms: 6-15; 2000 ms: none). The robot never waits for it:
+    # the bridge's own lease and watchdog stop it first.
+    lease_ms: int = 1000
+    keep_alive: int = 4  # transport/link/tx/keep_alive: keep-alives sent per lease period
     extra: tuple[tuple[str, Any], ...] = field(default=())  # further (key, value) json5 inserts
     # mutual TLS and access control (docs/security.md); all empty: plain TCP, no ACL
     tls_dir: str = ""  # a node directory of odvs-site: ca.pem, cert.pem, key.pem (and acl.json5)
@@ -50,6 +56,8 @@ class SessionConfig:
             raise ValueError("zenoh.connect: a client needs at least one router endpoint")
         if isinstance(self.lease_ms, bool) or not isinstance(self.lease_ms, int) or self.lease_ms < 0:
             raise ValueError(f"zenoh.lease_ms: expected an int >= 0, got {self.lease_ms!r}")
+        if isinstance(self.keep_alive, bool) or not isinstance(self.keep_alive, int) or not 1 <= self.keep_alive <= 100:
+            raise ValueError(f"zenoh.keep_alive: expected an int from 1 to 100, got {self.keep_alive!r}")
         for name in ("tls_dir", "tls_ca", "tls_cert", "tls_key", "acl"):
             if not isinstance(getattr(self, name), str):
                 raise ValueError(f"zenoh.{name}: expected a path string, got {getattr(self, name)!r}")
@@ -145,7 +153,7 @@ def zenoh_config(sc: SessionConfig):
     conf.insert_json5("scouting/delay", "0")
     if sc.lease_ms:
         conf.insert_json5("transport/link/tx/lease", str(sc.lease_ms))
-        conf.insert_json5("transport/link/tx/keep_alive", "4")
+        conf.insert_json5("transport/link/tx/keep_alive", str(sc.keep_alive))
     files = sc.tls_files()
     if files is not None:
         from .security import load_acl, tls_config

@@ -48,7 +48,8 @@ def _session_config(args, zenoh_section: dict | None = None):
         sc = SessionConfig(mode=z.get("mode", "peer"), listen=tuple(z.get("listen", ())),
                            connect=tuple(z.get("connect", ())), multicast=bool(z.get("multicast", False)),
                            multicast_interface=z.get("multicast_interface", "auto"),
-                           lease_ms=z.get("lease_ms", 0), **{k: z[k] for k in TLS_FIELDS if k in z})
+                           lease_ms=z.get("lease_ms", SessionConfig.lease_ms),
+                           keep_alive=z.get("keep_alive", SessionConfig.keep_alive), **{k: z[k] for k in TLS_FIELDS if k in z})
         check_security_files(sc)
         return sc
     except ValueError as exc:

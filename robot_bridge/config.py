@@ -21,7 +21,7 @@ TOML layout (every key optional; an unknown table or key is refused by name)::
     listen = ["tcp/127.0.0.1:7447"]
     connect = []
     multicast = false
-    lease_ms = 0
+    lease_ms = 1000                   # Zenoh link lease: hang detection (docs/network-faults.md)
     tls_dir = "site/nodes/bridge-r1"   # optional: mutual TLS + the site ACL (docs/security.md)
 """
 from __future__ import annotations
@@ -142,7 +142,7 @@ class BridgeConfig:
 
 
 _BRIDGE_KEYS = {f.name for f in dataclasses.fields(BridgeConfig)}
-_ZENOH_KEYS = {"mode", "listen", "connect", "multicast", "multicast_interface", "lease_ms",
+_ZENOH_KEYS = {"mode", "listen", "connect", "multicast", "multicast_interface", "lease_ms", "keep_alive",
                "tls_dir", "tls_ca", "tls_cert", "tls_key", "acl"}  # the last five: docs/security.md
 
 

@@ -22,6 +22,9 @@ Faults, each undone by ``heal`` / ``clear``:
   endpoints in configuration. Only connections opened after ``delay`` are redirected (NAT acts
   on a connection's first packet), so impair a host before starting its processes.
 
+``NetSite`` is ``simworld.operator.Site`` on such a Net: the world, the bridge and the agents each
+in their own host, observed from the switch side.
+
 Every name starts with ``NetConfig.prefix`` (``odvs-nf``) and a per-``Net`` suffix; ``down`` deletes
 all of it and is safe to call twice or after a half-made ``up``. ``unavailable()`` says why this
 cannot run here (not root, no ``ip`` or ``nft``), for ``pytest.skip``.
@@ -35,6 +38,9 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from protocol.session import SessionConfig, open_session
+from simworld.operator import Site
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -107,6 +113,7 @@ class Net:
             raise ValueError(f"suffix: 1-10 letters or digits, got {suffix!r}")
         self.cfg = cfg
         self.suffix = suffix
+        self._own_workdir = workdir is None  # deleted again in down()
         self.workdir = Path(workdir) if workdir else Path("/tmp") / f"{cfg.prefix}{suffix}"
         base = f"{cfg.net16}.{cfg.subnet}"
         self.switch = f"{cfg.prefix}{suffix}-sw"
@@ -129,6 +136,14 @@ class Net:
     def _ip(self, *args: str) -> None:
         self._run(["ip", *args])
 
+    def _add_ns(self, ns: str) -> None:
+        """A new namespace without IPv6: only the test's own IPv4 traffic crosses its links (no
+        link-local neighbour and multicast-listener chatter in the loss counters)."""
+        self._ip("netns", "add", ns)
+        self._made.append(ns)
+        for scope in ("all", "default"):
+            self._run(["ip", "netns", "exec", ns, "sysctl", "-qw", f"net.ipv6.conf.{scope}.disable_ipv6=1"])
+
     def nft(self, host: str, script: str) -> None:
         """Load an nftables script (``nft -f -``) in the host's namespace."""
         self._run(["ip", "netns", "exec", self.ns(host), "nft", "-f", "-"], input=script)
@@ -137,13 +152,11 @@ class Net:
     def up(self) -> "Net":
         self.workdir.mkdir(parents=True, exist_ok=True)
         try:
-            self._ip("netns", "add", self.switch)
-            self._made.append(self.switch)
+            self._add_ns(self.switch)
             self._ip("-n", self.switch, "link", "add", "br0", "type", "bridge")
             self._ip("-n", self.switch, "link", "set", "br0", "up")
             for h in self.hosts.values():
-                self._ip("netns", "add", h.ns)
-                self._made.append(h.ns)
+                self._add_ns(h.ns)
                 self._ip("link", "add", "name", "eth0", "netns", h.ns, "type", "veth", "peer", "name", h.port,
                          "netns", self.switch)
                 self._ip("-n", h.ns, "link", "set", "lo", "up")
@@ -172,6 +185,8 @@ class Net:
         for ns in reversed(self._made):
             self._run(["ip", "netns", "del", ns], check=False)
         self._made = []
+        if self._own_workdir:
+            shutil.rmtree(self.workdir, ignore_errors=True)
 
     def __enter__(self) -> "Net":
         return self.up()
@@ -222,9 +237,16 @@ class Net:
         self._ip("-n", self.ns(host), "link", "set", "eth0", "up")
         self._host(host).faults.discard("cut")
 
-    def loss(self, host: str, percent: float, direction: str = "both") -> None:
+    def _exempt(self, exempt: tuple[str, ...], field_: str) -> str:
+        """An nftables match that leaves traffic with these hosts alone (empty when none)."""
+        if not exempt:
+            return ""
+        return f"ip {field_} != {{ {', '.join(self.addr(h) for h in exempt)} }} "
+
+    def loss(self, host: str, percent: float, direction: str = "both", exempt: tuple[str, ...] = ()) -> None:
         """Drop ``percent`` % of the packets leaving (``out``), entering (``in``) or both, on
-        ``eth0``, at random (nftables ``numgen random``; resolution 0.1 %)."""
+        ``eth0``, at random (nftables ``numgen random``; resolution 0.1 %). Packets to or from the
+        ``exempt`` hosts are never dropped."""
         if not 0 <= percent <= 100:
             raise ValueError(f"loss: percent in [0, 100], got {percent!r}")
         if direction not in ("in", "out", "both"):
@@ -234,10 +256,12 @@ class Net:
         rules = []
         if direction in ("out", "both"):
             rules.append(f"chain out {{ type filter hook output priority 0; "
-                         f"oifname \"eth0\" numgen random mod 1000 < {per_mille} counter drop; }}")
+                         f"oifname \"eth0\" {self._exempt(exempt, 'daddr')}"
+                         f"numgen random mod 1000 < {per_mille} counter drop; }}")
         if direction in ("in", "both"):
             rules.append(f"chain in {{ type filter hook input priority 0; "
-                         f"iifname \"eth0\" numgen random mod 1000 < {per_mille} counter drop; }}")
+                         f"iifname \"eth0\" {self._exempt(exempt, 'saddr')}"
+                         f"numgen random mod 1000 < {per_mille} counter drop; }}")
         self._clear_table(host, "inet", t)
         self.nft(host, f"table inet {t} {{\n" + "\n".join(rules) + "\n}\n")
         h.faults.add("loss")
@@ -248,9 +272,10 @@ class Net:
                       check=False)
         return sum(int(w.split()[0]) for w in r.stdout.split("packets ")[1:]) if r.returncode == 0 else 0
 
-    def delay(self, host: str, delay_ms: float, jitter_ms: float = 0.0) -> None:
+    def delay(self, host: str, delay_ms: float, jitter_ms: float = 0.0, exempt: tuple[str, ...] = ()) -> None:
         """Put every TCP connection to or from ``host`` through a relay that adds ``delay_ms``
-        (+- ``jitter_ms``) in each direction (see the module docstring)."""
+        (+- ``jitter_ms``) in each direction (see the module docstring); connections with the
+        ``exempt`` hosts stay direct."""
         h, c = self._host(host), self.cfg
         self._stop_relay(h)
         h.relay_log = self.workdir / f"relay-{host}.log"
@@ -269,9 +294,9 @@ class Net:
         self._clear_table(host, "ip", c.delay_table)
         self.nft(host, f"""table ip {c.delay_table} {{
   chain out {{ type nat hook output priority -100;
-    meta mark != {c.relay_mark} ip daddr {net} ip daddr != {h.addr} tcp dport != {c.relay_port} redirect to :{c.relay_port}; }}
+    meta mark != {c.relay_mark} ip daddr {net} ip daddr != {h.addr} {self._exempt(exempt, "daddr")}tcp dport != {c.relay_port} redirect to :{c.relay_port}; }}
   chain pre {{ type nat hook prerouting priority -100;
-    iifname "eth0" ip daddr {h.addr} tcp dport != {c.relay_port} redirect to :{c.relay_port}; }}
+    iifname "eth0" ip daddr {h.addr} {self._exempt(exempt, "saddr")}tcp dport != {c.relay_port} redirect to :{c.relay_port}; }}
 }}
 """)
         h.faults.add("delay")
@@ -317,7 +342,7 @@ def leftovers(prefix: str = NetConfig.prefix) -> list[str]:
     return [line.split()[0] for line in r.stdout.splitlines() if line.startswith(prefix)]
 
 
-class NetSite:
+class NetSite(Site):
     """``simworld.operator.Site`` with each process in its own host of a ``Net``.
 
     The site's own session (the observer, which every process seeds from) listens on the Net's
@@ -326,39 +351,31 @@ class NetSite:
     to a host of the Net. Everything else (observation, waiting, stopping by PID) is Site's.
     """
 
-    def __new__(cls, *args, **kwargs):  # subclass Site lazily: importing this module needs no zenoh
-        from simworld.operator import Site
+    def __init__(self, workdir, net: Net, hosts: dict[str, str], lease_ms: int, zenoh_port: int = 7447,
+                 **site_kw) -> None:
+        if net.observer_addr is None:
+            raise ValueError("NetSite needs a Net with an observer address")
+        super().__init__(workdir, **site_kw)
+        self.net, self.hosts, self.lease_ms, self.zenoh_port = net, dict(hosts), int(lease_ms), zenoh_port
 
-        class _NetSite(Site):
-            def __init__(self, workdir, net: Net, hosts: dict[str, str], lease_ms: int, zenoh_port: int = 7447,
-                         **site_kw) -> None:
-                if net.observer_addr is None:
-                    raise ValueError("NetSite needs a Net with an observer address")
-                super().__init__(workdir, **site_kw)
-                self.net, self.hosts, self.lease_ms, self.zenoh_port = net, dict(hosts), int(lease_ms), zenoh_port
+    def __enter__(self) -> "NetSite":
+        self.session = open_session(SessionConfig(listen=(f"tcp/{self.net.observer_addr}:{self.port}",),
+                                                  lease_ms=self.lease_ms))
+        self._subscribe()
+        return self
 
-            def __enter__(self):
-                from protocol.session import SessionConfig, open_session
+    def zenoh_args(self) -> list[str]:
+        return []  # per host, in spawn
 
-                self.session = open_session(SessionConfig(listen=(f"tcp/{self.net.observer_addr}:{self.port}",),
-                                                          lease_ms=self.lease_ms))
-                self._subscribe()
-                return self
+    def endpoint(self, name: str) -> str:
+        return f"tcp/{self.net.addr(self.hosts[name])}:{self.zenoh_port}"
 
-            def zenoh_args(self) -> list[str]:
-                return []  # per host, in spawn
-
-            def endpoint(self, name: str) -> str:
-                return f"tcp/{self.net.addr(self.hosts[name])}:{self.zenoh_port}"
-
-            def spawn(self, name: str, argv: list[str]):
-                if name not in self.hosts:
-                    raise ValueError(f"NetSite: no host for process {name!r}; hosts: {sorted(self.hosts)}")
-                argv = [*argv, "--listen", self.endpoint(name), "--connect",
-                        f"tcp/{self.net.observer_addr}:{self.port}", "--lease-ms", str(self.lease_ms)]
-                p = self.net.python(self.hosts[name], ["-m", *argv], self.workdir / "logs" / f"{name}.log")
-                self.procs[name] = p
-                self.started_wall[name] = time.time()
-                return p
-
-        return _NetSite(*args, **kwargs)
+    def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+        if name not in self.hosts:
+            raise ValueError(f"NetSite: no host for process {name!r}; hosts: {sorted(self.hosts)}")
+        argv = [*argv, "--listen", self.endpoint(name), "--connect", f"tcp/{self.net.observer_addr}:{self.port}",
+                "--lease-ms", str(self.lease_ms)]
+        p = self.net.python(self.hosts[name], ["-m", *argv], self.workdir / "logs" / f"{name}.log")
+        self.procs[name] = p
+        self.started_wall[name] = time.time()
+        return p

@@ -803,7 +803,7 @@ def test_check_id_names_the_kind_and_bounds_the_message():
 # --- session ------------------------------------------------------------------------------------------
 def test_session_config_defaults_and_normalisation():
     sc = session.SessionConfig()
-    assert (sc.mode, sc.listen, sc.connect, sc.multicast, sc.lease_ms) == ("peer", (), (), False, 0)
+    assert (sc.mode, sc.listen, sc.connect, sc.multicast, sc.lease_ms, sc.keep_alive) == ("peer", (), (), False, 1000, 4)
     sc = session.SessionConfig(listen=["tcp/127.0.0.1:7447"], connect=["tcp/127.0.0.1:7448"])
     assert sc.listen == ("tcp/127.0.0.1:7447",) and sc.connect == ("tcp/127.0.0.1:7448",)
     assert session.SessionConfig(mode="client", connect=("tcp/127.0.0.1:7447",)).mode == "client"
@@ -822,6 +822,8 @@ def test_session_config_defaults_and_normalisation():
     ({"lease_ms": -1}, "zenoh.lease_ms"),
     ({"lease_ms": 1.5}, "zenoh.lease_ms"),
     ({"lease_ms": "500"}, "zenoh.lease_ms"),
+    ({"keep_alive": 0}, "zenoh.keep_alive"),
+    ({"keep_alive": True}, "zenoh.keep_alive"),
 ])
 def test_session_config_errors_name_the_key(kwargs, key):
     with pytest.raises(ValueError, match=re.escape(key)):
@@ -837,6 +839,7 @@ def test_zenoh_config_is_never_bare():
     assert conf.get_json("scouting/multicast/enabled") == "false"
     assert conf.get_json("scouting/delay") == "0"
     assert conf.get_json("transport/link/tx/lease") == "500"
+    assert conf.get_json("transport/link/tx/keep_alive") == "4"
 
 
 class _FakeTime:

@@ -531,7 +531,7 @@ INJECT_SEQ = 10**12  # far above any real sequence number: an injected command i
 
 
 @pytest.mark.slow
-def test_the_system_runs_on_mtls_with_the_acl_and_only_agents_can_inject_commands(site_dir, tmp_path):
+def test_the_system_runs_on_mtls_with_the_acl_and_only_the_holder_commands(site_dir, tmp_path):
     with TlsSite.make(tmp_path, site_dir, time_scale=SYSTEM_SCALE) as site:
         site.start_world(SYSTEM_WORLD)
         site.start_bridge()

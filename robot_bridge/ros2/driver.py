@@ -472,12 +472,14 @@ class Ros2Driver:
         return out
 
 
-def open_robot_session(connect: Sequence[str], lease_ms: int = 0):
+def open_robot_session(connect: Sequence[str], lease_ms: int | None = None):
     """A client-mode Zenoh session to the robot's router (what rmw_zenoh robots need); raises
-    ``RuntimeError`` naming the endpoints when the router cannot be reached."""
+    ``RuntimeError`` naming the endpoints when the router cannot be reached. ``lease_ms``: the
+    link lease (default ``SessionConfig``'s, 1 s: a robot gone from the WLAN is noticed then)."""
     from protocol.session import SessionConfig, open_session
 
-    return open_session(SessionConfig(mode="client", connect=tuple(connect), lease_ms=lease_ms))
+    lease = SessionConfig.lease_ms if lease_ms is None else lease_ms
+    return open_session(SessionConfig(mode="client", connect=tuple(connect), lease_ms=lease))
 
 
 def make_ros2_driver(session, cfg: Ros2Config) -> Ros2Driver:
