@@ -471,10 +471,14 @@ def test_cli_tools_reach_the_agents_behind_the_seed(tmp_path):
     origin = keys.pushed_origin(pushed.policy_id)
     agents = ("va1", "va2")
     problems: list[str] = []
+    # The agents are held (SIGSTOP) while a tool starts, which can take longer than the default 1 s
+    # Zenoh link lease on a loaded machine: their peers would then rightly drop them as hung. A lease
+    # of 10 s keeps this test about the order of links, not about hang detection.
+    patient = ["--no-practice", "--lease-ms", "10000"]
     with Site(tmp_path, time_scale=SCALE) as site:
-        site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
+        site.start_agent("va1", policy=POLICY, extra=patient)
         s1 = wait_status(site, "va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
-        site.start_agent("va2", extra=["--no-practice"], seed=2)
+        site.start_agent("va2", extra=patient, seed=2)
         s2 = wait_status(site, "va2", lambda s: s.policy_origin == "va1" and s.peers == 1, START_S, "va2 adopted")
         wait_served(site, lambda r: len(r.get("va1", [])) == 2 and len(r.get("va2", [])) == 2, 10.0,
                     "both records on both replicas")
