@@ -1,7 +1,7 @@
 """Load: many Vision Agents and several robots on this machine, with what each process costs.
 
 Run:  python -m bench.load [--agents 16] [--robots 2] [--time-scale 1.0] [--duration 120] [--fps 10]
-                           [--out docs/bench/load_16x2.json] [--json]
+                           [--split-world] [--out docs/bench/load_16x2.json] [--json]
 
 It starts, each as its own process in Zenoh peer mode on 127.0.0.1 (``simworld.operator.Site``):
 the simulated world (``simworld/worlds/dvs16.toml``, or the part of it that ``--agents`` and
@@ -13,6 +13,10 @@ policy and every robot has a lease holder, the measured phase runs ``--duration`
 the operator keeps one goal per robot at a time, in the view of the agent that holds the robot
 (or, when the agents have found the gate between them, with ``neighbour_goal_fraction`` in a
 neighbour's view, so that it needs a hand-over), and cancels a goal after ``goal_timeout_s``.
+
+``--split-world`` runs one world process per robot's group instead of one for all (the groups'
+views never overlap, so nothing one world simulates is seen by the other's cameras): the world is
+what limits the scale on 2 cores (docs/load.md), and it renders on one core.
 
 Measured over the measured phase only, from the processes and the traffic:
 
@@ -83,6 +87,8 @@ class LoadConfig:
     goal_min_px: float = 60.0  # goal pixels lie this far from the image centre ...
     goal_max_px: float = 180.0  # ... and at most this far (inner zones, where a policy succeeds)
     neighbour_goal_fraction: float = 0.5  # share of goals in a neighbour's view (when its gate is known)
+    split_world: bool = False  # one world process per robot's group (their views never overlap)
+    keep_up_fraction: float = 0.99  # the system keeps up when every agent handles this share of its frames
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -100,6 +106,8 @@ class LoadConfig:
         if not (0 <= self.goal_pause_sim_s and 0 <= self.goal_min_px < self.goal_max_px):
             raise ValueError(f"load.goal_pause_sim_s must be >= 0 and 0 <= goal_min_px < goal_max_px, got "
                              f"{self.goal_pause_sim_s!r}, {self.goal_min_px!r}, {self.goal_max_px!r}")
+        if not 0 < self.keep_up_fraction <= 1:
+            raise ValueError(f"load.keep_up_fraction: must be in (0, 1], got {self.keep_up_fraction!r}")
         if not 0 <= self.neighbour_goal_fraction <= 1:
             raise ValueError(f"load.neighbour_goal_fraction: must be in [0, 1], got {self.neighbour_goal_fraction!r}")
         for key in ("world", "policy", "agent_config", "bridge_config"):
@@ -193,6 +201,15 @@ def proc_cpu_s(pid: int) -> float | None:
         return None
 
 
+def machine_busy_s() -> float | None:
+    """CPU seconds the whole machine has been busy (all cores; /proc/stat minus idle and iowait)."""
+    try:
+        fields = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+        return (sum(fields[:8]) - fields[3] - fields[4]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def proc_rss_mb(pid: int) -> float | None:
     """Resident set size (VmRSS) of a live process in MB, None when it is gone."""
     try:
@@ -259,14 +276,23 @@ class LoadRun:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         for old in ("state", "logs"):  # a run starts fresh: every agent from the policy file
             shutil.rmtree(self.out_dir / old, ignore_errors=True)
-        world_file = self.out_dir / "world.toml"
-        world_file.write_text(world_toml(self.world, self.cfg.fps))
+        world_files = {}
+        if self.cfg.split_world:  # the groups share no floor that a camera sees: one world each
+            for r in self.robot_ids:
+                part = WorldConfig(cameras=tuple(c for c in self.world.cameras if self.owner[c.id] == r),
+                                   robots=(self.world.robot(r),), physics_hz=self.world.physics_hz,
+                                   seed=self.world.seed, tripod_radius_m=self.world.tripod_radius_m)
+                world_files[f"world-{r}"] = self.out_dir / f"world-{r}.toml"
+                world_files[f"world-{r}"].write_text(world_toml(part, self.cfg.fps))
+        else:
+            world_files["world"] = self.out_dir / "world.toml"
+            world_files["world"].write_text(world_toml(self.world, self.cfg.fps))
         c = self.cfg
         self.site = Site(self.out_dir, robot=self.robot_ids[0], time_scale=c.time_scale, robots=tuple(self.robot_ids),
                          watch_detections=False)
         self.site.__enter__()
         try:
-            self._start(world_file)
+            self._start(world_files)
         except BaseException:
             self.close()
             raise
@@ -282,9 +308,10 @@ class LoadRun:
         self.pids = {n: p.pid for n, p in self.site.procs.items()}
         self.stopped = {n: p.poll() is not None for n, p in self.site.procs.items()}
 
-    def _start(self, world_file: Path) -> None:
+    def _start(self, world_files: dict[str, Path]) -> None:
         c, site = self.cfg, self.site
-        site.start_world(world_file)
+        for name, path in world_files.items():
+            site.start_world(path, name=name)
         for r in self.robot_ids:
             site.start_bridge(robot=r, config=c.bridge_config)
         up = [keys.ALIVE_SIM, *(keys.alive_bridge(r) for r in self.robot_ids)]
@@ -360,7 +387,7 @@ class LoadRun:
         """CPU seconds and RSS of every process now (and of this operator process)."""
         procs = {n: {"cpu_s": proc_cpu_s(p.pid), "rss_mb": proc_rss_mb(p.pid)} for n, p in self.site.procs.items()}
         procs["operator"] = {"cpu_s": proc_cpu_s(os.getpid()), "rss_mb": proc_rss_mb(os.getpid())}
-        s = {"wall": time.time(), "procs": procs}
+        s = {"wall": time.time(), "procs": procs, "machine_busy_s": machine_busy_s()}
         self.samples.append(s)
         return s
 
@@ -445,10 +472,17 @@ class LoadRun:
 
     # --- the figures ------------------------------------------------------------------------------
     def world_late(self) -> dict | None:
-        """The world's own frame counts at exit (its last log line), None when it did not print them."""
-        log = self.out_dir / "logs" / "world.log"
-        found = _WORLD_EXIT.findall(log.read_text(errors="replace")) if log.exists() else []
-        return {"frames": int(found[-1][0]), "late": int(found[-1][1])} if found else None
+        """The worlds' own frame counts at exit (their last log lines, summed), None when one did not
+        print them."""
+        total = {"frames": 0, "late": 0}
+        for name in (n for n in self.site.procs if n == "world" or n.startswith("world-")):
+            log = self.out_dir / "logs" / f"{name}.log"
+            found = _WORLD_EXIT.findall(log.read_text(errors="replace")) if log.exists() else []
+            if not found:
+                return None
+            total["frames"] += int(found[-1][0])
+            total["late"] += int(found[-1][1])
+        return total
 
     def result(self) -> dict:
         c = self.cfg
@@ -477,12 +511,13 @@ class LoadRun:
                          "episodes": f1.episodes if f1 else None, "mode": f1.mode if f1 else None}
         robots = {}
         for r in self.robot_ids:
-            res = self.goals[r].results
+            g = self.goals[r]
+            res = g.results + ([{**g.current, "state": "open"}] if g.current is not None else [])
             states = Counter(x["state"] for x in res)
             fwd = self.forwarded.get(r, [])
             robots[r] = {"goals": {"sent": len(res), "reached": states.get("reached", 0),
                                    "failed": states.get("failed", 0) + states.get("unreachable", 0),
-                                   "timeout": states.get("timeout", 0),
+                                   "timeout": states.get("timeout", 0), "open_at_end": states.get("open", 0),
                                    "reached_sim_s_median": _r(percentile([x["sim_s"] for x in res
                                                                           if x["state"] == "reached"], 50)),
                                    "list": res},
@@ -493,6 +528,10 @@ class LoadRun:
                          "longest_suspect_lease_s": round(self.suspect_max_s.get(r, 0.0), 3),
                          "longest_lease_state_silence_s": round(self.lease_silence_max_s.get(r, 0.0), 3)}
         all_lat = [x for a in agents for x in self.latency_ms.get(a, [])]
+        busy = None
+        if first.get("machine_busy_s") is not None and last.get("machine_busy_s") is not None and span > 0:
+            busy = (last["machine_busy_s"] - first["machine_busy_s"]) / span
+        ours = sum(p["cpu_pct_of_core"] or 0 for p in procs.values()) / 100.0
         frames = [v["frames"] for v in agents.values() if v["frames"]]
         exp = sum(f["expected"] for f in frames)
         return {
@@ -508,6 +547,10 @@ class LoadRun:
                 "frames_handled": sum(f["handled"] for f in frames),
                 "frames_never_arrived": sum(f["never_arrived"] for f in frames),
                 "handled_fraction": round(sum(f["handled"] for f in frames) / exp, 4) if exp else None,
+                "worst_agent_handled_fraction": min((f["handled_fraction"] for f in frames
+                                                     if f["handled_fraction"] is not None), default=None),
+                "keeps_up": bool(frames) and len(frames) == len(agents) and all(
+                    f["handled_fraction"] is not None and f["handled_fraction"] >= c.keep_up_fraction for f in frames),
                 "goals_sent": sum(v["goals"]["sent"] for v in robots.values()),
                 "goals_reached": sum(v["goals"]["reached"] for v in robots.values()),
                 "double_controller_moments": sum(v["double_controller_moments"] for v in robots.values()),
@@ -516,7 +559,7 @@ class LoadRun:
             "world_frames_whole_run": self.world_late(),
             "all_stopped": all(p["stopped"] for p in procs.values()),
             "clean_exit": all(code == 0 for code in self.codes.values()),
-            "machine": machine(),
+            "machine": {**machine(), "busy_cores": _r(busy), "others_cores": _r(busy - ours) if busy is not None else None},
         }
 
 
@@ -538,7 +581,8 @@ def format_report(res: dict) -> str:
     c, t = res["config"], res["totals"]
     lines = [f"load: {c['agents']} agents, {c['robots']} robots, {c['fps']:g} fps per simulated second, time x"
              f"{c['time_scale']:g}; measured {res['window_wall_s']} wall s = {res['window_sim_s']} simulated s "
-             f"(machine: {res['machine']['cpus']} cpus, load {res['machine']['loadavg_1_5_15']})", "",
+             f"(machine: {res['machine']['cpus']} cpus, load {res['machine']['loadavg_1_5_15']}, busy "
+             f"{res['machine']['busy_cores']} cores of which other users' processes {res['machine']['others_cores']})", "",
              f"{'process':14} {'cpu % core':>10} {'rss MB':>8} {'exit':>5}"]
     for n, p in res["processes"].items():
         lines.append(f"{n:14} {_s(p['cpu_pct_of_core']):>10} {_s(p['rss_mb']):>8} {_s(p['exit_code']):>5}")
@@ -563,6 +607,8 @@ def format_report(res: dict) -> str:
                      f"{v['commands_accepted']}; lease changes {v['lease_changes']}; double controllers "
                      f"{v['double_controller_moments']}; stuck leases {len(v['stuck_leases'])} (longest suspect "
                      f"{v['longest_suspect_lease_s']} s)")
+    lines.append(f"keeps up (every agent handles >= {c['keep_up_fraction']:g} of its frames): {t['keeps_up']} "
+                 f"(worst agent {_s(t['worst_agent_handled_fraction'])})")
     lines.append(f"every process stopped: {res['all_stopped']}; clean exit: {res['clean_exit']}")
     return "\n".join(lines)
 
@@ -587,7 +633,8 @@ def install_sigterm() -> None:
 def config_from_args(a) -> LoadConfig:
     return LoadConfig(agents=a.agents, robots=a.robots, time_scale=a.time_scale, duration_s=a.duration, fps=a.fps,
                       world=a.world, policy=a.policy, seed=a.seed, sample_s=a.sample_s,
-                      neighbour_goal_fraction=a.neighbour_goals, goal_timeout_sim_s=a.goal_timeout)
+                      neighbour_goal_fraction=a.neighbour_goals, goal_timeout_sim_s=a.goal_timeout,
+                      split_world=a.split_world)
 
 
 def add_common_args(p: argparse.ArgumentParser) -> None:
@@ -602,6 +649,7 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--neighbour-goals", type=float, default=d.neighbour_goal_fraction,
                    help="share of goals in a neighbour's view, once its gate is known")
     p.add_argument("--goal-timeout", type=float, default=d.goal_timeout_sim_s, help="simulated s per goal")
+    p.add_argument("--split-world", action="store_true", help="one world process per robot's group")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--workdir", default=None, help="logs and state (default out/load)")
     p.add_argument("--json", action="store_true", help="print the JSON result instead of the report")

@@ -178,9 +178,10 @@ class Site:
         self.started_wall[name] = time.time()
         return p
 
-    def start_world(self, world: str | Path, extra: list[str] = ()) -> None:
-        self.spawn("world", ["simworld.cli", "run", "--world", str(world), "--time-scale", str(self.scale),
-                             *self.rerun_args("world"), *extra, *self.zenoh_args()])
+    def start_world(self, world: str | Path, extra: list[str] = (), name: str = "world") -> None:
+        """The simulated world (process ``name``; a site may run several, each with its own part)."""
+        self.spawn(name, ["simworld.cli", "run", "--world", str(world), "--time-scale", str(self.scale),
+                          *self.rerun_args(name), *extra, *self.zenoh_args()])
 
     def start_bridge(self, extra: list[str] = (), config: str | Path | None = SIM_BRIDGE_PROFILE,
                      robot: str | None = None) -> None:

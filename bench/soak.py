@@ -1,0 +1,223 @@
+"""Soak: the load system (bench.load) for a long time, watching memory, policy records and leases.
+
+Run:  python -m bench.soak [--minutes 30] [--sample-s 10] [--agents 16] [--robots 2] [--time-scale 1.0]
+                           [--out docs/bench/soak_30min.json]
+
+The same processes, goals and measurements as ``bench.load`` (see its docstring), run for
+``--minutes`` wall minutes, and in addition:
+
+* memory: every process's RSS (``/proc/PID/status`` VmRSS) every ``--sample-s`` wall seconds; the
+  growth figure of a process is the slope of a least-squares line through its samples of the
+  second half of the run (the first half holds start-up and warm-up: imports, caches, the JIT),
+  in MB per hour; verdict ``ok`` when it is at most ``growth_threshold_mb_h`` (stated before the
+  run: 10 MB/h, i.e. under 0.25 GB a day for a camera machine that runs for weeks);
+* no lost record: just after the start and at the end the operator queries ``odvs/policy/*``
+  (target ALL, consolidation NONE: every replica every agent holds) and decodes and verifies each
+  record; every origin seen at the start must still be served at the end with a version at least
+  as new, and every agent's status must still name a policy of at least the version it had;
+  The operator (this process) is reported but not judged: it keeps every accepted command;
+* no stuck lease: a lease is suspect while its holder has no liveliness token or has had no
+  command accepted for longer than the lease (a holder sends one per frame); stuck when it stays
+  suspect for longer than the lease again (``bench.load.LoadRun.check_leases``, checked every tick).
+
+Every process is stopped by its PID at the end, also on Ctrl-C or SIGTERM.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from protocol import keys
+from protocol.policy_record import PolicyRecordError, decode_record
+
+from .load import ROOT, LoadRun, add_common_args, config_from_args, format_report, install_sigterm
+
+
+@dataclass(frozen=True)
+class SoakConfig:
+    """What the soak adds to a load run."""
+
+    minutes: float = 30.0  # wall minutes of the measured phase
+    sample_s: float = 10.0  # RSS / CPU sample period, wall seconds
+    growth_threshold_mb_h: float = 10.0  # a process growing faster than this fails the memory verdict
+    min_fit_samples: int = 3  # fewer samples in the second half: no growth figure (verdict "too short")
+    min_fit_span_s: float = 300.0  # a second half shorter than this: slope shown, verdict "too short"
+    query_timeout_s: float = 10.0  # the policy record queries at the start and the end
+    progress_s: float = 60.0  # a progress line this often (wall seconds)
+
+    def __post_init__(self) -> None:
+        for key in ("minutes", "sample_s", "growth_threshold_mb_h", "min_fit_span_s", "query_timeout_s", "progress_s"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float)) and v > 0):
+                raise ValueError(f"soak.{key}: must be a number > 0, got {v!r}")
+        if not (isinstance(self.min_fit_samples, int) and self.min_fit_samples >= 2):
+            raise ValueError(f"soak.min_fit_samples: must be an integer >= 2, got {self.min_fit_samples!r}")
+
+
+# --- pure parts ---------------------------------------------------------------------------------------
+def growth_mb_per_h(walls: list[float], rss_mb: list[float]) -> float:
+    """Slope of the least-squares line through (wall seconds, MB), in MB per hour."""
+    t = (np.asarray(walls, dtype=float) - walls[0]) / 3600.0
+    return float(np.polyfit(t, np.asarray(rss_mb, dtype=float), 1)[0])
+
+
+def memory_figures(samples: list[dict], threshold_mb_h: float, min_samples: int, min_span_s: float = 0.0) -> dict:
+    """Per process: first, last and max RSS, and the growth over the second half of ``samples``
+    (verdict "too short" with fewer than ``min_samples`` there, or when they span < ``min_span_s``)."""
+    if not samples:
+        return {}
+    mid = samples[0]["wall"] + 0.5 * (samples[-1]["wall"] - samples[0]["wall"])
+    out = {}
+    for name in samples[-1]["procs"]:
+        pts = [(s["wall"], s["procs"][name]["rss_mb"]) for s in samples
+               if s["procs"].get(name, {}).get("rss_mb") is not None]
+        half = [p for p in pts if p[0] >= mid]
+        slope = growth_mb_per_h([p[0] for p in half], [p[1] for p in half]) if len(half) >= min_samples else None
+        short = slope is None or half[-1][0] - half[0][0] < min_span_s
+        out[name] = {"rss_first_mb": round(pts[0][1], 1) if pts else None, "rss_last_mb": round(pts[-1][1], 1) if pts else None,
+                     "rss_max_mb": round(max(p[1] for p in pts), 1) if pts else None, "fit_samples": len(half),
+                     "growth_mb_per_h": None if slope is None else round(slope, 2),
+                     "verdict": "too short" if short else ("ok" if slope <= threshold_mb_h else "grows")}
+    return out
+
+
+def records_compare(start: dict, end: dict) -> list[str]:
+    """Origins served at the start but not at the end, or only in an older version."""
+    lost = []
+    for origin, s in sorted(start.items()):
+        e = end.get(origin)
+        if e is None:
+            lost.append(f"{origin}: no replica at the end (had v{s['version']})")
+        elif e["version"] < s["version"]:
+            lost.append(f"{origin}: v{e['version']} at the end, v{s['version']} at the start")
+    return lost
+
+
+def status_compare(first: dict, last: dict) -> list[str]:
+    """Agents whose last status has no policy, or an older one than their first status in the run."""
+    lost = []
+    for a, s0 in sorted(first.items()):
+        s1 = last.get(a)
+        if s1 is None or s1.policy_id is None:
+            lost.append(f"{a}: no policy in its last status")
+        elif s1.policy_version < s0.policy_version:
+            lost.append(f"{a}: policy v{s1.policy_version} at the end, v{s0.policy_version} at the start")
+    return lost
+
+
+# --- the edge: Zenoh ----------------------------------------------------------------------------------
+def query_records(session, timeout_s: float) -> dict:
+    """Every replica of every policy record the agents serve: origin -> newest version, its id and
+    how many replicas answered; plus the count of replies that did not verify."""
+    got: dict[str, dict] = {}
+    bad = 0
+    for reply in session.get(keys.ALL_POLICIES, target=zenoh.QueryTarget.ALL,
+                             consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        origin = keys.origin_of_policy_key(str(reply.ok.key_expr))
+        try:
+            rec = decode_record(reply.ok.payload.to_bytes())
+        except PolicyRecordError:
+            bad += 1
+            continue
+        if origin is None:
+            bad += 1
+            continue
+        e = got.setdefault(origin, {"version": rec.version, "policy_id": rec.policy_id, "replicas": 0})
+        e["replicas"] += 1
+        if rec.version > e["version"]:
+            e.update(version=rec.version, policy_id=rec.policy_id)
+    return {"origins": got, "unverified_replies": bad}
+
+
+def run(load_cfg, soak: SoakConfig, workdir: Path) -> dict:
+    progress = {"next": time.time() + soak.progress_s}
+    t_start = time.time()
+
+    def on_sample(lr: LoadRun, s: dict) -> None:
+        if s["wall"] < progress["next"]:
+            return
+        progress["next"] += soak.progress_s
+        rss = sum(p["rss_mb"] or 0 for p in s["procs"].values())
+        reached = sum(sum(1 for x in g.results if x["state"] == "reached") for g in lr.goals.values())
+        print(f"soak: {(s['wall'] - t_start) / 60:.1f} min, total RSS {rss:.0f} MB, goals reached {reached}, "
+              f"stuck leases {len(lr.stuck)}", file=sys.stderr, flush=True)
+
+    with LoadRun(load_cfg, workdir) as lr:
+        start = query_records(lr.site.session, soak.query_timeout_s)
+        lr.measure(soak.minutes * 60.0, on_sample=on_sample)
+        end = query_records(lr.site.session, soak.query_timeout_s)
+    res = lr.result()
+    lost = records_compare(start["origins"], end["origins"]) + status_compare(lr.status_first, lr.status_last)
+    memory = memory_figures(lr.samples, soak.growth_threshold_mb_h, soak.min_fit_samples, soak.min_fit_span_s)
+    # The operator (this process) keeps every accepted command for the double-controller count, so
+    # it grows by design: reported, not judged.
+    judged = {n: v for n, v in memory.items() if n != "operator"}
+    stuck = res["totals"]["stuck_leases"]
+    res["soak"] = {
+        "config": asdict(soak), "samples": len(lr.samples),
+        "memory": memory,
+        "memory_verdict": "grows" if any(v["verdict"] == "grows" for v in judged.values()) else
+                          ("too short" if any(v["verdict"] == "too short" for v in judged.values()) else "ok"),
+        "records_start": start, "records_end": end, "lost_records": lost,
+        "stuck_leases": stuck,
+        "verdict": "ok" if not lost and stuck == 0 and res["totals"]["double_controller_moments"] == 0
+                   and all(v["verdict"] != "grows" for v in judged.values()) else "failed",
+        "rss_samples": [{"wall": round(s["wall"], 1), **{n: p["rss_mb"] and round(p["rss_mb"], 2)
+                                                         for n, p in s["procs"].items()}} for s in lr.samples],
+    }
+    return res
+
+
+def format_soak(res: dict) -> str:
+    s = res["soak"]
+    lines = [format_report(res), "", f"soak: {s['config']['minutes']:g} min, {s['samples']} samples; growth over the "
+             f"second half (threshold {s['config']['growth_threshold_mb_h']:g} MB/h):"]
+    for n, v in s["memory"].items():
+        lines.append(f"  {n:14} rss {v['rss_first_mb']} -> {v['rss_last_mb']} MB (max {v['rss_max_mb']}), "
+                     f"{v['growth_mb_per_h']} MB/h over {v['fit_samples']} samples: {v['verdict']}")
+    lines += [f"policy records: {len(s['records_start']['origins'])} origins at the start, "
+              f"{len(s['records_end']['origins'])} at the end; lost: {s['lost_records'] or 'none'}; unverified replies "
+              f"{s['records_start']['unverified_replies']} / {s['records_end']['unverified_replies']}",
+              f"stuck leases: {s['stuck_leases']}; memory: {s['memory_verdict']}; verdict: {s['verdict']}"]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------------
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_common_args(p)
+    p.set_defaults(sample_s=SoakConfig.sample_s)
+    p.add_argument("--minutes", type=float, default=SoakConfig.minutes, help="wall minutes measured (default 30)")
+    p.add_argument("--threshold", type=float, default=SoakConfig.growth_threshold_mb_h, help="MB/h growth verdict")
+    p.add_argument("--out", default=None, help="write the JSON result here")
+    a = p.parse_args(argv)
+    try:
+        soak = SoakConfig(minutes=a.minutes, sample_s=a.sample_s, growth_threshold_mb_h=a.threshold)
+        a.duration = soak.minutes * 60.0
+        cfg = config_from_args(a)
+    except ValueError as exc:
+        p.error(str(exc))
+    install_sigterm()
+    try:
+        res = run(cfg, soak, Path(a.workdir or ROOT / "out" / "soak"))
+    except KeyboardInterrupt:
+        print("bench.soak: interrupted; every process was stopped", file=sys.stderr)
+        return 130
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(res, indent=1, sort_keys=True, default=float))
+    print(json.dumps(res, indent=1, default=float) if a.json else format_soak(res))
+    return 0 if res["soak"]["verdict"] == "ok" and res["all_stopped"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
