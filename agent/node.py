@@ -142,6 +142,9 @@ class VisionAgent:
         self.graph = OverlapGraph()
         self.store = PolicyStore(self.lcfg.layout_id, verifier=cfg.push_verifier())
         self.alive: set[str] = set()
+        # live agents that drive another robot (their own detections name it): a site with several
+        # robots; they are never a hand-over partner, a route's step or an exploration target
+        self.other_robot: set[str] = set()
         self.peer_dets: dict[str, m.Detection] = {}
         self.lease: m.LeaseState | None = None
         self.lease_rx = -math.inf
@@ -406,6 +409,7 @@ class VisionAgent:
                 self.alive.add(agent)
             else:
                 self.alive.discard(agent)
+                self.other_robot.discard(agent)
                 self.graph.forget(agent)
                 self.tracker.forget(agent)
                 self.peer_dets.pop(agent, None)
@@ -418,12 +422,16 @@ class VisionAgent:
         key_agent = keys.agent_of_key(str(sample.key_expr))
         if key_agent == self.me:
             return  # its own detection (it keeps its own locally), or a forgery of it: ignored
-        if key_agent != det.agent or det.robot != self.cfg.robot:
+        if key_agent == det.agent and det.robot != self.cfg.robot:
+            with self.lock:
+                self.other_robot.add(det.agent)  # a peer of another robot: normal traffic, not ours
+            return
+        if key_agent != det.agent:
             self.warn.warn("detection", f"{self.me}: refused a detection on {sample.key_expr}: "
-                                        + ("it names robot " + det.robot if key_agent == det.agent else
-                                           f"it names agent {det.agent}"))
+                                        f"it names agent {det.agent}")
             return
         with self.lock:
+            self.other_robot.discard(det.agent)
             self.peer_dets[det.agent] = det
             self.tracker.on_peer(det)
 
@@ -736,7 +744,7 @@ class VisionAgent:
         L = self.learner
         holding = self._holding(self.clock.now())
         with self.lock:
-            peers = len(self.alive)
+            peers = len(self._teammates())
             gates = len(self.graph.edges())
             goal_id = self.goal.goal_id if self.goal else None
         mission = self.chooser.state().get("mission", -1) if self.chooser else -1
@@ -867,20 +875,24 @@ class VisionAgent:
             return None
         unreachable = self._unreachable_peers()
         with self.lock:
-            neighbours = [n for n in self.graph.neighbours(self.me) if n in self.alive]
+            neighbours = [n for n in self.graph.neighbours(self.me) if n in self._teammates()]
         if not unreachable or not neighbours:
             return None
         onward = [n for n in neighbours if n != self.came_from]
         return (onward or neighbours)[0]
 
+    def _teammates(self) -> set[str]:
+        """(Under the lock.) The live agents that drive this agent's robot (or have not said yet)."""
+        return self.alive - self.other_robot
+
     def _unreachable_peers(self) -> list[str]:
         with self.lock:
-            return sorted(p for p in self.alive if self.graph.route(self.me, p) is None)
+            return sorted(p for p in self._teammates() if self.graph.route(self.me, p) is None)
 
     def _known_gate_azimuths(self) -> tuple[float, ...]:
         """Image azimuths of this agent's gates, while some live peer still has none (else ())."""
         with self.lock:
-            peers = set(self.alive)
+            peers = self._teammates()
             known = {p: self.graph.gate(self.me, p) for p in peers}
         if all(g is not None for g in known.values()):
             return ()

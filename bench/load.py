@@ -508,7 +508,8 @@ class LoadRun:
                          "latency_ms": {"p50": _r(percentile(lat, 50)), "p99": _r(percentile(lat, 99)), "n": len(lat)},
                          "detect_ms": round(f1.detect_ms, 3) if f1 else None,
                          "policy_id": f1.policy_id if f1 else None, "policy_version": f1.policy_version if f1 else None,
-                         "episodes": f1.episodes if f1 else None, "mode": f1.mode if f1 else None}
+                         "episodes": f1.episodes if f1 else None, "mode": f1.mode if f1 else None,
+                         "rejected": f1.rejected if f1 else None, "peers": f1.peers if f1 else None}
         robots = {}
         for r in self.robot_ids:
             g = self.goals[r]

@@ -311,9 +311,10 @@ class HostilePeer:
             self._send("detections", ("detection", None), keys.detection(a),
                        mutants(replace_msg(good, agent=a)).values())
         # a peer's detection on a third key (every agent refuses it), and one for another robot on
-        # a1's key (the others refuse it; a1 ignores anything on its own key)
+        # a1's key: normal traffic on a site with two robots (not counted; the others take a1 for
+        # another robot's agent until a1's next own detection, which names theirs)
         self._send("detections", ("detection", None), keys.detection("ghost1"), [m.encode(replace_msg(good, agent=a1))])
-        self._send("detections", ("detection", a1), keys.detection(a1),
+        self._send("detections", "other_robot", keys.detection(a1),
                    [m.encode(replace_msg(good, agent=a1, robot="r9"))])
         return self._family_total("detections", before)
 

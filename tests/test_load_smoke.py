@@ -184,6 +184,10 @@ def test_a_tiny_load_run_drives_both_robots_with_one_controller_each(tmp_path):
         f = v["frames"]
         assert f is not None and f["received"] > 0, a
         assert f["handled"] == f["received"] - f["dropped_by_agent"]
+        # the other robot's agents are normal traffic, not refusals, and not peers to hand over to
+        # (a few refusals at start-up are lease states heard before their holder's token)
+        assert v["rejected"] is not None and v["rejected"] <= 5, (a, v["rejected"])
+        assert v["peers"] == 1, (a, v["peers"])
     _assert_every_process_ended(res)
 
 
