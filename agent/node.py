@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from protocol import keys
+from protocol.ratelimit import RateLimitedLog
 from protocol import messages as m
 from protocol import recording as rv
 from protocol.policy_record import PolicyRecord, encode_record, make_record
@@ -42,63 +43,6 @@ from .view import AgentView, ViewWorker
 from .runtime import AgentConfig
 
 log = logging.getLogger("odvs.agent")
-
-
-@dataclass(frozen=True)
-class LogLimits:
-    """How often the agent writes a line about one kind of refused message."""
-
-    burst: int = 3  # the first this many refusals of a kind are each logged
-    interval_s: float = 5.0  # after that, at most one line per kind per this many wall seconds
-
-
-class RateLimitedLog:
-    """Logs the first ``burst`` occurrences of each kind of problem, then at most one line per kind
-    every ``interval_s`` wall seconds, saying how many were suppressed since the last line: a hostile
-    or broken peer cannot flood the log, and nothing is hidden (every refusal is counted, per kind in
-    ``counts`` and in total in the status's ``rejected``; ``flush`` logs what is still pending)."""
-
-    def __init__(self, logger: logging.Logger, echo=None, limits: LogLimits = LogLimits(),
-                 clock=time.monotonic) -> None:
-        self.logger = logger
-        self.echo = echo  # also called with each line that is logged (the recording's event log)
-        self.limits = limits
-        self.clock = clock
-        self.counts: dict[str, int] = {}
-        self._last_line: dict[str, float] = {}  # kind -> clock time of its last line
-        self._suppressed: dict[str, int] = {}  # kind -> refusals since its last line, not logged
-        self._lock = threading.Lock()  # callbacks of several Zenoh threads share it
-
-    def warn(self, kind: str, text: str) -> None:
-        now = self.clock()
-        with self._lock:
-            n = self.counts.get(kind, 0) + 1
-            self.counts[kind] = n
-            if n > self.limits.burst and now - self._last_line.get(kind, -math.inf) < self.limits.interval_s:
-                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
-                return
-            skipped = self._suppressed.pop(kind, 0)
-            self._last_line[kind] = now
-        line = f"{text} ({kind} #{n}" + (f"; {skipped} more suppressed" if skipped else "") + ")"
-        self.logger.warning("%s", line)
-        if self.echo is not None:
-            self.echo(line)
-
-    def flush(self) -> None:
-        """One line per kind with suppressed refusals still unreported, then the totals by kind."""
-        with self._lock:
-            pending, self._suppressed = self._suppressed, {}
-            counts = dict(self.counts)
-        for kind, skipped in sorted(pending.items()):
-            self.logger.warning("%d more %s refusals suppressed (%d in all)", skipped, kind, counts[kind])
-        if counts:
-            self.logger.info("refused messages by kind: %s",
-                             ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
-
-    @property
-    def total(self) -> int:
-        with self._lock:
-            return sum(self.counts.values())
 
 
 @dataclass
@@ -129,7 +73,8 @@ class VisionAgent:
         self.detector = Detector(cfg.detector)
         self.frames = None  # the camera source, opened with the session
         self.viewer = rv.Viewer(cfg.rerun, cfg.rerun_id, cfg.id)
-        self.warn = RateLimitedLog(log, echo=self._warn_event if self.viewer.enabled else None)
+        self.warn = RateLimitedLog(log, echo=self._warn_event if self.viewer.enabled else None,
+                                   totals_label="refused messages by kind")
         for name, url in self.viewer.urls.items():
             print(f"odvs-agent {self.me}: rerun hub {name}: {url}", flush=True)
         # what the agent shows in the recording; None when the viewer is off (nothing is built). With a

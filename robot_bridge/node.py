@@ -40,6 +40,8 @@ from pathlib import Path
 from typing import Callable
 
 from protocol import keys
+from protocol.ratelimit import LogLimits
+from protocol.ratelimit import RateLimitedLog as _Limiter
 from protocol import recording as rv
 from protocol.messages import Command, EStop, Forwarded, LeaseRequest, LeaseState, encode, try_decode
 from protocol.session import ScaledClock, SessionConfig, open_session, wait_for_peers
@@ -71,33 +73,10 @@ class BridgeConflictError(RuntimeError):
     """Another bridge of the same robot is alive on the network."""
 
 
-class RateLimitedLog:
-    """At most one line per topic every ``interval_s`` wall seconds; counts the rest."""
-
-    def __init__(self, logger: logging.Logger, interval_s: float = 5.0) -> None:
-        self.logger = logger
-        self.interval_s = interval_s
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-        self._lock = threading.Lock()
-
-    def warning(self, topic: str, msg: str) -> None:
-        now = time.monotonic()
-        with self._lock:
-            last = self._last.get(topic)
-            if last is not None and now - last < self.interval_s:
-                self._suppressed[topic] = self._suppressed.get(topic, 0) + 1
-                return
-            n = self._suppressed.pop(topic, 0)
-            self._last[topic] = now
-        self.logger.warning("%s%s [%s]", msg, f" (+{n} similar suppressed)" if n else "", topic)
-
-    def flush(self) -> None:
-        """One line per topic whose suppressed lines were never reported (at exit)."""
-        with self._lock:
-            pending, self._suppressed = self._suppressed, {}
-        for topic, n in sorted(pending.items()):
-            self.logger.warning("%d more %s lines suppressed [%s]", n, topic, topic)
+def RateLimitedLog(logger: logging.Logger, interval_s: float = 5.0) -> _Limiter:
+    """The bridge's problems: the first of each topic logged, then at most one line per topic every
+    ``interval_s`` wall seconds, with the number suppressed (``protocol.ratelimit``)."""
+    return _Limiter(logger, LogLimits(burst=1, interval_s=interval_s))
 
 
 # The robot's events in the recording, by LeaseState cause ({before}: the previous holder).
@@ -221,7 +200,7 @@ class BridgeNode:
                     self.core.agent_left(agent, self.clock.now())
             self._wake.set()
         except Exception as exc:  # noqa: BLE001 - a callback must never die
-            self._rl.warning("alive", f"liveliness callback failed: {exc!r}")
+            self._rl.warn("alive", f"liveliness callback failed: {exc!r}")
 
     def _on_query(self, query) -> None:
         with query:  # always answered or dropped, so the querier never waits out its timeout
@@ -238,16 +217,16 @@ class BridgeNode:
                     else:
                         reply = self.core.request(req, self.clock.now())
                 if req is None:
-                    self._rl.warning("bad_request", f"refused a malformed lease request: {err}")
+                    self._rl.warn("bad_request", f"refused a malformed lease request: {err}")
                 elif reply.ok:
                     log.debug("%s %s -> ok epoch %d", req.agent, req.op, reply.epoch)
                 else:
-                    self._rl.warning(f"lease_{req.op}", f"refused a lease {req.op} from {req.agent} "
+                    self._rl.warn(f"lease_{req.op}", f"refused a lease {req.op} from {req.agent} "
                                                        f"(epoch {req.epoch}): {reply.reason}")
                 query.reply(query.key_expr, encode(reply), encoding=MSGPACK)
                 self._wake.set()
             except Exception as exc:  # noqa: BLE001
-                self._rl.warning("query", f"lease request handling failed: {exc!r}")
+                self._rl.warn("query", f"lease request handling failed: {exc!r}")
 
     def _on_command(self, sample) -> None:
         try:
@@ -259,7 +238,7 @@ class BridgeNode:
             if cmd is None:
                 with self._lock:
                     self.core.arbiter.count("bad_request")
-                self._rl.warning("bad_command", f"dropped a malformed command: {err}")
+                self._rl.warn("bad_command", f"dropped a malformed command: {err}")
                 return
             with self._lock:
                 verdict = self.core.command(cmd, self.clock.now(), time.time())
@@ -268,10 +247,10 @@ class BridgeNode:
             if verdict == "accepted":
                 self._wake.set()
             else:
-                self._rl.warning(f"cmd_{verdict}", f"dropped a command ({verdict}) from {cmd.agent} "
+                self._rl.warn(f"cmd_{verdict}", f"dropped a command ({verdict}) from {cmd.agent} "
                                                    f"epoch {cmd.epoch} seq {cmd.seq}")
         except Exception as exc:  # noqa: BLE001
-            self._rl.warning("cmd", f"command callback failed: {exc!r}")
+            self._rl.warn("cmd", f"command callback failed: {exc!r}")
 
     def _on_estop(self, sample) -> None:
         try:
@@ -279,7 +258,7 @@ class BridgeNode:
             if msg is None:
                 with self._lock:
                     self.core.arbiter.count("bad_request")
-                self._rl.warning("bad_estop", f"dropped a malformed e-stop message: {err}")
+                self._rl.warn("bad_estop", f"dropped a malformed e-stop message: {err}")
                 return
             with self._lock:
                 applied = self.core.estop(msg, self.clock.now())
@@ -290,7 +269,7 @@ class BridgeNode:
                             f": {msg.reason}" if msg.reason else "")
             self._wake.set()
         except Exception as exc:  # noqa: BLE001
-            self._rl.warning("estop", f"e-stop callback failed: {exc!r}")
+            self._rl.warn("estop", f"e-stop callback failed: {exc!r}")
 
     def _note_drop(self, verdict: str, cmd: Command) -> None:
         """(Under the lock, viewer on.) Count a dropped command; the control loop records the line."""
@@ -306,7 +285,7 @@ class BridgeNode:
                 elif isinstance(msg, Forwarded):
                     self._fwd_pub.put(encode(msg))
             except Exception as exc:  # noqa: BLE001
-                self._rl.warning("publish", f"publishing {type(msg).__name__} failed: {exc!r}")
+                self._rl.warn("publish", f"publishing {type(msg).__name__} failed: {exc!r}")
             if isinstance(msg, LeaseState):
                 self._lease_published(msg, estops)
 
@@ -383,12 +362,12 @@ class BridgeNode:
                 try:
                     self._driver_estop(latched)
                 except Exception as exc:  # noqa: BLE001
-                    self._rl.warning("driver_estop", f"driver e-stop failed: {exc!r}")
+                    self._rl.warn("driver_estop", f"driver e-stop failed: {exc!r}")
             if send is not None:
                 try:
                     self.driver.send(*send)
                 except Exception as exc:  # noqa: BLE001 - keep looping: the next tick retries
-                    self._rl.warning("driver", f"driver send failed: {exc!r}")
+                    self._rl.warn("driver", f"driver send failed: {exc!r}")
             self._publish(out, noted.estops if noted is not None else {})
             if noted is not None:
                 self._record_pass(noted, send, mono)

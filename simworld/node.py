@@ -29,6 +29,7 @@ import numpy as np
 from protocol import keys
 from protocol import messages as m
 from protocol import recording as rv
+from protocol.ratelimit import LogLimits, RateLimitedLog
 from protocol.session import ScaledClock, SessionConfig, open_session
 
 from .camera import wrap_angle
@@ -101,47 +102,9 @@ class RobotBody:
         self.cmd_seq = -1
 
 
-class Refusals:
-    """Refused messages, counted by kind, logged without flooding: the first ``burst`` of a kind
-    each get a line, then at most one line per kind per ``interval_s`` wall seconds saying how many
-    were suppressed in between. Thread-safe (several Zenoh callback threads)."""
-
-    def __init__(self, logger: logging.Logger, burst: int, interval_s: float, clock=time.monotonic) -> None:
-        self.logger = logger
-        self.burst = burst
-        self.interval_s = interval_s
-        self.clock = clock
-        self.counts: dict[str, int] = {}
-        self._last_line: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-        self._lock = threading.Lock()
-
-    def refuse(self, kind: str, text: str) -> None:
-        now = self.clock()
-        with self._lock:
-            n = self.counts.get(kind, 0) + 1
-            self.counts[kind] = n
-            if n > self.burst and now - self._last_line.get(kind, -math.inf) < self.interval_s:
-                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
-                return
-            skipped = self._suppressed.pop(kind, 0)
-            self._last_line[kind] = now
-        self.logger.warning("world: %s (%s #%d%s)", text, kind, n, f"; {skipped} more suppressed" if skipped else "")
-
-    def flush(self) -> None:
-        with self._lock:
-            pending, self._suppressed = self._suppressed, {}
-        for kind, skipped in sorted(pending.items()):
-            self.logger.warning("world: %d more %s refusals suppressed", skipped, kind)
-
-    @property
-    def total(self) -> int:
-        with self._lock:
-            return sum(self.counts.values())
-
-    def summary(self) -> str:
-        with self._lock:
-            return ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items())) or "none"
+def Refusals(logger: logging.Logger, burst: int, interval_s: float, clock=time.monotonic) -> RateLimitedLog:
+    """The world's refused messages, counted by kind and logged without flooding (``world: `` lines)."""
+    return RateLimitedLog(logger, LogLimits(burst, interval_s), prefix="world: ", clock=clock)
 
 
 class World:
@@ -302,27 +265,27 @@ def run_world(world: WorldConfig, run: SimRunConfig, zenoh_cfg: SessionConfig, s
         try:
             cmd, err = m.try_decode(m.WheelCommand, sample.payload.to_bytes())
             if err is not None:
-                refusals.refuse("cmd_vel_malformed", f"refused a wheel command: {err}")
+                refusals.warn("cmd_vel_malformed", f"refused a wheel command: {err}")
                 return
             verdict = state.judge(cmd, state.t, time.time())
             if verdict != "ok":
-                refusals.refuse(f"cmd_vel_{verdict}", f"refused a wheel command for {cmd.robot} seq {cmd.seq} "
+                refusals.warn(f"cmd_vel_{verdict}", f"refused a wheel command for {cmd.robot} seq {cmd.seq} "
                                                       f"({verdict})")
                 return
             state.command(cmd, state.t)
         except Exception as exc:  # noqa: BLE001 - a callback must never die
-            refusals.refuse("cmd_vel_error", f"wheel command callback failed: {exc!r}")
+            refusals.warn("cmd_vel_error", f"wheel command callback failed: {exc!r}")
 
     def on_control(sample) -> None:
         try:
             ctl, err = m.try_decode(m.SimControl, sample.payload.to_bytes())
             if err is not None:
-                refusals.refuse("control_malformed", f"refused a control request: {err}")
+                refusals.warn("control_malformed", f"refused a control request: {err}")
                 return
             if not state.place(ctl.robot, ctl.x, ctl.y, ctl.yaw):
-                refusals.refuse("control_other_robot", f"refused a control request for robot {ctl.robot}")
+                refusals.warn("control_other_robot", f"refused a control request for robot {ctl.robot}")
         except Exception as exc:  # noqa: BLE001
-            refusals.refuse("control_error", f"control callback failed: {exc!r}")
+            refusals.warn("control_error", f"control callback failed: {exc!r}")
 
     with open_session(zenoh_cfg) as session:
         token = session.liveliness().declare_token(keys.ALIVE_SIM)

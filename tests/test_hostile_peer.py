@@ -30,7 +30,8 @@ import pytest
 import zenoh
 
 from agent.config import preset
-from agent.node import LogLimits, RateLimitedLog
+from agent.node import RateLimitedLog
+from protocol.ratelimit import LogLimits
 from protocol import keys
 from protocol import messages as m
 from robot_bridge.node import RateLimitedLog as BridgeLog
@@ -55,7 +56,7 @@ GOAL_WAIT_S = 60.0  # wall seconds for the goal after the attack (a bound: 2-25 
 RECOVERED_AFTER_S = 1.0  # "driving again": commands accepted this long (wall) after a forgery (> lease_s wall)
 GAP_SPAN_S = 2.0  # wall seconds after a forgery in which the pause in accepted commands is measured
 SEED_EPOCH = 40  # the bridge starts with this highest epoch, so that stale epochs exist
-BRIDGE_LOG_INTERVAL_S = BridgeLog(None).interval_s  # the bridge's rate limiter (wall seconds per topic)
+BRIDGE_LOG_INTERVAL_S = BridgeLog(None).limits.interval_s  # the bridge's rate limiter (wall seconds per topic)
 
 
 @dataclass
@@ -343,7 +344,7 @@ def test_forgeries_that_only_transport_acl_can_stop(attacked):
 # ------------------------------------------------------------------------------------------ 4
 _AGENT_LINE = re.compile(r"\((\w+) #(\d+)(?:; (\d+) more suppressed)?\)$")
 _WORLD_LINE = re.compile(r"world: .*\((\w+) #(\d+)(?:; (\d+) more suppressed)?\)$")
-_BRIDGE_LINE = re.compile(r"\[(\w+)\]$")
+_BRIDGE_LINE = _AGENT_LINE
 
 
 def _count_lines(lines: list[str], pattern: re.Pattern) -> dict[str, int]:
@@ -382,7 +383,7 @@ def test_every_rejection_is_counted_per_kind_and_logged_without_flooding(attacke
         print(f"[hostile] agent {a}: refused by kind {counts}; log lines by kind {per_kind}; "
               f"{len(lines)} log lines in all")
         assert per_kind and max(per_kind.values()) <= per_kind_max, per_kind
-        assert any(re.search(r"more (\w+ refusals )?suppressed", x) for x in lines)
+        assert any(re.search(r"more (\w+ lines )?suppressed", x) for x in lines)
         assert len(lines) < total_sent / 20, f"{a}: {len(lines)} log lines for {total_sent} hostile messages"
     # the bridge: its exit counters, and at most one line per topic per interval
     blines = logs["bridge"]
@@ -431,7 +432,8 @@ def test_the_agent_log_limiter_counts_everything_and_bounds_the_lines():
 
     clock = {"t": 0.0}
     sink = Sink()
-    rl = RateLimitedLog(sink, limits=LogLimits(burst=3, interval_s=5.0), clock=lambda: clock["t"])
+    rl = RateLimitedLog(sink, limits=LogLimits(burst=3, interval_s=5.0), totals_label="refused messages by kind",
+                        clock=lambda: clock["t"])
     for i in range(5000):
         clock["t"] = i * 0.002  # 10 s of a flood
         rl.warn("detection", "bad detection")
@@ -462,7 +464,7 @@ def test_the_world_refuses_replayed_and_out_of_order_wheel_commands():
     assert w.judge(m.WheelCommand(robot="r1", seq=0, v=0.0, w=0.0, t_wall=now), 0.5, now) == "ok"
     rf = Refusals(__import__("logging").getLogger("test"), 3, 5.0, clock=lambda: 0.0)
     for _ in range(100):
-        rf.refuse("cmd_vel_stale", "x")
+        rf.warn("cmd_vel_stale", "x")
     assert rf.counts == {"cmd_vel_stale": 100} and rf.total == 100 and rf.summary() == "cmd_vel_stale 100"
 
 

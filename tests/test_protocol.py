@@ -968,3 +968,24 @@ def test_readme_names_every_key_and_error():
         assert getattr(keys, const) in text
     for name in ("MalformedMessageError", "UnknownVersionError", "WrongTypeError", "MessageError", "try_decode"):
         assert name in text
+
+
+# --- the shared log limiter ------------------------------------------------------------------------
+def test_log_limits_refuse_nonsense_and_a_burst_of_one_logs_the_first_then_one_per_interval():
+    import logging
+
+    from protocol.ratelimit import LogLimits, RateLimitedLog
+
+    for bad in ({"burst": 0}, {"burst": True}, {"interval_s": 0}, {"interval_s": "5"}):
+        with pytest.raises(ValueError, match="log limits"):
+            LogLimits(**bad)
+    clock = {"t": 0.0}
+    rl = RateLimitedLog(logging.getLogger("odvs.test"), LogLimits(burst=1, interval_s=5.0), prefix="b: ",
+                        clock=lambda: clock["t"])
+    lines = []
+    for i in range(100):  # 10 s of one problem every 0.1 s
+        clock["t"] = i * 0.1
+        lines.append(rl.warn("cmd_fenced", "dropped"))
+    shown = [x for x in lines if x is not None]
+    assert shown == ["b: dropped (cmd_fenced #1)", "b: dropped (cmd_fenced #51; 49 more suppressed)"]
+    assert rl.counts == {"cmd_fenced": 100} and rl.total == 100 and rl.summary() == "cmd_fenced 100"
