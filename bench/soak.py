@@ -16,6 +16,10 @@ The same processes, goals and measurements as ``bench.load`` (see its docstring)
   record; every origin seen at the start must still be served at the end with a version at least
   as new, and every agent's status must still name a policy of at least the version it had;
   The operator (this process) is reported but not judged: it keeps every accepted command;
+* optionally (``--peer-version-every-s S``) a stand-in peer, origin ``soakpeer``, publishes a new
+  version of its record every S wall seconds (the agents' table with 0.01 noise): every agent
+  stores each version, so a memory cost per stored version shows as a slope within the run
+  instead of the three versions the agents' own learning publishes in 30 minutes;
 * no stuck lease: a lease is suspect while its holder has no liveliness token or has had no
   command accepted for longer than the lease (a holder sends one per frame); stuck when it stays
   suspect for longer than the lease again (``bench.load.LoadRun.check_leases``, checked every tick).
@@ -51,12 +55,16 @@ class SoakConfig:
     min_fit_span_s: float = 300.0  # a second half shorter than this: slope shown, verdict "too short"
     query_timeout_s: float = 10.0  # the policy record queries at the start and the end
     progress_s: float = 60.0  # a progress line this often (wall seconds)
+    peer_version_every_s: float = 0.0  # > 0: the stand-in peer publishes a new version this often
+    peer_origin: str = "soakpeer"  # the stand-in peer's origin (an agent id no process uses)
 
     def __post_init__(self) -> None:
         for key in ("minutes", "sample_s", "growth_threshold_mb_h", "min_fit_span_s", "query_timeout_s", "progress_s"):
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and v > 0):
                 raise ValueError(f"soak.{key}: must be a number > 0, got {v!r}")
+        if not (isinstance(self.peer_version_every_s, (int, float)) and self.peer_version_every_s >= 0):
+            raise ValueError(f"soak.peer_version_every_s: must be a number >= 0, got {self.peer_version_every_s!r}")
         if not (isinstance(self.min_fit_samples, int) and self.min_fit_samples >= 2):
             raise ValueError(f"soak.min_fit_samples: must be an integer >= 2, got {self.min_fit_samples!r}")
 
@@ -138,11 +146,45 @@ def query_records(session, timeout_s: float) -> dict:
     return {"origins": got, "unverified_replies": bad}
 
 
+class StandInPeer:
+    """Publishes new versions of one peer origin's record (``SoakConfig.peer_version_every_s``)."""
+
+    def __init__(self, load_cfg, soak: SoakConfig, seed: int = 0) -> None:
+        from agent.config import preset
+        from agent.policy_file import load_policy
+
+        self.soak = soak
+        self.layout = preset("paper").layout_id  # the preset of the agents bench.load starts
+        self.base = load_policy(load_cfg.policy, expected_layout=self.layout)
+        self.rng = np.random.default_rng(seed)
+        self.parent: str | None = None
+        self.versions = 0
+        self.next_wall = time.time() + soak.peer_version_every_s
+
+    def maybe_publish(self, session, wall: float) -> None:
+        from protocol.policy_record import encode_record, make_record
+
+        if self.soak.peer_version_every_s <= 0 or wall < self.next_wall:
+            return
+        self.next_wall += self.soak.peer_version_every_s
+        self.versions += 1
+        kw = {} if self.parent is None else {"parent": self.parent, "lineage": (self.parent,),
+                                             "episodes_total": 100 * self.versions}
+        rec = make_record(self.base.q + self.rng.normal(0.0, 0.01, self.base.q.shape), self.layout,
+                          agent=self.soak.peer_origin, version=self.versions, episodes=100 * self.versions,
+                          preset="paper", **kw)
+        self.parent = rec.policy_id
+        session.put(keys.policy(self.soak.peer_origin), encode_record(rec),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 def run(load_cfg, soak: SoakConfig, workdir: Path) -> dict:
     progress = {"next": time.time() + soak.progress_s}
     t_start = time.time()
+    peer = StandInPeer(load_cfg, soak)
 
     def on_sample(lr: LoadRun, s: dict) -> None:
+        peer.maybe_publish(lr.site.session, s["wall"])
         if s["wall"] < progress["next"]:
             return
         progress["next"] += soak.progress_s
@@ -163,7 +205,7 @@ def run(load_cfg, soak: SoakConfig, workdir: Path) -> dict:
     judged = {n: v for n, v in memory.items() if n != "operator"}
     stuck = res["totals"]["stuck_leases"]
     res["soak"] = {
-        "config": asdict(soak), "samples": len(lr.samples),
+        "config": asdict(soak), "samples": len(lr.samples), "peer_versions_published": peer.versions,
         "memory": memory,
         "memory_verdict": "grows" if any(v["verdict"] == "grows" for v in judged.values()) else
                           ("too short" if any(v["verdict"] == "too short" for v in judged.values()) else "ok"),
@@ -198,10 +240,13 @@ def main(argv=None) -> int:
     p.set_defaults(sample_s=SoakConfig.sample_s)
     p.add_argument("--minutes", type=float, default=SoakConfig.minutes, help="wall minutes measured (default 30)")
     p.add_argument("--threshold", type=float, default=SoakConfig.growth_threshold_mb_h, help="MB/h growth verdict")
+    p.add_argument("--peer-version-every-s", type=float, default=SoakConfig.peer_version_every_s,
+                   help="a stand-in peer publishes a new record version this often (0: never)")
     p.add_argument("--out", default=None, help="write the JSON result here")
     a = p.parse_args(argv)
     try:
-        soak = SoakConfig(minutes=a.minutes, sample_s=a.sample_s, growth_threshold_mb_h=a.threshold)
+        soak = SoakConfig(minutes=a.minutes, sample_s=a.sample_s, growth_threshold_mb_h=a.threshold,
+                          peer_version_every_s=a.peer_version_every_s)
         a.duration = soak.minutes * 60.0
         cfg = config_from_args(a)
     except ValueError as exc:

@@ -194,8 +194,11 @@ def test_a_tiny_load_run_drives_both_robots_with_one_controller_each(tmp_path):
 @pytest.mark.timeout(150)
 def test_a_tiny_soak_keeps_its_records_and_samples_memory(tmp_path):
     res, proc = _run(["bench.soak", "--agents", "2", "--robots", "2", "--minutes", "0.3", "--sample-s", "2",
-                      "--workdir", str(tmp_path / "w")], tmp_path / "soak.json", 120)
+                      "--peer-version-every-s", "4", "--workdir", str(tmp_path / "w")], tmp_path / "soak.json", 120)
     s = res["soak"]
+    # the stand-in peer's versions reached the agents: they re-serve its latest one
+    assert s["peer_versions_published"] >= 3
+    assert s["records_end"]["origins"]["soakpeer"]["version"] >= s["peer_versions_published"] - 1
     assert s["samples"] >= 8
     assert set(s["memory"]) == set(res["processes"])
     for name, v in s["memory"].items():
