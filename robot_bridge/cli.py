@@ -2,7 +2,7 @@
 
     odvs-bridge run --robot r1 --listen tcp/127.0.0.1:7447 [--connect E ...] [--config bridge.toml]
                     [--time-scale 1.0] [--state-dir DIR] [--driver sim|udp|ros2] [--robot-addr HOST:PORT]
-                    [--ros2-connect E] [--ros2-mode rmw_zenoh|plain] [--ros2-namespace NS] [--ros2-domain-id N]
+                    [--ros2-connect E] [--ros2-tls-dir DIR] [--ros2-mode rmw_zenoh|plain] [--ros2-namespace NS] [--ros2-domain-id N]
                     [--ros2-message auto|twist|twist_stamped]
                     [--udp-ttl-ms MS] [--rerun MODE --rerun-id ID] [--json]
     odvs-bridge estop --robot r1 --connect E [--reset] [--reason TEXT] [--by NAME] [--timeout S] [--json]
@@ -102,7 +102,8 @@ def cmd_run(args) -> int:
         if cfg.driver == "ros2":
             ros2 = load_ros2_section(args.config, mode=args.ros2_mode, namespace=args.ros2_namespace,
                                      domain_id=args.ros2_domain_id, message=args.ros2_message,
-                                     connect=tuple(args.ros2_connect) if args.ros2_connect else None)
+                                     connect=tuple(args.ros2_connect) if args.ros2_connect else None,
+                                     tls_dir=args.ros2_tls_dir)
     except (BridgeConfigError, _ConfigError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_CONFIG
@@ -402,6 +403,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(a ROS 2 robot over rmw_zenoh or a plain cmd_vel key; the [ros2] table)")
     r.add_argument("--ros2-connect", action="append", default=None, metavar="ENDPOINT",
                    help="the ROS 2 robot's Zenoh router, e.g. tcp/192.168.1.20:7447 (repeatable; ros2.connect)")
+    r.add_argument("--ros2-tls-dir", default=None, metavar="DIR",
+                   help="mutual TLS to the robot's router with this node directory of odvs-site (ros2.tls_dir)")
     r.add_argument("--ros2-mode", choices=("rmw_zenoh", "plain"), default=None,
                    help="rmw_zenoh (ROS 2 with rmw_zenoh) or plain (zenoh-bridge-ros2dds, zenoh-pico); ros2.mode")
     r.add_argument("--ros2-namespace", default=None, metavar="NS", help="the robot's ROS namespace (ros2.namespace)")

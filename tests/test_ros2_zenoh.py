@@ -420,3 +420,36 @@ def test_a_bridge_process_with_driver_ros2_drives_the_robot_in_its_own_type_and_
             proc.kill()
             out, _ = proc.communicate()
     assert proc.returncode == 0, out
+
+
+# --- mutual TLS to the robot's router ---------------------------------------------------------------
+def test_the_driver_reaches_a_robot_router_on_mutual_tls_and_a_plain_client_does_not(tmp_path):
+    """``[ros2] tls_dir``: the bridge's own session to the robot's router on mutual TLS with the
+    bridge's site certificate (no odvs ACL on that link). The router plays a robot configured with
+    the site CA; a client without a certificate gets no link."""
+    from protocol import security as S
+
+    auth = S.create_authority("odvs")
+    for name, role, robot in (("robot-r1", "world", None), ("bridge-r1", "bridge", "r1")):
+        S.write_node(tmp_path, auth, S.issue_node(auth, S.SiteNode(name, role, robot, ("127.0.0.1",))))
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    nodes = tmp_path / S.NODES_DIR
+    with open_session(SessionConfig(mode="router", listen=(endpoint,), tls_dir=str(nodes / "robot-r1"),
+                                    acl="off")) as router_session:
+        robot = FakeRobot(router_session)
+        try:
+            with pytest.raises(Ros2ConfigError, match="tls/"):
+                Ros2Config(connect=(endpoint.replace("tls/", "tcp/"),), tls_dir=str(nodes / "bridge-r1"))
+            with pytest.raises(Ros2ConfigError, match="ros2:"):  # a directory without the files
+                make_ros2_driver(None, Ros2Config(**QUICK, connect=(endpoint,), tls_dir=str(tmp_path / "none")))
+            driver = make_ros2_driver(None, Ros2Config(**QUICK, connect=(endpoint,), tls_dir=str(nodes / "bridge-r1")))
+            try:
+                assert drive_until(driver, lambda: robot.received), "no command reached the robot over mutual TLS"
+                assert robot.received[-1].twist().linear[0] == pytest.approx(0.3)
+            finally:
+                driver.close()
+            for ep in (endpoint, endpoint.replace("tls/", "tcp/")):  # no client certificate; plain TCP
+                with pytest.raises(RuntimeError, match="cannot open a Zenoh session"):
+                    open_session(SessionConfig(mode="client", connect=(ep,))).close()
+        finally:
+            robot.close()

@@ -41,6 +41,8 @@ from typing import Any
 from . import cdr
 from . import rmw_zenoh as rz
 
+from protocol.ratelimit import LogLimits, RateLimitedLog
+
 log = logging.getLogger("odvs.bridge.ros2")
 
 MODES = ("rmw_zenoh", "plain")
@@ -70,19 +72,22 @@ class Ros2Config:
     odom_topic: str = "odom"  # nav_msgs/Odometry feedback; "" for none
     node_name: str = "odvs_bridge"  # as ros2 node list shows it
     connect: tuple[str, ...] = ()  # the robot's router, e.g. ("tcp/192.168.1.20:7447",): own client session
+    # mutual TLS to the robot's router (its endpoints then tls/...): a node directory of odvs-site
+    # (ca.pem, cert.pem, key.pem), e.g. the bridge's own; the odvs ACL is never applied to this link
+    tls_dir: str = ""
     detect_timeout_s: float = 1.0  # the liveliness get at start (auto detection)
 
     def __post_init__(self) -> None:
         def bad(field: str, msg: str) -> Ros2ConfigError:
             return Ros2ConfigError(f"ros2.{field}: {msg}")
 
-        if self.mode not in MODES:
+        if not isinstance(self.mode, str) or self.mode not in MODES:
             raise bad("mode", f"expected one of {', '.join(MODES)}, got {self.mode!r}")
         if isinstance(self.domain_id, bool) or not isinstance(self.domain_id, int) or not 0 <= self.domain_id <= 232:
             raise bad("domain_id", f"expected an integer 0..232 (ROS_DOMAIN_ID), got {self.domain_id!r}")
-        if self.message not in MESSAGES:
+        if not isinstance(self.message, str) or self.message not in MESSAGES:
             raise bad("message", f"expected one of {', '.join(MESSAGES)}, got {self.message!r}")
-        if self.fallback_message not in _MESSAGE_TYPES:
+        if not isinstance(self.fallback_message, str) or self.fallback_message not in _MESSAGE_TYPES:
             raise bad("fallback_message", f"expected twist or twist_stamped, got {self.fallback_message!r}")
         if not isinstance(self.humble, bool):
             raise bad("humble", f"expected true or false, got {self.humble!r}")
@@ -94,6 +99,12 @@ class Ros2Config:
             rz.resolve_topic(self.namespace, self.topic)
         except ValueError as exc:
             raise bad("topic", str(exc)) from None
+        if not isinstance(self.tls_dir, str):
+            raise bad("tls_dir", f"expected a directory path string, got {self.tls_dir!r}")
+        if self.tls_dir and isinstance(self.connect, (tuple, list)) and \
+                any(not (isinstance(e, str) and e.startswith("tls/")) for e in self.connect):
+            raise bad("tls_dir", "with mutual TLS every ros2.connect endpoint must be tls/..., got "
+                                 f"{list(self.connect)!r}")
         if not isinstance(self.odom_topic, str):
             raise bad("odom_topic", f"expected a topic name or \"\", got {self.odom_topic!r}")
         if self.odom_topic:
@@ -148,32 +159,16 @@ def ros2_config_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Ro
         raise Ros2ConfigError(f"{source}: {exc}") from None
 
 
-class _RateLimited:
-    """At most one warning per kind every ``interval_s``; counts the ones it held back."""
-
-    def __init__(self, interval_s: float = 5.0) -> None:
-        self.interval_s = interval_s
-        self._last: dict[str, float] = {}
-        self._held: dict[str, int] = {}
-        self._lock = threading.Lock()
-
-    def warning(self, kind: str, msg: str, *args: Any) -> None:
-        now = time.monotonic()
-        with self._lock:
-            if now - self._last.get(kind, -math.inf) < self.interval_s:
-                self._held[kind] = self._held.get(kind, 0) + 1
-                return
-            self._last[kind] = now
-            held = self._held.pop(kind, 0)
-        log.warning(msg + (f" (+{held} similar)" if held else ""), *args)
-
-
 class Ros2Driver:
     """Sends (v, w) to a ROS 2 robot's cmd_vel over Zenoh; keeps its last odometry.
 
     ``session``: an open Zenoh session that reaches the robot (a client of its router);
     ``own_session``: close it in ``close()`` (what ``make_ros2_driver`` does for ``cfg.connect``).
     Raises only here, at construction (a refused declaration), never from ``send``."""
+
+    def _rl_warn(self, kind: str, msg: str, *args: Any) -> None:
+        text = msg % args if args else msg
+        self._rl.warn(kind, text.removeprefix("ros2 driver: "))
 
     def __init__(self, session, cfg: Ros2Config, *, own_session: bool = False) -> None:
         self.session = session
@@ -186,7 +181,7 @@ class Ros2Driver:
         self.zid = str(session.info.zid())
         self._rmw = cfg.mode == "rmw_zenoh"
         self._lock = threading.Lock()
-        self._rl = _RateLimited()
+        self._rl = RateLimitedLog(log, LogLimits(burst=1, interval_s=5.0), prefix="ros2 driver: ")
         self._closed = False
         self._next_entity = 1
         self._pub = None  # guarded by _lock, with the next five
@@ -313,7 +308,7 @@ class Ros2Driver:
             return
         tt = rz.command_subscriber_type(entity, self.cfg.domain_id, self.topic)
         if entity.kind == "MS" and entity.topic == self.topic and tt is None:
-            self._rl.warning("unknown_type", "ros2 driver: %s/%s subscribes to %s with %s, which this driver does "
+            self._rl_warn("unknown_type", "ros2 driver: %s/%s subscribes to %s with %s, which this driver does "
                              "not send (Twist, TwistStamped)", entity.namespace.rstrip("/"), entity.node_name,
                              self.topic, entity.dds_type)
         if tt is None:
@@ -332,7 +327,7 @@ class Ros2Driver:
         if chosen is None or chosen == self.topic_type:
             return
         self.counters["type_mismatch"] += 1
-        self._rl.warning("mismatch", "ros2 driver: the robot subscribes to %s as %s (hash %s) but this driver sends "
+        self._rl_warn("mismatch", "ros2 driver: the robot subscribes to %s as %s (hash %s) but this driver sends "
                          "%s (hash %s): the robot will ignore these commands; set ros2.message = \"auto\" or %s",
                          self.topic, chosen.message.ros_name, chosen.type_hash, self.topic_type.message.ros_name,
                          self.topic_type.type_hash, chosen.message.kind)
@@ -357,7 +352,7 @@ class Ros2Driver:
                 self._declare_publisher_locked(chosen, f"the robot's subscriber wants it; was {was}")
                 self.counters["type_switches"] += 1
         except Exception as exc:  # noqa: BLE001 - a callback must never die
-            self._rl.warning("graph", "ros2 driver: graph callback failed: %r", exc)
+            self._rl_warn("graph", "ros2 driver: graph callback failed: %r", exc)
 
     # --- feedback -------------------------------------------------------------------------------
     def _on_odom(self, sample) -> None:
@@ -365,12 +360,12 @@ class Ros2Driver:
             odom = cdr.decode_odometry(sample.payload.to_bytes())
         except cdr.CdrError as exc:
             self.counters["odom_bad"] += 1
-            self._rl.warning("odom", "ros2 driver: dropped a malformed odometry sample on %s: %s",
+            self._rl_warn("odom", "ros2 driver: dropped a malformed odometry sample on %s: %s",
                              sample.key_expr, exc)
             return
         except Exception as exc:  # noqa: BLE001
             self.counters["odom_bad"] += 1
-            self._rl.warning("odom", "ros2 driver: odometry callback failed: %r", exc)
+            self._rl_warn("odom", "ros2 driver: odometry callback failed: %r", exc)
             return
         self.last_odom, self.last_odom_at = odom, time.monotonic()
         self.counters["odom_received"] += 1
@@ -402,7 +397,7 @@ class Ros2Driver:
             self.counters["sent"] += 1
         except Exception as exc:  # noqa: BLE001 - the next tick retries
             self.counters["publish_failed"] += 1
-            self._rl.warning("put", "ros2 driver: publishing on %s failed: %r", self._key_of(self.topic_type), exc)
+            self._rl_warn("put", "ros2 driver: publishing on %s failed: %r", self._key_of(self.topic_type), exc)
 
     def send(self, v: float, w: float) -> None:
         """Publish one Twist/TwistStamped (v = linear.x m/s, w = angular.z rad/s) now. Never raises:
@@ -414,7 +409,7 @@ class Ros2Driver:
             ok = False
         if not ok:
             self.counters["bad_input"] += 1
-            self._rl.warning("input", "ros2 driver: non-finite command (%r, %r): sending zeros", v, w)
+            self._rl_warn("input", "ros2 driver: non-finite command (%r, %r): sending zeros", v, w)
             v = w = 0.0
         with self._lock:
             if self._closed:
@@ -472,14 +467,22 @@ class Ros2Driver:
         return out
 
 
-def open_robot_session(connect: Sequence[str], lease_ms: int | None = None):
+def open_robot_session(connect: Sequence[str], lease_ms: int | None = None, tls_dir: str = ""):
     """A client-mode Zenoh session to the robot's router (what rmw_zenoh robots need); raises
     ``RuntimeError`` naming the endpoints when the router cannot be reached. ``lease_ms``: the
-    link lease (default ``SessionConfig``'s, 1 s: a robot gone from the WLAN is noticed then)."""
-    from protocol.session import SessionConfig, open_session
+    link lease (default ``SessionConfig``'s, 1 s: a robot gone from the WLAN is noticed then).
+    ``tls_dir``: mutual TLS with that node directory's certificate (no odvs ACL on this link: the
+    robot's graph is not odvs's key space)."""
+    from protocol.session import SessionConfig, check_security_files, open_session
 
     lease = SessionConfig.lease_ms if lease_ms is None else lease_ms
-    return open_session(SessionConfig(mode="client", connect=tuple(connect), lease_ms=lease))
+    try:
+        sc = SessionConfig(mode="client", connect=tuple(connect), lease_ms=lease,
+                           **({"tls_dir": tls_dir, "acl": "off"} if tls_dir else {}))
+        check_security_files(sc)
+    except ValueError as exc:
+        raise Ros2ConfigError(f"ros2: {exc}") from None
+    return open_session(sc)
 
 
 def make_ros2_driver(session, cfg: Ros2Config) -> Ros2Driver:
@@ -490,7 +493,7 @@ def make_ros2_driver(session, cfg: Ros2Config) -> Ros2Driver:
             raise Ros2ConfigError("ros2.connect: empty, and no session given: name the robot's router "
                                   "(e.g. [\"tcp/192.168.1.20:7447\"])")
         return Ros2Driver(session, cfg)
-    own = open_robot_session(cfg.connect)
+    own = open_robot_session(cfg.connect, tls_dir=cfg.tls_dir)
     try:
         return Ros2Driver(own, cfg, own_session=True)
     except BaseException:
