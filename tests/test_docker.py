@@ -212,7 +212,7 @@ def _compose_schema() -> dict:
         pytest.skip("the compose-spec schema ships with check-jsonschema: pip install check-jsonschema")
 
 
-@pytest.mark.parametrize("name", ["compose.yaml", "compose.host.yaml"])
+@pytest.mark.parametrize("name", ["compose.yaml", "compose.host.yaml", "compose.tls.yaml"])
 def test_compose_file_validates_against_the_compose_spec(name):
     schema = _compose_schema()  # skips without jsonschema or the schema
     import jsonschema
@@ -550,11 +550,11 @@ class ComposeNetwork:
     own address (10.78.0.0/24, inside namespaces this test creates) and resolves the others by
     service name (``ip netns exec`` mounts ``/etc/netns/<ns>/hosts`` over ``/etc/hosts``)."""
 
-    def __init__(self, names: list[str]) -> None:
+    def __init__(self, names: list[str], addr: dict[str, str] | None = None) -> None:
         tag = f"{os.getpid() % 100000}"
         self.switch = f"odvsdk{tag}sw"
         self.ns = {name: f"odvsdk{tag}{name}" for name in names}
-        self.addr = {name: f"10.78.0.{i}" for i, name in enumerate(names, start=2)}
+        self.addr = addr or {name: f"10.78.0.{i}" for i, name in enumerate(names, start=2)}
         self._tag = tag
 
     def _ip(self, *args: str) -> None:
@@ -706,3 +706,85 @@ def test_deployment_guide_documents_every_variable_and_file():
     assert not missing, f"docs/deployment.md does not document {missing}"
     for path in ("docker/compose.yaml", "docker/compose.host.yaml", "docker/config/router.json5", "docker/Dockerfile"):
         assert path in guide and (REPO / path).exists(), path
+
+
+def test_compose_tls_override_puts_every_zenoh_link_on_mutual_tls_with_addresses_in_the_certificates():
+    base, over = _compose()["services"], _compose("compose.tls.yaml")
+    header = (DOCKER / "compose.tls.yaml").read_text()
+    init = next(line for line in header.splitlines() if "odvs-site init" in line)
+    cert_ips = set(re.findall(r"--ip (\S+)", init))
+    zenoh_services = [n for n, s in base.items() if s.get("environment", {}).get("ODVS_ROLE") in ("world", "bridge", "agent")]
+    assert set(zenoh_services) <= set(over["services"]), "a Zenoh service of compose.yaml is not on TLS"
+    addresses = []
+    for name in zenoh_services:
+        svc = over["services"][name]
+        merged = {**_interpolate(base[name]["environment"]), **_interpolate(svc["environment"])}
+        cmd = EP.build_command(merged["ODVS_ROLE"], merged)
+        assert all(e.startswith("tls/") for e in EP._flag_values(cmd, "--listen") + EP._flag_values(cmd, "--connect")), name
+        assert EP._flag_values(cmd, "--tls-dir") == ["/etc/odvs/tls"], name
+        node = {"world": "world", "bridge": "bridge-" + merged.get("ODVS_ROBOT", "r1")}.get(name, merged.get("ODVS_ID"))
+        assert f"./site/nodes/{node}:/etc/odvs/tls:ro" in svc["volumes"], name
+        assert list(svc["networks"]) == ["site"], f"{name}: one network, so it gossips one address"
+        addresses.append(svc["networks"]["site"]["ipv4_address"])
+        assert f"--agents" in init and (merged.get("ODVS_ID") is None or merged["ODVS_ID"] in init), name
+    assert set(addresses) == cert_ips, "every service's address must be in the certificates (and only those)"
+    assert len(addresses) == len(set(addresses))
+    seed = _interpolate(over["services"]["bridge"]["environment"])["ODVS_CONNECT"]
+    assert seed == f"tls/{over['services']['world']['networks']['site']['ipv4_address']}:7447"
+
+
+def test_compose_tls_services_form_one_site_on_mutual_tls(tmp_path, procs):
+    """compose.yaml + compose.tls.yaml, emulated as above at the override's fixed addresses, with
+    the site made by the command in the override's header: every link is mutual TLS with the site
+    ACL, gossip links the agents directly (their addresses are in the certificates: va2 adopts
+    va1's policy), and an operator certificate reads the status while a plain client sees nothing."""
+    _need_scripts()
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("needs root and iproute2 for network namespaces")
+    base, over = _compose()["services"], _compose("compose.tls.yaml")["services"]
+    header = (DOCKER / "compose.tls.yaml").read_text()
+    init = next(line for line in header.splitlines() if "odvs-site init" in line).lstrip("# ").split()
+    site = tmp_path / "site"
+    made = subprocess.run([str(BIN / "odvs-site"), *init[1:]], text=True, capture_output=True, timeout=60,
+                          env=_env(), cwd=tmp_path)
+    assert made.returncode == 0, made.stderr
+    (tmp_path / "docker" / "site").rename(site)
+    names = ["world", "bridge", "va1", "va2"]
+    net = ComposeNetwork(names, addr={n: over[n]["networks"]["site"]["ipv4_address"] for n in names})
+    try:
+        try:
+            net.up()
+        except subprocess.CalledProcessError as exc:
+            pytest.skip(f"cannot make network namespaces here: {exc.stderr.decode(errors='replace').strip()}")
+        for name in names:
+            env = _container_env({"environment": {**base[name]["environment"], **over[name]["environment"]}},
+                                 tmp_path, name)
+            node = {"world": "world", "bridge": "bridge-r1"}.get(name, name)
+            env["ODVS_TLS_DIR"] = str(site / "nodes" / node)
+            procs.append(Proc(name, tmp_path, prefix=tuple(net.exec_prefix(name)), **env))
+        world, bridge, va1, va2 = procs
+        world.wait_line("odvs-sim: ready", 60)
+        assert "listening tls/0.0.0.0:7447" in bridge.wait_line("odvs-bridge r1: ready", 60)
+        va2.wait_line("odvs-agent va2: ready", 60)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and "adopted va1's policy" not in va2.stderr():
+            time.sleep(0.2)
+        assert "adopted va1's policy" in va2.stderr(), va2.stderr()[-2000:]
+        seed = f"tls/{net.addr['world']}:7447"
+        st = subprocess.run([*net.exec_prefix("va1"), str(BIN / "odvs-agent"), "status", "--connect", seed,
+                             "--tls-dir", str(site / "nodes" / "operator"), "--json"],
+                            text=True, capture_output=True, timeout=60, env=_env())
+        assert st.returncode == 0, st.stderr
+        data = json.loads(st.stdout)
+        assert set(data["agents"]) == {"va1", "va2"} and all(a["peers"] == 1 for a in data["agents"].values()), data
+        plain = subprocess.run([*net.exec_prefix("va1"), str(BIN / "odvs-agent"), "status", "--connect",
+                                f"tcp/{net.addr['world']}:7447", "--json"],
+                               text=True, capture_output=True, timeout=60, env=_env())
+        assert plain.returncode != 0 and '"agents": {}' in plain.stdout, plain.stdout
+        codes = {p.name: p.stop() for p in (va2, va1, bridge, world)}
+        assert codes == {"va2": 0, "va1": 0, "bridge": 0, "world": 0}, {p.name: p.stderr()[-1500:] for p in procs}
+    finally:
+        for p in procs:
+            if p.proc.poll() is None:
+                p.stop(timeout_s=5)
+        net.down()
