@@ -455,13 +455,14 @@ class VisionAgent:
             return f"refused record on odvs/policy/{origin}: it was made by agent {shown}"
         return None
 
-    def _offer(self, origin: str, data: bytes) -> tuple[bool, str]:
+    def _offer(self, origin: str, data: bytes, authoritative: bool = False) -> tuple[bool, str]:
         """(Under the lock.) ``store.offer`` after the origin check (a valid record replayed
-        under another origin's key is refused and counted like any bad record)."""
+        under another origin's key is refused and counted like any bad record). ``authoritative``:
+        a put on the origin's own key (``_on_policy``), not a reply relayed by another agent."""
         why = self._origin_mismatch(origin, data)
         if why is not None:
             return False, why
-        return self.store.offer(origin, data)
+        return self.store.offer(origin, data, authoritative=authoritative)
 
     def _on_policy(self, sample) -> None:
         origin = keys.origin_of_policy_key(str(sample.key_expr))
@@ -471,7 +472,7 @@ class VisionAgent:
         if origin == self.me:
             return  # its own record (held locally), or a forgery of it: ignored
         with self.lock:
-            ok, why = self._offer(origin, sample.payload.to_bytes())
+            ok, why = self._offer(origin, sample.payload.to_bytes(), authoritative=True)
             if not ok:
                 if why != "duplicate":
                     self.warn.warn("policy", f"{self.me}: {why}")
@@ -515,10 +516,16 @@ class VisionAgent:
                     continue
                 with self.lock:
                     self.lease_s = rep.lease_s or self.lease_s
-                    if rep.ok and rep.holder == self.me:
-                        self.my_epoch = rep.epoch
-                        self.lease = m.LeaseState(robot=self.cfg.robot, epoch=rep.epoch, holder=self.me,
-                                                  cause="claim", estop=False, t_wall=time.time())
+                    if rep.ok and rep.robot == self.cfg.robot:
+                        # the lease after this agent's own request, straight from the bridge: after a
+                        # hand-off or a release this agent knows at once that it no longer holds
+                        # (the lease state that says so may be late, or refused while the
+                        # successor's token has not reached this agent yet)
+                        if rep.holder == self.me:
+                            self.my_epoch = rep.epoch
+                        self.lease = m.LeaseState(robot=self.cfg.robot, epoch=rep.epoch, holder=rep.holder,
+                                                  cause=op if op in ("claim", "handoff", "release") else "heartbeat",
+                                                  estop=False, t_wall=time.time())
                         self.lease_rx = self.clock.now()
                 return rep
         except Exception as exc:  # noqa: BLE001 - a failed query must not stop the agent

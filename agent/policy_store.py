@@ -49,6 +49,9 @@ class Held:
     origin: str
     record: PolicyRecord
     wire: bytes  # the verified wire form, re-served as received
+    # from a put on the origin's own key (which the site ACL lets only that agent write), not from
+    # another agent's reply: an authoritative record replaces a relayed one whatever its version
+    authoritative: bool = False
 
 
 def rank_key(rec: PolicyRecord) -> tuple:
@@ -77,9 +80,10 @@ class PolicyStore:
         self.stale = 0
 
     # --- records from the network ------------------------------------------------------------
-    def offer(self, origin: str, data: bytes) -> tuple[bool, str]:
+    def offer(self, origin: str, data: bytes, authoritative: bool = False) -> tuple[bool, str]:
         """Validate (and, with a verifier, check the signature of) a wire record from ``origin``;
-        store it when it passes and is newer. Returns (stored, why)."""
+        store it when it passes and is newer. ``authoritative``: it came as a put on the origin's
+        own key, not as another agent's query reply (``Held.authoritative``). Returns (stored, why)."""
         try:
             rec, sig = decode_signed_record(data, self.max_bytes)
             check_layout(rec, self.layout)
@@ -90,7 +94,7 @@ class PolicyStore:
             if isinstance(exc, SignatureError):
                 self.refused_signature += 1
             return False, f"refused record from {origin}: {exc}"
-        return self._keep(origin, rec, bytes(data))
+        return self._keep(origin, rec, bytes(data), authoritative)
 
     def offer_record(self, origin: str, rec: PolicyRecord, wire: bytes | None = None) -> tuple[bool, str]:
         """Store a record built in this process (already a valid PolicyRecord). ``wire``: its
@@ -102,16 +106,25 @@ class PolicyStore:
             return False, f"refused record from {origin}: {exc}"
         return self._keep(origin, rec, encode_record(rec) if wire is None else wire)
 
-    def _keep(self, origin: str, rec: PolicyRecord, wire: bytes) -> tuple[bool, str]:
+    def _keep(self, origin: str, rec: PolicyRecord, wire: bytes, authoritative: bool = False) -> tuple[bool, str]:
         old = self._held.get(origin)
         if old is not None:
             if old.record.policy_id == rec.policy_id:
+                if authoritative and not old.authoritative:
+                    self._held[origin] = Held(origin, old.record, old.wire, True)
                 return False, "duplicate"
-            if rec.version <= old.record.version:
+            # A relayed record (another agent's reply) never outranks the origin's own put, and the
+            # origin's put always replaces a relayed one: a certified agent could otherwise serve a
+            # forged "va2" record of a huge version and make every later put of va2 look stale.
+            if old.authoritative and not authoritative:
+                self.stale += 1
+                return False, (f"relayed record from {origin} v{rec.version}: the origin's own v{old.record.version} "
+                               f"is held")
+            if rec.version <= old.record.version and not (authoritative and not old.authoritative):
                 self.stale += 1
                 return False, (f"stale record from {origin}: version {rec.version} <= held version "
                                f"{old.record.version}")
-        self._held[origin] = Held(origin, rec, wire)
+        self._held[origin] = Held(origin, rec, wire, authoritative)
         return True, f"stored {origin} v{rec.version} {rec.policy_id[:19]}"
 
     def forget(self, origin: str) -> None:

@@ -82,9 +82,10 @@ class SecurityConfig:
         if self.site_public_key:
             return self.site_public_key
         if zenoh.tls_dir:
+            # required when the node directory is used: a directory copied without it must not
+            # accept unsigned pushes unnoticed ("off" says so on purpose)
             from protocol.security import NODE_SIGN_PUB
-            p = Path(zenoh.tls_dir) / NODE_SIGN_PUB
-            return str(p) if p.is_file() else None
+            return str(Path(zenoh.tls_dir) / NODE_SIGN_PUB)
         return None
 
 

@@ -92,7 +92,10 @@ class SessionConfig:
                         self.tls_key or str(d / NODE_KEY))
 
     def acl_path(self) -> str | None:
-        """The ACL file this session loads, or None."""
+        """The ACL file this session loads, or None. With ``tls_dir`` it is ``<tls_dir>/acl.json5``,
+        which must then exist (a node directory copied without it must not run without access
+        control unnoticed): only ``acl = "off"`` runs TLS without an ACL. With the three files
+        given one by one, ``acl`` must be given too (a file or "off")."""
         if self.acl == "off":
             return None
         if self.acl:
@@ -101,8 +104,10 @@ class SessionConfig:
             from pathlib import Path
 
             from .security import NODE_ACL
-            p = Path(self.tls_dir) / NODE_ACL
-            return str(p) if p.is_file() else None
+            return str(Path(self.tls_dir) / NODE_ACL)
+        if self.tls:
+            raise ValueError("zenoh.acl: with tls_ca, tls_cert and tls_key, name the site ACL file "
+                             "(or \"off\" to run mutual TLS without access control)")
         return None
 
 

@@ -76,9 +76,10 @@ class SimRunConfig:
         if not (self.rerun_hz > 0 and self.rerun_path_points >= 2 and self.rerun_path_every >= 1):
             raise ValueError(f"sim.rerun_hz must be > 0, sim.rerun_path_points >= 2 and sim.rerun_path_every >= 1, "
                              f"got {self.rerun_hz!r}, {self.rerun_path_points!r}, {self.rerun_path_every!r}")
-        if not self.log_burst >= 0 or not self.log_interval_s >= 0:
-            raise ValueError(f"sim.log_burst and sim.log_interval_s: must be >= 0, got {self.log_burst!r}, "
-                             f"{self.log_interval_s!r}")
+        try:
+            LogLimits(self.log_burst, self.log_interval_s)
+        except ValueError as exc:
+            raise ValueError(f"sim.log_burst, sim.log_interval_s: {exc}") from None
         for key in ("rescue_band_px", "rescue_blind_band_px", "cmd_max_age_s"):
             if not getattr(self, key) >= 0:
                 raise ValueError(f"sim.{key}: must be >= 0, got {getattr(self, key)!r}")

@@ -73,6 +73,29 @@ def test_older_or_equal_versions_are_stale_and_duplicates_harmless():
     assert store.get("va1").record.version == 4
 
 
+def test_a_relayed_record_never_outranks_the_origins_own_put():
+    """Another agent's reply (relayed) can forge a record of origin va2 with a huge version; the
+    ACL lets only va2 put on its own key. va2's put replaces the relayed record whatever the
+    versions, and no relayed record replaces one that va2 put itself."""
+    store = PolicyStore(LAYOUT)
+    forged = rec(9.0, version=999, agent="va2")
+    assert store.offer("va2", encode_record(forged))[0]  # at join, from a reply: stored, provisional
+    real = rec(1.0, version=3, agent="va2")
+    ok, why = store.offer("va2", encode_record(real), authoritative=True)
+    assert ok, why
+    assert store.get("va2").record.policy_id == real.policy_id and store.get("va2").authoritative
+    ok, why = store.offer("va2", encode_record(rec(8.0, version=1000, agent="va2")))  # a later relay
+    assert not ok and why.startswith("relayed record") and store.get("va2").record.policy_id == real.policy_id
+    assert store.offer("va2", encode_record(rec(2.0, version=4, agent="va2")), authoritative=True)[0]
+    assert not store.offer("va2", encode_record(rec(2.0, version=2, agent="va2")), authoritative=True)[0]  # stale
+    # the same record first relayed, then put: it becomes authoritative without a new version
+    store2 = PolicyStore(LAYOUT)
+    wire = encode_record(rec(1.0, version=3, agent="va1"))
+    assert store2.offer("va1", wire)[0] and not store2.get("va1").authoritative
+    assert store2.offer("va1", wire, authoritative=True) == (False, "duplicate")
+    assert store2.get("va1").authoritative
+
+
 def test_choose_best_prefers_pushed_then_rank():
     store = PolicyStore(LAYOUT)
     store.offer("va1", encode_record(rec(1.0, success=0.9, tests=2000, agent="va1")))

@@ -291,6 +291,34 @@ def test_a_server_certificate_must_name_the_address_dialled(site_dir, tmp_path):
             assert wait_for_peers(cli, 1, LINK_WAIT_S if expect else NO_LINK_WAIT_S) is expect, host
 
 
+def test_a_node_directory_missing_its_acl_or_signing_key_does_not_run_without_them(site_dir, tmp_path):
+    """Security never switches itself off: a node directory copied without acl.json5 (or without
+    policy_signing.pub) is a configuration error naming the file, not a node without access control
+    (or an agent that adopts unsigned pushes); only "off" says so on purpose."""
+    import shutil
+
+    from agent.runtime import AgentConfig, SecurityConfig
+    from protocol.session import check_security_files
+
+    nd = tmp_path / "va1"
+    shutil.copytree(node_dir(site_dir, "va1"), nd)
+    (nd / S.NODE_ACL).unlink()
+    (nd / S.NODE_SIGN_PUB).unlink()
+    sc = SessionConfig(connect=("tls/127.0.0.1:7447",), tls_dir=str(nd))
+    with pytest.raises(S.SecurityError, match="acl.json5"):
+        check_security_files(sc)
+    check_security_files(SessionConfig(connect=("tls/127.0.0.1:7447",), tls_dir=str(nd), acl="off"))
+    explicit = SessionConfig(connect=("tls/127.0.0.1:7447",), tls_ca=str(nd / S.NODE_CA),
+                             tls_cert=str(nd / S.NODE_CERT), tls_key=str(nd / S.NODE_KEY))
+    with pytest.raises(ValueError, match="zenoh.acl"):
+        check_security_files(explicit)
+    agent = AgentConfig(zenoh=SessionConfig(connect=("tls/127.0.0.1:7447",), tls_dir=str(nd), acl="off"))
+    with pytest.raises(S.SecurityError, match="policy_signing.pub"):
+        agent.push_verifier()
+    off = AgentConfig(zenoh=agent.zenoh, security=SecurityConfig(site_public_key="off"))
+    assert off.push_verifier() is None
+
+
 # ------------------------------------------------------------------- who may do what (denials)
 def test_only_agents_command_the_robot_each_on_its_own_key(mesh):
     got = _deliveries(mesh, "bridge-r1", keys.commands("r1"),

@@ -4,6 +4,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import pytest
+
 from protocol import messages as m
 from simworld.node import SimRunConfig, World
 from simworld.world import camera_view, load_world
@@ -104,3 +106,11 @@ def test_a_robot_half_hidden_by_the_blind_disc_is_put_back():
     b = w.robots["r1"]
     assert b.rescues == 1
     assert math.hypot(b.x - cam.x_m, b.y - cam.y_m) > 1.0
+
+
+@pytest.mark.parametrize("kw", [{"log_burst": 0}, {"log_interval_s": 0}, {"log_burst": 1.5}, {"log_interval_s": -1.0}])
+def test_log_limits_that_the_limiter_cannot_take_are_a_config_error_naming_the_keys(kw):
+    from simworld.node import SimRunConfig
+
+    with pytest.raises(ValueError, match="sim.log_burst, sim.log_interval_s"):
+        SimRunConfig(**kw)
