@@ -6,7 +6,7 @@ a leak from the allocator's high-water mark. This script sends many versions qui
 agent process (with a world and a bridge, so its frame loop runs) and samples the agent's RSS
 after each one. A leak grows linearly to the end; a high-water mark levels off.
 
-    .venv/bin/python -m bench.record_memory [--versions 40] [--origins 4] [--gap-s 1.0] [--out FILE.json]
+    .venv/bin/python -m bench.record_memory [--versions 40] [--origins 4] [--gap-s 1.0] [--sparse] [--out FILE.json]
 
 It prints the RSS after each version, the growth over the first and the second half of the
 versions, and the verdict (second-half growth per version against ``--max-mb-per-version``).
@@ -35,6 +35,7 @@ class RecordMemoryConfig:
     gap_s: float = 1.0  # wall seconds between two records (the agent stores each within ms)
     settle_s: float = 3.0  # after the agent's first status, before the first sample
     max_mb_per_version: float = 0.25  # second-half growth above this per version: a leak
+    sparse: bool = False  # True: each version changes a few cells (compresses like a learnt table); False: noise on all
     seed: int = 0
 
 
@@ -72,7 +73,12 @@ def run(cfg: RecordMemoryConfig, workdir: Path) -> dict:
             origin = f"vx{i % cfg.origins}"
             parent = parents.get(origin)
             kw = {} if parent is None else {"parent": parent, "lineage": (parent,), "episodes_total": 100 * (i + 1)}
-            rec = make_record(src.q + rng.normal(0.0, 0.01, src.q.shape), layout, agent=origin,
+            if cfg.sparse:
+                q = src.q.copy()
+                q.flat[rng.integers(0, q.size, 200)] += 0.01
+            else:
+                q = src.q + rng.normal(0.0, 0.01, src.q.shape)
+            rec = make_record(q, layout, agent=origin,
                               version=i // cfg.origins + 1, episodes=100 * (i + 1), preset="paper", **kw)
             parents[origin] = rec.policy_id
             site.session.put(keys.policy(origin), encode_record(rec), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -98,12 +104,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--origins", type=int, default=d.origins)
     p.add_argument("--gap-s", type=float, default=d.gap_s)
     p.add_argument("--max-mb-per-version", type=float, default=d.max_mb_per_version)
+    p.add_argument("--sparse", action="store_true",
+                   help="each version changes 200 cells (compresses like a learnt table) instead of noise on all")
     p.add_argument("--out", metavar="FILE.json")
     a = p.parse_args(argv)
     if a.versions < 2 or a.origins < 1 or a.gap_s <= 0:
         p.error("--versions must be >= 2, --origins >= 1 and --gap-s > 0")
     cfg = RecordMemoryConfig(versions=a.versions, origins=a.origins, gap_s=a.gap_s,
-                             max_mb_per_version=a.max_mb_per_version)
+                             max_mb_per_version=a.max_mb_per_version, sparse=a.sparse)
     with tempfile.TemporaryDirectory(prefix="odvs-recmem-") as tmp:
         res = run(cfg, Path(tmp))
     print("agent RSS (MB) at start and after each version:", " ".join(f"{x:.0f}" for x in res["rss_mb"]))
