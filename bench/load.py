@@ -674,11 +674,16 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("bench.load: interrupted; every process was stopped", file=sys.stderr)
         return 130
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(res, indent=1, sort_keys=True, default=float))
-    print(json.dumps(res, indent=1, default=float) if a.json else format_report(res))
+    emit(res, a.out, a.json, format_report)
     return 0 if res["all_stopped"] and res["totals"]["double_controller_moments"] == 0 else 1
+
+
+def emit(res: dict, out: str | None, as_json: bool, fmt) -> None:
+    """Write the result to ``out`` (JSON) when given, and print it: JSON or ``fmt(res)``."""
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(res, indent=1, sort_keys=True, default=float))
+    print(json.dumps(res, indent=1, default=float) if as_json else fmt(res))
 
 
 if __name__ == "__main__":

@@ -39,6 +39,21 @@ class RecordMemoryConfig:
     seed: int = 0
 
 
+def peer_record(base: np.ndarray, layout: str, origin: str, version: int, parent: str | None, rng,
+                sparse: bool = False):
+    """A valid record of peer ``origin``, version ``version`` (child of ``parent``): ``base`` with
+    0.01 noise on every cell, or (``sparse``) on 200 cells, as a learnt table changes."""
+    from protocol.policy_record import make_record
+
+    if sparse:
+        q = base.copy()
+        q.flat[rng.integers(0, q.size, 200)] += 0.01
+    else:
+        q = base + rng.normal(0.0, 0.01, base.shape)
+    kw = {} if parent is None else {"parent": parent, "lineage": (parent,), "episodes_total": 100 * version}
+    return make_record(q, layout, agent=origin, version=version, episodes=100 * version, preset="paper", **kw)
+
+
 def rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -52,7 +67,7 @@ def run(cfg: RecordMemoryConfig, workdir: Path) -> dict:
     from agent.config import preset
     from agent.policy_file import load_policy
     from protocol import keys
-    from protocol.policy_record import encode_record, make_record
+    from protocol.policy_record import encode_record
     from simworld.operator import Site
 
     layout = preset("paper").layout_id
@@ -71,15 +86,7 @@ def run(cfg: RecordMemoryConfig, workdir: Path) -> dict:
         parents: dict[str, str] = {}
         for i in range(cfg.versions):
             origin = f"vx{i % cfg.origins}"
-            parent = parents.get(origin)
-            kw = {} if parent is None else {"parent": parent, "lineage": (parent,), "episodes_total": 100 * (i + 1)}
-            if cfg.sparse:
-                q = src.q.copy()
-                q.flat[rng.integers(0, q.size, 200)] += 0.01
-            else:
-                q = src.q + rng.normal(0.0, 0.01, src.q.shape)
-            rec = make_record(q, layout, agent=origin,
-                              version=i // cfg.origins + 1, episodes=100 * (i + 1), preset="paper", **kw)
+            rec = peer_record(src.q, layout, origin, i // cfg.origins + 1, parents.get(origin), rng, cfg.sparse)
             parents[origin] = rec.policy_id
             site.session.put(keys.policy(origin), encode_record(rec), congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(cfg.gap_s)

@@ -29,7 +29,6 @@ Every process is stopped by its PID at the end, also on Ctrl-C or SIGTERM.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -41,7 +40,7 @@ import zenoh
 from protocol import keys
 from protocol.policy_record import PolicyRecordError, decode_record
 
-from .load import ROOT, LoadRun, add_common_args, config_from_args, format_report, install_sigterm
+from .load import ROOT, LoadRun, add_common_args, config_from_args, emit, format_report, install_sigterm
 
 
 @dataclass(frozen=True)
@@ -162,17 +161,15 @@ class StandInPeer:
         self.next_wall = time.time() + soak.peer_version_every_s
 
     def maybe_publish(self, session, wall: float) -> None:
-        from protocol.policy_record import encode_record, make_record
+        from protocol.policy_record import encode_record
+
+        from .record_memory import peer_record
 
         if self.soak.peer_version_every_s <= 0 or wall < self.next_wall:
             return
         self.next_wall += self.soak.peer_version_every_s
         self.versions += 1
-        kw = {} if self.parent is None else {"parent": self.parent, "lineage": (self.parent,),
-                                             "episodes_total": 100 * self.versions}
-        rec = make_record(self.base.q + self.rng.normal(0.0, 0.01, self.base.q.shape), self.layout,
-                          agent=self.soak.peer_origin, version=self.versions, episodes=100 * self.versions,
-                          preset="paper", **kw)
+        rec = peer_record(self.base.q, self.layout, self.soak.peer_origin, self.versions, self.parent, self.rng)
         self.parent = rec.policy_id
         session.put(keys.policy(self.soak.peer_origin), encode_record(rec),
                     congestion_control=zenoh.CongestionControl.BLOCK)
@@ -257,10 +254,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("bench.soak: interrupted; every process was stopped", file=sys.stderr)
         return 130
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(res, indent=1, sort_keys=True, default=float))
-    print(json.dumps(res, indent=1, default=float) if a.json else format_soak(res))
+    emit(res, a.out, a.json, format_soak)
     return 0 if res["soak"]["verdict"] == "ok" and res["all_stopped"] else 1
 
 
