@@ -89,6 +89,7 @@ class LoadConfig:
     neighbour_goal_fraction: float = 0.5  # share of goals in a neighbour's view (when its gate is known)
     split_world: bool = False  # one world process per robot's group (their views never overlap)
     keep_up_fraction: float = 0.99  # the system keeps up when every agent handles this share of its frames
+    shared_memory: bool = False  # Zenoh shared memory in every process (SessionConfig.shared_memory)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -210,15 +211,22 @@ def machine_busy_s() -> float | None:
         return None
 
 
-def proc_rss_mb(pid: int) -> float | None:
-    """Resident set size (VmRSS) of a live process in MB, None when it is gone."""
+MEM_FIELDS = {"VmRSS": "rss_mb", "RssAnon": "anon_mb", "RssShmem": "shmem_mb", "VmLck": "locked_mb"}
+
+
+def proc_mem_mb(pid: int) -> dict[str, float | None]:
+    """Memory of a live process in MB from ``/proc/PID/status``: resident (VmRSS), of which private
+    (RssAnon) and shared memory mapped from other processes (RssShmem), and locked (VmLck); every
+    value None when the process is gone."""
+    out: dict[str, float | None] = dict.fromkeys(MEM_FIELDS.values())
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
+            key, _, value = line.partition(":")
+            if key in MEM_FIELDS:
+                out[MEM_FIELDS[key]] = int(value.split()[0]) / 1024.0
     except (OSError, IndexError, ValueError):
-        return None
-    return None
+        return dict.fromkeys(MEM_FIELDS.values())
+    return out
 
 
 # --- the run ------------------------------------------------------------------------------------------
@@ -258,7 +266,7 @@ class LoadRun:
         self.goal_status: list[m.GoalStatus] = []
         self.goals = {r: RobotGoals() for r in self.robot_ids}
         self.status_first: dict[str, m.AgentStatus] = {}
-        self.samples: list[dict] = []  # {wall, procs: {name: {cpu_s, rss_mb}}}
+        self.samples: list[dict] = []  # {wall, procs: {name: {cpu_s, rss_mb, anon_mb, shmem_mb, locked_mb}}}
         self.window: tuple[float, float] | None = None
         self.status_last: dict[str, m.AgentStatus] = {}
         self.codes: dict = {}
@@ -289,7 +297,7 @@ class LoadRun:
             world_files["world"].write_text(world_toml(self.world, self.cfg.fps))
         c = self.cfg
         self.site = Site(self.out_dir, robot=self.robot_ids[0], time_scale=c.time_scale, robots=tuple(self.robot_ids),
-                         watch_detections=False)
+                         watch_detections=False, shared_memory=c.shared_memory)
         self.site.__enter__()
         try:
             self._start(world_files)
@@ -385,8 +393,8 @@ class LoadRun:
 
     def sample(self) -> dict:
         """CPU seconds and RSS of every process now (and of this operator process)."""
-        procs = {n: {"cpu_s": proc_cpu_s(p.pid), "rss_mb": proc_rss_mb(p.pid)} for n, p in self.site.procs.items()}
-        procs["operator"] = {"cpu_s": proc_cpu_s(os.getpid()), "rss_mb": proc_rss_mb(os.getpid())}
+        procs = {n: {"cpu_s": proc_cpu_s(p.pid), **proc_mem_mb(p.pid)} for n, p in self.site.procs.items()}
+        procs["operator"] = {"cpu_s": proc_cpu_s(os.getpid()), **proc_mem_mb(os.getpid())}
         s = {"wall": time.time(), "procs": procs, "machine_busy_s": machine_busy_s()}
         self.samples.append(s)
         return s
@@ -635,7 +643,7 @@ def config_from_args(a) -> LoadConfig:
     return LoadConfig(agents=a.agents, robots=a.robots, time_scale=a.time_scale, duration_s=a.duration, fps=a.fps,
                       world=a.world, policy=a.policy, seed=a.seed, sample_s=a.sample_s,
                       neighbour_goal_fraction=a.neighbour_goals, goal_timeout_sim_s=a.goal_timeout,
-                      split_world=a.split_world)
+                      split_world=a.split_world, shared_memory=a.shared_memory == "on")
 
 
 def add_common_args(p: argparse.ArgumentParser) -> None:
@@ -651,6 +659,8 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
                    help="share of goals in a neighbour's view, once its gate is known")
     p.add_argument("--goal-timeout", type=float, default=d.goal_timeout_sim_s, help="simulated s per goal")
     p.add_argument("--split-world", action="store_true", help="one world process per robot's group")
+    p.add_argument("--shared-memory", choices=("on", "off"), default="on" if d.shared_memory else "off",
+                   help="Zenoh shared memory in every process (default off, as in odvs)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--workdir", default=None, help="logs and state (default out/load)")
     p.add_argument("--json", action="store_true", help="print the JSON result instead of the report")

@@ -75,16 +75,18 @@ def growth_mb_per_h(walls: list[float], rss_mb: list[float]) -> float:
     return float(np.polyfit(t, np.asarray(rss_mb, dtype=float), 1)[0])
 
 
-def memory_figures(samples: list[dict], threshold_mb_h: float, min_samples: int, min_span_s: float = 0.0) -> dict:
-    """Per process: first, last and max RSS, and the growth over the second half of ``samples``
-    (verdict "too short" with fewer than ``min_samples`` there, or when they span < ``min_span_s``)."""
+def memory_figures(samples: list[dict], threshold_mb_h: float, min_samples: int, min_span_s: float = 0.0,
+                   key: str = "rss_mb") -> dict:
+    """Per process: first, last and max of ``key`` (resident memory; ``anon_mb``: private only), and
+    its growth over the second half of ``samples`` (verdict "too short" with fewer than
+    ``min_samples`` there, or when they span < ``min_span_s``)."""
     if not samples:
         return {}
     mid = samples[0]["wall"] + 0.5 * (samples[-1]["wall"] - samples[0]["wall"])
     out = {}
     for name in samples[-1]["procs"]:
-        pts = [(s["wall"], s["procs"][name]["rss_mb"]) for s in samples
-               if s["procs"].get(name, {}).get("rss_mb") is not None]
+        pts = [(s["wall"], s["procs"][name][key]) for s in samples
+               if s["procs"].get(name, {}).get(key) is not None]
         half = [p for p in pts if p[0] >= mid]
         slope = growth_mb_per_h([p[0] for p in half], [p[1] for p in half]) if len(half) >= min_samples else None
         short = slope is None or half[-1][0] - half[0][0] < min_span_s
@@ -197,13 +199,15 @@ def run(load_cfg, soak: SoakConfig, workdir: Path) -> dict:
     res = lr.result()
     lost = records_compare(start["origins"], end["origins"]) + status_compare(lr.status_first, lr.status_last)
     memory = memory_figures(lr.samples, soak.growth_threshold_mb_h, soak.min_fit_samples, soak.min_fit_span_s)
+    private = memory_figures(lr.samples, soak.growth_threshold_mb_h, soak.min_fit_samples, soak.min_fit_span_s,
+                             key="anon_mb")
     # The operator (this process) keeps every accepted command for the double-controller count, so
     # it grows by design: reported, not judged.
     judged = {n: v for n, v in memory.items() if n != "operator"}
     stuck = res["totals"]["stuck_leases"]
     res["soak"] = {
         "config": asdict(soak), "samples": len(lr.samples), "peer_versions_published": peer.versions,
-        "memory": memory,
+        "memory": memory, "memory_private": private,
         "memory_verdict": "grows" if any(v["verdict"] == "grows" for v in judged.values()) else
                           ("too short" if any(v["verdict"] == "too short" for v in judged.values()) else "ok"),
         "records_start": start, "records_end": end, "lost_records": lost,
@@ -212,6 +216,9 @@ def run(load_cfg, soak: SoakConfig, workdir: Path) -> dict:
                    and all(v["verdict"] != "grows" for v in judged.values()) else "failed",
         "rss_samples": [{"wall": round(s["wall"], 1), **{n: p["rss_mb"] and round(p["rss_mb"], 2)
                                                          for n, p in s["procs"].items()}} for s in lr.samples],
+        "mem_samples": [{"wall": round(s["wall"], 1),
+                         **{n: {k: p.get(k) and round(p[k], 2) for k in ("anon_mb", "shmem_mb", "locked_mb")}
+                            for n, p in s["procs"].items()}} for s in lr.samples],
     }
     return res
 
@@ -220,9 +227,14 @@ def format_soak(res: dict) -> str:
     s = res["soak"]
     lines = [format_report(res), "", f"soak: {s['config']['minutes']:g} min, {s['samples']} samples; growth over the "
              f"second half (threshold {s['config']['growth_threshold_mb_h']:g} MB/h):"]
+    last = s["mem_samples"][-1] if s.get("mem_samples") else {}
     for n, v in s["memory"].items():
+        pv = s.get("memory_private", {}).get(n, {})
+        shm = last.get(n, {}).get("shmem_mb")
         lines.append(f"  {n:14} rss {v['rss_first_mb']} -> {v['rss_last_mb']} MB (max {v['rss_max_mb']}), "
-                     f"{v['growth_mb_per_h']} MB/h over {v['fit_samples']} samples: {v['verdict']}")
+                     f"{v['growth_mb_per_h']} MB/h over {v['fit_samples']} samples: {v['verdict']}; "
+                     f"private {pv.get('rss_first_mb')} -> {pv.get('rss_last_mb')} MB ({pv.get('growth_mb_per_h')} MB/h), "
+                     f"shared memory mapped {shm} MB")
     lines += [f"policy records: {len(s['records_start']['origins'])} origins at the start, "
               f"{len(s['records_end']['origins'])} at the end; lost: {s['lost_records'] or 'none'}; unverified replies "
               f"{s['records_start']['unverified_replies']} / {s['records_end']['unverified_replies']}",

@@ -35,6 +35,15 @@ class SessionConfig:
     # the bridge's own lease and watchdog stop it first.
     lease_ms: int = 1000
     keep_alive: int = 4  # transport/link/tx/keep_alive: keep-alives sent per lease period
+    # transport/shared_memory/enabled. Zenoh's default is on: between processes of one host every
+    # message over 3 KB goes through a 16 MiB pool of the sender's, which each receiver maps and
+    # mlocks on first use and keeps for its whole life, also after the sender exits (upstream
+    # eclipse-zenoh/zenoh#2787, #1700). Measured here (bench.peer_memory): +17.3 MB locked in every
+    # receiver per sending process generation, so 16 agents on one host grew in steps of ~19 MB
+    # each time a peer first sent its record twice. Off by default: camera machines talk over the
+    # network, where shared memory is never used, and local traffic (frames, records) is far below
+    # what loopback TCP carries (docs/load.md, "Shared memory").
+    shared_memory: bool = False
     extra: tuple[tuple[str, Any], ...] = field(default=())  # further (key, value) json5 inserts
     # mutual TLS and access control (docs/security.md); all empty: plain TCP, no ACL
     tls_dir: str = ""  # a node directory of odvs-site: ca.pem, cert.pem, key.pem (and acl.json5)
@@ -58,6 +67,8 @@ class SessionConfig:
             raise ValueError(f"zenoh.lease_ms: expected an int >= 0, got {self.lease_ms!r}")
         if isinstance(self.keep_alive, bool) or not isinstance(self.keep_alive, int) or not 1 <= self.keep_alive <= 100:
             raise ValueError(f"zenoh.keep_alive: expected an int from 1 to 100, got {self.keep_alive!r}")
+        if not isinstance(self.shared_memory, bool):
+            raise ValueError(f"zenoh.shared_memory: expected true or false, got {self.shared_memory!r}")
         for name in ("tls_dir", "tls_ca", "tls_cert", "tls_key", "acl"):
             if not isinstance(getattr(self, name), str):
                 raise ValueError(f"zenoh.{name}: expected a path string, got {getattr(self, name)!r}")
@@ -115,8 +126,9 @@ TLS_FIELDS = ("tls_dir", "tls_ca", "tls_cert", "tls_key", "acl")
 
 
 def add_tls_options(g) -> None:
-    """The mutual TLS and access control flags (docs/security.md), the same on every odvs command;
-    ``g`` is an argparse parser or argument group. ``tls_overrides(args)`` reads them back."""
+    """The mutual TLS and access control flags (docs/security.md) and ``--shared-memory``, the same
+    on every odvs command; ``g`` is an argparse parser or argument group. ``tls_overrides(args)``
+    reads them back."""
     g.add_argument("--tls-dir", metavar="DIR", default=None,
                    help="this node's directory from odvs-site (ca.pem, cert.pem, key.pem, acl.json5): mutual TLS "
                         "on tls/ endpoints, the site ACL enforced")
@@ -124,11 +136,18 @@ def add_tls_options(g) -> None:
     g.add_argument("--tls-cert", metavar="PEM", default=None, help="this node's certificate (default <tls-dir>/cert.pem)")
     g.add_argument("--tls-key", metavar="PEM", default=None, help="this node's private key (default <tls-dir>/key.pem)")
     g.add_argument("--acl", metavar="JSON5", default=None, help="the site ACL (default <tls-dir>/acl.json5; 'off': none)")
+    g.add_argument("--shared-memory", choices=("on", "off"), default=None, type=str.lower,
+                   help="Zenoh shared memory between processes of one host (default off: docs/load.md, "
+                        "'Shared memory')")
 
 
-def tls_overrides(args) -> dict[str, str]:
-    """The ``SessionConfig`` fields that the TLS flags in ``args`` set (only those given)."""
-    return {name: getattr(args, name) for name in TLS_FIELDS if getattr(args, name, None) is not None}
+def tls_overrides(args) -> dict:
+    """The ``SessionConfig`` fields that the TLS flags and ``--shared-memory`` in ``args`` set (only
+    those given)."""
+    out = {name: getattr(args, name) for name in TLS_FIELDS if getattr(args, name, None) is not None}
+    if getattr(args, "shared_memory", None) is not None:
+        out["shared_memory"] = args.shared_memory == "on"
+    return out
 
 
 def check_security_files(sc: SessionConfig) -> None:
@@ -159,6 +178,7 @@ def zenoh_config(sc: SessionConfig):
     if sc.lease_ms:
         conf.insert_json5("transport/link/tx/lease", str(sc.lease_ms))
         conf.insert_json5("transport/link/tx/keep_alive", str(sc.keep_alive))
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(sc.shared_memory))
     files = sc.tls_files()
     if files is not None:
         from .security import load_acl, tls_config

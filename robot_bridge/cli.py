@@ -49,7 +49,9 @@ def _session_config(args, zenoh_section: dict | None = None):
                            connect=tuple(z.get("connect", ())), multicast=bool(z.get("multicast", False)),
                            multicast_interface=z.get("multicast_interface", "auto"),
                            lease_ms=z.get("lease_ms", SessionConfig.lease_ms),
-                           keep_alive=z.get("keep_alive", SessionConfig.keep_alive), **{k: z[k] for k in TLS_FIELDS if k in z})
+                           keep_alive=z.get("keep_alive", SessionConfig.keep_alive),
+                           shared_memory=z.get("shared_memory", SessionConfig.shared_memory),
+                           **{k: z[k] for k in TLS_FIELDS if k in z})
         check_security_files(sc)
         return sc
     except ValueError as exc:

@@ -143,7 +143,7 @@ class BridgeConfig:
 
 _BRIDGE_KEYS = {f.name for f in dataclasses.fields(BridgeConfig)}
 _ZENOH_KEYS = {"mode", "listen", "connect", "multicast", "multicast_interface", "lease_ms", "keep_alive",
-               "tls_dir", "tls_ca", "tls_cert", "tls_key", "acl"}  # the last five: docs/security.md
+               "shared_memory", "tls_dir", "tls_ca", "tls_cert", "tls_key", "acl"}  # the last five: docs/security.md
 
 
 def _read_toml(path: str | Path) -> dict[str, Any]:

@@ -48,14 +48,17 @@ class Observed:
 class Site:
     def __init__(self, workdir: Path, robot: str = "r1", time_scale: float = 1.0, port: int | None = None,
                  rerun_dir: str | Path | None = None, rerun_url: str | None = None, rerun_id: str = "odvs",
-                 robots: tuple[str, ...] | None = None, watch_detections: bool = True) -> None:
+                 robots: tuple[str, ...] | None = None, watch_detections: bool = True,
+                 shared_memory: bool = False) -> None:
         """``rerun_dir``: every process saves its part of one recording (id ``rerun_id``) to
         ``<rerun_dir>/<process>.rrd``; ``rerun_url``: and sends it to that hub.
 
         ``robots``: every robot of the site (default just ``robot``); lease states, accepted
         commands, goal reports and ground truth of all of them land in the same ``Observed`` lists
         (each message names its robot). ``watch_detections`` False: do not subscribe to the agents'
-        detections at all (with many agents, decoding them would cost the operator a core)."""
+        detections at all (with many agents, decoding them would cost the operator a core).
+        ``shared_memory``: Zenoh shared memory on in every process and the operator's session
+        (``SessionConfig.shared_memory``; off by default, as in every odvs process)."""
         self.workdir = Path(workdir)
         self.rerun_dir = Path(rerun_dir) if rerun_dir else None
         self.rerun_url = rerun_url
@@ -64,6 +67,7 @@ class Site:
         self.robot = robot
         self.robots = tuple(robots) if robots else (robot,)
         self.watch_detections = watch_detections
+        self.shared_memory = shared_memory
         self.scale = time_scale
         self.port = port or free_port()
         self.obs = Observed()
@@ -77,7 +81,8 @@ class Site:
 
     # --- session ---------------------------------------------------------------------------------
     def __enter__(self) -> "Site":
-        self.session = open_session(SessionConfig(listen=(f"tcp/127.0.0.1:{self.port}",)))
+        self.session = open_session(SessionConfig(listen=(f"tcp/127.0.0.1:{self.port}",),
+                                                  shared_memory=self.shared_memory))
         self._subscribe()
         return self
 
@@ -165,7 +170,8 @@ class Site:
         return ["--rerun", ",".join(sinks), "--rerun-id", self.rerun_id] if sinks else []
 
     def zenoh_args(self) -> list[str]:
-        return ["--listen", f"tcp/127.0.0.1:{free_port()}", "--connect", f"tcp/127.0.0.1:{self.port}"]
+        return ["--listen", f"tcp/127.0.0.1:{free_port()}", "--connect", f"tcp/127.0.0.1:{self.port}",
+                "--shared-memory", "on" if self.shared_memory else "off"]
 
     def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
         logf = open(self.workdir / "logs" / f"{name}.log", "a")

@@ -63,7 +63,9 @@ class NetConfig:
     relay_mark: int = 0x77  # SO_MARK of the relay's own connections (the redirect rules skip them)
     relay_ready_s: float = 10.0  # how long to wait for a relay to listen
     # each process gets its own empty /dev/shm (a private mount namespace), as on separate machines:
-    # otherwise Zenoh moves messages over 3 KB through shared memory, past the delay and the loss
+    # with Zenoh's shared memory on (odvs turns it off: SessionConfig.shared_memory), messages over
+    # 3 KB would go through it, past the delay and the loss; this keeps a process started with
+    # --shared-memory on honest too
     private_shm: bool = True
     loss_table: str = "odvs_nf_loss"
     delay_table: str = "odvs_nf_delay"

@@ -312,11 +312,15 @@ def test_config_examples_load_with_the_processes_own_loaders():
 
     agent = load_agent_config(DOCKER / "config" / "agent.toml")
     assert agent.robot == "r1" and agent.zenoh.mode == "peer" and not agent.zenoh.multicast
+    assert agent.zenoh.shared_memory is False
     bridge = load_bridge_config(DOCKER / "config" / "bridge.toml")
     assert bridge.robot == "r1" and bridge.watchdog_s == 0.5
-    load_zenoh_section(DOCKER / "config" / "bridge.toml")
+    assert load_zenoh_section(DOCKER / "config" / "bridge.toml")["shared_memory"] is False
     router = (DOCKER / "config" / "router.json5").read_text()
     assert re.search(r'mode:\s*"router"', router) and "tcp/0.0.0.0:7447" in router
+    zenoh = pytest.importorskip("zenoh")
+    conf = zenoh.Config.from_file(str(DOCKER / "config" / "router.json5"))  # zenohd's own parser
+    assert conf.get_json("transport/shared_memory/enabled") == "false"
 
 
 # --- the entrypoint: command lines -----------------------------------------------------------------

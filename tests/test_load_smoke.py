@@ -124,6 +124,19 @@ def test_memory_growth_is_the_slope_over_the_second_half():
     assert memory_figures(samples[:6], 15.0, 3, 300.0)["p"]["verdict"] == "too short"
 
 
+def test_peer_memory_growth_is_per_generation_over_the_second_half():
+    from bench.peer_memory import PeerMemoryConfig, per_generation
+
+    # a first climb of 10 MB, then +2 MB per generation in shared memory only
+    samples = [{"rss_mb": 100.0 + (10 if i else 0) + 2 * i, "anon_mb": 50.0 + (10 if i else 0),
+                "shmem_mb": 2.0 * i, "locked_mb": 0.0} for i in range(9)]
+    g = per_generation(samples)
+    assert g == {"rss_mb": 2.0, "anon_mb": 0.0, "shmem_mb": 2.0, "locked_mb": 0.0}
+    for bad in ({"generations": 0}, {"versions": 0}, {"gap_s": 0}, {"generations": 1.5}):
+        with pytest.raises(ValueError, match="peer_memory."):
+            PeerMemoryConfig(**bad)
+
+
 def _status(agent, pid, version):
     return m.AgentStatus(agent=agent, robot="r1", t_wall=1.0, mode="idle", sees_robot=False, holder=False, epoch=0,
                          policy_id=pid, policy_version=version, policy_origin="file", episodes=0, success_window=0.0,
@@ -204,6 +217,12 @@ def test_a_tiny_soak_keeps_its_records_and_samples_memory(tmp_path):
     for name, v in s["memory"].items():
         assert v["rss_first_mb"] > 10 and v["growth_mb_per_h"] is not None, (name, v)
         assert v["verdict"] == "too short"  # 18 s cannot tell growth from warm-up (min_fit_span_s)
+        private = s["memory_private"][name]
+        assert 0 < private["rss_last_mb"] <= v["rss_last_mb"], (name, private, v)  # RssAnon is part of VmRSS
+    # Zenoh shared memory is off (the default): no process maps another's pool (docs/load.md)
+    for name, mem in s["mem_samples"][-1].items():
+        if name != "wall":
+            assert mem["shmem_mb"] is not None and mem["shmem_mb"] < 1.0, (name, mem)
     assert {"r1c1", "r2c1"} <= set(s["records_start"]["origins"])
     assert s["lost_records"] == []
     assert s["records_end"]["unverified_replies"] == 0

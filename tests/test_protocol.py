@@ -824,6 +824,8 @@ def test_session_config_defaults_and_normalisation():
     ({"lease_ms": "500"}, "zenoh.lease_ms"),
     ({"keep_alive": 0}, "zenoh.keep_alive"),
     ({"keep_alive": True}, "zenoh.keep_alive"),
+    ({"shared_memory": "on"}, "zenoh.shared_memory"),
+    ({"shared_memory": 1}, "zenoh.shared_memory"),
 ])
 def test_session_config_errors_name_the_key(kwargs, key):
     with pytest.raises(ValueError, match=re.escape(key)):
@@ -840,6 +842,21 @@ def test_zenoh_config_is_never_bare():
     assert conf.get_json("scouting/delay") == "0"
     assert conf.get_json("transport/link/tx/lease") == "500"
     assert conf.get_json("transport/link/tx/keep_alive") == "4"
+    assert conf.get_json("transport/shared_memory/enabled") == "false"  # Zenoh's own default is true
+    on = session.zenoh_config(session.SessionConfig(shared_memory=True))
+    assert on.get_json("transport/shared_memory/enabled") == "true"
+
+
+def test_shared_memory_flag_on_every_cli():
+    """``--shared-memory on|off`` comes with the TLS flags on every command; absent, nothing is overridden."""
+    import argparse
+    p = argparse.ArgumentParser()
+    session.add_tls_options(p)
+    assert "shared_memory" not in session.tls_overrides(p.parse_args([]))
+    assert session.tls_overrides(p.parse_args(["--shared-memory", "on"]))["shared_memory"] is True
+    assert session.tls_overrides(p.parse_args(["--shared-memory", "OFF"]))["shared_memory"] is False
+    with pytest.raises(SystemExit):
+        p.parse_args(["--shared-memory", "yes"])
 
 
 class _FakeTime:
