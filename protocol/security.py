@@ -84,7 +84,9 @@ class SecurityError(ValueError):
 @dataclass(frozen=True)
 class SiteNode:
     """One node of the site. ``name`` is its certificate CN; for an agent it is the agent id, for a
-    bridge ``robot`` names the robot it owns. ``ips``/``dns``: the addresses its certificate covers."""
+    bridge ``robot`` names the robot it owns. An agent may name the robot it drives: the ACL then
+    lets it command and claim only that robot (without: any robot of the site). ``ips``/``dns``:
+    the addresses its certificate covers."""
 
     name: str
     role: str
@@ -97,12 +99,15 @@ class SiteNode:
             raise SecurityError(f"node name {self.name!r:.80}: use 1-64 characters from A-Z a-z 0-9 _ -")
         if self.role not in ROLES:
             raise SecurityError(f"node {self.name}: role {self.role!r:.40} is not one of {', '.join(ROLES)}")
-        if self.role == "bridge":
-            if self.robot is None:
-                raise SecurityError(f"node {self.name}: a bridge needs the robot it owns")
-            keys.check_id("robot", self.robot)
-        elif self.robot is not None:
-            raise SecurityError(f"node {self.name}: only a bridge names a robot (role {self.role})")
+        if self.role == "bridge" and self.robot is None:
+            raise SecurityError(f"node {self.name}: a bridge needs the robot it owns")
+        if self.robot is not None:
+            if self.role not in ("bridge", "agent"):
+                raise SecurityError(f"node {self.name}: only a bridge or an agent names a robot (role {self.role})")
+            try:
+                keys.check_id("robot", self.robot)
+            except ValueError as exc:
+                raise SecurityError(f"node {self.name}: {exc}") from None
         if self.role == "agent" and self.name.startswith("pushed-"):
             raise SecurityError(f"node {self.name}: the prefix pushed- is reserved for pushed policy origins")
         ips = []
@@ -185,12 +190,22 @@ def default_site(name: str, agents: Iterable[str], robots: Iterable[str], ips: I
                  operators: Iterable[str] = ("operator",), node_dns: bool = False) -> Site:
     """The usual site: the given agents, one bridge ``bridge-<robot>`` per robot, a world, a viewer
     and an operator, every certificate covering the same addresses (one machine, or a test).
-    ``node_dns``: also each node's own name as a DNS SAN (containers reached by service name)."""
-    ips, dns = tuple(ips), tuple(dns)
+    ``node_dns``: also each node's own name as a DNS SAN (containers reached by service name).
+
+    An agent given as ``va1@r2`` drives only robot r2; a bare ``va1`` drives the site's robot when
+    it has exactly one, and any of them otherwise."""
+    ips, dns, robots = tuple(ips), tuple(dns), tuple(robots)
 
     def node(n: str, role: str, robot: str | None = None) -> SiteNode:
         return SiteNode(n, role, robot, ips, (*dns, n) if node_dns else dns)
-    nodes = [node(a, "agent") for a in agents]
+
+    def agent(spec: str) -> SiteNode:
+        name, sep, robot = spec.partition("@")
+        if sep and robot not in robots:
+            raise SecurityError(f"agent {spec}: robot {robot!r:.40} is not one of the site's robots "
+                                f"({', '.join(robots) or 'none'})")
+        return node(name, "agent", robot if sep else (robots[0] if len(robots) == 1 else None))
+    nodes = [agent(a) for a in agents]
     nodes += [node(f"bridge-{r}", "bridge", r) for r in robots]
     if world:
         nodes.append(node("world", "world"))
@@ -443,7 +458,7 @@ def acl_config(site: Site) -> dict[str, Any]:
     a role's rules list what a node of that role may **send** (put, declare a token, a queryable,
     query, reply) and what it may **read** (declare subscribers, liveliness subscribers and queries).
     Per-node rules bind an agent to its own keys (detections, gates, status, its policy origin, its commands
-    and lease requests (their keys end with its id), its
+    and lease requests (their keys end with its id; only for its robot when its node names one), its
     token) and a bridge to its own robot's keys. Egress is allowed for everyone.
     """
     rules: list[dict[str, Any]] = []
@@ -496,9 +511,10 @@ def acl_config(site: Site) -> dict[str, Any]:
     # ---- per-node rules: an agent's own keys, a bridge's own robot
     for n in site.of_role("agent"):
         a = n.name
+        r = n.robot or "*"  # the robot it drives, or any
         rules.append(_rule(f"own-{a}", ("put",), (keys.detection(a), keys.gates(a), keys.status(a), keys.policy(a),
-                                                   f"{R}/robot/*/cmd/{a}")))
-        rules.append(_rule(f"control-{a}", ("query",), (f"{R}/robot/*/lease/request/{a}",)))
+                                                   f"{R}/robot/{r}/cmd/{a}")))
+        rules.append(_rule(f"control-{a}", ("query",), (f"{R}/robot/{r}/lease/request/{a}",)))
         rules.append(_rule(f"token-{a}", ("liveliness_token",), (keys.alive_agent(a),)))
         subject(f"node-{a}", [a])
         policies.append({"id": f"node-{a}", "rules": [f"own-{a}", f"control-{a}", f"token-{a}"],

@@ -1,6 +1,6 @@
 """``odvs-site``: the site authority (mutual TLS certificates, access control, policy signing).
 
-    odvs-site init --dir site --agents va1,va2,va3 --robots r1 --ip 127.0.0.1 [--dns HOST] [--node-dns] [--site NAME]
+    odvs-site init --dir site --agents va1,va2,va3[@R] --robots r1 --ip 127.0.0.1 [--dns HOST] [--node-dns] [--site NAME]
                    [--viewers viewer] [--operators operator] [--no-world] [--force] [--json]
     odvs-site issue NODE --role agent|bridge|world|viewer|operator [--robot R] --ip A [--dns H] --dir site [--force]
     odvs-site acl --dir site [--print]            regenerate acl.json5 from site.json (and every node's copy)
@@ -60,7 +60,11 @@ def cmd_init(args) -> int:
 def cmd_issue(args) -> int:
     site = S.read_site(args.dir)
     auth = S.read_authority(args.dir)
-    node = S.SiteNode(args.node, args.role, args.robot, tuple(args.ip or ()), tuple(args.dns or ()))
+    robot = args.robot
+    owned = sorted({n.robot for n in site.of_role("bridge")})
+    if robot is None and args.role == "agent" and len(owned) == 1:
+        robot = owned[0]  # as init binds a bare agent to the site's only robot
+    node = S.SiteNode(args.node, args.role, robot, tuple(args.ip or ()), tuple(args.dns or ()))
     if any(n.name == node.name for n in site.nodes):
         if not args.force:
             raise S.SecurityError(f"node {node.name} is already in {Path(args.dir) / S.SITE_FILE}; "
@@ -128,7 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("init", help="create the site authority, every node's certificate and the ACL")
     i.add_argument("--dir", required=True, help="the site directory to create (kept secret: it holds the CA key)")
     i.add_argument("--site", default="odvs", help="site name (default odvs)")
-    i.add_argument("--agents", default="", metavar="VA,VA,...", help="agent ids (each a node with CN = its id)")
+    i.add_argument("--agents", default="", metavar="VA,VA@R,...",
+                   help="agent ids (each a node with CN = its id); VA@R: the agent drives only robot R "
+                        "(a bare VA: the only robot of the site, or any robot when there are several)")
     i.add_argument("--robots", default="", metavar="R,R,...", help="robots (each gets a bridge node bridge-<robot>)")
     i.add_argument("--ip", action="append", metavar="ADDR", help="IP address in every certificate (repeatable; "
                    "default 127.0.0.1)")
@@ -145,7 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("issue", help="add a node (or re-issue its certificate with --force)")
     s.add_argument("node", help="the node's name (its certificate CN; the agent id for an agent)")
     s.add_argument("--role", required=True, choices=S.ROLES)
-    s.add_argument("--robot", help="the robot a bridge owns")
+    s.add_argument("--robot", help="the robot a bridge owns, or the only robot an agent drives (an agent's "
+                                   "default: the site's robot when it has exactly one, else any)")
     s.add_argument("--ip", action="append", metavar="ADDR", help="IP address of the node (repeatable)")
     s.add_argument("--dns", action="append", metavar="NAME", help="DNS name of the node (repeatable)")
     s.add_argument("--dir", required=True, help="the site directory")

@@ -172,6 +172,7 @@ def test_issue_adds_a_node_and_regenerates_every_acl_copy(tmp_path, capsys):
                           "--dir", str(d)]) == 0
     info = S.describe_certificate((d / S.NODES_DIR / "va9" / S.NODE_CERT).read_bytes())
     assert info["cn"] == "va9" and info["ou"] == "agent" and info["sans"] == ["IP:127.0.0.2", "DNS:cam9.lab"]
+    assert S.read_site(d).node("va9").robot == "r1"  # the site's only robot, as init binds its agents
     for node in ("va1", "va9"):  # the older node's copy changed too
         acl = S.load_acl(d / S.NODES_DIR / node / S.NODE_ACL)
         assert S.acl_decision(acl, "va9", "put", keys.detection("va9")) == "allow"
@@ -325,6 +326,53 @@ def test_only_agents_command_the_robot_each_on_its_own_key(mesh):
                       [("rogue-viewer", keys.command("r1", "va1")), ("rogue-va2", keys.command("r1", "va1")),
                        ("rogue-viewer", keys.command("r1", "va2")), ("va1", keys.command("r1", "va1"))], {"va1"})
     assert got == {"va1"}  # a viewer cannot command at all, and va2 cannot command as va1
+
+
+def test_an_agent_bound_to_its_robot_cannot_command_or_claim_another(mesh):
+    """The site has one robot, so every agent node names it (default_site): va1's certificate may
+    command and claim r1 only, even from a session that loads no ACL itself."""
+    got = _deliveries(mesh, "viewer", "odvs/robot/*/cmd/va1",
+                      [("rogue-va1", keys.command("r2", "va1")), ("va1", keys.command("r1", "va1"))], {"va1"})
+    assert got == {"va1"}
+    # an honest queryable on both robots' lease-request keys: only the query for r1 reaches it
+    replies: list = []
+    got_q: set[str] = set()
+    lock = threading.Lock()
+
+    def on_query(q):
+        with lock:
+            got_q.add(str(q.key_expr))
+        q.reply(str(q.key_expr), b"ok")
+    qbl = mesh["bridge-r1"].declare_queryable("odvs/robot/*/lease/request/va1", on_query)
+    try:
+        time.sleep(SETTLE_S)
+        for r in ("r2", "r1"):
+            replies += [rep for rep in mesh["rogue-va1"].get(keys.lease_request(r, "va1"), timeout=ARRIVE_S)
+                        if rep.ok is not None]
+    finally:
+        qbl.undeclare()
+    assert got_q == {keys.lease_request("r1", "va1")}, got_q
+    assert len(replies) == 1
+
+
+def test_site_agents_are_bound_to_a_robot_when_the_site_says_which():
+    one = S.default_site("s", ["va1"], ["r1"])
+    assert one.node("va1").robot == "r1"
+    two = S.default_site("s", ["va1@r2", "va2", "va3@r1"], ["r1", "r2"])
+    assert (two.node("va1").robot, two.node("va2").robot, two.node("va3").robot) == ("r2", None, "r1")
+    acl = S.acl_config(two)
+    for cn, robot, verdict in (("va1", "r2", "allow"), ("va1", "r1", "deny"), ("va2", "r1", "allow"),
+                               ("va2", "r2", "allow"), ("va3", "r2", "deny")):
+        assert S.acl_decision(acl, cn, "put", keys.command(robot, cn)) == verdict, (cn, robot)
+        assert S.acl_decision(acl, cn, "query", keys.lease_request(robot, cn)) == verdict, (cn, robot)
+    with pytest.raises(S.SecurityError, match="robot 'r9' is not one of the site's robots"):
+        S.default_site("s", ["va1@r9"], ["r1"])
+    with pytest.raises(S.SecurityError, match="only a bridge or an agent names a robot"):
+        S.SiteNode("viewer", "viewer", "r1", ("127.0.0.1",))
+    with pytest.raises(S.SecurityError, match="node va1: robot id"):
+        S.SiteNode("va1", "agent", "r/1", ("127.0.0.1",))
+    # the site file keeps the binding
+    assert S.site_from_dict(two.to_dict()).node("va1").robot == "r2"
 
 
 def test_only_the_operator_e_stops_and_sends_goals(mesh):
