@@ -229,16 +229,18 @@ class VisionAgent:
     def _collect_records(self, session) -> list[tuple[str, bytes]]:
         """Ask every peer for the records it holds: (origin, wire bytes) of every reply, unverified.
         Gossip links this session to the peers a few ms after the first link, so a query that finds
-        nobody is repeated (short timeouts) until one answers or ``adopt_wait_wall_s`` has passed;
-        then one more round collects the stragglers. Identical replicas are kept once."""
+        nobody is repeated until one answers or ``adopt_wait_wall_s`` has passed; then one more
+        round collects the stragglers. A query ends when every peer it reached has answered, or
+        after ``adopt_query_timeout_wall_s``. Identical replicas are kept once."""
         deadline = time.monotonic() + self.cfg.adopt_wait_wall_s
+        timeout = self.cfg.adopt_query_timeout_wall_s
         seen: dict[tuple[str, bytes], None] = {}
         while True:
-            got = self._query_records(session, 0.05, seen)
+            got = self._query_records(session, timeout, seen)
             if time.monotonic() >= deadline:
                 break
             if got:
-                self._query_records(session, 0.05, seen)
+                self._query_records(session, timeout, seen)
                 break
             time.sleep(0.005)
         return list(seen)

@@ -99,6 +99,9 @@ class AgentConfig:
     state_dir: str = "state"  # the agent's own table lives in <state_dir>/<id>/policy.npz
     adopt: str = "best"  # best (pushed first, then best ranked) | rank | none | origin:<id>
     adopt_wait_wall_s: float = 1.0  # at most this long a joining agent asks its peers for records
+    # one round of that asking: a query ends as soon as every peer answered, so this bounds only a
+    # slow answer (a 0.2-1 MB record over TLS on a loaded machine or a WLAN took more than 50 ms)
+    adopt_query_timeout_wall_s: float = 0.5
     adopt_until_episodes: int = 50  # a record arriving later is adopted only before this many own episodes
     accept_pushed: bool = True  # adopt a policy pushed while running (odvs-agent policy push)
     time_scale: float = 1.0  # the world's clock speed (simulation); 1 with a real camera
@@ -131,6 +134,8 @@ class AgentConfig:
         check_mode(self.rerun, "agent.rerun")
         if not self.adopt_wait_wall_s > 0:
             raise ValueError(f"agent.adopt_wait_wall_s: must be > 0, got {self.adopt_wait_wall_s!r}")
+        if not self.adopt_query_timeout_wall_s > 0:
+            raise ValueError(f"agent.adopt_query_timeout_wall_s: must be > 0, got {self.adopt_query_timeout_wall_s!r}")
 
     def push_verifier(self):
         """The ``PolicyStore`` verifier (``protocol.security.PushVerifier``), or None without a site key.
