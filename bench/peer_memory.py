@@ -35,15 +35,12 @@ from pathlib import Path
 import numpy as np
 
 from .load import MEM_FIELDS, proc_mem_mb
-
-ROOT = Path(__file__).resolve().parent.parent
-WORLD = ROOT / "tests" / "data" / "world_two.toml"
-POLICY = ROOT / "docs" / "first_agent_best.npz"
+from .record_memory import POLICY, ROOT, start_one_agent
 
 
 @dataclass(frozen=True)
 class PeerMemoryConfig:
-    generations: int = 4  # sender processes, one after another, per mode
+    generations: int = 4  # sender processes, one after another, per mode (>= 2)
     versions: int = 3  # records each sender publishes (the first goes before the pool exists: >= 2 to map it)
     gap_s: float = 1.0  # wall seconds between two records of a sender
     join_s: float = 1.5  # a sender waits this long for its links before the first record
@@ -52,8 +49,9 @@ class PeerMemoryConfig:
     same_origin: bool = False  # True: every generation publishes the same origin (a restarted peer), else gen0, gen1, ...
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.generations, int) and self.generations >= 1):
-            raise ValueError(f"peer_memory.generations: must be an integer >= 1, got {self.generations!r}")
+        if not (isinstance(self.generations, int) and self.generations >= 2):
+            raise ValueError(f"peer_memory.generations: must be an integer >= 2 (the growth is measured over the "
+                             f"second half), got {self.generations!r}")
         if not (isinstance(self.versions, int) and self.versions >= 1):
             raise ValueError(f"peer_memory.versions: must be an integer >= 1, got {self.versions!r}")
         for key in ("gap_s", "join_s", "settle_s", "sender_timeout_s"):
@@ -104,13 +102,7 @@ def run_mode(cfg: PeerMemoryConfig, shared_memory: bool, workdir: Path) -> dict:
     mode = "on" if shared_memory else "off"
     samples: list[dict] = []
     with Site(workdir / mode, time_scale=1.0, shared_memory=shared_memory) as site:
-        site.start_world(WORLD)
-        site.start_bridge()
-        site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
-        if not site.wait(lambda o: "va1" in o.status, 60, "va1 reports"):
-            raise RuntimeError("the agent did not start")
-        time.sleep(cfg.settle_s)
-        pid = site.procs["agent-va1"].pid
+        pid = start_one_agent(site, cfg.settle_s)
         samples.append(proc_mem_mb(pid))
         for g in range(cfg.generations):
             origin = "gen0" if cfg.same_origin else f"gen{g}"

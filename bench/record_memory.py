@@ -54,6 +54,18 @@ def peer_record(base: np.ndarray, layout: str, origin: str, version: int, parent
     return make_record(q, layout, agent=origin, version=version, episodes=100 * version, preset="paper", **kw)
 
 
+def start_one_agent(site, settle_s: float) -> int:
+    """A world, a bridge and agent va1 (from ``POLICY``, not practising) in ``site``; the agent's PID
+    once it has reported and ``settle_s`` more wall seconds have passed."""
+    site.start_world(WORLD)
+    site.start_bridge()
+    site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
+    if not site.wait(lambda o: "va1" in o.status, 60, "va1 reports"):
+        raise RuntimeError("the agent did not start")
+    time.sleep(settle_s)
+    return site.procs["agent-va1"].pid
+
+
 def rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -75,13 +87,7 @@ def run(cfg: RecordMemoryConfig, workdir: Path) -> dict:
     rng = np.random.default_rng(cfg.seed)
     samples: list[float] = []
     with Site(workdir, time_scale=1.0) as site:
-        site.start_world(WORLD)
-        site.start_bridge()
-        site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
-        if not site.wait(lambda o: "va1" in o.status, 60, "va1 reports"):
-            raise RuntimeError("the agent did not start")
-        time.sleep(cfg.settle_s)
-        pid = site.procs["agent-va1"].pid
+        pid = start_one_agent(site, cfg.settle_s)
         samples.append(rss_mb(pid))
         parents: dict[str, str] = {}
         for i in range(cfg.versions):

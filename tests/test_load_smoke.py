@@ -132,7 +132,7 @@ def test_peer_memory_growth_is_per_generation_over_the_second_half():
                 "shmem_mb": 2.0 * i, "locked_mb": 0.0} for i in range(9)]
     g = per_generation(samples)
     assert g == {"rss_mb": 2.0, "anon_mb": 0.0, "shmem_mb": 2.0, "locked_mb": 0.0}
-    for bad in ({"generations": 0}, {"versions": 0}, {"gap_s": 0}, {"generations": 1.5}):
+    for bad in ({"generations": 1}, {"versions": 0}, {"gap_s": 0}, {"generations": 2.5}):
         with pytest.raises(ValueError, match="peer_memory."):
             PeerMemoryConfig(**bad)
 
