@@ -347,7 +347,7 @@ def cmd_goal(args) -> int:
 
     with open_session(_client_session(args)) as session:
         settle_peers(session)
-        sub = session.declare_subscriber(keys.goal_status(args.robot), on_status)
+        sub = session.declare_subscriber(keys.goal_statuses(args.robot), on_status)
         time.sleep(0.05)
         session.put(keys.goal(args.robot), m.encode(goal), congestion_control=zenoh.CongestionControl.BLOCK)
         done.wait(args.timeout_s)

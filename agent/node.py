@@ -428,8 +428,14 @@ class VisionAgent:
 
     def _on_goal_status(self, sample) -> None:
         gs, err = m.try_decode(m.GoalStatus, sample.payload.to_bytes())
-        if err is not None or gs.robot != self.cfg.robot:
-            self.warn.warn("goal_status", f"{self.me}: refused a goal status: {err or 'other robot ' + gs.robot}")
+        where = keys.of_goal_status_key(str(sample.key_expr))
+        if err is None and gs.robot != self.cfg.robot:
+            err = f"other robot {gs.robot}"
+        elif err is None and (where is None or where != (gs.robot, gs.agent)):
+            # the ACL lets only <sender> write .../goal_status/<sender>: the payload must name it
+            err = f"it names {gs.robot}/{gs.agent} but came on {str(sample.key_expr)[:100]}"
+        if err is not None:
+            self.warn.warn("goal_status", f"{self.me}: refused a goal status: {err}")
             return
         if gs.state in ("reached", "failed", "unreachable"):
             with self.lock:
@@ -552,7 +558,7 @@ class VisionAgent:
                 session.declare_subscriber(keys.ALL_GATES, self._on_gates),
                 session.declare_subscriber(keys.lease(cfg.robot), self._on_lease),
                 session.declare_subscriber(keys.goal(cfg.robot), self._on_goal),
-                session.declare_subscriber(keys.goal_status(cfg.robot), self._on_goal_status),
+                session.declare_subscriber(keys.goal_statuses(cfg.robot), self._on_goal_status),
                 session.declare_subscriber(keys.ALL_POLICIES, self._on_policy),
             ]
             self._start_policy(session)
@@ -566,7 +572,7 @@ class VisionAgent:
                                                    priority=z.Priority.DATA),
                 "status": session.declare_publisher(keys.status(self.me), congestion_control=z.CongestionControl.DROP,
                                                     priority=z.Priority.DATA_LOW),
-                "goal_status": session.declare_publisher(keys.goal_status(cfg.robot),
+                "goal_status": session.declare_publisher(keys.goal_status(cfg.robot, self.me),
                                                          congestion_control=z.CongestionControl.BLOCK,
                                                          priority=z.Priority.DATA_HIGH),
             }

@@ -142,8 +142,20 @@ def goal(robot: str) -> str:
     return f"{ROOT}/robot/{check_id('robot', robot)}/goal"
 
 
-def goal_status(robot: str) -> str:
-    return f"{ROOT}/robot/{check_id('robot', robot)}/goal_status"
+def goal_status(robot: str, sender: str) -> str:
+    """Where ``sender`` (an agent id, or an operator node's name) reports on goals of ``robot``: the
+    id is in the key so that the site ACL lets only that node write it."""
+    return f"{ROOT}/robot/{check_id('robot', robot)}/goal_status/{check_id('agent', sender)}"
+
+
+def goal_statuses(robot: str) -> str:
+    """Every sender's goal statuses for ``robot`` (subscribers)."""
+    return f"{ROOT}/robot/{check_id('robot', robot)}/goal_status/*"
+
+
+def of_goal_status_key(key: object) -> tuple[str, str] | None:
+    """(robot, sender) of an ``odvs/robot/<r>/goal_status/<sender>`` key, or None for any other shape."""
+    return _robot_leaf_agent(key, ("goal_status",))
 
 
 # --- the simulated world -------------------------------------------------------------------------

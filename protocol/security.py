@@ -457,9 +457,10 @@ def acl_config(site: Site) -> dict[str, Any]:
     Every node enforces it on its ingress, against the remote's certificate CN:
     a role's rules list what a node of that role may **send** (put, declare a token, a queryable,
     query, reply) and what it may **read** (declare subscribers, liveliness subscribers and queries).
-    Per-node rules bind an agent to its own keys (detections, gates, status, its policy origin, its commands
-    and lease requests (their keys end with its id; only for its robot when its node names one), its
-    token) and a bridge to its own robot's keys. Egress is allowed for everyone.
+    Per-node rules bind an agent to its own keys (detections, gates, status, its policy origin, its commands,
+    lease requests and goal statuses (their keys end with its id; only for its robot when its node
+    names one), its token), an operator to goal statuses under its own name, and a bridge to its own
+    robot's keys. Egress is allowed for everyone.
     """
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
@@ -479,26 +480,25 @@ def acl_config(site: Site) -> dict[str, Any]:
         # agents: their view of the others, and the shared control keys
         _rule("agent-read", ("declare_subscriber",),
               (keys.ALL_DETECTIONS, keys.ALL_GATES, keys.ALL_STATUS, f"{R}/robot/*/lease/state",
-               f"{R}/robot/*/goal", f"{R}/robot/*/goal_status", keys.ALL_POLICIES, f"{R}/cam/*/frame")),
+               f"{R}/robot/*/goal", f"{R}/robot/*/goal_status/*", keys.ALL_POLICIES, f"{R}/cam/*/frame")),
         _rule("agent-presence", read_tokens, (f"{R}/alive/**",)),
-        # (lease requests and commands carry the agent's id in their keys: per-agent rules below)
-        _rule("agent-command", ("put",), (f"{R}/robot/*/goal_status",)),
+        # (lease requests, commands and goal statuses carry the agent's id in their keys: per-agent rules below)
         # agents serve every record they hold (re-serving pushed and peers' records to late joiners):
         # which is why pushed records are signed
         _rule("agent-policies", ("declare_queryable", "query", "reply"), (keys.ALL_POLICIES,)),
         # viewers and operators read everything and list policies
         _rule("viewer-read", ("declare_subscriber", *read_tokens), _READ_ALL),
         _rule("viewer-policies", ("query",), (keys.ALL_POLICIES,)),
-        # operators: goals, e-stops, placing the simulated robot, pushed policies, cancelling goals
+        # operators: goals, e-stops, placing the simulated robot, pushed policies (cancelling goals:
+        # per operator node below)
         _rule("operator-act", ("put",),
-              (f"{R}/robot/*/goal", f"{R}/robot/*/estop", f"{R}/sim/robot/*/control", f"{R}/robot/*/goal_status",
-               f"{R}/policy/pushed-$*")),
+              (f"{R}/robot/*/goal", f"{R}/robot/*/estop", f"{R}/sim/robot/*/control", f"{R}/policy/pushed-$*")),
         # the world: frames and truth out; wheel commands and placements in
         _rule("world-publish", ("put",), (f"{R}/cam/*/frame", f"{R}/sim/robot/*/truth")),
         _rule("world-token", ("liveliness_token",), (keys.ALIVE_SIM,)),
         _rule("world-read", ("declare_subscriber",), (f"{R}/sim/robot/*/cmd_vel", f"{R}/sim/robot/*/control")),
     ]
-    role_rules = {"agent": ["agent-read", "agent-presence", "agent-command", "agent-policies"],
+    role_rules = {"agent": ["agent-read", "agent-presence", "agent-policies"],
                   "viewer": ["viewer-read", "viewer-policies"],
                   "operator": ["viewer-read", "viewer-policies", "operator-act"],
                   "world": ["world-publish", "world-token", "world-read"]}
@@ -513,12 +513,17 @@ def acl_config(site: Site) -> dict[str, Any]:
         a = n.name
         r = n.robot or "*"  # the robot it drives, or any
         rules.append(_rule(f"own-{a}", ("put",), (keys.detection(a), keys.gates(a), keys.status(a), keys.policy(a),
-                                                   f"{R}/robot/{r}/cmd/{a}")))
+                                                   f"{R}/robot/{r}/cmd/{a}", f"{R}/robot/{r}/goal_status/{a}")))
         rules.append(_rule(f"control-{a}", ("query",), (f"{R}/robot/{r}/lease/request/{a}",)))
         rules.append(_rule(f"token-{a}", ("liveliness_token",), (keys.alive_agent(a),)))
         subject(f"node-{a}", [a])
         policies.append({"id": f"node-{a}", "rules": [f"own-{a}", f"control-{a}", f"token-{a}"],
                          "subjects": [f"node-{a}"]})
+    for n in site.of_role("operator"):  # an operator reports (cancels) goals under its own name
+        o = n.name
+        rules.append(_rule(f"status-{o}", ("put",), (f"{R}/robot/*/goal_status/{o}",)))
+        subject(f"node-{o}", [o])
+        policies.append({"id": f"node-{o}", "rules": [f"status-{o}"], "subjects": [f"node-{o}"]})
     for n in site.of_role("bridge"):
         r = n.robot
         rules += [

@@ -150,7 +150,7 @@ class Site:
             self._subs += [
                 s.declare_subscriber(keys.lease(r), store(m.LeaseState, lambda x: o.leases.append((time.time(), x)))),
                 s.declare_subscriber(keys.forwarded(r), store(m.Forwarded, o.forwarded.append)),
-                s.declare_subscriber(keys.goal_status(r), store(m.GoalStatus, o.goal_status.append)),
+                s.declare_subscriber(keys.goal_statuses(r), store(m.GoalStatus, o.goal_status.append)),
                 s.declare_subscriber(keys.sim_truth(r), store(m.Truth, o.truth.append)),
             ]
         if self.watch_detections:
@@ -296,7 +296,7 @@ class Site:
     def cancel_goal(self, goal_id: str, detail: str = "operator timeout", robot: str | None = None) -> None:
         import zenoh
         r = robot or self.robot
-        self.session.put(keys.goal_status(r), m.encode(m.GoalStatus(
+        self.session.put(keys.goal_status(r, "operator"), m.encode(m.GoalStatus(
             robot=r, goal_id=goal_id, agent="operator", state="failed", next_agent=None,
             t_wall=time.time(), detail=detail)), congestion_control=zenoh.CongestionControl.BLOCK)
 

@@ -497,8 +497,11 @@ class HostilePeer:
         before = self.sent["goals"]
         g, gs = self._goal(), self._goal_status()
         self._send("goals", ("goal", None), keys.goal(self.robot), [*mutants(g).values(), m.encode(replace_msg(g, robot="r9"))])
-        self._send("goals", ("goal_status", None), keys.goal_status(self.robot),
+        self._send("goals", ("goal_status", None), keys.goal_status(self.robot, gs.agent),
                    [*mutants(gs).values(), m.encode(replace_msg(gs, robot="r9", state="reached"))])
+        # a well-formed "reached" in another agent's name, on the hostile sender's own key
+        self._send("goals", ("goal_status", None), keys.goal_status(self.robot, "hostile"),
+                   [m.encode(replace_msg(gs, state="reached"))])
         return self._family_total("goals", before)
 
     def attack_policies(self, q: np.ndarray, layout: str, genuine: dict[str, bytes]) -> int:

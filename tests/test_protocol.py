@@ -647,7 +647,7 @@ BUILDERS = {
     keys.forwarded: "odvs/robot/{}/forwarded",
     keys.estop: "odvs/robot/{}/estop",
     keys.goal: "odvs/robot/{}/goal",
-    keys.goal_status: "odvs/robot/{}/goal_status",
+    keys.goal_statuses: "odvs/robot/{}/goal_status/*",
     keys.sim_cmd_vel: "odvs/sim/robot/{}/cmd_vel",
     keys.sim_truth: "odvs/sim/robot/{}/truth",
     keys.sim_control: "odvs/sim/robot/{}/control",
@@ -662,13 +662,14 @@ def test_builders_cover_every_public_key_function():
     public = {n for n, f in vars(keys).items() if callable(f) and not n.startswith("_")
               and getattr(f, "__module__", "") == keys.__name__ and not isinstance(f, type)}
     parsers = {"check_id", "agent_of_alive_key", "agent_of_key", "origin_of_policy_key", "pushed_origin",
-               "of_command_key", "of_lease_request_key"}
+               "of_command_key", "of_lease_request_key", "of_goal_status_key"}
     assert public - parsers == {f.__name__ for f in BUILDERS} | {f.__name__ for f in BUILDERS2}
 
 
 # (robot, agent) keys: the agent's id is in the key, so the ACL can bind it to its certificate
 BUILDERS2 = {keys.lease_request: ("odvs/robot/{}/lease/request/{}", keys.of_lease_request_key),
-             keys.command: ("odvs/robot/{}/cmd/{}", keys.of_command_key)}
+             keys.command: ("odvs/robot/{}/cmd/{}", keys.of_command_key),
+             keys.goal_status: ("odvs/robot/{}/goal_status/{}", keys.of_goal_status_key)}
 
 
 @pytest.mark.parametrize("builder", list(BUILDERS2), ids=lambda f: f.__name__)
@@ -690,6 +691,8 @@ def test_robot_agent_keys_are_exact_refuse_bad_ids_in_either_place_and_parse_bac
         assert parse(other) is None, other
     assert keys.of_command_key(keys.lease_request("r1", "va1")) is None
     assert keys.of_lease_request_key(keys.command("r1", "va1")) is None
+    assert keys.of_goal_status_key(keys.command("r1", "va1")) is None
+    assert keys.of_command_key(keys.goal_status("r1", "va1")) is None
 
 
 @pytest.mark.parametrize("builder", list(BUILDERS), ids=lambda f: f.__name__)
@@ -713,7 +716,7 @@ def test_property_builders_and_parsers_agree(ident):
         key = builder(ident)
         assert key.split("/") == pattern.format(ident).split("/")
         assert key.split("/").count(ident) >= 1 and "$" not in key
-        assert "*" not in key or builder in (keys.commands, keys.lease_requests)  # the bridge's subscriptions
+        assert "*" not in key or builder in (keys.commands, keys.lease_requests, keys.goal_statuses)  # subscriptions
     for builder, (pattern, parse) in BUILDERS2.items():
         assert parse(builder(ident, "va1")) == (ident, "va1") and parse(builder("r1", ident)) == ("r1", ident)
     assert keys.agent_of_alive_key(keys.alive_agent(ident)) == ident

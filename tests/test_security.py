@@ -355,6 +355,14 @@ def test_an_agent_bound_to_its_robot_cannot_command_or_claim_another(mesh):
     assert len(replies) == 1
 
 
+def test_an_agent_reports_goals_only_under_its_own_id(mesh):
+    got = _deliveries(mesh, "viewer", keys.goal_statuses("r1"),
+                      [("rogue-va2", keys.goal_status("r1", "va1")), ("rogue-viewer", keys.goal_status("r1", "va1")),
+                       ("rogue-va2", keys.goal_status("r1", "operator")), ("va1", keys.goal_status("r1", "va1")),
+                       ("operator", keys.goal_status("r1", "operator"))], {"va1", "operator"})
+    assert got == {"va1", "operator"}
+
+
 def test_site_agents_are_bound_to_a_robot_when_the_site_says_which():
     one = S.default_site("s", ["va1"], ["r1"])
     assert one.node("va1").robot == "r1"
@@ -539,7 +547,10 @@ def _expected_writers(site: S.Site) -> list[tuple[str, str, set[str]]]:
         ("forwarded", "put", keys.forwarded(r), bridge),
         ("estop", "put", keys.estop(r), op),
         ("goal", "put", keys.goal(r), op),
-        ("goal_status", "put", keys.goal_status(r), agents | op),
+        ("goal_status", "put", keys.goal_status(r, a), {a}),
+        ("goal_status", "put", keys.goal_status(r, "operator"), op),
+        ("goal_statuses", "declare_subscriber", keys.goal_statuses(r), agents | {n.name for n in site.nodes
+                                                                                if n.role in ("viewer", "operator")}),
         ("sim_cmd_vel", "put", keys.sim_cmd_vel(r), bridge),
         ("sim_truth", "put", keys.sim_truth(r), world),
         ("sim_truth", "declare_subscriber", keys.sim_truth(r), {n.name for n in site.nodes if n.role != "agent"}
@@ -558,7 +569,7 @@ def test_the_acl_names_the_writers_of_every_key_of_protocol_keys(site_dir):
     builders = {name for name, f in inspect.getmembers(keys, inspect.isfunction)
                 if f.__module__ == keys.__name__ and name not in ("check_id", "agent_of_alive_key", "agent_of_key",
                                                                   "origin_of_policy_key", "of_command_key",
-                                                                  "of_lease_request_key") and not name.startswith("_")}
+                                                                  "of_lease_request_key", "of_goal_status_key") and not name.startswith("_")}
     constants = {name for name in dir(keys) if name.isupper() and isinstance(getattr(keys, name), str)
                  and getattr(keys, name).startswith(keys.ROOT + "/") and "*" not in getattr(keys, name)}
     assert builders | constants <= {row[0] for row in table}, "a key of protocol/keys.py has no ACL expectation"
