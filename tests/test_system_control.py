@@ -229,7 +229,11 @@ def test_a_holder_killed_mid_route_is_replaced_by_an_agent_that_sees_the_robot_a
             fwd_after = site.obs.forwarded[n_fwd:]
             violations = controller_violations(site.obs.forwarded)
             truth = site.obs.truth[-1]
-        assert reached, statuses
+            va2_status = site.obs.status.get("va2")
+            last_lease = site.obs.leases[-1][1] if site.obs.leases else None
+            va2_seen = [d for d in site.obs.detections[n_det:] if d.agent == "va2" and d.seen][-1:]
+        # (it failed once in CI, session 5: va2 never claimed after the kill; this says what va2 thought)
+        assert reached, (statuses, va2_status, last_lease, va2_seen, truth)
         assert ("va2", "reached") in statuses
         # The bridge revoked va1's lease (its token went with the process), then va2 claimed it.
         assert after and after[0].cause == "holder_left" and after[0].holder is None, [(x.cause, x.holder) for x in after]
