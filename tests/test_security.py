@@ -639,30 +639,40 @@ def test_the_system_runs_on_mtls_with_the_acl_and_only_the_holder_commands(site_
         assert site.wait(lambda o: math.hypot(o.truth[-1].x - start.x, o.truth[-1].y - start.y) > 0.02, 20,
                          "the robot moving")
 
-        def inject(cert: str, seq0: int, on_own_key: bool = False) -> int:
+        def inject(cert: str, seq0: int, on_own_key: bool = False) -> tuple[int, int]:
             """Commands under the holder's id and epoch from a rogue with ``cert`` (no ACL of its own),
-            on the holder's command key (or on ``cert``'s own); how many the bridge accepted."""
+            on the holder's command key (or on ``cert``'s own): (sent, accepted by the bridge). The
+            agents may hand the robot over meanwhile: while ``cert`` itself holds the lease its
+            command would be legitimate, so none is sent then."""
+            sent = 0
             with _tls_session(site_dir, cert, connect=[f"tls/127.0.0.1:{site.port}"], acl=False) as rogue:
                 assert wait_for_peers(rogue, 1, LINK_WAIT_S)
                 time.sleep(0.3)  # gossip links it to the bridge too
                 for k in range(10):
                     with site.obs.lock:
                         ls = site.obs.leases[-1][1]
+                    if ls.holder == cert:
+                        time.sleep(0.05)
+                        continue
                     cmd = m.Command(robot="r1", agent=ls.holder or holder, epoch=max(ls.epoch, 1), seq=seq0 + k,
                                     v=0.0, w=0.0, t_wall=time.time(), rx_wall=time.time())
                     rogue.put(keys.command("r1", cert if on_own_key else cmd.agent), m.encode(cmd))
+                    sent += 1
                     time.sleep(0.05)
                 time.sleep(0.5)
             with site.obs.lock:
-                return sum(1 for f in site.obs.forwarded if seq0 <= f.seq < seq0 + 10)
-        other = "va2" if holder == "va1" else "va1"
-        assert inject("viewer", INJECT_SEQ) == 0  # a viewer certificate: dropped by the bridge's ACL
-        # another agent's certificate on the holder's key: dropped by the ACL (the key names the agent)
-        assert inject(other, 2 * INJECT_SEQ) == 0
-        # ... and on its own key, in the holder's name: dropped by the bridge (key and payload differ)
-        assert inject(other, 3 * INJECT_SEQ, on_own_key=True) == 0
-        print("injected commands accepted: viewer cert 0/10, other agent's cert on the holder's key 0/10, "
-              "on its own key in the holder's name 0/10")
+                return sent, sum(1 for f in site.obs.forwarded if seq0 <= f.seq < seq0 + 10)
+
+        def other_agent() -> str:  # the agent that does not hold the robot now
+            with site.obs.lock:
+                return "va2" if site.obs.leases[-1][1].holder == "va1" else "va1"
+        results = {"viewer": inject("viewer", INJECT_SEQ),  # a viewer certificate: dropped by the bridge's ACL
+                   # another agent's certificate on the holder's key: dropped by the ACL (the key names the agent)
+                   "other on the holder's key": inject(other_agent(), 2 * INJECT_SEQ),
+                   # ... and on its own key, in the holder's name: dropped by the bridge (key and payload differ)
+                   "other on its own key": inject(other_agent(), 3 * INJECT_SEQ, on_own_key=True)}
+        assert all(sent >= 5 and accepted == 0 for sent, accepted in results.values()), results
+        print("injected commands (sent, accepted):", results)
         with site.obs.lock:
             assert site.obs.bad == 0
 
