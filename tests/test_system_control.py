@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from agent.runtime import ControlConfig
 from protocol import keys
 from protocol import messages as m
 from simworld.operator import Site, controller_violations
@@ -174,11 +175,12 @@ def test_a_goal_in_another_agents_view_is_reached_by_a_hand_over(tmp_path):
         assert math.hypot(truth.x - goal_xy[0], truth.y - goal_xy[1]) < 0.25
 
 
-def _seen_by(o, agent: str, since: int = 0) -> bool:
-    """Did ``agent``'s latest detection (after index ``since``) see the robot?"""
+def _seen_by(o, agent: str, since: int = 0, min_confidence: float = 0.0) -> bool:
+    """Did ``agent``'s latest detection (after index ``since``) see the robot (with at least
+    ``min_confidence``)?"""
     for d in reversed(o.detections[since:]):
         if d.agent == agent:
-            return d.seen
+            return d.seen and d.confidence >= min_confidence
     return False
 
 
@@ -211,7 +213,10 @@ def test_a_holder_killed_mid_route_is_replaced_by_an_agent_that_sees_the_robot_a
         n_det = len(site.obs.detections)
         site.send_goal("g1", "va2", u, v)
         # The moment: va1 still drives and va2 already sees the robot on its way to the gate.
-        assert site.wait(lambda o: _holder(o) == "va1" and _seen_by(o, "va2", n_det) and len(o.forwarded) > 0
+        # (seen as surely as an agent needs to claim: a sighting below control.min_confidence at the
+        # rim of va2's image does not make it take over, and the robot would then rest unclaimed)
+        claimable = ControlConfig().min_confidence
+        assert site.wait(lambda o: _holder(o) == "va1" and _seen_by(o, "va2", n_det, claimable) and len(o.forwarded) > 0
                          and o.forwarded[-1].agent == "va1", 60, "va1 driving, robot in va2's view")
         site.expect_exit("agent-va1")
         site.signal("agent-va1", signal.SIGKILL)
