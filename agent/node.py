@@ -431,7 +431,7 @@ class VisionAgent:
         where = keys.of_goal_status_key(str(sample.key_expr))
         if err is None and gs.robot != self.cfg.robot:
             err = f"other robot {gs.robot}"
-        elif err is None and (where is None or where != (gs.robot, gs.agent)):
+        elif err is None and where != (gs.robot, gs.agent):  # (None: not a goal_status/<sender> key)
             # the ACL lets only <sender> write .../goal_status/<sender>: the payload must name it
             err = f"it names {gs.robot}/{gs.agent} but came on {str(sample.key_expr)[:100]}"
         if err is not None:

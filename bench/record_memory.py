@@ -67,10 +67,12 @@ def start_one_agent(site, settle_s: float) -> int:
 
 
 def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    raise RuntimeError(f"no VmRSS for pid {pid}")
+    from .load import proc_mem_mb
+
+    rss = proc_mem_mb(pid)["rss_mb"]
+    if rss is None:
+        raise RuntimeError(f"no VmRSS for pid {pid}")
+    return rss
 
 
 def run(cfg: RecordMemoryConfig, workdir: Path) -> dict:
