@@ -33,7 +33,8 @@ from protocol.session import ScaledClock, open_session, wait_for_peers
 
 from .handover import GateTracker, OverlapGraph, preferred, should_hand_off
 from . import online as ol
-from .online import OnlineLearner, PracticeChooser, classify_lost, observe_image, step_outcome
+from .online import (OnlineLearner, PracticeChooser, TurnSense, classify_lost, observe_image, rim_turn_action,
+                     step_outcome)
 from .camera_source import Captured, locate_ring, open_source
 from .perception import Detector
 from .ring_finder import Ring
@@ -110,6 +111,11 @@ class VisionAgent:
         self.explore_to: str | None = None  # exploring: the neighbour this agent takes the robot to
         self.practice_since_grant = 0
         self._grant_epoch = -1
+        # the rim turn before an episode (OnlineConfig.rim_turn_*), and which way the image turns
+        self.turn_sense = TurnSense(-1 if self.cam.mirrored else 1, cfg.online.turn_sense_evidence_rad)
+        self._sense_prev: tuple[float, float] | None = None  # (image heading, w commanded) at the last decision
+        self.rim_turn_steps = 0  # decisions of the rim turn now under way
+        self.rim_turns = 0  # rim turns begun
         self.next_decision_t = -math.inf
         self.last_frame_t = -math.inf
         self.last_frame_clock = self.clock.now()
@@ -748,6 +754,8 @@ class VisionAgent:
     def _control(self, session, frame: Captured, det: m.Detection, rx_wall: float, now: float) -> None:
         c = self.cfg.control
         if not self._holding(now):
+            self._sense_prev = None  # another agent's commands may move the robot now
+            self.rim_turn_steps = 0
             if self.episode is not None:
                 self._abandon("lease lost")
             if self.mode not in ("starting",):
@@ -859,6 +867,17 @@ class VisionAgent:
         return tuple(math.atan2(g[1] - self.cam.cy, g[0] - self.cam.cx) for g in known.values() if g is not None)
 
     def _decide(self, session, det: m.Detection, rx_wall: float) -> None:
+        """One control decision (``_decide_step``), with what it teaches ``turn_sense``: how the
+        image heading changed since the previous decision under the jog commanded then."""
+        seen = det.seen and det.confidence >= self.cfg.control.min_confidence
+        prev, self._sense_prev = self._sense_prev, None
+        if seen and prev is not None:
+            self.turn_sense.observe(prev[0], det.heading, prev[1])
+        self._decide_step(session, det, rx_wall)
+        if seen:
+            self._sense_prev = (det.heading, self.current_cmd[1])
+
+    def _decide_step(self, session, det: m.Detection, rx_wall: float) -> None:
         L = self.learner
         assert L is not None
         if self.my_epoch != self._grant_epoch:  # a new grant: this agent's turn starts now
@@ -928,6 +947,18 @@ class VisionAgent:
         if obs.state >= self.st.lost_index:
             self._send(0.0, 0.0, rx_wall)
             return
+        # At the rim heading out, the policy loses many robots (bench.rim_turn): turn inwards first.
+        turn = rim_turn_action(self.lcfg, self.cfg.online, obs.r, obs.phi, self.turn_sense.sign) \
+            if self.rim_turn_steps < self.cfg.online.rim_turn_max_steps else None
+        if turn is not None:
+            if self.rim_turn_steps == 0:
+                self.rim_turns += 1
+                log.debug("%s: robot at the rim (r %.0f px) heading out (phi %.0f deg): turning it inwards "
+                         "before the %s episode", self.me, obs.r, math.degrees(obs.phi), kind)
+            self.rim_turn_steps += 1
+            self._send_action(turn, rx_wall)
+            return
+        self.rim_turn_steps = 0
         explore = kind in ("practice", "detour")
         self.episode = Episode(kind, tu, tv, key, explore=explore)
         self.mode = {"practice": "practice", "detour": "route", "gate": "route", "goal": "goal"}[kind]

@@ -39,7 +39,7 @@ from .lem import Mission, distance_missions, first_missions, shift_due
 from .state import StateConfig, sector_centre_deg
 
 __all__ = [
-    "OnlineConfig", "ImageObs", "observe_image", "step_outcome", "classify_lost", "wrap",
+    "OnlineConfig", "ImageObs", "observe_image", "step_outcome", "classify_lost", "rim_turn_action", "TurnSense", "wrap",
     "OnlineLearner", "EpisodeResult", "OnlineEpisode", "Decision", "PracticeChooser",
     "RUNNING", "SUCCESS", "LEFT_VIEW", "HIT_TRIPOD", "OCCLUDED", "TIMEOUT", "ABANDONED",
 ]
@@ -80,6 +80,20 @@ class OnlineConfig:
     # it is occluded (not terminal: the episode waits). 30 px is the outermost zone Z5: there the
     # heading marker is only a few pixels wide and the last confident sighting comes early.
     lost_margin_px: float = 30.0
+    # Before an episode starts with the robot this close to the rim (px inside it) and heading out
+    # (|Phi| below rim_turn_until_deg: the heading has an outward component), the agent first turns
+    # it inwards with the slowest, sharpest-turning action, for at most rim_turn_max_steps control
+    # steps, and starts the episode after that. The learnt policy loses about 1 in 6 robots that start
+    # in the outer 15 px with any heading, and 2 in 5 heading out (bench.rim_turn); a new holder that
+    # took over at its rim (its predecessor died mid-route) starts there. 0 switches it off.
+    rim_turn_band_px: float = 30.0
+    rim_turn_until_deg: float = 90.0
+    rim_turn_max_steps: int = 6
+    # Which way the image heading turns for a commanded w > 0 is not known to an uncalibrated agent
+    # (a mirrored image turns the other way): it sums the heading changes it sees between two of its
+    # decisions, signed by the w it commanded, and trusts the sum once it is past this many rad
+    # (until then, the camera config's ``mirrored`` says). Used by the rim turn.
+    turn_sense_evidence_rad: float = 1.0
     # An occluded robot that stays unseen for this many decisions: the episode is abandoned without
     # a terminal update (its traces are dropped), since nothing is known about what happened.
     occlusion_frames: int = 5
@@ -104,7 +118,8 @@ class OnlineConfig:
 
         if not isinstance(self.learn, bool):
             raise bad("learn", "must be true or false")
-        for key in ("alpha", "epsilon_practice", "epsilon_route", "lost_margin_px"):
+        for key in ("alpha", "epsilon_practice", "epsilon_route", "lost_margin_px", "rim_turn_band_px",
+                    "rim_turn_until_deg", "turn_sense_evidence_rad"):
             if isinstance(getattr(self, key), bool):
                 raise bad(key, "must be a number")
         if not (isinstance(self.alpha, (int, float)) and 0 < self.alpha <= 1):
@@ -115,7 +130,8 @@ class OnlineConfig:
                 raise bad(key, "must be in [0, 1]")
         if self.curriculum not in CURRICULA:
             raise bad("curriculum", f"must be one of {', '.join(CURRICULA)}")
-        for key in ("delta_t", "cap_factor", "occlusion_frames", "practice_tries", "success_window"):
+        for key in ("delta_t", "cap_factor", "occlusion_frames", "practice_tries", "success_window",
+                    "rim_turn_max_steps"):
             value = getattr(self, key)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise bad(key, "must be an integer >= 1")
@@ -129,6 +145,14 @@ class OnlineConfig:
         if not (isinstance(self.lost_margin_px, (int, float)) and math.isfinite(self.lost_margin_px)
                 and self.lost_margin_px >= 0):
             raise bad("lost_margin_px", "must be a finite number >= 0")
+        if not (isinstance(self.rim_turn_band_px, (int, float)) and math.isfinite(self.rim_turn_band_px)
+                and self.rim_turn_band_px >= 0):
+            raise bad("rim_turn_band_px", "must be a finite number >= 0")
+        if not (isinstance(self.rim_turn_until_deg, (int, float)) and 0 <= self.rim_turn_until_deg <= 180):
+            raise bad("rim_turn_until_deg", "must be in [0, 180]")
+        if not (isinstance(self.turn_sense_evidence_rad, (int, float)) and math.isfinite(self.turn_sense_evidence_rad)
+                and self.turn_sense_evidence_rad > 0):
+            raise bad("turn_sense_evidence_rad", "must be a finite number > 0")
 
     @property
     def cap(self) -> int:
@@ -239,6 +263,58 @@ def step_outcome(cfg: LearningConfig, a: int, obs_next: ImageObs | None,
     rho_v = 1.0 - abs(level - rew.wanted_level[dc - 1]) / rew.level_span
     rho_th = 1.0 - 2.0 * abs(obs_next.theta) / math.pi
     return RUNNING, rew.shaping_scale * (rho_v + rho_th)
+
+
+def rim_turn_action(cfg: LearningConfig, online: OnlineConfig, r: float, phi: float, turn_sign: int = 1) -> int | None:
+    """The action that turns a robot at the rim of the view back inwards before an episode starts,
+    or None when none is needed (``OnlineConfig.rim_turn_band_px``): the robot lies within the band
+    inside the rim (image radius ``r``, px) and heads out (``phi``: heading minus the outward radial
+    direction, rad; |phi| < ``rim_turn_until_deg``). The action is the slowest speed with the
+    sharpest turn towards inwards, so the robot moves least while its heading comes round: turning
+    the image heading by the sign of phi makes |phi| grow towards 180 deg, and a commanded w turns
+    the image heading by ``turn_sign`` * w (-1: a mirrored image; ``TurnSense.sign``)."""
+    band = online.rim_turn_band_px
+    if band <= 0 or r < cfg.state.r_rim_px - band or abs(phi) >= math.radians(online.rim_turn_until_deg):
+        return None
+    acts = cfg.actions
+    iv = min(range(len(acts.v_mps)), key=lambda i: acts.v_mps[i])
+    ws = acts.w_deg_s
+    positive = (phi >= 0) == (turn_sign >= 0)
+    iw = max(range(len(ws)), key=lambda i: ws[i]) if positive else min(range(len(ws)), key=lambda i: ws[i])
+    return len(ws) * iv + iw
+
+
+class TurnSense:
+    """Which way the robot's image heading turns when it is commanded w > 0: ``sign`` +1, or -1 (a
+    mirrored image). It starts at ``prior`` and follows the evidence: the image heading changes
+    between two decisions, each signed by the w commanded in between, summed; once the sum is past
+    ``evidence_rad`` either way, its sign. Moving straight also changes the image heading a little
+    (a straight floor line is curved in the image), which averages out against the sign of w."""
+
+    def __init__(self, prior: int = 1, evidence_rad: float = 1.0) -> None:
+        if prior not in (1, -1):
+            raise ValueError(f"TurnSense: prior must be +1 or -1, got {prior!r}")
+        if not (math.isfinite(evidence_rad) and evidence_rad > 0):
+            raise ValueError(f"TurnSense: evidence_rad must be a finite number > 0, got {evidence_rad!r}")
+        self.prior = prior
+        self.evidence_rad = evidence_rad
+        self.evidence = 0.0
+        self.observations = 0
+
+    def observe(self, heading_before: float, heading_after: float, w: float) -> None:
+        """One decision's worth: the image heading before and after a step commanded with jog ``w``."""
+        if w == 0.0 or not all(math.isfinite(x) for x in (heading_before, heading_after, w)):
+            return
+        self.evidence += wrap(heading_after - heading_before) * (1.0 if w > 0 else -1.0)
+        self.observations += 1
+
+    @property
+    def sign(self) -> int:
+        if self.evidence > self.evidence_rad:
+            return 1
+        if self.evidence < -self.evidence_rad:
+            return -1
+        return self.prior
 
 
 # --- the learner --------------------------------------------------------------------------------------

@@ -44,9 +44,10 @@ def cmd_run(args) -> int:
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     world = load_world(args.world)
-    run = SimRunConfig(time_scale=args.time_scale, encoding=args.encoding, rerun=args.rerun, rerun_id=args.rerun_id,
-                       rerun_blueprint=not args.no_rerun_blueprint)
     try:
+        run = SimRunConfig(time_scale=args.time_scale, encoding=args.encoding, rerun=args.rerun,
+                           rerun_id=args.rerun_id, rerun_blueprint=not args.no_rerun_blueprint,
+                           **({} if args.rescue_after_s is None else {"rescue_after_s": args.rescue_after_s}))
         sc = SessionConfig(listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
                            **({} if args.lease_ms is None else {"lease_ms": args.lease_ms}), **tls_overrides(args))
         check_security_files(sc)
@@ -132,6 +133,9 @@ def main(argv=None) -> int:
     r.add_argument("--listen", action="append", metavar="ENDPOINT")
     r.add_argument("--connect", action="append", metavar="ENDPOINT")
     r.add_argument("--lease-ms", type=int, metavar="MS", help="Zenoh link lease (hang detection time)")
+    r.add_argument("--rescue-after-s", type=float, metavar="S",
+                   help="simulated s a robot no camera sees whole waits before the operator puts it back "
+                        "(default 2)")
     add_tls_options(r)
     r.add_argument("--rerun", default="off", metavar="MODE",
                    help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (comma-joined)")

@@ -9,7 +9,7 @@ import pytest
 from agent import kernel as K
 from agent.config import preset
 from agent.online import (ABANDONED, OCCLUDED, RUNNING, OnlineConfig, OnlineEpisode, OnlineLearner,
-                          PracticeChooser, classify_lost, observe_image, step_outcome)
+                          PracticeChooser, TurnSense, classify_lost, observe_image, rim_turn_action, step_outcome)
 from simworld.camera import CameraConfig
 
 STATUS = {K.RUNNING: "running", K.SUCCESS: "success", K.LEFT_VIEW: "left_view", K.HIT_TRIPOD: "hit_tripod"}
@@ -38,7 +38,8 @@ def _random_starts(P, n, seed, missions=(-1, 1, 2)):
     ("alpha", 0.0), ("alpha", 1.5), ("epsilon_practice", -0.1), ("epsilon_route", 2.0),
     ("curriculum", "hardest-first"), ("delta_t", 0), ("cap_factor", 0), ("lost_margin_px", -1.0),
     ("occlusion_frames", 0), ("practice_tries", 0), ("success_window", 0), ("delta_t", 2.5),
-    ("learn", "yes"),
+    ("learn", "yes"), ("rim_turn_band_px", -1.0), ("rim_turn_band_px", math.inf), ("rim_turn_until_deg", 181.0),
+    ("rim_turn_max_steps", 0), ("turn_sense_evidence_rad", 0.0), ("rim_turn_band_px", True),
 ])
 def test_config_validation_names_the_key(key, value):
     with pytest.raises(ValueError, match=rf"online\.{key}:"):
@@ -526,3 +527,152 @@ def test_outer_practice_targets_and_avoided_sides():
 def test_exploration_settings_validated(key, value):
     with pytest.raises(ValueError, match=f"online.{key}"):
         OnlineConfig(**{key: value})
+
+
+# --- the rim turn before an episode (issue 6: a takeover at the rim) ----------------------------------
+def test_the_rim_turn_applies_only_at_the_rim_heading_out_and_turns_inwards_slowly():
+    cfg, on = preset("paper"), OnlineConfig()  # band 30 px (Z5), until |phi| >= 90 deg
+    slow_left, slow_right = cfg.actions.pair(4), cfg.actions.pair(0)
+    assert slow_left == (0.08, math.radians(60.0)) and slow_right == (0.08, math.radians(-60.0))
+    assert rim_turn_action(cfg, on, 235.0, 0.3) == 4  # heading out, left of the radial: turn left (phi grows)
+    assert rim_turn_action(cfg, on, 235.0, -0.3) == 0  # right of it: turn right
+    assert rim_turn_action(cfg, on, 235.0, 0.3, turn_sign=-1) == 0  # a mirrored image turns the other way
+    assert rim_turn_action(cfg, on, 210.0, 0.0) == 4  # the band's inner edge
+    assert rim_turn_action(cfg, on, 209.9, 0.0) is None  # inside the band: the policy drives
+    assert rim_turn_action(cfg, on, 235.0, math.radians(90.0)) is None  # already heading along the rim or in
+    assert rim_turn_action(cfg, on, 235.0, math.radians(-170.0)) is None
+    assert rim_turn_action(cfg, replace(on, rim_turn_band_px=0.0), 239.0, 0.0) is None  # switched off
+    # from the action set, not from fixed indices
+    other = replace(cfg, actions=replace(cfg.actions, v_mps=(0.3, 0.05), w_deg_s=(45.0, -20.0, 0.0)))
+    assert other.actions.pair(rim_turn_action(other, on, 235.0, 0.2)) == (0.05, math.radians(45.0))
+    assert other.actions.pair(rim_turn_action(other, on, 235.0, -0.2)) == (0.05, math.radians(-20.0))
+
+
+def test_a_rim_turn_makes_the_heading_point_inwards_within_its_step_budget():
+    """Driven by the kernel's own unicycle step: from any outward heading at the rim, at most
+    rim_turn_max_steps turns bring |phi| to 90 deg or more, and the robot stays in view."""
+    cfg, on = preset("paper"), OnlineConfig()
+    P = K.env_params(cfg)
+    rng = K.new_rng(3)
+    for phi0 in np.linspace(-1.5, 1.5, 13):
+        u, v, hd = 320.0 + 232.0, 240.0, float(phi0)  # on the +u axis: the outward radial is 0
+        x, y, psi = K.unproject(u, v, hd, P)
+        pose = np.array([x, y, psi])
+        for step in range(on.rim_turn_max_steps + 1):
+            o = observe_image(cfg.state, *K.observe(pose[0], pose[1], pose[2], 400.0, 240.0, P)[:3], 400.0, 240.0)
+            a = rim_turn_action(cfg, on, o.r, o.phi)
+            if a is None:
+                break
+            assert step < on.rim_turn_max_steps, f"phi0 {phi0:.2f}: still turning after {step} steps"
+            status = K.env_step(pose, a, 400.0, 240.0, P, rng)[0]
+            assert status == K.RUNNING, f"phi0 {phi0:.2f}: the turn itself lost the robot ({status})"
+        assert abs(o.phi) >= math.radians(on.rim_turn_until_deg) or o.r < cfg.state.r_rim_px - on.rim_turn_band_px
+
+
+def test_the_policy_loses_far_fewer_robots_from_the_rim_with_the_turn_first():
+    """bench.rim_turn's comparison, small and seeded: 150 starts 230-240 px from the centre heading
+    out. The greedy trained policy alone loses many; with the turn first it loses at most a third
+    as many; turning the wrong way (a wrong turn_sign) is worse than not turning at all."""
+    import gymnasium
+
+    import agent  # noqa: F401
+    from agent.policy_file import load_policy
+    from bench.rim_turn import episode
+
+    cfg, on = preset("paper"), OnlineConfig()
+    q = load_policy("docs/first_agent_best.npz", expected_layout=cfg.layout_id).q
+    env = gymnasium.make("odvs/VisionAgent-v0", config=cfg).unwrapped
+    rng = np.random.default_rng(11)
+    starts = []
+    for _ in range(150):
+        r, az = rng.uniform(230.0, 239.5), rng.uniform(-math.pi, math.pi)
+        rt, azt = rng.uniform(60.0, 180.0), rng.uniform(-math.pi, math.pi)
+        starts.append({"robot": (320 + r * math.cos(az), 240 + r * math.sin(az), az + rng.uniform(-1.5, 1.5)),
+                       "target": (320 + rt * math.cos(azt), 240 + rt * math.sin(azt))})
+
+    def lost(sign):
+        rule = None if sign is None else \
+            (lambda r, phi, n: None if n >= on.rim_turn_max_steps else rim_turn_action(cfg, on, r, phi, sign))
+        return sum(episode(env, q, opt, 1000 + i, rule)[0] == "left_view" for i, opt in enumerate(starts))
+
+    alone, turned, wrong = lost(None), lost(1), lost(-1)
+    print(f"\nrim starts lost: policy alone {alone}/150, rim turn first {turned}/150, turning the wrong way {wrong}/150")
+    assert alone >= 30
+    assert turned * 3 <= alone
+    assert wrong > alone
+
+
+def test_turn_sense_follows_the_evidence_from_its_prior():
+    s = TurnSense(prior=1, evidence_rad=1.0)
+    assert s.sign == 1
+    for _ in range(3):  # a mirrored image: w > 0 turns the image heading clockwise
+        s.observe(0.5, 0.25, math.radians(30.0))
+    assert s.sign == 1  # 0.75 rad of evidence: not yet past 1 rad
+    s.observe(0.0, 3.0, 0.0)  # no jog commanded: no evidence
+    s.observe(0.0, math.nan, 1.0)
+    s.observe(3.0, -3.0, -0.5)  # -6 rad wraps to +0.28 rad, signed by w < 0: -0.28
+    assert s.observations == 4 and s.sign == -1
+    assert TurnSense(prior=-1).sign == -1
+    with pytest.raises(ValueError, match="prior"):
+        TurnSense(prior=0)
+    with pytest.raises(ValueError, match="evidence_rad"):
+        TurnSense(evidence_rad=0.0)
+
+
+def test_the_live_agent_turns_a_robot_at_its_rim_before_the_goal_episode_and_learns_its_turn_sense(tmp_path):
+    """agent.node wiring, without Zenoh: the holder's decisions on made-up detections. At the rim
+    heading out it sends the rim turn and starts no episode; once the heading points inwards the
+    goal episode starts. The heading changes it saw under the jog it commanded teach TurnSense."""
+    from agent.node import VisionAgent
+    from agent.policy_file import load_policy
+    from agent.runtime import AgentConfig
+    from protocol import messages as m
+
+    class Pub:
+        def __init__(self):
+            self.sent = []
+
+        def put(self, data):
+            self.sent.append(m.decode(m.Command, data) if self is agent.pubs["cmd"] else data)
+
+    agent = VisionAgent(AgentConfig(id="va1", state_dir=str(tmp_path)))
+    agent.pubs = {k: Pub() for k in ("cmd", "goal_status", "det", "status", "gates")}
+    cfg = agent.lcfg
+    agent.q = load_policy("docs/first_agent_best.npz", expected_layout=cfg.layout_id).q.copy()
+    agent.learner = OnlineLearner(agent.q, cfg, agent.cfg.online, 1)
+    agent.goal = m.Goal(robot="r1", goal_id="g", agent="va1", u=420.0, v=240.0, t_wall=0.0)
+    cx, cy = cfg.camera.cx, cfg.camera.cy
+
+    def decide(t, r, az, phi):
+        det = m.Detection(agent="va1", robot="r1", seq=1, frame_seq=1, t=t, seen=True, u=cx + r * math.cos(az),
+                          v=cy + r * math.sin(az), heading=math.remainder(az + phi, 2 * math.pi), confidence=0.9,
+                          radius_px=r, zone=4)
+        agent._decide(None, det, 0.0)
+        return agent.pubs["cmd"].sent[-1]
+
+    first = decide(0.0, 236.0, 0.0, 0.2)  # heading out, left of the radial: the slow left turn
+    assert (first.v, first.w) == pytest.approx((0.08, math.radians(60.0)))
+    assert agent.episode is None and agent.rim_turns == 1 and agent.rim_turn_steps == 1
+    # The image is mirrored: each commanded jog turns the image heading the other way, 0.6 rad per
+    # decision. The first turns go the wrong way; the agent learns it and turns the robot inwards.
+    phi, t, cmd = 0.2, 0.0, first
+    for _ in range(agent.cfg.online.rim_turn_max_steps):
+        phi -= 0.6 * math.copysign(1.0, cmd.w)
+        t += 0.5
+        cmd = decide(t, 236.0, 0.0, phi)
+        if agent.episode is not None:
+            break
+    assert agent.turn_sense.sign == -1 and agent.turn_sense.observations >= 2
+    assert abs(phi) >= math.pi / 2, f"still heading out (phi {phi:.2f}) when the episode started"
+    # Heading inwards now: the goal episode started (the policy's action), the turn is over.
+    assert agent.episode is not None and agent.episode.kind == "goal" and agent.rim_turn_steps == 0
+    assert agent.rim_turns == 1
+    # Within the budget only: a robot that keeps heading out starts its episode after max_steps turns.
+    agent._abandon("test")
+    steps = agent.cfg.online.rim_turn_max_steps
+    agent._sense_prev = None  # (the robot is put back by hand: no evidence from the jump)
+    for i in range(steps):
+        decide(10.0 + 0.5 * i, 236.0, 0.0, 0.1)
+        assert agent.episode is None
+    decide(10.0 + 0.5 * steps, 236.0, 0.0, 0.1)
+    assert agent.episode is not None and agent.rim_turns == 2

@@ -260,3 +260,70 @@ def test_a_holder_killed_mid_route_is_replaced_by_an_agent_that_sees_the_robot_a
               f"va2's first accepted command (v={first_va2.v_req:.2f}, w={first_va2.w_req:.2f}) came "
               f"{takeover_wall * SCALE:.3f} s sim after it; va2 claimed "
               f"(epoch {grants[0].epoch} > {epoch_killed}); goal reached at x={truth.x:.2f} y={truth.y:.2f}")
+
+
+def _rim_pose(cam, r_px: float, azimuth: float) -> tuple[float, float]:
+    """The floor point on the ray from ``cam`` at floor azimuth ``azimuth`` that ``cam`` images at
+    radius ``r_px`` (bisection on the distance; the image radius grows with it)."""
+    lo, hi = 0.5, 8.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        _, u, v, _ = camera_view(cam, cam.x_m + mid * math.cos(azimuth), cam.y_m + mid * math.sin(azimuth), 0.0)
+        lo, hi = (mid, hi) if math.hypot(u - 320.0, v - 240.0) < r_px else (lo, mid)
+    return cam.x_m + lo * math.cos(azimuth), cam.y_m + lo * math.sin(azimuth)
+
+
+@pytest.mark.parametrize("rim_turn", [True, False], ids=["rim-turn", "control-policy-alone"])
+def test_a_holder_that_gets_the_robot_at_its_rim_heading_out_turns_it_inwards_and_keeps_it(tmp_path, rim_turn):
+    """Issue 6: the takeover after a mid-route kill can leave the robot at the new holder's rim.
+    va2 alone, the robot at rest 235 px from its image centre heading straight out, a goal inside
+    va2's view: with the rim turn (OnlineConfig.rim_turn_*) va2 turns it inwards and reaches the
+    goal; the control run, the same start with the turn switched off (rim_turn_band_px = 0), shows
+    what the policy alone does from there: it drives the robot to the rim (238-242 px in 3 runs,
+    against at most 236.5 px with the turn) and va2 loses it."""
+    world = load_world(WORLD)
+    cam = world.camera("va2")
+    az = math.pi / 2  # away from va1: only va2 sees this side
+    x, y = _rim_pose(cam, 235.0, az)
+    yaw = az  # straight out
+    visible, u0, v0, _ = camera_view(cam, x, y, yaw)
+    assert visible and abs(math.hypot(u0 - 320.0, v0 - 240.0) - 235.0) < 0.5
+    assert not camera_view(world.camera("va1"), x, y, yaw)[0]
+    goal_xy = (cam.x_m + 1.2, cam.y_m + 1.6)
+    _, gu, gv, _ = camera_view(cam, *goal_xy, 0.0)
+    assert 60.0 < math.hypot(gu - 320.0, gv - 240.0) < 180.0
+    config = tmp_path / "agent.toml"
+    config.write_text("[online]\ncurriculum = \"none\"\n" + ("" if rim_turn else "rim_turn_band_px = 0.0\n"))
+    with Site(tmp_path, time_scale=SCALE) as site:
+        # 235 px lies within 8 px of the rim, where the world's operator puts back a robot after 2 s
+        # because nobody sees it whole (SimRunConfig.rescue_*): not in this test
+        site.start_world(WORLD, extra=["--rescue-after-s", "600"])
+        site.start_bridge()
+        assert site.wait(lambda o: keys.ALIVE_SIM in o.alive and keys.alive_bridge("r1") in o.alive, 30, "world+bridge")
+        _place_and_settle(site, x, y, yaw)
+        site.start_agent("va2", policy=POLICY, extra=["--no-practice"], seed=5, config=config)
+        assert site.wait(lambda o: _holder(o) == "va2", 60, "va2 claims the robot it sees")
+        time.sleep(0.5)  # va2 holds it still (no goal, no practice)
+        with site.obs.lock:
+            start = site.obs.truth[-1]
+            n_truth, n_lease = len(site.obs.truth), len(site.obs.leases)
+        assert math.hypot(start.x - x, start.y - y) < 0.05 and start.v == 0.0
+        site.send_goal("g-rim", "va2", gu, gv)
+        done = site.wait(lambda o: any(g.goal_id == "g-rim" and g.state == "reached" for g in o.goal_status)
+                         or any(s.holder is None for _, s in o.leases[n_lease:]), 60, "the goal reached or the robot let go",
+                         check_procs=False)
+        with site.obs.lock:
+            reached = any(g.goal_id == "g-rim" and g.state == "reached" for g in site.obs.goal_status)
+            released = [s.cause for _, s in site.obs.leases[n_lease:] if s.holder is None]
+            r_max = max(math.hypot(*(lambda p: (p[1] - 320.0, p[2] - 240.0))(camera_view(cam, t.x, t.y, t.yaw)))
+                        for t in site.obs.truth[n_truth:])
+            truth = site.obs.truth[-1]
+        assert done
+        print(f"rim start r 235 px heading out, turn {'on' if rim_turn else 'off'}: reached {reached}, "
+              f"let go {released}, largest image radius {r_max:.1f} px, robot at x={truth.x:.2f} y={truth.y:.2f}")
+        if rim_turn:
+            assert reached and not released, (released, r_max)
+            assert r_max < 240.0
+            assert math.hypot(truth.x - goal_xy[0], truth.y - goal_xy[1]) < 0.25
+        else:  # it drives the robot to the rim, where va2 loses sight of it and lets go
+            assert not reached and released and r_max >= 238.0, (reached, released, r_max)

@@ -114,3 +114,15 @@ def test_log_limits_that_the_limiter_cannot_take_are_a_config_error_naming_the_k
 
     with pytest.raises(ValueError, match="sim.log_burst, sim.log_interval_s"):
         SimRunConfig(**kw)
+
+
+def test_the_world_command_sets_or_refuses_the_rescue_time_naming_the_option(capsys):
+    """odvs-sim run --rescue-after-s S (the rim tests keep a robot at the rim longer than 2 s)."""
+    from simworld import cli
+
+    assert cli.main(["run", "--world", str(Path(__file__).resolve().parent / "data" / "world_two.toml"),
+                     "--rescue-after-s", "-1"]) == 2
+    assert "sim.rescue_after_s: must be > 0" in capsys.readouterr().err
+    assert cli.main(["run", "--world", str(Path(__file__).resolve().parent / "data" / "world_two.toml"),
+                     "--time-scale", "0"]) == 2
+    assert "sim.time_scale: must be > 0" in capsys.readouterr().err
