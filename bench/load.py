@@ -90,6 +90,12 @@ class LoadConfig:
     split_world: bool = False  # one world process per robot's group (their views never overlap)
     keep_up_fraction: float = 0.99  # the system keeps up when every agent handles this share of its frames
     shared_memory: bool = False  # Zenoh shared memory in every process (SessionConfig.shared_memory)
+    # Environment groups, side by side in one run: each item is "NAME=VALUE[ NAME=VALUE...]"; with k
+    # groups the agents in start order take turns: no addition, group 1, ..., group k, no addition, ...
+    agent_env_groups: tuple[str, ...] = ()
+    memtrace_agents: tuple[str, ...] = ()  # agents run under bench.memtrace (tracemalloc records in logs/)
+    memtrace_every_s: float = 30.0  # their record period, wall seconds ...
+    memtrace_snapshot_every: int = 20  # ... with the top source lines in every n-th record
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -100,7 +106,7 @@ class LoadConfig:
         if self.agents < self.robots:
             raise ValueError(f"load.agents: need at least one agent per robot ({self.robots}), got {self.agents}")
         for key in ("time_scale", "duration_s", "fps", "start_timeout_s", "holder_timeout_s", "tick_s", "sample_s",
-                    "goal_timeout_sim_s", "goal_max_px"):
+                    "goal_timeout_sim_s", "goal_max_px", "memtrace_every_s"):
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"load.{key}: must be a finite number > 0, got {v!r}")
@@ -114,6 +120,23 @@ class LoadConfig:
         for key in ("world", "policy", "agent_config", "bridge_config"):
             if not Path(getattr(self, key)).is_file():
                 raise ValueError(f"load.{key}: no such file: {getattr(self, key)}")
+        for group in self.agent_env_groups:
+            items = group.split()
+            for item in items:
+                name, eq, _ = item.partition("=")
+                if not (eq and re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name)):
+                    raise ValueError(f"load.agent_env_groups: want NAME=VALUE items, got {item!r} in {group!r}")
+            if not items:
+                raise ValueError("load.agent_env_groups: an empty group")
+        if not (isinstance(self.memtrace_snapshot_every, int) and self.memtrace_snapshot_every >= 1):
+            raise ValueError(f"load.memtrace_snapshot_every: must be an integer >= 1, got {self.memtrace_snapshot_every!r}")
+
+    def env_of(self, index: int) -> dict[str, str]:
+        """The environment added to the agent at ``index`` (0-based, in start order)."""
+        g = index % (len(self.agent_env_groups) + 1)
+        if g == 0:
+            return {}
+        return dict(item.partition("=")[::2] for item in self.agent_env_groups[g - 1].split())
 
 
 # --- pure parts: the layout, the figures --------------------------------------------------------------
@@ -274,6 +297,7 @@ class LoadRun:
         self.stopped: dict[str, bool] = {}
         self.measuring = False
         self.lease_s = self._lease_s()
+        self.agent_env: dict[str, dict[str, str]] = {}  # agent -> what LoadConfig.env_of added
 
     def _lease_s(self) -> float:
         from robot_bridge.config import load_bridge_config
@@ -326,9 +350,16 @@ class LoadRun:
         if not site.wait(lambda o: all(k in o.alive for k in up), c.start_timeout_s, "world and bridges"):
             raise RuntimeError(f"the world or a bridge did not come up in {c.start_timeout_s:g} s; see "
                                f"{self.out_dir / 'logs'}")
+        unknown = set(c.memtrace_agents) - {cam.id for cam in self.world.cameras}
+        if unknown:
+            raise ValueError(f"load.memtrace_agents: no such agent in this run: {sorted(unknown)}")
         for i, cam in enumerate(self.world.cameras):
+            wrap = (["bench.memtrace", "--out", str(self.out_dir / "logs" / f"memtrace-{cam.id}.jsonl"),
+                     "--every-s", str(c.memtrace_every_s), "--snapshot-every", str(c.memtrace_snapshot_every), "--"]
+                    if cam.id in c.memtrace_agents else [])
+            self.agent_env[cam.id] = c.env_of(i)
             site.start_agent(cam.id, policy=c.policy, seed=c.seed * 1000 + i + 1, config=c.agent_config,
-                             robot=self.owner[cam.id])
+                             robot=self.owner[cam.id], env=self.agent_env[cam.id], wrap=wrap)
         ids = [cam.id for cam in self.world.cameras]
         if not site.wait(lambda o: all(a in o.status and o.status[a].policy_id for a in ids), c.start_timeout_s,
                          "every agent with its policy", tick=self._drain):
@@ -511,7 +542,8 @@ class LoadRun:
             a = cam.id
             f0, f1 = self.status_first.get(a), self.status_last.get(a)
             lat = self.latency_ms.get(a, [])
-            agents[a] = {"robot": self.owner[a],
+            agents[a] = {"robot": self.owner[a], "env": self.agent_env.get(a, {}),
+                         "memtrace": a in c.memtrace_agents,
                          "frames": frame_figures(f0, f1, c.fps, c.time_scale) if f0 and f1 and f1 is not f0 else None,
                          "latency_ms": {"p50": _r(percentile(lat, 50)), "p99": _r(percentile(lat, 99)), "n": len(lat)},
                          "detect_ms": round(f1.detect_ms, 3) if f1 else None,
@@ -643,7 +675,10 @@ def config_from_args(a) -> LoadConfig:
     return LoadConfig(agents=a.agents, robots=a.robots, time_scale=a.time_scale, duration_s=a.duration, fps=a.fps,
                       world=a.world, policy=a.policy, seed=a.seed, sample_s=a.sample_s,
                       neighbour_goal_fraction=a.neighbour_goals, goal_timeout_sim_s=a.goal_timeout,
-                      split_world=a.split_world, shared_memory=a.shared_memory == "on")
+                      split_world=a.split_world, shared_memory=a.shared_memory == "on",
+                      agent_env_groups=tuple(a.agent_env_group),
+                      memtrace_agents=tuple(a.memtrace_agent), memtrace_every_s=a.memtrace_every_s,
+                      memtrace_snapshot_every=a.memtrace_snapshot_every)
 
 
 def add_common_args(p: argparse.ArgumentParser) -> None:
@@ -661,6 +696,15 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split-world", action="store_true", help="one world process per robot's group")
     p.add_argument("--shared-memory", choices=("on", "off"), default="on" if d.shared_memory else "off",
                    help="Zenoh shared memory in every process (default off, as in odvs)")
+    p.add_argument("--agent-env-group", action="append", default=[], metavar="'NAME=VALUE ...'",
+                   help="a group of agents with this added to their environment, side by side with the "
+                        "others (repeatable; agents take turns: none, group 1, group 2, ...)")
+    p.add_argument("--memtrace-agent", action="append", default=[], metavar="ID",
+                   help="run this agent under bench.memtrace (logs/memtrace-ID.jsonl; repeatable)")
+    p.add_argument("--memtrace-every-s", type=float, default=d.memtrace_every_s,
+                   help="bench.memtrace record period, wall s")
+    p.add_argument("--memtrace-snapshot-every", type=int, default=d.memtrace_snapshot_every, metavar="N",
+                   help="bench.memtrace: the top source lines in every N-th record")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--workdir", default=None, help="logs and state (default out/load)")
     p.add_argument("--json", action="store_true", help="print the JSON result instead of the report")

@@ -97,6 +97,33 @@ def memory_figures(samples: list[dict], threshold_mb_h: float, min_samples: int,
     return out
 
 
+def group_figures(memory: dict, private: dict, agents: dict, processes: dict | None = None) -> dict:
+    """Median second-half growth (RSS and private) of the agents grouped by what was added to
+    their environment (``bench.load`` ``--agent-env``), agents under ``bench.memtrace`` apart:
+    a side-by-side comparison within one run."""
+    groups: dict[str, list[str]] = {}
+    for a, info in agents.items():
+        label = "memtrace" if info.get("memtrace") else \
+            (" ".join(f"{k}={v}" for k, v in sorted(info.get("env", {}).items())) or "default")
+        groups.setdefault(label, []).append(a)
+    out = {}
+    for label, names in sorted(groups.items()):
+        rss = [memory[f"agent-{a}"]["growth_mb_per_h"] for a in names
+               if memory.get(f"agent-{a}", {}).get("growth_mb_per_h") is not None]
+        anon = [private[f"agent-{a}"]["growth_mb_per_h"] for a in names
+                if private.get(f"agent-{a}", {}).get("growth_mb_per_h") is not None]
+        last = [memory[f"agent-{a}"]["rss_last_mb"] for a in names if memory.get(f"agent-{a}", {}).get("rss_last_mb")]
+        cpu = [(processes or {}).get(f"agent-{a}", {}).get("cpu_pct_of_core") for a in names]
+        cpu = [x for x in cpu if x is not None]
+        out[label] = {"agents": sorted(names),
+                      "growth_mb_per_h_median": round(float(np.median(rss)), 2) if rss else None,
+                      "growth_mb_per_h_max": round(max(rss), 2) if rss else None,
+                      "private_growth_mb_per_h_median": round(float(np.median(anon)), 2) if anon else None,
+                      "rss_last_mb_median": round(float(np.median(last)), 1) if last else None,
+                      "cpu_pct_median": round(float(np.median(cpu)), 1) if cpu else None}
+    return out
+
+
 def records_compare(start: dict, end: dict) -> list[str]:
     """Origins served at the start but not at the end, or only in an older version."""
     lost = []
@@ -202,12 +229,18 @@ def run(load_cfg, soak: SoakConfig, workdir: Path) -> dict:
     private = memory_figures(lr.samples, soak.growth_threshold_mb_h, soak.min_fit_samples, soak.min_fit_span_s,
                              key="anon_mb")
     # The operator (this process) keeps every accepted command for the double-controller count, so
-    # it grows by design: reported, not judged.
-    judged = {n: v for n, v in memory.items() if n != "operator"}
+    # it grows by design: reported, not judged. An agent under tracemalloc (bench.memtrace) pays for
+    # the tracing in memory: reported, not judged.
+    traced = {f"agent-{a}" for a in load_cfg.memtrace_agents}
+    judged = {n: v for n, v in memory.items() if n != "operator" and n not in traced}
+    from .memtrace import read, summary
+    memtrace = {a: summary(read(workdir / "logs" / f"memtrace-{a}.jsonl")) for a in load_cfg.memtrace_agents
+                if (workdir / "logs" / f"memtrace-{a}.jsonl").is_file()}
     stuck = res["totals"]["stuck_leases"]
     res["soak"] = {
         "config": asdict(soak), "samples": len(lr.samples), "peer_versions_published": peer.versions,
-        "memory": memory, "memory_private": private,
+        "memory": memory, "memory_private": private, "memory_groups": group_figures(memory, private, res["agents"], res["processes"]),
+        "memtrace": memtrace, "not_judged": sorted(["operator", *traced]),
         "memory_verdict": "grows" if any(v["verdict"] == "grows" for v in judged.values()) else
                           ("too short" if any(v["verdict"] == "too short" for v in judged.values()) else "ok"),
         "records_start": start, "records_end": end, "lost_records": lost,
@@ -235,6 +268,13 @@ def format_soak(res: dict) -> str:
                      f"{v['growth_mb_per_h']} MB/h over {v['fit_samples']} samples: {v['verdict']}; "
                      f"private {pv.get('rss_first_mb')} -> {pv.get('rss_last_mb')} MB ({pv.get('growth_mb_per_h')} MB/h), "
                      f"shared memory mapped {shm} MB")
+    for label, g in s.get("memory_groups", {}).items():
+        lines.append(f"  group {label}: {len(g['agents'])} agents, growth median {g['growth_mb_per_h_median']} MB/h "
+                     f"(max {g['growth_mb_per_h_max']}), private median {g['private_growth_mb_per_h_median']} MB/h, "
+                     f"RSS at the end median {g['rss_last_mb_median']} MB, CPU median {g.get('cpu_pct_median')} % of a core")
+    for a, t in s.get("memtrace", {}).items():
+        lines.append(f"  memtrace {a}: {t}")
+    lines.append(f"  not judged: {', '.join(s.get('not_judged', ['operator']))}")
     lines += [f"policy records: {len(s['records_start']['origins'])} origins at the start, "
               f"{len(s['records_end']['origins'])} at the end; lost: {s['lost_records'] or 'none'}; unverified replies "
               f"{s['records_start']['unverified_replies']} / {s['records_end']['unverified_replies']}",

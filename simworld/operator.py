@@ -173,11 +173,13 @@ class Site:
         return ["--listen", f"tcp/127.0.0.1:{free_port()}", "--connect", f"tcp/127.0.0.1:{self.port}",
                 "--shared-memory", "on" if self.shared_memory else "off"]
 
-    def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+    def spawn(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> subprocess.Popen:
+        """``python -m argv...`` as process ``name``, its output in ``logs/<name>.log``; ``env``
+        adds to (or overrides) this process's environment."""
         logf = open(self.workdir / "logs" / f"{name}.log", "a")
         self._logs.append(logf)
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-                   PYTHONUNBUFFERED="1")
+                   PYTHONUNBUFFERED="1", **(env or {}))
         p = subprocess.Popen([sys.executable, "-m", *argv], stdout=logf, stderr=subprocess.STDOUT,
                              cwd=str(ROOT), env=env)
         self.procs[name] = p
@@ -201,8 +203,11 @@ class Site:
                           *self.zenoh_args()])
 
     def start_agent(self, agent: str, policy: str | Path | None = None, extra: list[str] = (), seed: int = 1,
-                    config: str | Path | None = DEMO_AGENT_CONFIG, robot: str | None = None) -> None:
-        """Agent ``agent`` (process "agent-<agent>") driving ``robot`` (default the site's robot)."""
+                    config: str | Path | None = DEMO_AGENT_CONFIG, robot: str | None = None,
+                    env: dict[str, str] | None = None, wrap: list[str] = ()) -> None:
+        """Agent ``agent`` (process "agent-<agent>") driving ``robot`` (default the site's robot),
+        with ``env`` added to its environment; ``wrap`` (a module and its arguments, ending in
+        "--") runs the agent's module under another, e.g. ``bench.memtrace``."""
         argv = ["agent.cli", "run", "--id", agent, "--robot", robot or self.robot,
                 "--state-dir", str(self.workdir / "state"),
                 "--time-scale", str(self.scale), "--seed", str(seed)]
@@ -210,7 +215,8 @@ class Site:
             argv += ["--config", str(config)]
         if policy is not None:
             argv += ["--policy", str(policy)]
-        self.spawn(f"agent-{agent}", [*argv, *self.rerun_args(f"agent-{agent}"), *extra, *self.zenoh_args()])
+        self.spawn(f"agent-{agent}", [*wrap, *argv, *self.rerun_args(f"agent-{agent}"), *extra, *self.zenoh_args()],
+                   env=env)
 
     def signal(self, name: str, sig: int) -> None:
         p = self.procs[name]

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.load import group_of, select_world, world_toml
-from bench.soak import memory_figures, records_compare, status_compare
+from bench.load import LoadConfig, group_of, select_world, world_toml
+from bench.soak import group_figures, memory_figures, records_compare, status_compare
 from protocol import messages as m
 from simworld.render import Renderer
 from simworld.world import camera_view, load_world, views_overlap
@@ -143,6 +143,56 @@ def _status(agent, pid, version):
                          mission=-1, frames=0, frames_dropped=0, detect_ms=0.0, peers=0, gates=0, rejected=0)
 
 
+def test_environment_groups_take_turns_in_start_order_and_bad_items_are_refused():
+    c = LoadConfig(agent_env_groups=("A=1", "A=2 B=x=y"))
+    assert [c.env_of(i) for i in range(5)] == [{}, {"A": "1"}, {"A": "2", "B": "x=y"}, {}, {"A": "1"}]
+    assert LoadConfig().env_of(3) == {}
+    for bad, match in (("A", "want NAME=VALUE"), ("1A=2", "want NAME=VALUE"), ("  ", "an empty group")):
+        with pytest.raises(ValueError, match=rf"load\.agent_env_groups: {match}"):
+            LoadConfig(agent_env_groups=(bad,))
+    with pytest.raises(ValueError, match=r"load\.memtrace_snapshot_every"):
+        LoadConfig(memtrace_snapshot_every=0)
+
+
+def test_group_figures_are_medians_per_environment_with_the_traced_agent_apart():
+    def fig(slope, last):
+        return {"growth_mb_per_h": slope, "rss_last_mb": last}
+    memory = {"agent-a": fig(1.0, 200), "agent-b": fig(3.0, 210), "agent-c": fig(20.0, 190), "agent-d": fig(9.0, 300),
+              "agent-e": fig(None, None)}
+    private = {k: fig(v["growth_mb_per_h"] and v["growth_mb_per_h"] / 2, v["rss_last_mb"]) for k, v in memory.items()}
+    agents = {"a": {"env": {}}, "b": {"env": {}}, "c": {"env": {"M": "2"}}, "d": {"env": {}, "memtrace": True},
+              "e": {"env": {"M": "2"}}}
+    procs = {"agent-a": {"cpu_pct_of_core": 5.0}, "agent-b": {"cpu_pct_of_core": 7.0}}
+    g = group_figures(memory, private, agents, procs)
+    assert g["default"] == {"agents": ["a", "b"], "growth_mb_per_h_median": 2.0, "growth_mb_per_h_max": 3.0,
+                            "private_growth_mb_per_h_median": 1.0, "rss_last_mb_median": 205.0, "cpu_pct_median": 6.0}
+    assert g["M=2"]["agents"] == ["c", "e"] and g["M=2"]["growth_mb_per_h_median"] == 20.0
+    assert g["M=2"]["cpu_pct_median"] is None
+    assert g["memtrace"]["agents"] == ["d"]
+
+
+def test_memtrace_runs_a_module_records_what_python_holds_and_keeps_its_exit_code(tmp_path):
+    from bench.memtrace import read, summary
+
+    out = tmp_path / "m.jsonl"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
+    code = "import time\nx = [bytearray(1 << 20) for _ in range(8)]\ntime.sleep(1.2)\nraise SystemExit(3)\n"
+    (tmp_path / "holdmem.py").write_text(code)
+    env["PYTHONPATH"] += os.pathsep + str(tmp_path)
+    p = subprocess.run([sys.executable, "-m", "bench.memtrace", "--out", str(out), "--every-s", "0.2",
+                        "--snapshot-every", "2", "--", "holdmem"], env=env, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 3, p.stderr
+    lines = read(out)
+    assert len(lines) >= 3 and all(r["traced_mb"] >= 8.0 and r["rss_mb"] > r["traced_mb"] for r in lines), lines
+    assert "top" in lines[0] and "top" not in lines[1] and "top" in lines[2]
+    assert any(row[0].endswith("holdmem.py:2") and row[1] >= 8.0 for row in lines[0]["top"]), lines[0]["top"]
+    s = summary(lines)
+    assert s["records"] == len(lines) and s["traced_mb"][0] >= 8.0
+    bad = subprocess.run([sys.executable, "-m", "bench.memtrace", "--out", str(out)], env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "usage" in bad.stderr
+
+
 def test_lost_records_are_named():
     start = {"a": {"version": 3}, "b": {"version": 1}}
     assert records_compare(start, {"a": {"version": 4}, "b": {"version": 1}}) == []
@@ -207,8 +257,17 @@ def test_a_tiny_load_run_drives_both_robots_with_one_controller_each(tmp_path):
 @pytest.mark.timeout(150)
 def test_a_tiny_soak_keeps_its_records_and_samples_memory(tmp_path):
     res, proc = _run(["bench.soak", "--agents", "2", "--robots", "2", "--minutes", "0.3", "--sample-s", "2",
-                      "--peer-version-every-s", "4", "--workdir", str(tmp_path / "w")], tmp_path / "soak.json", 120)
+                      "--peer-version-every-s", "4", "--workdir", str(tmp_path / "w"),
+                      "--agent-env-group", "ODVS_SOAK_MARK=1", "--memtrace-agent", "r1c1", "--memtrace-every-s", "2",
+                      "--memtrace-snapshot-every", "3"], tmp_path / "soak.json", 120)
     s = res["soak"]
+    # side by side: r1c1 (first in start order) under bench.memtrace, r2c1 in the environment group
+    groups = s["memory_groups"]
+    assert groups["memtrace"]["agents"] == ["r1c1"] and groups["ODVS_SOAK_MARK=1"]["agents"] == ["r2c1"], groups
+    assert res["agents"]["r2c1"]["env"] == {"ODVS_SOAK_MARK": "1"} and res["agents"]["r1c1"]["memtrace"]
+    assert s["not_judged"] == ["agent-r1c1", "operator"]
+    trace = s["memtrace"]["r1c1"]
+    assert trace["records"] >= 2 and 10.0 < trace["traced_mb"][-1] < trace["rss_mb"][-1], trace
     # the stand-in peer's versions reached the agents: they re-serve its latest one
     assert s["peer_versions_published"] >= 3
     assert s["records_end"]["origins"]["soakpeer"]["version"] >= s["peer_versions_published"] - 1

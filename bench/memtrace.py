@@ -1,0 +1,152 @@
+"""Run a module under ``tracemalloc`` and record, every few seconds, what Python holds next to the RSS.
+
+    python -m bench.memtrace --out FILE.jsonl [--every-s 30] [--snapshot-every 20] [--top 15] -- agent.cli run --id va1 ...
+
+The soak (``bench.soak --memtrace-agent ID``) starts one agent this way. A growing RSS is either
+memory that Python objects hold (numpy arrays included: numpy reports its buffers to tracemalloc),
+which the traced total shows and the top lines name by source line, or memory the C allocator keeps
+(freed but not returned, arenas of other threads, Zenoh's own buffers), which the traced total
+does not show. Each line of FILE is one JSON object:
+
+    {"wall": ..., "rss_mb": ..., "anon_mb": ..., "traced_mb": ..., "traced_peak_mb": ...,
+     "top": [[ "file:line", size_mb, size_diff_mb_since_first, count ], ...]}
+
+``top`` compares with the first sample, taken ``--every-s`` after the start, by source line
+(``tracemalloc`` frames: ``--frames``, default 1); it is only in every ``--snapshot-every``-th
+record, because a snapshot copies every live block's trace into Python objects (a passing cost
+of tens of MB in an agent). Tracing costs CPU and memory in the traced
+process (about 2x slower Python allocation and ~30-60 bytes per live block): its RSS is not the
+RSS of an untraced agent, so the soak reports it apart and does not judge it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import runpy
+import sys
+import threading
+import time
+import tracemalloc
+from pathlib import Path
+
+MB = 1024.0 * 1024.0
+
+
+def own_mem_mb() -> tuple[float | None, float | None]:
+    """This process's VmRSS and RssAnon in MB (Linux /proc), None when unknown."""
+    out = {"VmRSS": None, "RssAnon": None}
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            k, _, v = line.partition(":")
+            if k in out:
+                out[k] = int(v.split()[0]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return out["VmRSS"], out["RssAnon"]
+
+
+def totals() -> dict:
+    """The process's memory and the traced total, without a snapshot."""
+    cur, peak = tracemalloc.get_traced_memory()
+    rss, anon = own_mem_mb()
+    return {"wall": round(time.time(), 1), "rss_mb": rss, "anon_mb": anon, "traced_mb": round(cur / MB, 3),
+            "traced_peak_mb": round(peak / MB, 3)}
+
+
+def sample(first: tracemalloc.Snapshot | None, top: int) -> tuple[dict, tracemalloc.Snapshot]:
+    """One record: the process's memory, the traced total and the ``top`` source lines by size,
+    with their growth since ``first`` (or since nothing, for the first record)."""
+    snap = tracemalloc.take_snapshot().filter_traces((
+        tracemalloc.Filter(False, tracemalloc.__file__), tracemalloc.Filter(False, "<frozen importlib._bootstrap>"),
+        tracemalloc.Filter(False, "<unknown>")))
+    cur, peak = tracemalloc.get_traced_memory()
+    rss, anon = own_mem_mb()
+    stats = snap.compare_to(first, "lineno") if first is not None else snap.statistics("lineno")
+    rows = []
+    for st in stats[:top]:
+        fr = st.traceback[0]
+        rows.append([f"{fr.filename}:{fr.lineno}", round(st.size / MB, 3),
+                     round(getattr(st, "size_diff", st.size) / MB, 3), st.count])
+    return ({"wall": round(time.time(), 1), "rss_mb": rss, "anon_mb": anon, "traced_mb": round(cur / MB, 3),
+             "traced_peak_mb": round(peak / MB, 3), "top": rows}, snap)
+
+
+def _recorder(out: Path, every_s: float, snapshot_every: int, top: int, stop: threading.Event) -> None:
+    first, n = None, 0
+    with out.open("a") as f:
+        while not stop.wait(every_s):
+            snap = first
+            try:
+                if n % snapshot_every == 0:
+                    rec, snap = sample(first, top)
+                else:
+                    rec = totals()
+            except Exception as exc:  # a diagnostic must not end the process it watches
+                rec = {"wall": round(time.time(), 1), "error": repr(exc)}
+            n += 1
+            if first is None:
+                first = snap
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--" not in argv:
+        print("bench.memtrace: usage: python -m bench.memtrace --out FILE [--every-s S] [--top N] -- MODULE ARGS...",
+              file=sys.stderr)
+        return 2
+    cut = argv.index("--")
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, help="JSON lines written here (appended)")
+    p.add_argument("--every-s", type=float, default=30.0, help="wall seconds between two records")
+    p.add_argument("--snapshot-every", type=int, default=20, help="a snapshot (the top lines) every N-th record")
+    p.add_argument("--top", type=int, default=15, help="source lines per snapshot record")
+    p.add_argument("--frames", type=int, default=1, help="traceback depth tracemalloc keeps")
+    a = p.parse_args(argv[:cut])
+    target = argv[cut + 1:]
+    if not target:
+        p.error("no module to run after --")
+    if not (a.every_s > 0 and a.top >= 1 and a.frames >= 1 and a.snapshot_every >= 1):
+        p.error("--every-s must be > 0, --top, --frames and --snapshot-every >= 1")
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tracemalloc.start(a.frames)
+    stop = threading.Event()
+    threading.Thread(target=_recorder, args=(out, a.every_s, a.snapshot_every, a.top, stop), name="memtrace", daemon=True).start()
+    sys.argv = [target[0], *target[1:]]
+    try:
+        runpy.run_module(target[0], run_name="__main__", alter_sys=True)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        stop.set()
+    return 0
+
+
+def summary(lines: list[dict]) -> dict:
+    """First and last traced total and RSS of a memtrace file's records, and the source lines that
+    grew most between the first and the last record."""
+    ok = [r for r in lines if "traced_mb" in r]
+    if len(ok) < 2:
+        return {"records": len(ok)}
+    a, b = ok[0], ok[-1]
+    snaps = [r for r in ok if "top" in r]
+    return {"records": len(ok), "minutes": round((b["wall"] - a["wall"]) / 60.0, 1),
+            "traced_mb": [a["traced_mb"], b["traced_mb"]], "rss_mb": [a["rss_mb"], b["rss_mb"]],
+            "anon_mb": [a["anon_mb"], b["anon_mb"]],
+            "grew_most": sorted(snaps[-1]["top"], key=lambda r: -r[2])[:5] if len(snaps) >= 2 else []}
+
+
+def read(path: str | Path) -> list[dict]:
+    out = []
+    for line in Path(path).read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            continue  # a line cut by a kill
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())
