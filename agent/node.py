@@ -4,7 +4,9 @@ Reads its camera's frames, finds the robot in them, publishes what it sees, lear
 overlaps its peers' (gates), claims control of the robot from the robot's bridge when it is the
 preferred agent, drives it with its Q-table towards a goal, a gate or a practice target, learns
 online while it drives (SARSA(lambda) on the transitions it observes, LEM by target choice),
-hands the robot over along a route of gates, and shares its Q-table as a versioned record.
+hands the robot over along a route of gates, and shares its Q-table as a versioned record. A robot
+at the rim of its view heading out is first turned inwards (``agent.online.rim_turn_action``),
+where the policy alone loses many (``bench.rim_turn``).
 
 Threads: the main thread runs the frame loop (detection, decisions, commands) and is the only
 writer of the Q-table. Zenoh callbacks only decode and store (peers' detections, gates, the lease,
@@ -113,8 +115,12 @@ class VisionAgent:
         self._grant_epoch = -1
         # the rim turn before an episode (OnlineConfig.rim_turn_*), and which way the image turns
         self.turn_sense = TurnSense(-1 if self.cam.mirrored else 1, cfg.online.turn_sense_evidence_rad)
-        self._sense_prev: tuple[float, float] | None = None  # (image heading, w commanded) at the last decision
+        # (image heading, w commanded, lease epoch, frame time, w of the decision before) at the last decision
+        self._sense_prev: tuple[float, float, int, float, float] | None = None
         self.rim_turn_steps = 0  # decisions of the rim turn now under way
+        self._turn_task: tuple | None = None  # the task the rim turn comes before (``_task`` has side effects)
+        self._turned = False  # this decision sent a rim turn
+        self._turn_action = 0  # the action of the rim turn under way
         self.rim_turns = 0  # rim turns begun
         self.next_decision_t = -math.inf
         self.last_frame_t = -math.inf
@@ -755,7 +761,7 @@ class VisionAgent:
         c = self.cfg.control
         if not self._holding(now):
             self._sense_prev = None  # another agent's commands may move the robot now
-            self.rim_turn_steps = 0
+            self.rim_turn_steps, self._turn_task = 0, None
             if self.episode is not None:
                 self._abandon("lease lost")
             if self.mode not in ("starting",):
@@ -871,11 +877,18 @@ class VisionAgent:
         image heading changed since the previous decision under the jog commanded then."""
         seen = det.seen and det.confidence >= self.cfg.control.min_confidence
         prev, self._sense_prev = self._sense_prev, None
-        if seen and prev is not None:
-            self.turn_sense.observe(prev[0], det.heading, prev[1])
+        w_before = 0.0
+        # evidence only from one grant and one step apart (not across a stall or a missed decision)
+        if seen and prev is not None and prev[2] == self.my_epoch \
+                and det.t - prev[3] <= 1.5 * self.lcfg.actions.dt_s:
+            self.turn_sense.observe(prev[0], det.heading, prev[1], det.t - prev[3], prev[4])
+            w_before = prev[1]
+        self._turned = False
         self._decide_step(session, det, rx_wall)
+        if not self._turned:  # a rim turn that did not go on this decision is over (or broken off)
+            self.rim_turn_steps, self._turn_task = 0, None
         if seen:
-            self._sense_prev = (det.heading, self.current_cmd[1])
+            self._sense_prev = (det.heading, self.current_cmd[1], self.my_epoch, det.t, w_before)
 
     def _decide_step(self, session, det: m.Detection, rx_wall: float) -> None:
         L = self.learner
@@ -929,7 +942,12 @@ class VisionAgent:
             return
         if self._maybe_hand_off(session, det, rx_wall):
             return
-        task = self._task()
+        # During a rim turn the task it comes before stands (``_task`` takes a detour only once and
+        # draws practice targets at random), unless a goal arrived meanwhile; goals and gates are
+        # looked up again (a goal may have been cancelled or the route changed).
+        task = self._turn_task
+        if task is None or task[0] in ("goal", "gate") or (task[0] == "practice" and self._goal_pending()):
+            task = self._task()
         if task is None:
             self.mode = "idle"
             self._send(0.0, 0.0, rx_wall)
@@ -948,20 +966,25 @@ class VisionAgent:
             self._send(0.0, 0.0, rx_wall)
             return
         # At the rim heading out, the policy loses many robots (bench.rim_turn): turn inwards first.
-        turn = rim_turn_action(self.lcfg, self.cfg.online, obs.r, obs.phi, self.turn_sense.sign) \
+        # One direction for the whole turn (chosen at its first step): turning one way always brings
+        # |phi| past the threshold, also when turn_sense is still wrong (it learns from the turn).
+        turn = rim_turn_action(self.lcfg, self.cfg.online, obs.r, obs.phi, self.turn_sense.sign, obs.r_target) \
             if self.rim_turn_steps < self.cfg.online.rim_turn_max_steps else None
         if turn is not None:
             if self.rim_turn_steps == 0:
                 self.rim_turns += 1
+                self._turn_action = turn
                 log.debug("%s: robot at the rim (r %.0f px) heading out (phi %.0f deg): turning it inwards "
-                         "before the %s episode", self.me, obs.r, math.degrees(obs.phi), kind)
+                          "before the %s episode", self.me, obs.r, math.degrees(obs.phi), kind)
+            turn = self._turn_action
             self.rim_turn_steps += 1
+            self._turn_task, self._turned = task, True
+            self.mode = self._MODE_OF_TASK[kind]
             self._send_action(turn, rx_wall)
             return
-        self.rim_turn_steps = 0
         explore = kind in ("practice", "detour")
         self.episode = Episode(kind, tu, tv, key, explore=explore)
-        self.mode = {"practice": "practice", "detour": "route", "gate": "route", "goal": "goal"}[kind]
+        self.mode = self._MODE_OF_TASK[kind]
         self.episode.a = L.begin(obs.state, explore=explore)
         self._send_action(self.episode.a, rx_wall)
         if self.view is not None and self.view.policy_due(det.t):  # after the command
@@ -972,6 +995,8 @@ class VisionAgent:
             if goal is not None:
                 self._goal_status(goal, "routing", key if kind == "gate" else None,
                                   f"{self.me} drives to {'its gate towards ' + key if kind == 'gate' else 'the goal'}")
+
+    _MODE_OF_TASK = {"practice": "practice", "detour": "route", "gate": "route", "goal": "goal"}
 
     def _goal_pending(self) -> bool:
         with self.lock:
@@ -1145,6 +1170,7 @@ class VisionAgent:
             log.warning("%s: no frame for %.1f s: letting go of control", self.me, now - self.last_frame_clock)
         if self.episode is not None:
             self._abandon("no frames")
+        self._sense_prev = None  # what the robot did meanwhile is unknown
         if self._holding(now):
             self._request(session, "release", reason="camera stopped")
         self.mode = "lost"

@@ -265,16 +265,19 @@ def step_outcome(cfg: LearningConfig, a: int, obs_next: ImageObs | None,
     return RUNNING, rew.shaping_scale * (rho_v + rho_th)
 
 
-def rim_turn_action(cfg: LearningConfig, online: OnlineConfig, r: float, phi: float, turn_sign: int = 1) -> int | None:
+def rim_turn_action(cfg: LearningConfig, online: OnlineConfig, r: float, phi: float, turn_sign: int = 1,
+                    r_target: float = 0.0) -> int | None:
     """The action that turns a robot at the rim of the view back inwards before an episode starts,
     or None when none is needed (``OnlineConfig.rim_turn_band_px``): the robot lies within the band
     inside the rim (image radius ``r``, px) and heads out (``phi``: heading minus the outward radial
-    direction, rad; |phi| < ``rim_turn_until_deg``). The action is the slowest speed with the
+    direction, rad; |phi| < ``rim_turn_until_deg``), and the target (image radius ``r_target``) is
+    not in the band itself (a gate can be: then heading out may be the way). The action is the slowest speed with the
     sharpest turn towards inwards, so the robot moves least while its heading comes round: turning
     the image heading by the sign of phi makes |phi| grow towards 180 deg, and a commanded w turns
     the image heading by ``turn_sign`` * w (-1: a mirrored image; ``TurnSense.sign``)."""
     band = online.rim_turn_band_px
-    if band <= 0 or r < cfg.state.r_rim_px - band or abs(phi) >= math.radians(online.rim_turn_until_deg):
+    inner_edge = cfg.state.r_rim_px - band
+    if band <= 0 or r < inner_edge or r_target >= inner_edge or abs(phi) >= math.radians(online.rim_turn_until_deg):
         return None
     acts = cfg.actions
     iv = min(range(len(acts.v_mps)), key=lambda i: acts.v_mps[i])
@@ -289,7 +292,15 @@ class TurnSense:
     mirrored image). It starts at ``prior`` and follows the evidence: the image heading changes
     between two decisions, each signed by the w commanded in between, summed; once the sum is past
     ``evidence_rad`` either way, its sign. Moving straight also changes the image heading a little
-    (a straight floor line is curved in the image), which averages out against the sign of w."""
+    (a straight floor line is curved in the image), which averages out against the sign of w.
+
+    Not evidence: a step with no jog; a step right after the jog reversed (the bridge ramps w, so
+    for most of that step the robot still turns the old way); and a heading change larger than a
+    commanded turn can make (``plausible_factor`` * |w| * dt + ``slack_rad``): a glitch of the
+    detector, or a robot that was bumped or carried."""
+
+    plausible_factor = 1.5
+    slack_rad = 0.1
 
     def __init__(self, prior: int = 1, evidence_rad: float = 1.0) -> None:
         if prior not in (1, -1):
@@ -300,13 +311,22 @@ class TurnSense:
         self.evidence_rad = evidence_rad
         self.evidence = 0.0
         self.observations = 0
+        self.discarded = 0
 
-    def observe(self, heading_before: float, heading_after: float, w: float) -> None:
-        """One decision's worth: the image heading before and after a step commanded with jog ``w``."""
-        if w == 0.0 or not all(math.isfinite(x) for x in (heading_before, heading_after, w)):
-            return
-        self.evidence += wrap(heading_after - heading_before) * (1.0 if w > 0 else -1.0)
+    def observe(self, heading_before: float, heading_after: float, w: float, dt: float,
+                w_before: float = 0.0) -> bool:
+        """One step: the image heading before and after ``dt`` seconds commanded with jog ``w``
+        (``w_before``: the jog of the step before). True when it counted as evidence."""
+        if not all(math.isfinite(x) for x in (heading_before, heading_after, w, dt, w_before)) or w == 0.0 \
+                or dt <= 0.0 or w * w_before < 0.0:
+            return False
+        change = wrap(heading_after - heading_before)
+        if abs(change) > self.plausible_factor * abs(w) * dt + self.slack_rad:
+            self.discarded += 1
+            return False
+        self.evidence += change * (1.0 if w > 0 else -1.0)
         self.observations += 1
+        return True
 
     @property
     def sign(self) -> int:

@@ -120,6 +120,8 @@ class LoadConfig:
         for key in ("world", "policy", "agent_config", "bridge_config"):
             if not Path(getattr(self, key)).is_file():
                 raise ValueError(f"load.{key}: no such file: {getattr(self, key)}")
+        if not (isinstance(self.agent_env_groups, tuple) and all(isinstance(g, str) for g in self.agent_env_groups)):
+            raise ValueError(f"load.agent_env_groups: want a tuple of strings, got {self.agent_env_groups!r}")
         for group in self.agent_env_groups:
             items = group.split()
             for item in items:
@@ -128,7 +130,8 @@ class LoadConfig:
                     raise ValueError(f"load.agent_env_groups: want NAME=VALUE items, got {item!r} in {group!r}")
             if not items:
                 raise ValueError("load.agent_env_groups: an empty group")
-        if not (isinstance(self.memtrace_snapshot_every, int) and self.memtrace_snapshot_every >= 1):
+        if not (isinstance(self.memtrace_snapshot_every, int) and not isinstance(self.memtrace_snapshot_every, bool)
+                and self.memtrace_snapshot_every >= 1):
             raise ValueError(f"load.memtrace_snapshot_every: must be an integer >= 1, got {self.memtrace_snapshot_every!r}")
 
     def env_of(self, index: int) -> dict[str, str]:

@@ -16,7 +16,9 @@ does not show. Each line of FILE is one JSON object:
 record, because a snapshot copies every live block's trace into Python objects (a passing cost
 of tens of MB in an agent). Tracing costs CPU and memory in the traced
 process (about 2x slower Python allocation and ~30-60 bytes per live block): its RSS is not the
-RSS of an untraced agent, so the soak reports it apart and does not judge it.
+RSS of an untraced agent, so the soak reports it apart and does not judge it. A snapshot also
+holds the interpreter for a while (``snapshot_s`` in its record: seconds in a loaded agent), during
+which the traced agent's frame loop waits: it may miss frames or let go of its robot then.
 """
 from __future__ import annotations
 
@@ -56,6 +58,7 @@ def totals() -> dict:
 def sample(first: tracemalloc.Snapshot | None, top: int) -> tuple[dict, tracemalloc.Snapshot]:
     """One record: the process's memory, the traced total and the ``top`` source lines by size,
     with their growth since ``first`` (or since nothing, for the first record)."""
+    t0 = time.perf_counter()
     snap = tracemalloc.take_snapshot().filter_traces((
         tracemalloc.Filter(False, tracemalloc.__file__), tracemalloc.Filter(False, "<frozen importlib._bootstrap>"),
         tracemalloc.Filter(False, "<unknown>")))
@@ -68,7 +71,8 @@ def sample(first: tracemalloc.Snapshot | None, top: int) -> tuple[dict, tracemal
         rows.append([f"{fr.filename}:{fr.lineno}", round(st.size / MB, 3),
                      round(getattr(st, "size_diff", st.size) / MB, 3), st.count])
     return ({"wall": round(time.time(), 1), "rss_mb": rss, "anon_mb": anon, "traced_mb": round(cur / MB, 3),
-             "traced_peak_mb": round(peak / MB, 3), "top": rows}, snap)
+             "traced_peak_mb": round(peak / MB, 3), "top": rows,
+             "snapshot_s": round(time.perf_counter() - t0, 2)}, snap)
 
 
 def _recorder(out: Path, every_s: float, snapshot_every: int, top: int, stop: threading.Event) -> None:
@@ -107,8 +111,11 @@ def main(argv=None) -> int:
     target = argv[cut + 1:]
     if not target:
         p.error("no module to run after --")
-    if not (a.every_s > 0 and a.top >= 1 and a.frames >= 1 and a.snapshot_every >= 1):
-        p.error("--every-s must be > 0, --top, --frames and --snapshot-every >= 1")
+    if not a.every_s > 0:
+        p.error(f"--every-s: must be > 0, got {a.every_s:g}")
+    for name in ("top", "frames", "snapshot_every"):
+        if getattr(a, name) < 1:
+            p.error(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(a, name)}")
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tracemalloc.start(a.frames)
@@ -118,7 +125,10 @@ def main(argv=None) -> int:
     try:
         runpy.run_module(target[0], run_name="__main__", alter_sys=True)
     except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        if exc.code is None or isinstance(exc.code, int):
+            return exc.code or 0
+        print(exc.code, file=sys.stderr)  # sys.exit("message"), as the interpreter would print it
+        return 1
     finally:
         stop.set()
     return 0

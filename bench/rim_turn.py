@@ -49,12 +49,18 @@ class RimTurnBench:
 
 def episode(env, q: np.ndarray, options: dict | None, seed: int, turn_rule) -> tuple[str, int]:
     """(outcome, steps) of one greedy episode from the start ``options`` (None: the test
-    distribution), with ``turn_rule(r, phi, turns_so_far) -> action | None`` at its start."""
+    distribution), with ``turn_rule(r, phi, turns_so_far, r_target) -> action | None`` at its
+    start (as the live agent: one direction for the whole turn, its first)."""
     s, info = env.reset(seed=seed, options=options)
-    turning, turns = turn_rule is not None, 0
+    turning, turns, first = turn_rule is not None, 0, None
+    tu, tv = info["target"]
+    r_target = math.hypot(tu - env.config.camera.cx, tv - env.config.camera.cy)
     term = trunc = False
     while not (term or trunc):
-        a = turn_rule(info["r_robot"], info["phi"], turns) if turning else None
+        a = turn_rule(info["r_robot"], info["phi"], turns, r_target) if turning else None
+        if a is not None:
+            first = a if first is None else first
+            a = first
         if a is None:
             turning = False
             a = int(np.argmax(q[s]))
@@ -77,10 +83,10 @@ def run(cfg: RimTurnBench, policy: str | Path = POLICY) -> dict:
     q = load_policy(policy, expected_layout=lcfg.layout_id).q
     env = gymnasium.make("odvs/VisionAgent-v0", config=lcfg).unwrapped
 
-    def rule(r: float, phi: float, turns: int) -> int | None:
+    def rule(r: float, phi: float, turns: int, r_target: float) -> int | None:
         if turns >= online.rim_turn_max_steps:
             return None
-        return rim_turn_action(lcfg, online, r, phi, 1)  # this camera is not mirrored
+        return rim_turn_action(lcfg, online, r, phi, 1, r_target)  # this camera is not mirrored
 
     out = {"config": asdict(cfg), "online": {k: getattr(online, k) for k in
                                               ("rim_turn_band_px", "rim_turn_until_deg", "rim_turn_max_steps")},

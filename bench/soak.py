@@ -99,7 +99,7 @@ def memory_figures(samples: list[dict], threshold_mb_h: float, min_samples: int,
 
 def group_figures(memory: dict, private: dict, agents: dict, processes: dict | None = None) -> dict:
     """Median second-half growth (RSS and private) of the agents grouped by what was added to
-    their environment (``bench.load`` ``--agent-env``), agents under ``bench.memtrace`` apart:
+    their environment (``bench.load`` ``--agent-env-group``), agents under ``bench.memtrace`` apart:
     a side-by-side comparison within one run."""
     groups: dict[str, list[str]] = {}
     for a, info in agents.items():

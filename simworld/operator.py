@@ -178,8 +178,8 @@ class Site:
         adds to (or overrides) this process's environment."""
         logf = open(self.workdir / "logs" / f"{name}.log", "a")
         self._logs.append(logf)
-        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-                   PYTHONUNBUFFERED="1", **(env or {}))
+        env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               "PYTHONUNBUFFERED": "1", **(env or {})}
         p = subprocess.Popen([sys.executable, "-m", *argv], stdout=logf, stderr=subprocess.STDOUT,
                              cwd=str(ROOT), env=env)
         self.procs[name] = p

@@ -150,8 +150,11 @@ def test_environment_groups_take_turns_in_start_order_and_bad_items_are_refused(
     for bad, match in (("A", "want NAME=VALUE"), ("1A=2", "want NAME=VALUE"), ("  ", "an empty group")):
         with pytest.raises(ValueError, match=rf"load\.agent_env_groups: {match}"):
             LoadConfig(agent_env_groups=(bad,))
-    with pytest.raises(ValueError, match=r"load\.memtrace_snapshot_every"):
-        LoadConfig(memtrace_snapshot_every=0)
+    with pytest.raises(ValueError, match=r"load\.agent_env_groups: want a tuple of strings"):
+        LoadConfig(agent_env_groups="A=1")
+    for bad in (0, True):
+        with pytest.raises(ValueError, match=r"load\.memtrace_snapshot_every"):
+            LoadConfig(memtrace_snapshot_every=bad)
 
 
 def test_group_figures_are_medians_per_environment_with_the_traced_agent_apart():

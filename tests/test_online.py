@@ -572,7 +572,9 @@ def test_a_rim_turn_makes_the_heading_point_inwards_within_its_step_budget():
 def test_the_policy_loses_far_fewer_robots_from_the_rim_with_the_turn_first():
     """bench.rim_turn's comparison, small and seeded: 150 starts 230-240 px from the centre heading
     out. The greedy trained policy alone loses many; with the turn first it loses at most a third
-    as many; turning the wrong way (a wrong turn_sign) is worse than not turning at all."""
+    as many. Turning the wrong way (a wrong turn_sign, as before TurnSense has learnt a mirrored
+    image) loses more than the right way, but, since the turn keeps its direction and so still
+    comes round, fewer than no turn (measured: 66, 12 and 34 of 150)."""
     import gymnasium
 
     import agent  # noqa: F401
@@ -592,26 +594,32 @@ def test_the_policy_loses_far_fewer_robots_from_the_rim_with_the_turn_first():
 
     def lost(sign):
         rule = None if sign is None else \
-            (lambda r, phi, n: None if n >= on.rim_turn_max_steps else rim_turn_action(cfg, on, r, phi, sign))
+            (lambda r, phi, n, rt: None if n >= on.rim_turn_max_steps else rim_turn_action(cfg, on, r, phi, sign, rt))
         return sum(episode(env, q, opt, 1000 + i, rule)[0] == "left_view" for i, opt in enumerate(starts))
 
     alone, turned, wrong = lost(None), lost(1), lost(-1)
     print(f"\nrim starts lost: policy alone {alone}/150, rim turn first {turned}/150, turning the wrong way {wrong}/150")
     assert alone >= 30
     assert turned * 3 <= alone
-    assert wrong > alone
+    assert turned < wrong < alone
 
 
 def test_turn_sense_follows_the_evidence_from_its_prior():
     s = TurnSense(prior=1, evidence_rad=1.0)
+    w = math.radians(30.0)  # 0.26 rad in a 0.5 s step
     assert s.sign == 1
     for _ in range(3):  # a mirrored image: w > 0 turns the image heading clockwise
-        s.observe(0.5, 0.25, math.radians(30.0))
+        assert s.observe(0.5, 0.25, w, 0.5)
     assert s.sign == 1  # 0.75 rad of evidence: not yet past 1 rad
-    s.observe(0.0, 3.0, 0.0)  # no jog commanded: no evidence
-    s.observe(0.0, math.nan, 1.0)
-    s.observe(3.0, -3.0, -0.5)  # -6 rad wraps to +0.28 rad, signed by w < 0: -0.28
-    assert s.observations == 4 and s.sign == -1
+    assert not s.observe(0.0, 3.0, 0.0, 0.5)  # no jog commanded: no evidence
+    assert not s.observe(0.0, math.nan, w, 0.5)
+    assert not s.observe(0.0, 0.25, -w, 0.5, w_before=w)  # the step after a reversal (the bridge ramps w)
+    assert not s.observe(0.0, 0.25, w, 0.0)
+    # a jump no commanded turn can make (a detector glitch, a robot carried): discarded
+    assert not s.observe(0.0, 2.5, w, 0.5) and s.discarded == 1
+    assert s.observe(3.1, -3.1, -w, 0.5, w_before=-w)  # +0.08 rad across the wrap, signed by w < 0: -0.08
+    assert s.observe(0.3, 0.5, -w, 0.5)  # -0.2 more: past -1 rad
+    assert s.observations == 5 and s.sign == -1
     assert TurnSense(prior=-1).sign == -1
     with pytest.raises(ValueError, match="prior"):
         TurnSense(prior=0)
@@ -653,8 +661,10 @@ def test_the_live_agent_turns_a_robot_at_its_rim_before_the_goal_episode_and_lea
     first = decide(0.0, 236.0, 0.0, 0.2)  # heading out, left of the radial: the slow left turn
     assert (first.v, first.w) == pytest.approx((0.08, math.radians(60.0)))
     assert agent.episode is None and agent.rim_turns == 1 and agent.rim_turn_steps == 1
+    assert agent.mode == "goal"  # what its status says while it turns
     # The image is mirrored: each commanded jog turns the image heading the other way, 0.6 rad per
-    # decision. The first turns go the wrong way; the agent learns it and turns the robot inwards.
+    # decision. The turn keeps its first direction (the wrong one here) and still brings the heading
+    # round, through straight out; meanwhile the agent learns which way its image turns.
     phi, t, cmd = 0.2, 0.0, first
     for _ in range(agent.cfg.online.rim_turn_max_steps):
         phi -= 0.6 * math.copysign(1.0, cmd.w)
@@ -662,6 +672,7 @@ def test_the_live_agent_turns_a_robot_at_its_rim_before_the_goal_episode_and_lea
         cmd = decide(t, 236.0, 0.0, phi)
         if agent.episode is not None:
             break
+        assert cmd.w == pytest.approx(first.w)  # one direction for the whole turn
     assert agent.turn_sense.sign == -1 and agent.turn_sense.observations >= 2
     assert abs(phi) >= math.pi / 2, f"still heading out (phi {phi:.2f}) when the episode started"
     # Heading inwards now: the goal episode started (the policy's action), the turn is over.
@@ -672,7 +683,65 @@ def test_the_live_agent_turns_a_robot_at_its_rim_before_the_goal_episode_and_lea
     steps = agent.cfg.online.rim_turn_max_steps
     agent._sense_prev = None  # (the robot is put back by hand: no evidence from the jump)
     for i in range(steps):
-        decide(10.0 + 0.5 * i, 236.0, 0.0, 0.1)
+        cmd = decide(10.0 + 0.5 * i, 236.0, 0.0, 0.1)
         assert agent.episode is None
+        assert cmd.w < 0  # learnt: in this image, phi > 0 grows with w < 0
     decide(10.0 + 0.5 * steps, 236.0, 0.0, 0.1)
     assert agent.episode is not None and agent.rim_turns == 2
+
+
+def test_a_rim_turn_keeps_the_task_it_comes_before_and_ends_when_control_is_lost(tmp_path):
+    """The detour the agent decided on (the next agent did not see the robot at the gate) is still
+    the episode that starts after the turn (``_task`` hands a detour out only once), and losing the
+    lease in the middle of a turn ends it: no budget or heading evidence carries over to a new grant."""
+    from types import SimpleNamespace
+
+    from agent.node import VisionAgent
+    from agent.policy_file import load_policy
+    from agent.runtime import AgentConfig
+    from protocol import messages as m
+
+    class Pub:
+        def __init__(self):
+            self.sent = []
+
+        def put(self, data):
+            self.sent.append(data)
+
+    agent = VisionAgent(AgentConfig(id="va1", state_dir=str(tmp_path)))
+    agent.pubs = {k: Pub() for k in ("cmd", "goal_status", "det", "status", "gates")}
+    cfg = agent.lcfg
+    agent.q = load_policy("docs/first_agent_best.npz", expected_layout=cfg.layout_id).q.copy()
+    agent.learner = OnlineLearner(agent.q, cfg, agent.cfg.online, 1)
+    cx, cy = cfg.camera.cx, cfg.camera.cy
+
+    def det_at(t, r, phi, confidence=0.9):
+        return m.Detection(agent="va1", robot="r1", seq=1, frame_seq=1, t=t, seen=True, u=cx + r, v=cy,
+                           heading=phi, confidence=confidence, radius_px=r, zone=4)
+
+    agent.last_seen = det_at(0.0, 236.0, 0.1)
+    agent.detour = True
+    chosen = []
+    agent.chooser.choose = lambda *a, **k: chosen.append(a) or (400.0, 240.0, 0)  # an inner target
+    for i, phi in enumerate((0.1, 0.6, 1.1)):  # turning left, 0.5 rad a step
+        agent._decide(None, det_at(0.5 * i, 236.0, phi), 0.0)
+        assert agent.episode is None and agent._turn_task[0] == "detour"
+    agent._decide(None, det_at(1.5, 236.0, 1.7), 0.0)
+    assert agent.episode is not None and agent.episode.kind == "detour" and agent.rim_turns == 1
+    assert (agent.episode.tu, agent.episode.tv) == (400.0, 240.0) and len(chosen) == 1  # chosen once
+    assert agent._turn_task is None and agent.rim_turn_steps == 0
+
+    # A new turn, then the lease goes (another agent holds the robot now): the turn is over.
+    agent._abandon("test")
+    agent._decide(None, det_at(5.0, 236.0, 0.1), 0.0)
+    assert agent.rim_turn_steps == 1 and agent._sense_prev is not None
+    low = det_at(5.5, 236.0, 0.1, confidence=0.0)  # (too faint to claim with: no session needed)
+    agent._control(None, SimpleNamespace(t=5.5), low, 0.0, 5.5)
+    assert agent.rim_turn_steps == 0 and agent._turn_task is None and agent._sense_prev is None
+
+
+def test_no_rim_turn_when_the_target_itself_lies_in_the_band():
+    """A gate can lie in the outermost zone: heading out towards it is then the way."""
+    cfg, on = preset("paper"), OnlineConfig()
+    assert rim_turn_action(cfg, on, 235.0, 0.0, 1, r_target=150.0) == 4
+    assert rim_turn_action(cfg, on, 235.0, 0.0, 1, r_target=215.0) is None

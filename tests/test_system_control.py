@@ -273,14 +273,14 @@ def _rim_pose(cam, r_px: float, azimuth: float) -> tuple[float, float]:
     return cam.x_m + lo * math.cos(azimuth), cam.y_m + lo * math.sin(azimuth)
 
 
-@pytest.mark.parametrize("rim_turn", [True, False], ids=["rim-turn", "control-policy-alone"])
-def test_a_holder_that_gets_the_robot_at_its_rim_heading_out_turns_it_inwards_and_keeps_it(tmp_path, rim_turn):
+def test_a_holder_that_gets_the_robot_at_its_rim_heading_out_turns_it_inwards_and_keeps_it(tmp_path):
     """Issue 6: the takeover after a mid-route kill can leave the robot at the new holder's rim.
     va2 alone, the robot at rest 235 px from its image centre heading straight out, a goal inside
     va2's view: with the rim turn (OnlineConfig.rim_turn_*) va2 turns it inwards and reaches the
-    goal; the control run, the same start with the turn switched off (rim_turn_band_px = 0), shows
-    what the policy alone does from there: it drives the robot to the rim (238-242 px in 3 runs,
-    against at most 236.5 px with the turn) and va2 loses it."""
+    goal. The same start with the turn switched off (``[online] rim_turn_band_px = 0``, 3 runs by
+    hand on 2026-12-13) showed what the policy alone does from there: it drove the robot to
+    238-242 px, va2 lost sight of it and let go, and the goal was not reached (with the turn: at
+    most 236.5 px, reached). The offline comparison is ``test_online`` / ``bench.rim_turn``."""
     world = load_world(WORLD)
     cam = world.camera("va2")
     az = math.pi / 2  # away from va1: only va2 sees this side
@@ -293,7 +293,7 @@ def test_a_holder_that_gets_the_robot_at_its_rim_heading_out_turns_it_inwards_an
     _, gu, gv, _ = camera_view(cam, *goal_xy, 0.0)
     assert 60.0 < math.hypot(gu - 320.0, gv - 240.0) < 180.0
     config = tmp_path / "agent.toml"
-    config.write_text("[online]\ncurriculum = \"none\"\n" + ("" if rim_turn else "rim_turn_band_px = 0.0\n"))
+    config.write_text("[online]\ncurriculum = \"none\"\n")
     with Site(tmp_path, time_scale=SCALE) as site:
         # 235 px lies within 8 px of the rim, where the world's operator puts back a robot after 2 s
         # because nobody sees it whole (SimRunConfig.rescue_*): not in this test
@@ -319,11 +319,8 @@ def test_a_holder_that_gets_the_robot_at_its_rim_heading_out_turns_it_inwards_an
                         for t in site.obs.truth[n_truth:])
             truth = site.obs.truth[-1]
         assert done
-        print(f"rim start r 235 px heading out, turn {'on' if rim_turn else 'off'}: reached {reached}, "
-              f"let go {released}, largest image radius {r_max:.1f} px, robot at x={truth.x:.2f} y={truth.y:.2f}")
-        if rim_turn:
-            assert reached and not released, (released, r_max)
-            assert r_max < 240.0
-            assert math.hypot(truth.x - goal_xy[0], truth.y - goal_xy[1]) < 0.25
-        else:  # it drives the robot to the rim, where va2 loses sight of it and lets go
-            assert not reached and released and r_max >= 238.0, (reached, released, r_max)
+        print(f"rim start r 235 px heading out: reached {reached}, let go {released}, largest image radius "
+              f"{r_max:.1f} px, robot at x={truth.x:.2f} y={truth.y:.2f}")
+        assert reached and not released, (released, r_max)
+        assert r_max < 240.0
+        assert math.hypot(truth.x - goal_xy[0], truth.y - goal_xy[1]) < 0.25

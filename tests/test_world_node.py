@@ -121,8 +121,8 @@ def test_the_world_command_sets_or_refuses_the_rescue_time_naming_the_option(cap
     from simworld import cli
 
     assert cli.main(["run", "--world", str(Path(__file__).resolve().parent / "data" / "world_two.toml"),
-                     "--rescue-after-s", "-1"]) == 2
+                     "--rescue-after-s", "-1", "--duration", "0.1"]) == 2
     assert "sim.rescue_after_s: must be > 0" in capsys.readouterr().err
     assert cli.main(["run", "--world", str(Path(__file__).resolve().parent / "data" / "world_two.toml"),
-                     "--time-scale", "0"]) == 2
+                     "--time-scale", "0", "--duration", "0.1"]) == 2
     assert "sim.time_scale: must be > 0" in capsys.readouterr().err
