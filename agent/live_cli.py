@@ -79,6 +79,28 @@ def capture_from_args(args, base):
         raise ValueError(f"odvs-agent run: {exc}") from None
 
 
+def limit_malloc_arenas(n: int) -> str:
+    """Cap glibc's malloc arenas at ``n`` (``mallopt(M_ARENA_MAX)``; ``AgentConfig.malloc_arena_max``)
+    before the process starts its threads. Returns what was done, for the log: nothing for n = 0,
+    when MALLOC_ARENA_MAX is set in the environment (the operator's choice wins), or off glibc."""
+    import ctypes
+    import os
+
+    if n == 0:
+        return "malloc arenas: the C library's default"
+    if "MALLOC_ARENA_MAX" in os.environ:
+        return f"malloc arenas: MALLOC_ARENA_MAX={os.environ['MALLOC_ARENA_MAX']} from the environment"
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+        libc.gnu_get_libc_version  # glibc only: M_ARENA_MAX (-8) means something else elsewhere
+    except (OSError, AttributeError):
+        return "malloc arenas: not glibc, left alone"
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    M_ARENA_MAX = -8
+    return f"malloc arenas: at most {n}" if mallopt(M_ARENA_MAX, n) == 1 else "malloc arenas: mallopt refused"
+
+
 def cmd_run(args) -> int:
     from .node import VisionAgent
     from .runtime import AgentConfig, load_agent_config
@@ -99,6 +121,7 @@ def cmd_run(args) -> int:
         cfg = replace(cfg, security=replace(cfg.security, site_public_key=args.site_public_key))
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.getLogger("odvs.agent").info("%s: %s", cfg.id, limit_malloc_arenas(cfg.malloc_arena_max))
     stop = threading.Event()
 
     def on_signal(signum, frame):  # noqa: ARG001

@@ -72,3 +72,26 @@ def test_the_hub_command_prints_where_to_connect_and_stops_on_ctrl_c():
             p.wait()
     with pytest.raises(OSError):  # the rerun binary went with it
         socket.create_connection(("127.0.0.1", port), timeout=1).close()
+
+
+def test_the_agent_caps_its_malloc_arenas_unless_told_otherwise(tmp_path, monkeypatch):
+    """AgentConfig.malloc_arena_max (docs/load.md, the 2-hour soak): set from [agent], validated,
+    applied with mallopt on glibc; 0 leaves the C library alone, and MALLOC_ARENA_MAX wins."""
+    import platform
+
+    from agent.live_cli import limit_malloc_arenas
+    from agent.runtime import AgentConfig, load_agent_config
+
+    assert AgentConfig().malloc_arena_max == 2
+    f = tmp_path / "a.toml"
+    f.write_text("[agent]\nmalloc_arena_max = 4\n")
+    assert load_agent_config(f).malloc_arena_max == 4
+    for bad in (-1, 2000, True, 1.5):
+        with pytest.raises(ValueError, match=r"agent\.malloc_arena_max"):
+            AgentConfig(malloc_arena_max=bad)
+    monkeypatch.delenv("MALLOC_ARENA_MAX", raising=False)
+    assert limit_malloc_arenas(0) == "malloc arenas: the C library's default"
+    if platform.libc_ver()[0] == "glibc":
+        assert limit_malloc_arenas(2) == "malloc arenas: at most 2"
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "3")
+    assert limit_malloc_arenas(2) == "malloc arenas: MALLOC_ARENA_MAX=3 from the environment"
