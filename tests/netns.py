@@ -372,7 +372,9 @@ class NetSite(Site):
     def endpoint(self, name: str) -> str:
         return f"tcp/{self.net.addr(self.hosts[name])}:{self.zenoh_port}"
 
-    def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+    def spawn(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> subprocess.Popen:
+        if env:
+            raise ValueError(f"NetSite: extra environment for {name!r} is not supported in a namespace host")
         if name not in self.hosts:
             raise ValueError(f"NetSite: no host for process {name!r}; hosts: {sorted(self.hosts)}")
         argv = [*argv, "--listen", self.endpoint(name), "--connect", f"tcp/{self.net.observer_addr}:{self.port}",

@@ -285,7 +285,8 @@ def test_a_tiny_soak_keeps_its_records_and_samples_memory(tmp_path):
     for name, mem in s["mem_samples"][-1].items():
         if name != "wall":
             assert mem["shmem_mb"] is not None and mem["shmem_mb"] < 1.0, (name, mem)
-    assert {"r1c1", "r2c1"} <= set(s["records_start"]["origins"])
+    # (r1c1 runs under tracemalloc and may publish its first record after the start query)
+    assert "r2c1" in s["records_start"]["origins"] and {"r1c1", "r2c1"} <= set(s["records_end"]["origins"])
     assert s["lost_records"] == []
     assert s["records_end"]["unverified_replies"] == 0
     assert s["stuck_leases"] == 0

@@ -604,9 +604,9 @@ class TlsSite:
             def zenoh_args(self):
                 return ["--listen", f"tls/127.0.0.1:{free_port()}", "--connect", f"tls/127.0.0.1:{self.port}"]
 
-            def spawn(self, name, argv):
+            def spawn(self, name, argv, env=None):
                 node = TlsSite.NODE_OF.get(name, name.removeprefix("agent-"))
-                return super().spawn(name, [*argv, "--tls-dir", node_dir(site_dir, node)])
+                return super().spawn(name, [*argv, "--tls-dir", node_dir(site_dir, node)], env=env)
         return _Site(workdir, **kw)
 
 
