@@ -119,7 +119,6 @@ class VisionAgent:
         self._sense_prev: tuple[float, float, int, float, float] | None = None
         self.rim_turn_steps = 0  # decisions of the rim turn now under way
         self._turn_task: tuple | None = None  # the task the rim turn comes before (``_task`` has side effects)
-        self._turned = False  # this decision sent a rim turn
         self._turn_action = 0  # the action of the rim turn under way
         self.rim_turns = 0  # rim turns begun
         self.next_decision_t = -math.inf
@@ -883,9 +882,9 @@ class VisionAgent:
                 and det.t - prev[3] <= 1.5 * self.lcfg.actions.dt_s:
             self.turn_sense.observe(prev[0], det.heading, prev[1], det.t - prev[3], prev[4])
             w_before = prev[1]
-        self._turned = False
+        turn_steps = self.rim_turn_steps
         self._decide_step(session, det, rx_wall)
-        if not self._turned:  # a rim turn that did not go on this decision is over (or broken off)
+        if self.rim_turn_steps == turn_steps:  # a rim turn that did not go on this decision is over (or broken off)
             self.rim_turn_steps, self._turn_task = 0, None
         if seen:
             self._sense_prev = (det.heading, self.current_cmd[1], self.my_epoch, det.t, w_before)
@@ -978,7 +977,7 @@ class VisionAgent:
                           "before the %s episode", self.me, obs.r, math.degrees(obs.phi), kind)
             turn = self._turn_action
             self.rim_turn_steps += 1
-            self._turn_task, self._turned = task, True
+            self._turn_task = task
             self.mode = self._MODE_OF_TASK[kind]
             self._send_action(turn, rx_wall)
             return

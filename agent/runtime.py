@@ -106,10 +106,11 @@ class AgentConfig:
     accept_pushed: bool = True  # adopt a policy pushed while running (odvs-agent policy push)
     time_scale: float = 1.0  # the world's clock speed (simulation); 1 with a real camera
     seed: int = 0
-    # glibc malloc arenas in the agent process (0: the C library's default, 8 per core). With 2 the
-    # agents' private memory grew 0.79 MB/h (median of 5, max 5.72) over the last hour of a 2-hour
-    # soak, against 3.87 (max 9.69) with the default, at about the same CPU (docs/load.md). A
-    # MALLOC_ARENA_MAX in the environment wins over this.
+    # glibc malloc arenas in the agent process (0: the C library's default, 8 per core). With
+    # MALLOC_ARENA_MAX=2 (the same glibc setting, given through the environment) the agents' private
+    # memory grew 0.79 MB/h (median of 5, max 5.72) over the last hour of a 2-hour soak, against 3.87
+    # (max 9.69) with the default, at about the same CPU (docs/load.md). A MALLOC_ARENA_MAX in the
+    # environment wins over this.
     malloc_arena_max: int = 2
     rerun: str = "off"  # live viewing: off | save:PATH | connect[:URL] | serve[:PORT], comma-joined (protocol.recording)
     rerun_id: str = "odvs"  # the recording id shared by every process of one run
@@ -139,11 +140,11 @@ class AgentConfig:
         check_mode(self.rerun, "agent.rerun")
         if not self.adopt_wait_wall_s > 0:
             raise ValueError(f"agent.adopt_wait_wall_s: must be > 0, got {self.adopt_wait_wall_s!r}")
+        if not self.adopt_query_timeout_wall_s > 0:
+            raise ValueError(f"agent.adopt_query_timeout_wall_s: must be > 0, got {self.adopt_query_timeout_wall_s!r}")
         if not (isinstance(self.malloc_arena_max, int) and not isinstance(self.malloc_arena_max, bool)
                 and 0 <= self.malloc_arena_max <= 1024):
             raise ValueError(f"agent.malloc_arena_max: must be an integer in [0, 1024], got {self.malloc_arena_max!r}")
-        if not self.adopt_query_timeout_wall_s > 0:
-            raise ValueError(f"agent.adopt_query_timeout_wall_s: must be > 0, got {self.adopt_query_timeout_wall_s!r}")
 
     def push_verifier(self):
         """The ``PolicyStore`` verifier (``protocol.security.PushVerifier``), or None without a site key.

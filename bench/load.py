@@ -55,6 +55,7 @@ import numpy as np
 
 from protocol import keys
 from protocol import messages as m
+from .procmem import proc_mem_mb
 from simworld.operator import DEMO_AGENT_CONFIG, SIM_BRIDGE_PROFILE, Site, controller_violations
 from simworld.world import WorldConfig, camera_view, load_world
 
@@ -235,24 +236,6 @@ def machine_busy_s() -> float | None:
         return (sum(fields[:8]) - fields[3] - fields[4]) / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
         return None
-
-
-MEM_FIELDS = {"VmRSS": "rss_mb", "RssAnon": "anon_mb", "RssShmem": "shmem_mb", "VmLck": "locked_mb"}
-
-
-def proc_mem_mb(pid: int) -> dict[str, float | None]:
-    """Memory of a live process in MB from ``/proc/PID/status``: resident (VmRSS), of which private
-    (RssAnon) and shared memory mapped from other processes (RssShmem), and locked (VmLck); every
-    value None when the process is gone."""
-    out: dict[str, float | None] = dict.fromkeys(MEM_FIELDS.values())
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key in MEM_FIELDS:
-                out[MEM_FIELDS[key]] = int(value.split()[0]) / 1024.0
-    except (OSError, IndexError, ValueError):
-        return dict.fromkeys(MEM_FIELDS.values())
-    return out
 
 
 # --- the run ------------------------------------------------------------------------------------------

@@ -31,48 +31,32 @@ import time
 import tracemalloc
 from pathlib import Path
 
+from .procmem import proc_mem_mb
+
 MB = 1024.0 * 1024.0
-
-
-def own_mem_mb() -> tuple[float | None, float | None]:
-    """This process's VmRSS and RssAnon in MB (Linux /proc), None when unknown."""
-    out = {"VmRSS": None, "RssAnon": None}
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            k, _, v = line.partition(":")
-            if k in out:
-                out[k] = int(v.split()[0]) / 1024.0
-    except (OSError, ValueError, IndexError):
-        pass
-    return out["VmRSS"], out["RssAnon"]
 
 
 def totals() -> dict:
     """The process's memory and the traced total, without a snapshot."""
     cur, peak = tracemalloc.get_traced_memory()
-    rss, anon = own_mem_mb()
-    return {"wall": round(time.time(), 1), "rss_mb": rss, "anon_mb": anon, "traced_mb": round(cur / MB, 3),
-            "traced_peak_mb": round(peak / MB, 3)}
+    mem = proc_mem_mb("self")
+    return {"wall": round(time.time(), 1), "rss_mb": mem["rss_mb"], "anon_mb": mem["anon_mb"],
+            "traced_mb": round(cur / MB, 3), "traced_peak_mb": round(peak / MB, 3)}
 
 
 def sample(first: tracemalloc.Snapshot | None, top: int) -> tuple[dict, tracemalloc.Snapshot]:
-    """One record: the process's memory, the traced total and the ``top`` source lines by size,
-    with their growth since ``first`` (or since nothing, for the first record)."""
+    """One record: ``totals()`` and the ``top`` source lines by size, with their growth since
+    ``first`` (or since nothing, for the first record)."""
     t0 = time.perf_counter()
     snap = tracemalloc.take_snapshot().filter_traces((
         tracemalloc.Filter(False, tracemalloc.__file__), tracemalloc.Filter(False, "<frozen importlib._bootstrap>"),
         tracemalloc.Filter(False, "<unknown>")))
-    cur, peak = tracemalloc.get_traced_memory()
-    rss, anon = own_mem_mb()
+    rec = totals()
     stats = snap.compare_to(first, "lineno") if first is not None else snap.statistics("lineno")
-    rows = []
-    for st in stats[:top]:
-        fr = st.traceback[0]
-        rows.append([f"{fr.filename}:{fr.lineno}", round(st.size / MB, 3),
-                     round(getattr(st, "size_diff", st.size) / MB, 3), st.count])
-    return ({"wall": round(time.time(), 1), "rss_mb": rss, "anon_mb": anon, "traced_mb": round(cur / MB, 3),
-             "traced_peak_mb": round(peak / MB, 3), "top": rows,
-             "snapshot_s": round(time.perf_counter() - t0, 2)}, snap)
+    rec["top"] = [[f"{st.traceback[0].filename}:{st.traceback[0].lineno}", round(st.size / MB, 3),
+                   round(getattr(st, "size_diff", st.size) / MB, 3), st.count] for st in stats[:top]]
+    rec["snapshot_s"] = round(time.perf_counter() - t0, 2)
+    return rec, snap
 
 
 def _recorder(out: Path, every_s: float, snapshot_every: int, top: int, stop: threading.Event) -> None:
@@ -97,7 +81,8 @@ def _recorder(out: Path, every_s: float, snapshot_every: int, top: int, stop: th
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--" not in argv:
-        print("bench.memtrace: usage: python -m bench.memtrace --out FILE [--every-s S] [--top N] -- MODULE ARGS...",
+        print("bench.memtrace: usage: python -m bench.memtrace --out FILE [--every-s S] [--snapshot-every N] "
+              "[--top N] -- MODULE ARGS...",
               file=sys.stderr)
         return 2
     cut = argv.index("--")

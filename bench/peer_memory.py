@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .load import MEM_FIELDS, proc_mem_mb
+from .procmem import MEM_FIELDS, proc_mem_mb
 from .record_memory import POLICY, ROOT, start_one_agent
 
 

@@ -67,7 +67,7 @@ def start_one_agent(site, settle_s: float) -> int:
 
 
 def rss_mb(pid: int) -> float:
-    from .load import proc_mem_mb
+    from .procmem import proc_mem_mb
 
     rss = proc_mem_mb(pid)["rss_mb"]
     if rss is None:

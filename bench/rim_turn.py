@@ -58,13 +58,12 @@ def episode(env, q: np.ndarray, options: dict | None, seed: int, turn_rule) -> t
     term = trunc = False
     while not (term or trunc):
         a = turn_rule(info["r_robot"], info["phi"], turns, r_target) if turning else None
-        if a is not None:
-            first = a if first is None else first
-            a = first
         if a is None:
             turning = False
             a = int(np.argmax(q[s]))
         else:
+            first = a if first is None else first
+            a = first
             turns += 1
         s, _, term, trunc, info = env.step(a)
     return info["outcome"], info["steps"]
@@ -101,8 +100,9 @@ def run(cfg: RimTurnBench, policy: str | Path = POLICY) -> dict:
             r, az = rng.uniform(*radii), rng.uniform(-math.pi, math.pi)
             hd = az + rng.uniform(-phi_max, phi_max)
             rt, azt = rng.uniform(cfg.target_min_px, cfg.target_max_px), rng.uniform(-math.pi, math.pi)
-            starts.append({"robot": (320.0 + r * math.cos(az), 240.0 + r * math.sin(az), hd),
-                           "target": (320.0 + rt * math.cos(azt), 240.0 + rt * math.sin(azt))})
+            cx, cy = lcfg.camera.cx, lcfg.camera.cy
+            starts.append({"robot": (cx + r * math.cos(az), cy + r * math.sin(az), hd),
+                           "target": (cx + rt * math.cos(azt), cy + rt * math.sin(azt))})
         row = {}
         for label, turn in (("policy alone", None), ("rim turn first", rule)):
             outcomes, steps = {}, []

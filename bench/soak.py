@@ -106,21 +106,21 @@ def group_figures(memory: dict, private: dict, agents: dict, processes: dict | N
         label = "memtrace" if info.get("memtrace") else \
             (" ".join(f"{k}={v}" for k, v in sorted(info.get("env", {}).items())) or "default")
         groups.setdefault(label, []).append(a)
+    def values(table: dict, names: list[str], key: str) -> list[float]:
+        return [v for v in (table.get(f"agent-{a}", {}).get(key) for a in names) if v is not None]
+
+    def median(xs: list[float], nd: int) -> float | None:
+        return round(float(np.median(xs)), nd) if xs else None
+
     out = {}
     for label, names in sorted(groups.items()):
-        rss = [memory[f"agent-{a}"]["growth_mb_per_h"] for a in names
-               if memory.get(f"agent-{a}", {}).get("growth_mb_per_h") is not None]
-        anon = [private[f"agent-{a}"]["growth_mb_per_h"] for a in names
-                if private.get(f"agent-{a}", {}).get("growth_mb_per_h") is not None]
-        last = [memory[f"agent-{a}"]["rss_last_mb"] for a in names if memory.get(f"agent-{a}", {}).get("rss_last_mb")]
-        cpu = [(processes or {}).get(f"agent-{a}", {}).get("cpu_pct_of_core") for a in names]
-        cpu = [x for x in cpu if x is not None]
+        rss = values(memory, names, "growth_mb_per_h")
         out[label] = {"agents": sorted(names),
-                      "growth_mb_per_h_median": round(float(np.median(rss)), 2) if rss else None,
+                      "growth_mb_per_h_median": median(rss, 2),
                       "growth_mb_per_h_max": round(max(rss), 2) if rss else None,
-                      "private_growth_mb_per_h_median": round(float(np.median(anon)), 2) if anon else None,
-                      "rss_last_mb_median": round(float(np.median(last)), 1) if last else None,
-                      "cpu_pct_median": round(float(np.median(cpu)), 1) if cpu else None}
+                      "private_growth_mb_per_h_median": median(values(private, names, "growth_mb_per_h"), 2),
+                      "rss_last_mb_median": median(values(memory, names, "rss_last_mb"), 1),
+                      "cpu_pct_median": median(values(processes or {}, names, "cpu_pct_of_core"), 1)}
     return out
 
 

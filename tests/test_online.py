@@ -627,27 +627,40 @@ def test_turn_sense_follows_the_evidence_from_its_prior():
         TurnSense(evidence_rad=0.0)
 
 
+class _Pub:
+    """A publisher that keeps what it is given (commands decoded)."""
+
+    def __init__(self, kind: str):
+        self.kind, self.sent = kind, []
+
+    def put(self, data):
+        from protocol import messages as m
+
+        self.sent.append(m.decode(m.Command, data) if self.kind == "cmd" else data)
+
+
+def _offline_agent(tmp_path):
+    """A VisionAgent (not running, no Zenoh) holding the trained table, its publishers replaced by
+    ``_Pub``: its decisions can be driven with made-up detections."""
+    from agent.node import VisionAgent
+    from agent.policy_file import load_policy
+    from agent.runtime import AgentConfig
+
+    agent = VisionAgent(AgentConfig(id="va1", state_dir=str(tmp_path)))
+    agent.pubs = {k: _Pub(k) for k in ("cmd", "goal_status", "det", "status", "gates")}
+    agent.q = load_policy("docs/first_agent_best.npz", expected_layout=agent.lcfg.layout_id).q.copy()
+    agent.learner = OnlineLearner(agent.q, agent.lcfg, agent.cfg.online, 1)
+    return agent
+
+
 def test_the_live_agent_turns_a_robot_at_its_rim_before_the_goal_episode_and_learns_its_turn_sense(tmp_path):
     """agent.node wiring, without Zenoh: the holder's decisions on made-up detections. At the rim
     heading out it sends the rim turn and starts no episode; once the heading points inwards the
     goal episode starts. The heading changes it saw under the jog it commanded teach TurnSense."""
-    from agent.node import VisionAgent
-    from agent.policy_file import load_policy
-    from agent.runtime import AgentConfig
     from protocol import messages as m
 
-    class Pub:
-        def __init__(self):
-            self.sent = []
-
-        def put(self, data):
-            self.sent.append(m.decode(m.Command, data) if self is agent.pubs["cmd"] else data)
-
-    agent = VisionAgent(AgentConfig(id="va1", state_dir=str(tmp_path)))
-    agent.pubs = {k: Pub() for k in ("cmd", "goal_status", "det", "status", "gates")}
+    agent = _offline_agent(tmp_path)
     cfg = agent.lcfg
-    agent.q = load_policy("docs/first_agent_best.npz", expected_layout=cfg.layout_id).q.copy()
-    agent.learner = OnlineLearner(agent.q, cfg, agent.cfg.online, 1)
     agent.goal = m.Goal(robot="r1", goal_id="g", agent="va1", u=420.0, v=240.0, t_wall=0.0)
     cx, cy = cfg.camera.cx, cfg.camera.cy
 
@@ -696,23 +709,10 @@ def test_a_rim_turn_keeps_the_task_it_comes_before_and_ends_when_control_is_lost
     lease in the middle of a turn ends it: no budget or heading evidence carries over to a new grant."""
     from types import SimpleNamespace
 
-    from agent.node import VisionAgent
-    from agent.policy_file import load_policy
-    from agent.runtime import AgentConfig
     from protocol import messages as m
 
-    class Pub:
-        def __init__(self):
-            self.sent = []
-
-        def put(self, data):
-            self.sent.append(data)
-
-    agent = VisionAgent(AgentConfig(id="va1", state_dir=str(tmp_path)))
-    agent.pubs = {k: Pub() for k in ("cmd", "goal_status", "det", "status", "gates")}
+    agent = _offline_agent(tmp_path)
     cfg = agent.lcfg
-    agent.q = load_policy("docs/first_agent_best.npz", expected_layout=cfg.layout_id).q.copy()
-    agent.learner = OnlineLearner(agent.q, cfg, agent.cfg.online, 1)
     cx, cy = cfg.camera.cx, cfg.camera.cy
 
     def det_at(t, r, phi, confidence=0.9):

@@ -315,8 +315,8 @@ def test_a_holder_that_gets_the_robot_at_its_rim_heading_out_turns_it_inwards_an
         with site.obs.lock:
             reached = any(g.goal_id == "g-rim" and g.state == "reached" for g in site.obs.goal_status)
             released = [s.cause for _, s in site.obs.leases[n_lease:] if s.holder is None]
-            r_max = max(math.hypot(*(lambda p: (p[1] - 320.0, p[2] - 240.0))(camera_view(cam, t.x, t.y, t.yaw)))
-                        for t in site.obs.truth[n_truth:])
+            path = [camera_view(cam, t.x, t.y, t.yaw) for t in site.obs.truth[n_truth:]]
+            r_max = max(math.hypot(u - 320.0, v - 240.0) for _, u, v, _ in path)
             truth = site.obs.truth[-1]
         assert done
         print(f"rim start r 235 px heading out: reached {reached}, let go {released}, largest image radius "
