@@ -1,18 +1,12 @@
 """The Vision Agent: SARSA(lambda) with LEM learning to drive a sensorless robot to targets seen in
-an uncalibrated omnidirectional camera image (``config``, ``state``, ``kernel``, ``train``, ...).
+an uncalibrated omnidirectional camera image.
 
-Importing the package registers the Gymnasium environment ``"odvs/VisionAgent-v0"``
-(``agent.gym_env.VisionAgentEnv``; the module is imported only when the environment is made)::
+Two sides (README.md, "Layout"): the live agent process (``node`` and the modules it wires: the
+pure ``controller``, ``peers``, ``policy_keeper``, ``perception``, ...), which never imports the
+simulator, and the offline side (``kernel``, ``train``, ``experiments``, ``gym_env``), which steps
+the models of ``worldmodel`` directly. Both share the learning problem (``config``, ``state``,
+``lem``) and the SARSA(lambda) update (``sarsa``).
 
-    import gymnasium, agent
-    env = gymnasium.make("odvs/VisionAgent-v0", height_m=2.4)
-
-It is registered with ``max_episode_steps=None``: the environment truncates at the config's step
-limit itself, so ``make`` adds no second ``TimeLimit``.
+The Gymnasium environment ``"odvs/VisionAgent-v0"`` is registered by importing ``agent.gym_env``
+(or by naming the module in the id, ``gymnasium.make("agent.gym_env:odvs/VisionAgent-v0")``).
 """
-import gymnasium as _gymnasium
-
-ENV_ID = "odvs/VisionAgent-v0"
-
-if ENV_ID not in _gymnasium.registry:
-    _gymnasium.register(id=ENV_ID, entry_point="agent.gym_env:VisionAgentEnv", max_episode_steps=None)

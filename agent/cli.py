@@ -145,7 +145,7 @@ def _run_name(args, cfg: LearningConfig, prefix: str = "") -> str:
 
 
 def _rerun_on(args) -> bool:
-    from protocol.recording import parse_mode
+    from viewer.recording import parse_mode
     return bool(parse_mode(args.rerun))
 
 
@@ -153,7 +153,7 @@ def _rerun_log(args, data: dict, lines: list[str], log) -> None:
     """Open the recording of --rerun, call log(viewer), close it, and say where it went."""
     if not _rerun_on(args):
         return
-    from protocol.recording import Viewer
+    from viewer.recording import Viewer
 
     from .offline_view import report
     t0 = time.perf_counter()
@@ -393,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"odvs-agent: error: --{key.replace('_', '-')} must be >= 1, got {v}", file=sys.stderr)
             return EXIT_USAGE
     if args.func in (cmd_train, cmd_transfer, cmd_experiment):  # before a long run, not after it
-        from protocol.recording import check_mode
+        from viewer.recording import check_mode
         try:
             check_mode(args.rerun, "--rerun")
         except ValueError as e:

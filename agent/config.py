@@ -13,8 +13,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from simworld.camera import CameraConfig
-from simworld.kinematics import RobotConfig
+from worldmodel.camera import CameraConfig
+from worldmodel.kinematics import RobotConfig
 
 from .state import StateConfig
 

@@ -6,10 +6,13 @@ The dynamics, termination and reward are the compiled kernel's own functions (``
 ``sample_start``, ``env_step``, ``observe``): an episode here is transition for transition the
 episode the trainer runs for the same start, action sequence and kernel random stream.
 
-Registered on ``import agent`` as ``"odvs/VisionAgent-v0"``::
+Registered on ``import agent.gym_env`` as ``"odvs/VisionAgent-v0"`` (``ENV_ID``)::
 
-    import gymnasium, agent
+    import gymnasium
+    import agent.gym_env
     env = gymnasium.make("odvs/VisionAgent-v0", height_m=2.4)
+
+or, without the import, ``gymnasium.make("agent.gym_env:odvs/VisionAgent-v0")``.
 
 The step limit (``cfg.reward.max_steps``, 200 in SPEC) is applied by the environment itself, as a
 truncation (SPEC: the timeout is not a terminal state); it is registered with
@@ -315,3 +318,15 @@ class VisionAgentEnv(gymnasium.Env):
         label = f"step {self._steps}  {K.OUTCOME_NAMES[self._outcome]}"
         cv2.putText(frame, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (230, 230, 230), 1, aa)
         return frame
+
+
+ENV_ID = "odvs/VisionAgent-v0"
+
+
+def register() -> None:
+    """Register ``ENV_ID`` with Gymnasium (done on import; again is a no-op, without a warning)."""
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=ENV_ID, entry_point="agent.gym_env:VisionAgentEnv", max_episode_steps=None)
+
+
+register()

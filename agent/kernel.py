@@ -1,6 +1,9 @@
-"""The compiled hot loop: one Vision Agent's world, SARSA(lambda) with live traces, LEM chunks,
-greedy evaluation. Everything here is a numba function over plain arrays and two named tuples
-(``EnvParams``, ``LearnParams``) built from a ``LearningConfig`` by ``env_params``/``learn_params``.
+"""The compiled offline hot loop: one Vision Agent's simulated world (the camera and robot models of
+``worldmodel``), SARSA(lambda) episodes, LEM chunks, greedy evaluation. Everything here is a numba
+function over plain arrays and two named tuples (``EnvParams`` here, ``LearnParams`` of
+``agent.sarsa``) built from a ``LearningConfig`` by ``env_params``/``learn_params``. The update
+itself (eps-greedy, equation (1) on the live traces, the random stream) is ``agent.sarsa``'s, the
+same code the live agent learns with; its names are re-exported here for the trainer's callers.
 
 Exactness: a trace decays by gamma*lambda per step (0.019 in the paper preset), so only the last
 few (state, action) pairs carry a trace above ``trace_cutoff``; they are kept in a short list and
@@ -8,9 +11,9 @@ everything else is exactly zero in the dense formulation up to that tolerance. W
 ``trace_cutoff = 0`` the list keeps every trace and the result is bit-for-bit the dense update
 (``agent.reference`` checks this).
 
-Random numbers come from a splitmix64 stream held in a one-element uint64 array, so the readable
-reference implementation (plain Python) and this compiled one draw the same numbers in the same
-order and can be compared Q-table for Q-table.
+Random numbers come from ``agent.sarsa``'s splitmix64 stream, so the readable reference
+implementation (plain Python) and this compiled one draw the same numbers in the same order and can
+be compared Q-table for Q-table.
 """
 from __future__ import annotations
 
@@ -20,18 +23,20 @@ from collections import namedtuple
 import numpy as np
 from numba import njit
 
-from simworld import camera as _cam
-from simworld import kinematics as _kin
+from worldmodel import camera as _cam
+from worldmodel import kinematics as _kin
 
 from . import lem as _lem
+from .sarsa import (LearnParams, eps_greedy, greedy, learn_params, new_rng, rng_int, rng_next, rng_normal,  # noqa: F401
+                    rng_uniform, trace_update)
 
 # Compiled copies of the simulator's scalar model (the same source). ``observe`` and ``unproject``
-# below are the scalar, compiled form of ``simworld.camera.project``/``unproject`` (which work on
+# below are the scalar, compiled form of ``worldmodel.camera.project``/``unproject`` (which work on
 # numpy arrays); tests/test_camera.py checks that the two agree.
 image_radius = njit(cache=True, nogil=True, error_model="numpy")(_cam.image_radius)
 floor_radius = njit(cache=True, nogil=True, error_model="numpy")(_cam.floor_radius)
 radius_slope = njit(cache=True, nogil=True, error_model="numpy")(_cam.radius_slope)
-unicycle_step = _kin.unicycle_step  # already compiled in simworld
+unicycle_step = _kin.unicycle_step  # already compiled in worldmodel
 arc_min_radius = _kin.arc_min_radius
 shift_due = njit(cache=True, nogil=True, error_model="numpy")(_lem.shift_due)
 
@@ -46,9 +51,6 @@ EnvParams = namedtuple("EnvParams", [
     "r_success", "r_failure", "shaping_scale", "level_span", "wanted_level",
     "tripod_along_arc", "max_steps",
 ])
-
-LearnParams = namedtuple("LearnParams", ["alpha", "gamma", "lam", "singh_sutton", "trace_cutoff",
-                                         "mirror", "twin_s", "twin_a"])
 
 
 def env_params(cfg) -> EnvParams:
@@ -71,60 +73,7 @@ def env_params(cfg) -> EnvParams:
     )
 
 
-def learn_params(cfg) -> LearnParams:
-    s = cfg.sarsa
-    if s.mirror_sharing:
-        twin_s = cfg.state.mirror_states().astype(np.int64)
-        twin_a = np.array(cfg.actions.mirror_actions(), dtype=np.int64)
-    else:
-        twin_s = np.zeros(1, dtype=np.int64)
-        twin_a = np.zeros(1, dtype=np.int64)
-    return LearnParams(float(s.alpha), float(s.gamma), float(s.lam), s.traces == "singh-sutton",
-                       float(s.trace_cutoff), bool(s.mirror_sharing), twin_s, twin_a)
-
-
-# --- random numbers ------------------------------------------------------------------------------
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_M1 = np.uint64(0xBF58476D1CE4E5B9)
-_M2 = np.uint64(0x94D049BB133111EB)
 _EPISODE_STRIDE = np.uint64(0xD1B54A32D192ED03)
-_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def rng_next(state):
-    s = state[0] + _GOLDEN
-    state[0] = s
-    z = (s ^ (s >> _S30)) * _M1
-    z = (z ^ (z >> _S27)) * _M2
-    return z ^ (z >> _S31)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def rng_uniform(state):
-    """A double in [0, 1)."""
-    return float(rng_next(state) >> _S11) * (1.0 / 9007199254740992.0)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def rng_int(state, n):
-    """An integer in [0, n)."""
-    k = int(rng_uniform(state) * n)
-    return k if k < n else n - 1
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def rng_normal(state):
-    u1 = 1.0 - rng_uniform(state)
-    u2 = rng_uniform(state)
-    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
-
-
-def new_rng(seed: int) -> np.ndarray:
-    """A fresh stream for a seed (any Python int)."""
-    st = np.array([np.uint64(seed & 0xFFFFFFFFFFFFFFFF)], dtype=np.uint64)
-    rng_next(st)
-    return st
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -311,82 +260,7 @@ def sample_start(P, rng, want_d, want_zr, want_zt, want_th, max_tries, out):
     return -1
 
 
-# --- policy ------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True, error_model="numpy")
-def greedy(Q, s, rng):
-    """argmax_a Q(s, a), ties broken uniformly at random (a random draw only when there is a tie)."""
-    n_a = Q.shape[1]
-    best = Q[s, 0]
-    ties = 1
-    for a in range(1, n_a):
-        q = Q[s, a]
-        if q > best:
-            best = q
-            ties = 1
-        elif q == best:
-            ties += 1
-    if ties == 1:
-        for a in range(n_a):
-            if Q[s, a] == best:
-                return a
-    k = rng_int(rng, ties)
-    for a in range(n_a):
-        if Q[s, a] == best:
-            if k == 0:
-                return a
-            k -= 1
-    return n_a - 1
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def eps_greedy(Q, s, eps, rng):
-    if eps > 0.0 and rng_uniform(rng) < eps:
-        return rng_int(rng, Q.shape[1])
-    return greedy(Q, s, rng)
-
-
 # --- one learning episode with live traces -----------------------------------------------------------
-@njit(cache=True, nogil=True, error_model="numpy")
-def trace_update(Q, s, a, delta, L, gl, tr_s, tr_a, tr_e, n):
-    """Equation (1) on the live traces: e(s, a) = 1 (replacing; Singh-Sutton also clears the
-    state's other actions), Q += alpha delta e for every live trace, then e *= gamma lambda and
-    traces that fell to ``trace_cutoff`` or below are dropped. The n live traces are
-    (tr_s, tr_a, tr_e)[:n]; returns the new n."""
-    found = -1
-    for i in range(n):
-        if tr_s[i] == s:
-            if tr_a[i] == a:
-                found = i
-            elif L.singh_sutton:
-                tr_e[i] = 0.0
-    if found >= 0:
-        tr_e[found] = 1.0
-    else:
-        tr_s[n] = s
-        tr_a[n] = a
-        tr_e[n] = 1.0
-        n += 1
-    ad = L.alpha * delta
-    j = 0
-    for i in range(n):
-        e = tr_e[i]
-        si = tr_s[i]
-        ai = tr_a[i]
-        Q[si, ai] += ad * e
-        if L.mirror:
-            ms = L.twin_s[si]
-            ma = L.twin_a[ai]
-            if ms != si or ma != ai:
-                Q[ms, ma] += ad * e
-        e *= gl
-        if e > L.trace_cutoff:
-            tr_s[j] = tr_s[i]
-            tr_a[j] = tr_a[i]
-            tr_e[j] = e
-            j += 1
-    return j
-
-
 @njit(cache=True, nogil=True, error_model="numpy")
 def sarsa_episode(Q, pose, tu, tv, s, P, L, eps, rng, tr_s, tr_a, tr_e):
     """Run one episode from state s, learning with SARSA(lambda) and replacing traces.

@@ -21,7 +21,7 @@ from dataclasses import replace
 
 from protocol import keys
 from protocol import messages as m
-from protocol.session import (SessionConfig, add_tls_options, check_security_files, open_session, settle_peers,
+from runtime.session import (SessionConfig, add_tls_options, check_security_files, open_session, settle_peers,
                               tls_overrides)
 
 
@@ -103,7 +103,7 @@ def limit_malloc_arenas(n: int) -> str:
 
 def cmd_run(args) -> int:
     from .node import VisionAgent
-    from .runtime import AgentConfig, load_agent_config
+    from .settings import AgentConfig, load_agent_config
 
     cfg = load_agent_config(args.config) if args.config else AgentConfig()
     over = {k: v for k, v in (("id", args.id), ("robot", args.robot), ("camera", args.camera),
@@ -324,7 +324,7 @@ def cmd_policy_push(args) -> int:
 def push_signature(args, rec):
     """The signature a push carries: made now with ``--sign-key``, or read from ``--signature``
     (``odvs-site sign-policy``); None for an unsigned push (agents that require signed pushes refuse it)."""
-    from protocol import security
+    from security import authority as security
     if args.sign_key and args.signature:
         raise ValueError("give --sign-key or --signature, not both")
     if args.sign_key:
@@ -383,7 +383,7 @@ def cmd_goal(args) -> int:
 # --- hub -----------------------------------------------------------------------------------------
 def cmd_hub(args) -> int:
     """A Rerun hub for a site: every process sends to it (``--rerun connect:URL``), viewers open it."""
-    from protocol.rerun_hub import Hub, HubError
+    from viewer.hub import Hub, HubError
 
     hub = Hub(port=args.port, web_port=args.web_port, bind=args.bind, host=args.host, cors=tuple(args.cors or ()),
               memory_limit=args.memory_limit)
@@ -398,7 +398,7 @@ def cmd_hub(args) -> int:
     urls = hub.urls()
     layout = None
     if args.agents:  # the site's layout, sent into the recording once (no world sends it on a real site)
-        from protocol import recording as rv
+        from viewer import recording as rv
         layout = rv.Viewer(f"connect:{hub.grpc_url}", args.rerun_id, "hub")
         layout.blueprint([a for a in args.agents.split(",") if a], [r for r in args.robots.split(",") if r],
                          world=args.world)

@@ -27,11 +27,12 @@ from typing import Any
 import numpy as np
 
 from protocol import keys
-from protocol.ratelimit import RateLimitedLog
+from runtime.ratelimit import RateLimitedLog
 from protocol import messages as m
-from protocol import recording as rv
+from viewer import recording as rv
 from protocol.policy_record import PolicyRecord, encode_record, make_record
-from protocol.session import ScaledClock, open_session, wait_for_peers
+from runtime.clock import ScaledClock
+from runtime.session import open_session, wait_for_peers
 
 from .handover import GateTracker, OverlapGraph, preferred, should_hand_off
 from . import online as ol
@@ -43,7 +44,7 @@ from .ring_finder import Ring
 from .policy_file import PolicyFileError, load_policy
 from .policy_store import PolicyStore, candidate_order, load_own, peek_header, save_own
 from .view import AgentView, ViewWorker
-from .runtime import AgentConfig
+from .settings import AgentConfig
 
 log = logging.getLogger("odvs.agent")
 

@@ -1,7 +1,7 @@
 """Offline training and experiments in a Rerun recording, beside the PNG figures.
 
 Everything here is logged *after* a run, from its results (never from inside the compiled learning
-loop), through ``protocol.recording.Viewer``; every function returns at once when the viewer is off.
+loop), through ``viewer.recording.Viewer``; every function returns at once when the viewer is off.
 
 Usage::
 
@@ -11,7 +11,7 @@ Usage::
     odvs-agent experiment --out out/exp --render-only --rerun save:out/exp/run.rrd   # from results.json
     rerun out/exp/run.rrd
 
-``--rerun MODE`` takes the modes of ``protocol.recording`` (off, save:PATH, connect[:URL], serve[:PORT]);
+``--rerun MODE`` takes the modes of ``viewer.recording`` (off, save:PATH, connect[:URL], serve[:PORT]);
 ``--rerun-id ID`` is the recording id (default ``odvs``), ``--rerun-run NAME`` the run's name under
 ``/train`` (train and transfer; default ``<preset>-seed<seed>[-<scenario>]``). The ``paper`` preset
 records no learning curve by itself: ``--curve-every N`` adds validation checkpoints (they do not change
@@ -46,7 +46,7 @@ import math
 import re
 from typing import Any, Callable, Iterable, Sequence
 
-from protocol import recording as rv
+from viewer import recording as rv
 
 SPEED_RGB = ((44, 123, 182), (242, 142, 43), (214, 39, 40))  # slow, medium, fast (as agent.figures)
 FINAL_RGB = (0, 0, 0)

@@ -33,7 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import kernel as K
+from . import sarsa as K
 from .config import LearningConfig
 from .lem import Mission, distance_missions, first_missions, shift_due
 from .state import StateConfig, sector_centre_deg

@@ -8,7 +8,7 @@ to adopt. Rules:
   has this agent's layout; a refused record never touches what is stored;
 * per origin, a record replaces the stored one only when its ``version`` is higher (a replayed or
   older record is refused as stale; the same id again is a harmless duplicate);
-* with a ``verifier`` (``protocol.security.PushVerifier``: an agent configured with the site's
+* with a ``verifier`` (``security.PushVerifier``: an agent configured with the site's
   public key), a pushed record must carry a valid site signature, and any signature must verify,
   before it is stored, hence before it can be adopted or re-served; refusals are counted
   (``refused``, and ``refused_signature`` for these) and reported like every other refusal;
@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
+from protocol import keys
 from protocol.policy_record import (
     DEFAULT_MAX_BYTES,
     PolicyRecord,
@@ -63,7 +64,7 @@ def rank_key(rec: PolicyRecord) -> tuple:
 
 class RecordVerifier(Protocol):
     """What ``PolicyStore`` asks before storing a record from the network: raise a
-    ``PolicyRecordError`` (``SignatureError``) to refuse it (``protocol.security.PushVerifier``)."""
+    ``PolicyRecordError`` (``SignatureError``) to refuse it (``security.PushVerifier``)."""
 
     def check(self, origin: str, rec: PolicyRecord, sig: RecordSignature | None) -> None: ...
 
@@ -164,6 +165,27 @@ def peek_header(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> dict | None:
     except Exception:  # noqa: BLE001 - any garbage: no header
         return None
     return obj if isinstance(obj, dict) else None
+
+
+def origin_mismatch(origin: str, data: bytes) -> str | None:
+    """Why a wire record cannot belong to ``origin`` (None: it may). An agent's record names that
+    agent (``agent``); a pushed record's origin is derived from its ``policy_id``. Both fields are
+    covered by the digest, so checking the peeked (unverified) header here and verifying the whole
+    record in ``PolicyStore.offer`` afterwards is sound."""
+    header = peek_header(data)
+    if header is None:
+        return None  # not even a map: offer() names the problem
+    if origin.startswith("pushed-"):
+        try:
+            if keys.pushed_origin(header.get("policy_id")) == origin:
+                return None
+        except keys.BadIdError:
+            return None  # a bad policy_id: offer() names the problem
+        return f"refused record on odvs/policy/{origin}: its policy_id does not give that origin"
+    if header.get("agent") != origin:
+        shown = repr(header.get("agent"))[:70]
+        return f"refused record on odvs/policy/{origin}: it was made by agent {shown}"
+    return None
 
 
 def candidate_order(cands: list[tuple[str, bytes]], strategy: str) -> list[tuple[str, bytes]]:

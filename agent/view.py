@@ -1,4 +1,4 @@
-"""What a Vision Agent shows in the shared Rerun recording (entity paths from ``protocol.recording``).
+"""What a Vision Agent shows in the shared Rerun recording (entity paths from ``viewer.recording``).
 
 In its camera's image space (pixels): the JPEG frame every ``image_every``-th frame, the ring and
 zone circles (static), the detection with its heading, the robot's recent track, the current target,
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol import messages as m
-from protocol import recording as rv
+from viewer import recording as rv
 
 from .config import LearningConfig
 from .online import observe_image

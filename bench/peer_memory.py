@@ -78,7 +78,7 @@ def sender(port: int, origin: str, versions: int, gap_s: float, join_s: float, s
     from agent.policy_file import load_policy
     from protocol import keys
     from protocol.policy_record import encode_record
-    from protocol.session import SessionConfig, open_session
+    from runtime.session import SessionConfig, open_session
 
     from .record_memory import peer_record
 

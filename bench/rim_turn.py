@@ -72,7 +72,7 @@ def episode(env, q: np.ndarray, options: dict | None, seed: int, turn_rule) -> t
 def run(cfg: RimTurnBench, policy: str | Path = POLICY) -> dict:
     import gymnasium
 
-    import agent  # noqa: F401  (registers the environment)
+    import agent.gym_env  # noqa: F401  (registers the environment)
     from agent.config import preset
     from agent.online import OnlineConfig, rim_turn_action
     from agent.policy_file import load_policy

@@ -60,7 +60,7 @@ also as a share of the 100 ms frame period.
 variant with every ``AgentView`` call, every ``Viewer`` call, each one's ``RecordingStream.log`` and
 ``cv2.imencode`` timed by thin wrappers: where the logging time goes, per call and per tick.
 
-After the run every viewer is closed and its ``.rrd`` read back (``protocol.recording.read_rrd``):
+After the run every viewer is closed and its ``.rrd`` read back (``viewer.recording.read_rrd``):
 the entity counts must show EncodedImage frames and detections, else the run is meaningless.
 
 ``--profile TICKS``: cProfile over that many more ticks of the first logging variant; prints the top
@@ -227,7 +227,7 @@ class Variant:
 
 def make_agent(v: Variant, images, fps: float, state_dir: Path, view_cfg, seed: int = 0) -> None:
     from agent.node import VisionAgent
-    from agent.runtime import AgentConfig
+    from agent.settings import AgentConfig
     from protocol import messages as m
 
     cfg = AgentConfig(id="va1", robot="r1", policy=str(POLICY), state_dir=str(state_dir), adopt="none",
@@ -300,7 +300,7 @@ def add_block(v: Variant, b: dict) -> None:
 # --- the recording ----------------------------------------------------------------------------------------
 def rrd_counts(path: str) -> dict[str, dict[str, int]]:
     """{entity: {component: rows}} of a saved recording."""
-    from protocol.recording import read_rrd
+    from viewer.recording import read_rrd
 
     out: dict[str, dict[str, int]] = {}
     for entity, rows in read_rrd(path).items():
@@ -598,7 +598,7 @@ def source_digests() -> dict[str, str]:
     """sha256 (first 12 hex digits) of the files whose code is measured: other work changes them."""
     import hashlib
 
-    files = ("agent/node.py", "agent/view.py", "protocol/recording.py", "agent/perception.py")
+    files = ("agent/node.py", "agent/view.py", "viewer/recording.py", "agent/perception.py")
     return {f: hashlib.sha256((ROOT / f).read_bytes()).hexdigest()[:12] for f in files}
 
 

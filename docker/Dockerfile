@@ -32,6 +32,10 @@ COPY agent/ agent/
 COPY protocol/ protocol/
 COPY simworld/ simworld/
 COPY robot_bridge/ robot_bridge/
+COPY worldmodel/ worldmodel/
+COPY runtime/ runtime/
+COPY viewer/ viewer/
+COPY security/ security/
 RUN /opt/venv/bin/pip install --no-deps . \
     && /opt/venv/bin/pip check \
     && /opt/venv/bin/pip uninstall --yes setuptools wheel

@@ -11,19 +11,19 @@ Usage::
 together, as ``rerun DIR/*.rrd`` would. ``--offline RRD`` is an experiments recording
 (``odvs-agent experiment --rerun save:RRD``, entities under ``/train``). Agents, robots, whether there is a
 world and a bridge, the experiment rows and the path groups are all found from the entity paths in the
-files (``protocol.recording``'s layout); ``--agent`` picks the agent of camera.png and learning.png
+files (``viewer.recording``'s layout); ``--agent`` picks the agent of camera.png and learning.png
 (default: the agent with the most learning points, i.e. the one that learned most).
 
 Pictures (``--out``, default ``docs/img``; ``--only overview,camera`` makes a subset):
 
-* ``overview.png``   the default layout, ``protocol.recording.system_blueprint(agents, robots)``
+* ``overview.png``   the default layout, ``viewer.recording.system_blueprint(agents, robots)``
 * ``camera.png``     one agent's camera view (``/agents/<va>/camera``: image, ring, detection, heading,
                      track, target, gates, policy arrows)
 * ``world.png``      the top-down world map (``/world/top``)
 * ``drives.png``     who drives (state timeline of ``/robots``) and the accepted commands; only when the
                      recordings hold a bridge (``/robots/...``)
 * ``learning.png``   one agent's learning curves (``/agents/<va>/learning``, one plot per series over the
-                     whole time range, ``protocol.recording.whole_time_axis()``)
+                     whole time range, ``viewer.recording.whole_time_axis()``)
 * ``events.png``     the text log of all events (``/``)
 * ``offline_curves.png``  (with ``--offline``) first-agent and transfer success curves (``episode`` timeline)
 * ``offline_paths.png``   (with ``--offline``) one group of sample paths (first agent's if there is one)
@@ -113,7 +113,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from protocol import recording as rv  # noqa: E402
+from viewer import recording as rv  # noqa: E402
 
 DEFAULT_RECORDINGS = "out/demo/rerun"
 DEFAULT_OUT = "docs/img"

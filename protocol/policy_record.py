@@ -46,7 +46,9 @@ Signature (optional, ``signature``)
 -----------------------------------
 A pushed record may carry one more key, ``signature``: a map of exactly ``alg`` (``"ed25519"``),
 ``key_id`` (16 lowercase hex digits naming the signing key) and ``sig`` (bin, 64 bytes), an Ed25519
-signature over ``b"odvs-policy-signature/1\n" + policy_id`` (``protocol.security``). It is a
+signature over ``signed_message(policy_id)`` = ``b"odvs-policy-signature/1\n" + policy_id``, by the key
+whose raw 32-byte public key hashes to ``key_id`` (``signing_key_id``); the site's keys and the
+cryptography live in the ``security`` package. It is a
 property of the container, not of the record: it is **outside the digest** (the policy_id it signs
 covers every other field and every table bit), so signing does not change a record's id, and the
 ``.npz`` file form has no signature. ``decode_record`` accepts and checks its shape but does not
@@ -90,6 +92,9 @@ __all__ = [
     "BadSignatureError",
     "RecordSignature",
     "SIGNATURE_ALG",
+    "SIGNED_DOMAIN",
+    "signed_message",
+    "signing_key_id",
     "make_record",
     "compute_policy_id",
     "verify_digest",
@@ -127,6 +132,7 @@ _RECORD_KEYS: Final = frozenset(("schema", "policy_id", *HEADER_FIELDS))
 _WIRE_KEYS: Final = _RECORD_KEYS | {"shape", "dtype", "body"}
 _SIGNED_WIRE_KEYS: Final = _WIRE_KEYS | {"signature"}
 SIGNATURE_ALG: Final = "ed25519"
+SIGNED_DOMAIN: Final = b"odvs-policy-signature/1\n"  # domain separation: the site key signs nothing else
 _SIGNATURE_KEYS: Final = frozenset(("alg", "key_id", "sig"))
 _KEY_ID_RE: Final = re.compile(r"[0-9a-f]{16}\Z")
 
@@ -194,6 +200,18 @@ class RecordSignature:
 
     def to_wire(self) -> dict[str, Any]:
         return {"alg": self.alg, "key_id": self.key_id, "sig": self.sig}
+
+
+def signed_message(policy_id: str) -> bytes:
+    """The bytes a record's signature covers: the domain tag and the record's policy_id (which covers
+    every header field and every table bit)."""
+    return SIGNED_DOMAIN + policy_id.encode("ascii")
+
+
+def signing_key_id(raw_public_key: bytes) -> str:
+    """The ``key_id`` naming an Ed25519 signing key: the first 16 hex digits of sha256 of its 32 raw
+    public-key bytes."""
+    return hashlib.sha256(bytes(raw_public_key)).hexdigest()[:16]
 
 
 def _signature(value: object) -> RecordSignature:

@@ -32,7 +32,7 @@ def _emit(args, text: str, obj: dict) -> None:
 
 
 def _session_config(args, zenoh_section: dict | None = None):
-    from protocol.session import TLS_FIELDS, SessionConfig, check_security_files, tls_overrides
+    from runtime.session import TLS_FIELDS, SessionConfig, check_security_files, tls_overrides
 
     z = dict(zenoh_section or {})
     if args.listen:
@@ -75,7 +75,7 @@ def _valid_id(robot: str) -> bool:
 
 # --- run ---------------------------------------------------------------------------------------------
 def cmd_run(args) -> int:
-    from protocol.recording import check_mode
+    from viewer.recording import check_mode
 
     from .config import BridgeConfig, BridgeConfigError, load_bridge_config, load_ros2_section, load_zenoh_section
     from .drivers import make_driver
@@ -183,7 +183,7 @@ def cmd_estop(args) -> int:
 
     from protocol import keys
     from protocol.messages import EStop, encode
-    from protocol.session import open_session
+    from runtime.session import open_session
 
     try:
         sc = _session_config(args)
@@ -236,7 +236,7 @@ def cmd_estop(args) -> int:
 
 def cmd_status(args) -> int:
     from protocol import keys
-    from protocol.session import open_session
+    from runtime.session import open_session
 
     try:
         sc = _session_config(args)
@@ -376,7 +376,7 @@ def _int_arg(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from protocol.session import add_tls_options
+    from runtime.session import add_tls_options
 
     from .drivers import DRIVER_KINDS
 

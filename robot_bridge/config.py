@@ -197,7 +197,7 @@ def load_ros2_section(path: str | Path | None, **overrides: Any):
 
 
 def load_zenoh_section(path: str | Path) -> dict[str, Any]:
-    """The optional ``[zenoh]`` table (keys of ``protocol.session.SessionConfig``), checked by name."""
+    """The optional ``[zenoh]`` table (keys of ``runtime.session.SessionConfig``), checked by name."""
     data = _read_toml(path).get("zenoh", {})
     for k, v in data.items():
         if k not in _ZENOH_KEYS:

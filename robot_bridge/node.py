@@ -21,7 +21,7 @@ Every change of the lease holder (and the start) gives one INFO line on the ``od
 ``lease <robot>: holder <agent|none> epoch <E> (<cause>)``, written where the control loop
 publishes the LeaseState, so the lines follow the published holders exactly. With ``--rerun`` on,
 the same place logs the driver lane (``/robots/<r>/driver``, one StateChange per holder change) and
-the lease events into the shared Rerun recording (``protocol.recording``); the loop adds the
+the lease events into the shared Rerun recording (``viewer.recording``); the loop adds the
 watchdog stops, the dropped commands (at most one line per verdict per ``DROP_LINE_S`` wall
 seconds, with the count) and the velocity given to the driver (at most ``COMMAND_HZ`` per wall
 second). The viewer is only used from the control-loop thread: callbacks merely note a dropped
@@ -40,11 +40,12 @@ from pathlib import Path
 from typing import Callable
 
 from protocol import keys
-from protocol.ratelimit import LogLimits
-from protocol.ratelimit import RateLimitedLog as _Limiter
-from protocol import recording as rv
+from runtime.ratelimit import LogLimits
+from runtime.ratelimit import RateLimitedLog as _Limiter
+from viewer import recording as rv
 from protocol.messages import Command, EStop, Forwarded, LeaseRequest, LeaseState, encode, try_decode
-from protocol.session import ScaledClock, SessionConfig, open_session, wait_for_peers
+from runtime.clock import ScaledClock
+from runtime.session import SessionConfig, open_session, wait_for_peers
 
 from .config import BridgeConfig
 from .core import BridgeCore
@@ -75,7 +76,7 @@ class BridgeConflictError(RuntimeError):
 
 def RateLimitedLog(logger: logging.Logger, interval_s: float = 5.0) -> _Limiter:
     """The bridge's problems: the first of each topic logged, then at most one line per topic every
-    ``interval_s`` wall seconds, with the number suppressed (``protocol.ratelimit``)."""
+    ``interval_s`` wall seconds, with the number suppressed (``runtime.ratelimit``)."""
     return _Limiter(logger, LogLimits(burst=1, interval_s=interval_s))
 
 
@@ -445,7 +446,7 @@ def run_bridge(cfg: BridgeConfig, session_cfg: SessionConfig, time_scale: float 
                peer_wait_s: float = 2.0, rerun: str = "off", rerun_id: str = "odvs") -> dict:
     """Run the bridge of ``cfg.robot`` until ``stop_event`` is set; return the final counters.
 
-    ``rerun``/``rerun_id``: the ``protocol.recording`` mode and the recording id shared by the
+    ``rerun``/``rerun_id``: the ``viewer.recording`` mode and the recording id shared by the
     processes of one run (off: nothing recorded, rerun never imported). ``driver_kind`` overrides
     ``cfg.driver`` (``driver_factory`` overrides both). The viewer is opened once
     no other bridge of this robot is found, and closed after the node's last log.

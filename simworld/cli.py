@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 
-from .camera import CameraConfig
+from worldmodel.camera import CameraConfig
 
 RADII = (10, 40, 100, 160, 210, 240)
 
@@ -37,7 +37,7 @@ def cmd_run(args) -> int:
     import signal
     import threading
 
-    from protocol.session import SessionConfig, check_security_files, tls_overrides
+    from runtime.session import SessionConfig, check_security_files, tls_overrides
 
     from .node import SimRunConfig, run_world
     from .world import load_world
@@ -114,7 +114,7 @@ def cmd_record_video(args) -> int:
 
 
 def main(argv=None) -> int:
-    from protocol.session import add_tls_options
+    from runtime.session import add_tls_options
 
     p = argparse.ArgumentParser(prog="odvs-sim", description="The simulated world.")
     sub = p.add_subparsers(dest="command", required=True)

@@ -230,7 +230,7 @@ class Demo:
             return None
         hub = None
         if a.view == "hub":
-            from protocol.rerun_hub import Hub
+            from viewer.hub import Hub
 
             hub = Hub(port=a.rerun_port, bind=a.rerun_bind, log_path=self.out / "logs" / "rerun-hub.log")
             (self.out / "logs").mkdir(parents=True, exist_ok=True)

@@ -28,12 +28,13 @@ import numpy as np
 
 from protocol import keys
 from protocol import messages as m
-from protocol import recording as rv
-from protocol.ratelimit import LogLimits, RateLimitedLog
-from protocol.session import ScaledClock, SessionConfig, open_session
+from viewer import recording as rv
+from runtime.ratelimit import LogLimits, RateLimitedLog
+from runtime.clock import ScaledClock
+from runtime.session import SessionConfig, open_session
 
-from .camera import wrap_angle
-from .kinematics import unicycle_step
+from worldmodel.camera import wrap_angle
+from worldmodel.kinematics import unicycle_step
 from .render import Renderer, frame_message
 from .view import WorldView
 from .world import WorldConfig, camera_view, tripods
@@ -60,7 +61,7 @@ class SimRunConfig:
     cmd_max_age_s: float = 1.0
     log_burst: int = 3  # the first refusals of each kind are each logged ...
     log_interval_s: float = 5.0  # ... then at most one line per kind per this many wall seconds
-    rerun: str = "off"  # live viewing (protocol.recording): off | save:PATH | connect[:URL] | serve[:PORT]
+    rerun: str = "off"  # live viewing (viewer.recording): off | save:PATH | connect[:URL] | serve[:PORT]
     rerun_id: str = "odvs"  # the recording id shared by every process of one run
     rerun_hz: float = 5.0  # top-down map updates per simulated second
     rerun_path_points: int = 600  # poses kept in each robot's drawn path

@@ -22,7 +22,7 @@ import zenoh
 
 from protocol import keys
 from protocol import messages as m
-from protocol.session import SessionConfig, free_port, open_session, wait_for_peers
+from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
 
 ROOT = Path(__file__).resolve().parent.parent
 SIM_BRIDGE_PROFILE = Path(__file__).resolve().parent / "worlds" / "sim_robot_bridge.toml"

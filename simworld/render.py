@@ -3,7 +3,7 @@
 What a frame holds: black outside the mirror's ring (r > r_rim), a grey floor with a 0.5 m tile
 grid inside it, the dark self-reflection disc (r <= r_blind) in the middle, and every robot in view
 as its floor outline (a red body disc with a green heading marker at the front) projected through
-the camera model (``simworld.camera``), plus Gaussian image noise. The tile grid is laid in *world*
+the camera model (``worldmodel.camera``), plus Gaussian image noise. The tile grid is laid in *world*
 coordinates, so neighbouring cameras show the same floor, each rotated and scaled its own way.
 
 Cost: the static background is computed once per camera (``Renderer.__init__``, tens of ms); a

@@ -29,7 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .kinematics import unicycle_step
+from worldmodel.kinematics import unicycle_step
 from .render import Renderer
 from .world import WorldConfig, camera_view, to_world
 

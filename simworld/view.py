@@ -4,7 +4,7 @@ Static (once): each camera's foot with its id, its view on the floor (the rim's 
 the blind disc under it), the tripods. Then at ``rerun_hz`` of simulated time: every robot's pose,
 heading and path (the last ``path_points`` poses). Coordinates are world metres logged as (x, -y),
 so that the 2D view, whose y axis points down, shows a map with y up. Entity paths come from
-``protocol.recording`` (``/world/top/...``).
+``viewer.recording`` (``/world/top/...``).
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from collections import deque
 import numpy as np
 
 from protocol import messages as m
-from protocol import recording as rv
+from viewer import recording as rv
 
 from .world import WorldConfig, tripods
 

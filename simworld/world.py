@@ -6,7 +6,7 @@ Pure data and functions (no Zenoh, no drawing): the live world process, the rend
 Frames. The *world* floor frame is metric (x, y in metres, yaw in radians, counter-clockwise from
 +x). Each camera has its own *camera-local* floor frame: origin at the foot of the camera, x axis
 along the camera's image axis (image azimuth 0, i.e. +u), rotated by ``yaw_deg`` from world x.
-``simworld.camera.CameraConfig.project`` maps camera-local floor poses to image (u, v, heading);
+``worldmodel.camera.CameraConfig.project`` maps camera-local floor poses to image (u, v, heading);
 ``to_camera``/``to_world`` move poses between the two floor frames. Because every camera has its
 own yaw, height and mirror, the images of neighbouring cameras are rotated and scaled relative to
 each other: nothing here is known to an agent.
@@ -27,8 +27,8 @@ import numpy as np
 
 from protocol.keys import BadIdError, check_id
 
-from .camera import CameraConfig, wrap_angle
-from .kinematics import RobotConfig
+from worldmodel.camera import CameraConfig, wrap_angle
+from worldmodel.kinematics import RobotConfig
 
 __all__ = [
     "CameraPose", "RobotSpec", "WorldConfig", "Tripod", "world_from_dict", "load_world",

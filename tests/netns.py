@@ -39,7 +39,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from protocol.session import SessionConfig, open_session
+from runtime.session import SessionConfig, open_session
 from simworld.operator import Site
 
 ROOT = Path(__file__).resolve().parent.parent

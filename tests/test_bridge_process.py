@@ -21,7 +21,7 @@ import pytest
 
 from protocol import keys
 from protocol.messages import LeaseReply, LeaseRequest, decode, encode
-from protocol.session import free_port
+from runtime.session import free_port
 
 from bridge_peers import BridgePeers as World, wait_until
 

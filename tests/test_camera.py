@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from simworld.camera import CameraConfig
-from simworld.kinematics import RobotConfig, arc_min_radius, unicycle_step
+from worldmodel.camera import CameraConfig
+from worldmodel.kinematics import RobotConfig, arc_min_radius, unicycle_step
 
 
 @pytest.mark.parametrize("h,row", [

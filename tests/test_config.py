@@ -4,7 +4,7 @@ import math
 import pytest
 
 from agent.config import PRESETS, config_from_dict, load_config, preset
-from simworld.camera import CameraConfig
+from worldmodel.camera import CameraConfig
 
 
 def test_paper_preset_is_spec():

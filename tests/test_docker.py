@@ -164,6 +164,20 @@ def test_build_context_holds_what_the_dockerfile_copies_and_nothing_heavy():
         assert _in_context(kept), kept
 
 
+def test_the_image_copies_every_package_the_distribution_installs():
+    """A package added to pyproject.toml but not copied into the image would install an incomplete
+    distribution: the commands fail on their first import inside the container."""
+    packages = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    copied = set()
+    for _stage, word, args in _instructions():
+        if word == "COPY" and "--from=" not in args:
+            copied |= {a.rstrip("/") for a in args.split()[:-1] if not a.startswith("--")}
+    missing = sorted(p for p in packages if "." not in p and p not in copied)
+    assert not missing, f"packages installed by pyproject.toml but not copied into the image: {missing}"
+    for p in packages:
+        assert _in_context(p.replace(".", "/") + "/__init__.py"), f"{p}: left out of the build context"
+
+
 def test_constraints_pin_what_pyproject_pins():
     deps = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
     lines = [ln for ln in (DOCKER / "constraints.txt").read_text().splitlines() if ln and not ln.startswith("#")]
@@ -307,7 +321,7 @@ def test_compose_host_override_uses_host_networking_on_distinct_ports():
 
 
 def test_config_examples_load_with_the_processes_own_loaders():
-    from agent.runtime import load_agent_config
+    from agent.settings import load_agent_config
     from robot_bridge.config import load_bridge_config, load_zenoh_section
 
     agent = load_agent_config(DOCKER / "config" / "agent.toml")
@@ -486,7 +500,7 @@ def _need_scripts():
 
 
 def test_every_role_starts_through_the_entrypoint_is_healthy_and_stops_cleanly(tmp_path, procs):
-    from protocol.session import free_port
+    from runtime.session import free_port
 
     _need_scripts()
     t0 = time.monotonic()
@@ -527,7 +541,7 @@ def test_every_role_starts_through_the_entrypoint_is_healthy_and_stops_cleanly(t
 
 
 def test_health_of_a_client_that_does_not_listen_follows_its_router_link(tmp_path, procs):
-    from protocol.session import SessionConfig, free_port, open_session
+    from runtime.session import SessionConfig, free_port, open_session
 
     _need_scripts()
     port = free_port()
@@ -676,7 +690,7 @@ def test_compose_services_form_one_site_on_a_bridge_network(tmp_path, procs):
                     reason="downloads ~1 GB from PyPI: set ODVS_DOCKER_FULL=1 to replay the image build")
 @pytest.mark.timeout(1800)
 def test_fresh_venv_install_as_the_dockerfile_does(tmp_path, procs):
-    from protocol.session import free_port
+    from runtime.session import free_port
 
     venv = tmp_path / "venv"
     py = venv / "bin" / "python"

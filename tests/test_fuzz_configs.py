@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from agent import config as learning_config
-from agent import runtime
+from agent import settings as agent_settings
 from robot_bridge import config as bridge_config
 from robot_bridge.ros2.driver import ROS2_KEYS
 from simworld import world
@@ -142,30 +142,30 @@ random_file = st.one_of(
 )
 
 
-# --- agent.runtime: load_agent_config / agent_config_from_dict ---------------------------------------
-AGENT_SECTIONS = {"agent": [k for k in _fields(runtime.AgentConfig) if k not in runtime._NESTED_FIELDS]}
-AGENT_SECTIONS.update({s: _fields(c) for s, c in runtime._NESTED.items()})
+# --- agent.settings: load_agent_config / agent_config_from_dict ---------------------------------------
+AGENT_SECTIONS = {"agent": [k for k in _fields(agent_settings.AgentConfig) if k not in agent_settings._NESTED_FIELDS]}
+AGENT_SECTIONS.update({s: _fields(c) for s, c in agent_settings._NESTED.items()})
 AGENT_BASE = tomllib.loads((WORLDS / "demo_agent.toml").read_text()) | {"agent": {"id": "va1", "robot": "r1"}}
 
 
 @settings(FUZZ, max_examples=300)
 @given(data=merged(AGENT_BASE, AGENT_SECTIONS))
 def test_agent_config_from_dict(data):
-    expect_ok_or_value_error(lambda: runtime.agent_config_from_dict(data, source="fuzz.toml"), "fuzz.toml")
+    expect_ok_or_value_error(lambda: agent_settings.agent_config_from_dict(data, source="fuzz.toml"), "fuzz.toml")
 
 
 @settings(FUZZ, max_examples=60)
 @given(data=merged(AGENT_BASE, AGENT_SECTIONS))
 def test_load_agent_config_toml(data):
     path = _write("agent.toml", document(data))
-    expect_ok_or_value_error(lambda: runtime.load_agent_config(path), str(path))
+    expect_ok_or_value_error(lambda: agent_settings.load_agent_config(path), str(path))
 
 
 @settings(FUZZ, max_examples=60)
 @given(content=random_file)
 def test_load_agent_config_random_bytes(content):
     path = _write("agent_raw.toml", content)
-    expect_ok_or_value_error(lambda: runtime.load_agent_config(path), str(path))
+    expect_ok_or_value_error(lambda: agent_settings.load_agent_config(path), str(path))
 
 
 # --- agent.config: load_config / config_from_dict / read_toml (the learning preset) ------------------
@@ -278,14 +278,14 @@ def test_load_world_random_bytes(content):
     expect_ok_or_value_error(lambda: world.load_world(path), path.name)
 
 
-# --- protocol.session.SessionConfig -------------------------------------------------------------------
+# --- runtime.session.SessionConfig -------------------------------------------------------------------
 @settings(FUZZ, max_examples=200)
 @given(kw=st.dictionaries(st.sampled_from(["mode", "listen", "connect", "multicast", "lease_ms"]),
                           st.one_of(toml_values, toml_values.map(lambda v: tuple(v) if isinstance(v, list) else v)),
                           max_size=3))
 def test_session_config(kw):
     # Through the agent's TOML path (the way a user reaches it): [zenoh] values are type-checked first.
-    expect_ok_or_value_error(lambda: runtime.agent_config_from_dict({"zenoh": kw}, source="s.toml"), "s.toml")
+    expect_ok_or_value_error(lambda: agent_settings.agent_config_from_dict({"zenoh": kw}, source="s.toml"), "s.toml")
 
 
 @pytest.mark.parametrize("content", [b"\x80", b"a = {" * 2000, b"x = 1" + b"0" * 5000])
@@ -294,7 +294,7 @@ def test_toml_loaders_refuse_hostile_files_naming_them(content):
     # load_world); 2000 nested inline tables leaked RecursionError from tomllib; a 5000-digit
     # integer leaked tomllib's bare int() ValueError (no file name) from every TOML loader.
     path = _write("hostile.toml", content)
-    for load in (learning_config.load_config, runtime.load_agent_config, world.load_world,
+    for load in (learning_config.load_config, agent_settings.load_agent_config, world.load_world,
                  bridge_config.load_bridge_config):
         with pytest.raises(ValueError, match="hostile.toml") as info:
             load(path)
@@ -310,7 +310,7 @@ def test_learning_config_unknown_preset_names_the_source():
 @pytest.mark.parametrize("kw, key", [({"listen": 5}, "zenoh.listen"), ({"connect": {"tcp/a:1": 1}}, "zenoh.connect"),
                                      ({"lease_ms": True}, "zenoh.lease_ms")])
 def test_session_config_refuses_wrong_types_by_key(kw, key):
-    from protocol.session import SessionConfig
+    from runtime.session import SessionConfig
 
     with pytest.raises(ValueError, match=key):
         SessionConfig(**kw)

@@ -2,7 +2,6 @@
 pickling, fixed starts, termination/truncation, and equality with the trainer's kernel."""
 from __future__ import annotations
 
-import importlib
 import math
 import pickle
 import warnings
@@ -14,7 +13,7 @@ import pytest
 from gymnasium.utils import seeding
 from gymnasium.utils.env_checker import check_env
 
-import agent
+from agent import gym_env
 from agent import kernel as K
 from agent.config import preset
 from agent.gym_env import VisionAgentEnv
@@ -42,19 +41,19 @@ def rollout(env, seed, actions, episodes):
 
 
 def test_registered_and_reimport_is_silent():
-    assert agent.ENV_ID in gymnasium.registry
-    spec = gymnasium.registry[agent.ENV_ID]
+    assert gym_env.ENV_ID in gymnasium.registry
+    spec = gymnasium.registry[gym_env.ENV_ID]
     assert spec.entry_point == "agent.gym_env:VisionAgentEnv"
     assert spec.max_episode_steps is None
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        importlib.reload(agent)
-    assert agent.ENV_ID in gymnasium.registry
+        gym_env.register()
+    assert gym_env.ENV_ID in gymnasium.registry
 
 
 def test_check_env_passes_without_user_warnings():
     for mode in (None, "rgb_array"):
-        env = gymnasium.make(agent.ENV_ID, render_mode=mode)
+        env = gymnasium.make(gym_env.ENV_ID, render_mode=mode)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             check_env(env.unwrapped)
@@ -64,7 +63,7 @@ def test_check_env_passes_without_user_warnings():
 
 
 def test_make_adds_no_time_limit_and_applies_kwargs():
-    env = gymnasium.make(agent.ENV_ID, height_m=2.4)
+    env = gymnasium.make(gym_env.ENV_ID, height_m=2.4)
     w = env
     while w is not w.unwrapped:
         assert not isinstance(w, gymnasium.wrappers.TimeLimit)
@@ -77,7 +76,7 @@ def test_make_adds_no_time_limit_and_applies_kwargs():
     # The same image start and action move the robot fewer pixels under the higher camera.
     opts = {"robot": (CX + 100.0, CY, math.pi / 2), "target": (CX - 150.0, CY)}
     moved = []
-    for e in (env, gymnasium.make(agent.ENV_ID)):
+    for e in (env, gymnasium.make(gym_env.ENV_ID)):
         _, i0 = e.reset(seed=0, options=opts)
         _, _, _, _, i1 = e.step(FAST_STRAIGHT)
         moved.append(math.hypot(i1["u"] - i0["u"], i1["v"] - i0["v"]))
@@ -156,7 +155,7 @@ def test_pickle_round_trip_continues_identically():
             break
     assert np.array_equal(env.render(), clone.render())
     assert rollout(env, None, actions, 3) == rollout(clone, None, actions, 3)
-    made = gymnasium.make(agent.ENV_ID)
+    made = gymnasium.make(gym_env.ENV_ID)
     made.reset(seed=2)
     made2 = pickle.loads(pickle.dumps(made))
     assert made.step(4) == made2.step(4)

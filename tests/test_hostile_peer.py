@@ -31,7 +31,7 @@ import zenoh
 
 from agent.config import preset
 from agent.node import RateLimitedLog
-from protocol.ratelimit import LogLimits
+from runtime.ratelimit import LogLimits
 from protocol import keys
 from protocol import messages as m
 from robot_bridge.node import RateLimitedLog as BridgeLog

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from agent.live_cli import format_status
-from protocol.session import free_port
+from runtime.session import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -80,7 +80,7 @@ def test_the_agent_caps_its_malloc_arenas_unless_told_otherwise(tmp_path, monkey
     import platform
 
     from agent.live_cli import limit_malloc_arenas
-    from agent.runtime import AgentConfig, load_agent_config
+    from agent.settings import AgentConfig, load_agent_config
 
     assert AgentConfig().malloc_arena_max == 2
     f = tmp_path / "a.toml"

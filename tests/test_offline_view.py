@@ -15,7 +15,7 @@ import pytest
 from agent.cli import main
 from agent.config import preset
 from agent.offline_view import MissionLog, curve_row, path_home, safe_id
-from protocol import recording as rv
+from viewer import recording as rv
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "docs" / "results.json"  # a real experiments results file, checked in
@@ -123,7 +123,7 @@ def test_off_writes_nothing_and_never_imports_rerun(tmp_path):
         "import sys, json\n"
         "from agent.cli import main\n"
         "from agent.offline_view import log_experiments, log_training\n"
-        "from protocol.recording import Viewer\n"
+        "from viewer.recording import Viewer\n"
         "assert main(['train', '--max-episodes', '50', '--tests', '10', '--curve-every', '25', '--json']) == 0\n"
         "v = Viewer('off')\n"
         f"r = json.load(open({str(RESULTS)!r}))\n"

@@ -10,7 +10,7 @@ from agent import kernel as K
 from agent.config import preset
 from agent.online import (ABANDONED, OCCLUDED, RUNNING, OnlineConfig, OnlineEpisode, OnlineLearner,
                           PracticeChooser, TurnSense, classify_lost, observe_image, rim_turn_action, step_outcome)
-from simworld.camera import CameraConfig
+from worldmodel.camera import CameraConfig
 
 STATUS = {K.RUNNING: "running", K.SUCCESS: "success", K.LEFT_VIEW: "left_view", K.HIT_TRIPOD: "hit_tripod"}
 
@@ -577,7 +577,7 @@ def test_the_policy_loses_far_fewer_robots_from_the_rim_with_the_turn_first():
     comes round, fewer than no turn (measured: 66, 12 and 34 of 150)."""
     import gymnasium
 
-    import agent  # noqa: F401
+    import agent.gym_env  # noqa: F401  (registers the environment)
     from agent.policy_file import load_policy
     from bench.rim_turn import episode
 
@@ -644,7 +644,7 @@ def _offline_agent(tmp_path):
     ``_Pub``: its decisions can be driven with made-up detections."""
     from agent.node import VisionAgent
     from agent.policy_file import load_policy
-    from agent.runtime import AgentConfig
+    from agent.settings import AgentConfig
 
     agent = VisionAgent(AgentConfig(id="va1", state_dir=str(tmp_path)))
     agent.pubs = {k: _Pub(k) for k in ("cmd", "goal_status", "det", "status", "gates")}

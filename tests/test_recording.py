@@ -1,4 +1,4 @@
-"""The Rerun door (protocol.recording): off costs nothing, save writes what was logged, and a live
+"""The Rerun door (viewer.recording): off costs nothing, save writes what was logged, and a live
 agent's recording can be read back without a viewer (rerun.chunk.RrdReader)."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from protocol import recording as rv
+from viewer import recording as rv
 from simworld.operator import Site
 from simworld.world import camera_view, load_world
 

@@ -22,9 +22,9 @@ from pathlib import Path
 import pytest
 
 from protocol import keys
-from protocol import recording as rv
+from viewer import recording as rv
 from protocol.messages import EStop, encode
-from protocol.session import SessionConfig, free_port
+from runtime.session import SessionConfig, free_port
 from robot_bridge.config import BridgeConfig
 
 from bridge_peers import BridgePeers as Agents, bridge_in_thread as run_in_thread
@@ -36,7 +36,7 @@ LEASE_LINE = re.compile(rf"^lease {ROBOT}: holder (\S+) epoch (\d+) \((\w+)\)$")
 
 
 def read_rrd(path) -> dict:
-    """{entity path: [(wall s, component, value), ...]} in the order logged (protocol.recording.read_rrd)."""
+    """{entity path: [(wall s, component, value), ...]} in the order logged (viewer.recording.read_rrd)."""
     return {e: [(r.wall, r.component, r.value) for r in rows] for e, rows in rv.read_rrd(path).items()}
 
 

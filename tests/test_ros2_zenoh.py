@@ -20,7 +20,7 @@ import pytest
 
 from protocol import keys
 from protocol.messages import Command, LeaseReply, LeaseRequest, decode, encode
-from protocol.session import SessionConfig, free_port, open_session, wait_for_peers
+from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
 from robot_bridge.config import BridgeConfig
 from robot_bridge.ros2 import cdr
 from robot_bridge.ros2 import rmw_zenoh as rz
@@ -427,7 +427,7 @@ def test_the_driver_reaches_a_robot_router_on_mutual_tls_and_a_plain_client_does
     """``[ros2] tls_dir``: the bridge's own session to the robot's router on mutual TLS with the
     bridge's site certificate (no odvs ACL on that link). The router plays a robot configured with
     the site CA; a client without a certificate gets no link."""
-    from protocol import security as S
+    from security import authority as S
 
     auth = S.create_authority("odvs")
     for name, role, robot in (("robot-r1", "world", None), ("bridge-r1", "bridge", "r1")):

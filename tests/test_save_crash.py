@@ -167,7 +167,7 @@ def test_killed_while_saving_keeps_old_or_new_table(tmp_path):
     # The real agent's restart: VisionAgent restores the table the crashes left (its _start_policy
     # returns before touching the session when it finds its own record) and queues a re-save.
     from agent.node import VisionAgent
-    from agent.runtime import AgentConfig
+    from agent.settings import AgentConfig
 
     agent = VisionAgent(AgentConfig(id=AGENT, state_dir=str(state)))
     assert agent.cfg.own_policy_path == path

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from protocol import recording as rv
+from viewer import recording as rv
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "docs" / "screenshots.py"
@@ -47,7 +47,7 @@ def run(*args, env=None) -> subprocess.CompletedProcess:
                           cwd=ROOT, env=env)
 
 
-# --- synthetic recordings: the layout of protocol.recording, a few rows each ------------------------------
+# --- synthetic recordings: the layout of viewer.recording, a few rows each ------------------------------
 def write_run(where: Path, agents=("va1", "va2"), bridge=True, rid="t-shots") -> Path:
     where.mkdir(parents=True, exist_ok=True)
     t0 = 1_800_000_000.0

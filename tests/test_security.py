@@ -32,9 +32,9 @@ import zenoh
 
 from protocol import keys
 from protocol import messages as m
-from protocol import security as S
-from protocol import site_cli
-from protocol.session import SessionConfig, free_port, open_session, wait_for_peers, zenoh_config
+from security import authority as S
+from security import cli as site_cli
+from runtime.session import SessionConfig, free_port, open_session, wait_for_peers, zenoh_config
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -221,7 +221,7 @@ def test_every_process_kind_takes_the_tls_files_and_the_acl_from_its_config(site
     import argparse
 
     from agent.live_cli import session_from_args
-    from agent.runtime import load_agent_config
+    from agent.settings import load_agent_config
     from robot_bridge.cli import _ConfigError, _session_config
     from robot_bridge.config import load_zenoh_section
     nd = node_dir(site_dir, "va1")
@@ -298,8 +298,8 @@ def test_a_node_directory_missing_its_acl_or_signing_key_does_not_run_without_th
     (or an agent that adopts unsigned pushes); only "off" says so on purpose."""
     import shutil
 
-    from agent.runtime import AgentConfig, SecurityConfig
-    from protocol.session import check_security_files
+    from agent.settings import AgentConfig, SecurityConfig
+    from runtime.session import check_security_files
 
     nd = tmp_path / "va1"
     shutil.copytree(node_dir(site_dir, "va1"), nd)
@@ -523,7 +523,7 @@ def test_an_acl_with_an_empty_subject_list_applies_none_of_its_rules(site_dir):
 
 # ------------------------------------------------------------------- coverage of protocol/keys.py
 # Who may write each key (put, token, queryable/reply or query), from the table in protocol/README.md.
-def _expected_writers(site: S.Site) -> list[tuple[str, str, set[str]]]:
+def _expected_writers(site: S.SiteDescription) -> list[tuple[str, str, set[str]]]:
     agents = {n.name for n in site.of_role("agent")}
     op = {n.name for n in site.of_role("operator")}
     world = {n.name for n in site.of_role("world")}

@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # frame's size); the receiver prints how many arrived and its mapped shared and locked memory in kB.
 _RECEIVER = textwrap.dedent("""
     import os, sys, time
-    from protocol.session import SessionConfig, open_session
+    from runtime.session import SessionConfig, open_session
     port, mode = sys.argv[1], sys.argv[2]
     kw = {} if mode == "default" else {"shared_memory": mode == "on"}
     got = []
@@ -39,7 +39,7 @@ _RECEIVER = textwrap.dedent("""
 """)
 _SENDER = textwrap.dedent("""
     import sys, time
-    from protocol.session import SessionConfig, open_session, wait_for_peers
+    from runtime.session import SessionConfig, open_session, wait_for_peers
     port, mode = sys.argv[1], sys.argv[2]
     kw = {} if mode == "default" else {"shared_memory": mode == "on"}
     with open_session(SessionConfig(connect=(f"tcp/127.0.0.1:{port}",), **kw)) as s:
@@ -53,7 +53,7 @@ _SENDER = textwrap.dedent("""
 
 
 def _exchange(mode: str) -> tuple[int, int, int]:
-    from protocol.session import free_port
+    from runtime.session import free_port
 
     port = str(free_port())
     env = dict(os.environ, PYTHONPATH=str(ROOT))

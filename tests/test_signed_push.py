@@ -29,11 +29,11 @@ from hypothesis import strategies as st
 from agent.config import preset
 from agent.policy_file import load_policy, save_policy
 from agent.policy_store import PolicyStore
-from agent.runtime import AgentConfig, SecurityConfig, agent_config_from_dict
+from agent.settings import AgentConfig, SecurityConfig, agent_config_from_dict
 from protocol import keys
 from protocol import messages as m
-from protocol import security as S
-from protocol import site_cli
+from security import authority as S
+from security import cli as site_cli
 from protocol.policy_record import (
     BadSignatureError,
     DigestMismatchError,
@@ -46,7 +46,7 @@ from protocol.policy_record import (
     encode_record,
     make_record,
 )
-from protocol.session import SessionConfig, free_port, open_session, wait_for_peers
+from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
 
 pytestmark = pytest.mark.timeout(120)
 

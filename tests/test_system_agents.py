@@ -460,7 +460,7 @@ def cli_while_agents_lag(site: Site, agents: tuple[str, ...], *args: str, lag_s:
 def test_cli_tools_reach_the_agents_behind_the_seed(tmp_path):
     """status / policy list / pull / push with --connect at the operator's session (a peer that
     serves no records and holds no agent token), while the agents' links come up 50 ms after the
-    seed's: the tools must wait for the agents behind the seed (protocol.session.settle_peers)
+    seed's: the tools must wait for the agents behind the seed (runtime.session.settle_peers)
     instead of acting on the first link. Before settle_peers they found nothing: list/pull no
     record, status nothing alive, push no agent (exit 0, the record put to nobody)."""
     src = load_policy(POLICY, expected_layout=LAYOUT)
@@ -630,8 +630,8 @@ def test_final_record_survives_a_slow_shutdown(tmp_path):
     import threading
 
     from agent.node import VisionAgent
-    from agent.runtime import AgentConfig
-    from protocol.session import SessionConfig, free_port
+    from agent.settings import AgentConfig
+    from runtime.session import SessionConfig, free_port
 
     src = load_policy(POLICY, expected_layout=LAYOUT)
     own = make_record(src.q, LAYOUT, parent=src.policy_id, lineage=(src.policy_id,), episodes=0,

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from agent.runtime import ControlConfig
+from agent.settings import ControlConfig
 from protocol import keys
 from protocol import messages as m
 from simworld.operator import Site, controller_violations

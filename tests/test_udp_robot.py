@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 
-from protocol.session import free_port
+from runtime.session import free_port
 from robot_bridge import rbp
 from robot_bridge.config import BridgeConfig, BridgeConfigError, load_bridge_config
 from robot_bridge.drivers import DRIVER_KINDS, UdpDriver, make_driver

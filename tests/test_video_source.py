@@ -16,7 +16,7 @@ import pytest
 from agent.camera_source import CaptureConfig, locate_ring, parse_source
 from agent.perception import Detector, DetectorConfig
 from agent.ring_finder import RingNotFound, find_ring
-from agent.runtime import AgentConfig, agent_config_from_dict
+from agent.settings import AgentConfig, agent_config_from_dict
 from agent.video_source import VideoCaptureSource, VideoSourceError, to_agent_image
 from simworld.video import record_video, truth_path
 from simworld.world import DEMO_WORLD, load_world

@@ -11,7 +11,7 @@ from agent.config import preset
 from agent.online import observe_image
 from agent.view import AgentView, ViewConfig, policy_field, ring_strips
 from protocol import messages as m
-from protocol import recording as rv
+from viewer import recording as rv
 from simworld.view import WorldView, map_xy
 from simworld.world import load_world
 from pathlib import Path
@@ -151,8 +151,8 @@ def test_blueprint_lays_out_every_agent_robot_and_the_world():
 
 
 def test_hub_serves_and_stops(tmp_path):
-    from protocol.rerun_hub import Hub, HubError
-    from protocol.session import free_port
+    from viewer.hub import Hub, HubError
+    from runtime.session import free_port
     import urllib.request
 
     port = free_port()
@@ -217,7 +217,7 @@ def test_an_agent_with_the_viewer_off_never_imports_rerun():
 
     code = ("import sys\n"
             "from agent.node import VisionAgent\n"
-            "from agent.runtime import AgentConfig\n"
+            "from agent.settings import AgentConfig\n"
             "a = VisionAgent(AgentConfig())\n"
             "assert a.view is None and a.view_worker is None and not a.viewer.enabled\n"
             "a.viewer.close()\n"
@@ -242,8 +242,8 @@ def _cors(port: int, origin: str) -> str | None:
 def test_the_hub_lets_its_own_web_page_in_and_nobody_else(tmp_path, bind):
     """The browser loads the viewer from the web port and talks to the gRPC port: another origin, so
     the hub must allow exactly the page's origins (a preflight is what the browser asks)."""
-    from protocol.rerun_hub import Hub
-    from protocol.session import free_port
+    from viewer.hub import Hub
+    from runtime.session import free_port
 
     port, web = free_port(), free_port()
     with Hub(port=port, web_port=web, bind=bind, cors=("https://ops.example:8443",)) as hub:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from protocol.messages import Frame
-from simworld.camera import CameraConfig
+from worldmodel.camera import CameraConfig
 from simworld.render import FLOOR_GREY, Renderer, frame_message
 from simworld.world import (CameraPose, RobotSpec, WorldConfig, camera_view, load_world,
                             to_camera, to_world, tripods, views_overlap, world_from_dict)

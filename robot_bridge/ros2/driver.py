@@ -41,7 +41,7 @@ from typing import Any
 from . import cdr
 from . import rmw_zenoh as rz
 
-from protocol.ratelimit import LogLimits, RateLimitedLog
+from runtime.ratelimit import LogLimits, RateLimitedLog
 
 log = logging.getLogger("odvs.bridge.ros2")
 
@@ -473,7 +473,7 @@ def open_robot_session(connect: Sequence[str], lease_ms: int | None = None, tls_
     link lease (default ``SessionConfig``'s, 1 s: a robot gone from the WLAN is noticed then).
     ``tls_dir``: mutual TLS with that node directory's certificate (no odvs ACL on this link: the
     robot's graph is not odvs's key space)."""
-    from protocol.session import SessionConfig, check_security_files, open_session
+    from runtime.session import SessionConfig, check_security_files, open_session
 
     lease = SessionConfig.lease_ms if lease_ms is None else lease_ms
     try:

@@ -22,7 +22,7 @@ import json
 import sys
 from pathlib import Path
 
-from . import security as S
+from . import authority as S
 
 PROG = "odvs-site"
 
@@ -69,7 +69,7 @@ def cmd_issue(args) -> int:
         if not args.force:
             raise S.SecurityError(f"node {node.name} is already in {Path(args.dir) / S.SITE_FILE}; "
                                   f"use --force to issue it a new certificate")
-        site = S.Site(site.name, tuple(node if n.name == node.name else n for n in site.nodes))
+        site = S.SiteDescription(site.name, tuple(node if n.name == node.name else n for n in site.nodes))
     else:
         site = site.with_node(node)
     written = S.write_node(args.dir, auth, S.issue_node(auth, node), force=args.force)

@@ -6,7 +6,7 @@ Modes (``--rerun MODE`` on every process; several joined by commas, e.g.
 * ``off`` (default): every call returns at once (one cached-bool test; rerun is never imported).
 * ``save:PATH``: log into the file PATH (``.rrd``).
 * ``connect[:URL]``: send to a running hub (default ``rerun+http://127.0.0.1:9876/proxy``).
-* ``serve[:PORT]``: start a hub on this machine (``protocol.rerun_hub``; gRPC on PORT, default 9876,
+* ``serve[:PORT]``: start a hub on this machine (``viewer.hub``; gRPC on PORT, default 9876,
   web viewer on 9090, or on PORT + 1 for another PORT) and send to it; the process logs the URL to open. The hub
   lives as long as the process.
 
@@ -230,7 +230,7 @@ class Viewer:
             elif kind == "connect":
                 out.append(rr.GrpcSink(arg))
             else:
-                from .rerun_hub import Hub
+                from .hub import Hub
 
                 self.hub = Hub(port=int(arg)).start()
                 self.urls = self.hub.urls()

@@ -1,4 +1,4 @@
-"""How every odvs process opens its Zenoh session, and the scaled clock they share.
+"""How every odvs process opens its Zenoh session.
 
 Zenoh is imported inside the functions, so ``protocol`` stays importable (and its codecs usable)
 without zenoh installed. Rules from ZENOH_NOTES.md applied here: never a bare ``zenoh.Config()``;
@@ -92,12 +92,12 @@ class SessionConfig:
         return bool(self.tls_dir or self.tls_ca)
 
     def tls_files(self):
-        """The CA, certificate and key files (``protocol.security.TlsFiles``), or None without TLS."""
+        """The CA, certificate and key files (``security.TlsFiles``), or None without TLS."""
         if not self.tls:
             return None
         from pathlib import Path
 
-        from .security import NODE_CA, NODE_CERT, NODE_KEY, TlsFiles
+        from security.authority import NODE_CA, NODE_CERT, NODE_KEY, TlsFiles
         d = Path(self.tls_dir) if self.tls_dir else None
         return TlsFiles(self.tls_ca or str(d / NODE_CA), self.tls_cert or str(d / NODE_CERT),
                         self.tls_key or str(d / NODE_KEY))
@@ -114,7 +114,7 @@ class SessionConfig:
         if self.tls_dir:
             from pathlib import Path
 
-            from .security import NODE_ACL
+            from security.authority import NODE_ACL
             return str(Path(self.tls_dir) / NODE_ACL)
         if self.tls:
             raise ValueError("zenoh.acl: with tls_ca, tls_cert and tls_key, name the site ACL file "
@@ -151,13 +151,13 @@ def tls_overrides(args) -> dict:
 
 
 def check_security_files(sc: SessionConfig) -> None:
-    """Raise ``protocol.security.SecurityError`` (a ValueError naming the file) when a TLS file is
+    """Raise ``security.SecurityError`` (a ValueError naming the file) when a TLS file is
     missing or the ACL does not load or would enforce nothing; nothing without TLS. The CLIs call it
     while reading their configuration, so such a mistake is a configuration error, not a crash."""
     files = sc.tls_files()
     if files is None:
         return
-    from .security import load_acl
+    from security.authority import load_acl
     files.check()
     acl = sc.acl_path()
     if acl is not None:
@@ -181,7 +181,7 @@ def zenoh_config(sc: SessionConfig):
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(sc.shared_memory))
     files = sc.tls_files()
     if files is not None:
-        from .security import load_acl, tls_config
+        from security.authority import load_acl, tls_config
         files.check()
         conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
         conf.insert_json5("transport/link/tls", json.dumps(tls_config(files)))
@@ -197,7 +197,7 @@ def open_session(sc: SessionConfig):
     """Open a session; raise ``RuntimeError`` naming the endpoints when Zenoh refuses."""
     import zenoh
 
-    conf = zenoh_config(sc)  # a bad TLS or ACL file raises its own error (protocol.security.SecurityError)
+    conf = zenoh_config(sc)  # a bad TLS or ACL file raises its own error (security.SecurityError)
     try:
         return zenoh.open(conf)
     except Exception as exc:  # zenoh raises ZError with the Rust message
@@ -240,28 +240,3 @@ def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
-
-
-class ScaledClock:
-    """Simulated seconds that run ``scale`` times faster than the wall clock, from 0 at creation
-    (or from ``start``). Every duration in the safety core and the agent's control loop (lease,
-    watchdog, control step) is measured on this clock, so a demo at 5x keeps its proportions.
-    With scale 1 it is the plain monotonic clock: what a real robot uses."""
-
-    def __init__(self, scale: float = 1.0, start: float = 0.0) -> None:
-        if not scale > 0:
-            raise ValueError(f"time scale must be > 0, got {scale!r}")
-        self.scale = float(scale)
-        self._m0 = time.monotonic()
-        self._start = float(start)
-
-    def now(self) -> float:
-        return self._start + (time.monotonic() - self._m0) * self.scale
-
-    def wall(self, sim_seconds: float) -> float:
-        """Wall seconds that ``sim_seconds`` of this clock take."""
-        return sim_seconds / self.scale
-
-    def sleep(self, sim_seconds: float) -> None:
-        if sim_seconds > 0:
-            time.sleep(sim_seconds / self.scale)

@@ -2,7 +2,7 @@
 
 Sections: ``[agent]`` (identity, policy, storage, time), ``[control]`` (claiming, hand-over,
 timeouts), ``[online]`` (learning while driving, ``agent.online.OnlineConfig``), ``[detector]``
-(``agent.perception.DetectorConfig``), ``[zenoh]`` (``protocol.session.SessionConfig``), ``[view]``
+(``agent.perception.DetectorConfig``), ``[zenoh]`` (``runtime.session.SessionConfig``), ``[view]``
 (what is logged to Rerun, ``agent.view.ViewConfig``), ``[security]`` (signed pushed policies,
 ``SecurityConfig``) and ``[camera]`` (where the frames come from and
 where the mirror ring is: ``agent.camera_source.CaptureConfig``, the field ``AgentConfig.capture``;
@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol.keys import check_id
-from protocol.session import SessionConfig
+from runtime.session import SessionConfig
 
 from .camera_source import CaptureConfig
 from .config import PRESETS, LearningConfig, preset, read_toml
@@ -84,7 +84,7 @@ class SecurityConfig:
         if zenoh.tls_dir:
             # required when the node directory is used: a directory copied without it must not
             # accept unsigned pushes unnoticed ("off" says so on purpose)
-            from protocol.security import NODE_SIGN_PUB
+            from security.authority import NODE_SIGN_PUB
             return str(Path(zenoh.tls_dir) / NODE_SIGN_PUB)
         return None
 
@@ -112,7 +112,7 @@ class AgentConfig:
     # (max 9.69) with the default, at about the same CPU (docs/load.md). A MALLOC_ARENA_MAX in the
     # environment wins over this.
     malloc_arena_max: int = 2
-    rerun: str = "off"  # live viewing: off | save:PATH | connect[:URL] | serve[:PORT], comma-joined (protocol.recording)
+    rerun: str = "off"  # live viewing: off | save:PATH | connect[:URL] | serve[:PORT], comma-joined (viewer.recording)
     rerun_id: str = "odvs"  # the recording id shared by every process of one run
     control: ControlConfig = field(default_factory=ControlConfig)
     online: OnlineConfig = field(default_factory=OnlineConfig)
@@ -136,7 +136,7 @@ class AgentConfig:
             raise ValueError(f"agent.adopt: {self.adopt!r}; use one of {', '.join(STRATEGIES)} or origin:<id>")
         if not self.time_scale > 0:
             raise ValueError(f"agent.time_scale: must be > 0, got {self.time_scale!r}")
-        from protocol.recording import check_mode
+        from viewer.recording import check_mode
         check_mode(self.rerun, "agent.rerun")
         if not self.adopt_wait_wall_s > 0:
             raise ValueError(f"agent.adopt_wait_wall_s: must be > 0, got {self.adopt_wait_wall_s!r}")
@@ -147,12 +147,12 @@ class AgentConfig:
             raise ValueError(f"agent.malloc_arena_max: must be an integer in [0, 1024], got {self.malloc_arena_max!r}")
 
     def push_verifier(self):
-        """The ``PolicyStore`` verifier (``protocol.security.PushVerifier``), or None without a site key.
+        """The ``PolicyStore`` verifier (``security.PushVerifier``), or None without a site key.
         An unreadable or wrong key file raises ``SecurityError`` naming it: the agent does not start."""
         path = self.security.key_path(self.zenoh)
         if path is None:
             return None
-        from protocol.security import PushVerifier
+        from security.authority import PushVerifier
         return PushVerifier.from_files([path], self.security.require_signed_push)
 
     @property

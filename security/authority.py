@@ -25,7 +25,6 @@ asked. ``cryptography`` is imported here only, so the rest of ``protocol`` does 
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
 import ipaddress
 import json
 import os
@@ -34,13 +33,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final, Iterable
 
-from . import keys
-from .policy_record import (
+from protocol import keys
+from protocol.policy_record import (
     BadSignatureError,
     PolicyRecord,
     RecordSignature,
     SIGNATURE_ALG,
     UnsignedRecordError,
+    signed_message,
+    signing_key_id,
 )
 
 ROLES: Final = ("agent", "bridge", "world", "viewer", "operator")
@@ -69,7 +70,6 @@ NODE_CA: Final = "ca.pem"
 NODE_ACL: Final = "acl.json5"
 NODE_SIGN_PUB: Final = "policy_signing.pub"
 
-SIGNED_DOMAIN: Final = b"odvs-policy-signature/1\n"  # domain separation: this key signs nothing else
 ACL_MESSAGES: Final = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                        "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
 _NAME_RE: Final = re.compile(r"[A-Za-z0-9_-]{1,64}\Z")
@@ -130,7 +130,7 @@ class SiteNode:
 
 
 @dataclass(frozen=True)
-class Site:
+class SiteDescription:
     """The site description: its name and its nodes (``site.json``); the ACL is generated from it."""
 
     name: str
@@ -157,8 +157,8 @@ class Site:
                 return n
         raise SecurityError(f"site {self.name}: no node {name!r:.80} (known: {', '.join(n.name for n in self.nodes)})")
 
-    def with_node(self, node: SiteNode) -> "Site":
-        return Site(self.name, (*self.nodes, node))
+    def with_node(self, node: SiteNode) -> "SiteDescription":
+        return SiteDescription(self.name, (*self.nodes, node))
 
     def of_role(self, role: str) -> list[SiteNode]:
         return [n for n in self.nodes if n.role == role]
@@ -167,7 +167,7 @@ class Site:
         return {"site": self.name, "nodes": [n.to_dict() for n in self.nodes]}
 
 
-def site_from_dict(data: Any, source: str = "site description") -> Site:
+def site_from_dict(data: Any, source: str = "site description") -> SiteDescription:
     if not isinstance(data, dict) or set(data) != {"site", "nodes"} or not isinstance(data["nodes"], list):
         raise SecurityError(f"{source}: expected an object with exactly 'site' and 'nodes' (a list)")
     nodes = []
@@ -182,12 +182,12 @@ def site_from_dict(data: Any, source: str = "site description") -> Site:
                                   tuple(item.get("dns", []))))
         except (SecurityError, keys.BadIdError) as exc:
             raise SecurityError(f"{source}: nodes[{i}]: {exc}") from None
-    return Site(data["site"], tuple(nodes))
+    return SiteDescription(data["site"], tuple(nodes))
 
 
 def default_site(name: str, agents: Iterable[str], robots: Iterable[str], ips: Iterable[str] = ("127.0.0.1",),
                  dns: Iterable[str] = (), world: bool = True, viewers: Iterable[str] = ("viewer",),
-                 operators: Iterable[str] = ("operator",), node_dns: bool = False) -> Site:
+                 operators: Iterable[str] = ("operator",), node_dns: bool = False) -> SiteDescription:
     """The usual site: the given agents, one bridge ``bridge-<robot>`` per robot, a world, a viewer
     and an operator, every certificate covering the same addresses (one machine, or a test).
     ``node_dns``: also each node's own name as a DNS SAN (containers reached by service name).
@@ -211,7 +211,7 @@ def default_site(name: str, agents: Iterable[str], robots: Iterable[str], ips: I
         nodes.append(node("world", "world"))
     nodes += [node(v, "viewer") for v in viewers]
     nodes += [node(o, "operator") for o in operators]
-    return Site(name, tuple(nodes))
+    return SiteDescription(name, tuple(nodes))
 
 
 # ---------------------------------------------------------------------------- keys and certificates
@@ -361,15 +361,9 @@ def _load_public(pem: bytes, what: str):
 
 
 def key_id(public_key) -> str:
-    """A short name of a signing key: the first 16 hex digits of sha256 of its 32 raw bytes."""
+    """A signing key's ``key_id`` (``protocol.policy_record.signing_key_id``)."""
     _, _, serialization, *_ = _x509()
-    raw = public_key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
-    return hashlib.sha256(raw).hexdigest()[:16]
-
-
-def signed_message(policy_id: str) -> bytes:
-    """The bytes a signature covers: a domain tag and the record's policy_id (which covers the rest)."""
-    return SIGNED_DOMAIN + policy_id.encode("ascii")
+    return signing_key_id(public_key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw))
 
 
 def sign_policy(sign_key_pem: bytes, rec: PolicyRecord, what: str = "signing key") -> RecordSignature:
@@ -451,7 +445,7 @@ R = keys.ROOT
 _READ_ALL = (f"{R}/**",)
 
 
-def acl_config(site: Site) -> dict[str, Any]:
+def acl_config(site: SiteDescription) -> dict[str, Any]:
     """The ``access_control`` table for every node of ``site`` (default deny).
 
     Every node enforces it on its ingress, against the remote's certificate CN:
@@ -633,7 +627,7 @@ def _write(path: Path, data: bytes, mode: int, force: bool, out: Written, what: 
     out.add(path, what)
 
 
-def write_authority(site_dir: str | Path, auth: Authority, site: Site, force: bool = False) -> Written:
+def write_authority(site_dir: str | Path, auth: Authority, site: SiteDescription, force: bool = False) -> Written:
     """The authority's files: CA key (0600) and certificate, signing key (0600) and public key, and
     the site description. An existing authority is never replaced unless ``force``."""
     d = Path(site_dir)
@@ -653,14 +647,14 @@ def write_authority(site_dir: str | Path, auth: Authority, site: Site, force: bo
     return out
 
 
-def write_site(site_dir: str | Path, site: Site, out: Written | None = None, force: bool = True) -> Written:
+def write_site(site_dir: str | Path, site: SiteDescription, out: Written | None = None, force: bool = True) -> Written:
     out = out or Written()
     _write(Path(site_dir) / SITE_FILE, (json.dumps(site.to_dict(), indent=2) + "\n").encode(), 0o644, force, out,
            "site description (nodes and roles)")
     return out
 
 
-def write_acl(site_dir: str | Path, site: Site, out: Written | None = None) -> Written:
+def write_acl(site_dir: str | Path, site: SiteDescription, out: Written | None = None) -> Written:
     """The site ACL at the top and in every node's directory (regenerated whenever a node is added)."""
     out = out or Written()
     text = acl_text(acl_config(site)).encode()
@@ -688,7 +682,7 @@ def write_node(site_dir: str | Path, auth: Authority, creds: NodeCredentials, fo
     return out
 
 
-def read_site(site_dir: str | Path) -> Site:
+def read_site(site_dir: str | Path) -> SiteDescription:
     p = Path(site_dir) / SITE_FILE
     try:
         data = json.loads(p.read_text())
@@ -730,7 +724,7 @@ def write_signature_file(path: str | Path, policy_id: str, sig: RecordSignature,
 
 def read_signature_file(path: str | Path, policy_id: str) -> RecordSignature:
     """The signature in ``path``, which must be for ``policy_id``."""
-    from .policy_record import MalformedRecordError
+    from protocol.policy_record import MalformedRecordError
     path = Path(path)
     try:
         data = json.loads(path.read_text())
