@@ -27,7 +27,8 @@ from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
-from .config import PRESETS, LearningConfig, load_config, preset
+from .config import PRESETS, SCENARIOS, LearningConfig, load_config, preset, scenario_config
+from .sizes import SIZES
 
 EXIT_USAGE = 2
 EXIT_BAD_INPUT = 3
@@ -37,7 +38,6 @@ EXIT_BAD_INPUT = 3
 def _config(args, default_preset: str = "paper") -> LearningConfig:
     cfg = load_config(args.config) if getattr(args, "config", None) else preset(args.preset or default_preset)
     if getattr(args, "scenario", None):
-        from .transfer import scenario_config
         cfg = scenario_config(cfg, args.scenario)
     cam = {k: v for k, v in (("height_m", args.height), ("xi", args.xi), ("g_px", args.g),
                              ("mirrored", True if args.mirrored else None)) if v is not None}
@@ -55,7 +55,6 @@ def _add_world_options(p: argparse.ArgumentParser, presets: bool = True) -> None
         p.add_argument("--preset", choices=sorted(PRESETS), help="learning preset (default: paper)")
         p.add_argument("--config", metavar="TOML", help="configuration file (overrides --preset)")
     g = p.add_argument_group("camera and robot (default: the first agent's, 1.8 m)")
-    from .transfer import SCENARIOS
     g.add_argument("--scenario", choices=list(SCENARIOS),
                    help="a camera/robot of SPEC section 6 (replaces the configuration's camera and robot)")
     g.add_argument("--height", type=float, metavar="M", help="camera height above the floor (m)")
@@ -301,7 +300,7 @@ def cmd_show(args) -> int:
 
 
 def cmd_experiment(args) -> int:
-    from .experiments import SIZES, render, run_experiments
+    from .experiments import render, run_experiments
     if args.render_only:
         path = Path(args.out) / "results.json"
         try:
@@ -368,7 +367,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_show)
 
-    from .experiments import SIZES
     r = sub.add_parser("experiment", help="run the paper's experiments, write results and figures")
     r.add_argument("--size", default="demo", choices=list(SIZES), help="demo (minutes) or paper (full scale)")
     r.add_argument("--out", default="out/experiment", metavar="DIR")

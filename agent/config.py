@@ -370,3 +370,31 @@ def read_toml(path: str | Path) -> dict:
 
 def load_config(path: str | Path) -> LearningConfig:
     return config_from_dict(read_toml(path), source=str(path))
+
+
+# --- the scenarios of SPEC section 6: how a new agent's camera or robot differs from the first one's ----
+SCENARIOS: dict[str, dict] = {
+    "first": {"camera": {"height_m": 1.8}, "robot": {}, "about": "first agent: 1.8 m, xi 0.9, g 328.64"},
+    "T1": {"camera": {"height_m": 2.0}, "robot": {}, "about": "camera at 2.0 m (height only)"},
+    "T2": {"camera": {"height_m": 2.4}, "robot": {}, "about": "camera at 2.4 m (height only)"},
+    "T3": {"camera": {"height_m": 2.2, "xi": 0.6, "g_px": 262.92}, "robot": {},
+           "about": "another mirror: 2.2 m, xi 0.6, g 262.92 (rim sees 5.0 m)"},
+    "T4": {"camera": {}, "robot": {"linear_gain": 0.7, "angular_gain": 1.3},
+           "about": "another robot: 0.7 x commanded v, 1.3 x commanded w"},
+    "T5": {"camera": {"height_m": 2.2, "xi": 0.6, "g_px": 262.92},
+           "robot": {"linear_gain": 0.7, "angular_gain": 1.3, "noise": True},
+           "about": "T3's camera, T4's robot, actuation noise on"},
+    "T6": {"camera": {"height_m": 2.0, "mirrored": True}, "robot": {},
+           "about": "T1's camera with the image flipped left-right"},
+}
+
+
+def scenario_config(cfg: LearningConfig, scenario: str) -> LearningConfig:
+    """``cfg`` with the camera and robot of a scenario (learning parameters unchanged)."""
+    try:
+        sc = SCENARIOS[scenario]
+    except KeyError:
+        raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}") from None
+    base_cam = replace(preset("paper").camera, **sc["camera"])
+    base_rob = replace(preset("paper").robot, **sc["robot"])
+    return replace(cfg, camera=base_cam, robot=base_rob)

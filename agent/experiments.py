@@ -12,20 +12,20 @@ which the episodes to reach 90% and 95% are read.
 from __future__ import annotations
 
 import json
-import math
 import statistics
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from . import kernel as K
-from .config import LearningConfig, preset
+from .config import SCENARIOS, LearningConfig, preset, scenario_config
 from .train import VALIDATION_SEED, evaluate, train
-from .transfer import SCENARIOS, relearn, scenario_config
+from .sizes import Size
+from .transfer import relearn
 
 TRANSFER_SCENARIOS = ("T1", "T2", "T3", "T4", "T5", "T6")
 
@@ -38,33 +38,6 @@ PAPER = {
     ("T2", "zero"): {"episodes": "comparable", "success_200": "comparable"},
 }
 
-
-@dataclass(frozen=True)
-class Size:
-    name: str
-    first_presets: tuple[str, ...]
-    first_seeds: int
-    transfer_presets: tuple[str, ...]
-    transfer_seeds: int
-    delta_t_grid: tuple[int, ...]
-    delta_t_seeds: int
-    alphas: tuple[float, ...]
-    lambdas: tuple[float, ...]  # at gamma = 0.95 (paper Figs. 7-8)
-    gammas: tuple[float, ...]  # at lambda = 0.1 (paper Figs. 9-10)
-    triplet_seeds: int
-    curve_every: int = 1000
-    curve_tests: int = 1000
-
-
-SIZES = {
-    "smoke": Size("smoke", ("paper",), 1, ("short-relearn",), 1, (14,), 1, (0.5,), (0.02,), (0.9,), 1,
-                  curve_every=2000, curve_tests=200),
-    "demo": Size("demo", ("paper", "tuned"), 4, ("paper-relearn", "short-relearn"), 2,
-                 (4, 8, 14, 20), 3, (0.2, 0.5, 0.8), (0.02, 0.1), (0.8, 0.9), 2),
-    "paper": Size("paper", ("paper", "tuned"), 20, ("paper-relearn", "short-relearn"), 10,
-                  (2, 4, 6, 8, 10, 12, 14, 16, 18, 20), 25,
-                  (0.1, 0.3, 0.5, 0.7, 0.9), (0.0, 0.02, 0.1, 0.3), (0.8, 0.9, 0.95), 20),
-}
 
 # Sample paths (paper Figs. 11-15): robot (u, v, image heading) and target (u, v), in pixels.
 SAMPLE_STARTS = (

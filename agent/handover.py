@@ -239,6 +239,13 @@ class OverlapGraph:
         self._reports.pop(agent, None)
         self._gone.add(agent)
 
+    def copy(self) -> "OverlapGraph":
+        """An independent copy (gates are immutable): what a reader without the lock may hold."""
+        g = OverlapGraph(self.min_samples)
+        g._reports = {a: dict(gates) for a, gates in self._reports.items()}
+        g._gone = set(self._gone)
+        return g
+
     def agents(self) -> list[str]:
         return sorted(self._reports)
 

@@ -1,6 +1,6 @@
 """Knowledge distribution: a new Vision Agent starts from a copied Q-table and re-learns (SPEC section 6).
 
-Scenarios T1-T6 say how the new agent differs from the first one. ``adopt`` decides, from greedy probe
+Scenarios T1-T6 (``agent.config.SCENARIOS``) say how the new agent differs from the first one. ``adopt`` decides, from greedy probe
 episodes on the new agent's own camera, whether the copy fits: the copy itself, its left-right mirror
 image (a flipped camera image reverses every turn as the agent sees it: ``mirror_table``), or zero knowledge.
 ``relearn`` then runs the re-learning curriculum from the chosen start.
@@ -15,33 +15,6 @@ from .config import LearningConfig, preset
 from .train import TrainResult, evaluate, train
 
 PROBE_SEED = 0x0D5_7777  # the agent's own probe episodes: neither the validation nor the test stream
-
-SCENARIOS: dict[str, dict] = {
-    "first": {"camera": {"height_m": 1.8}, "robot": {}, "about": "first agent: 1.8 m, xi 0.9, g 328.64"},
-    "T1": {"camera": {"height_m": 2.0}, "robot": {}, "about": "camera at 2.0 m (height only)"},
-    "T2": {"camera": {"height_m": 2.4}, "robot": {}, "about": "camera at 2.4 m (height only)"},
-    "T3": {"camera": {"height_m": 2.2, "xi": 0.6, "g_px": 262.92}, "robot": {},
-           "about": "another mirror: 2.2 m, xi 0.6, g 262.92 (rim sees 5.0 m)"},
-    "T4": {"camera": {}, "robot": {"linear_gain": 0.7, "angular_gain": 1.3},
-           "about": "another robot: 0.7 x commanded v, 1.3 x commanded w"},
-    "T5": {"camera": {"height_m": 2.2, "xi": 0.6, "g_px": 262.92},
-           "robot": {"linear_gain": 0.7, "angular_gain": 1.3, "noise": True},
-           "about": "T3's camera, T4's robot, actuation noise on"},
-    "T6": {"camera": {"height_m": 2.0, "mirrored": True}, "robot": {},
-           "about": "T1's camera with the image flipped left-right"},
-}
-
-
-def scenario_config(cfg: LearningConfig, scenario: str) -> LearningConfig:
-    """``cfg`` with the camera and robot of a scenario (learning parameters unchanged)."""
-    try:
-        sc = SCENARIOS[scenario]
-    except KeyError:
-        raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}") from None
-    base_cam = replace(preset("paper").camera, **sc["camera"])
-    base_rob = replace(preset("paper").robot, **sc["robot"])
-    return replace(cfg, camera=base_cam, robot=base_rob)
-
 
 def mirror_table(q: np.ndarray, cfg: LearningConfig) -> np.ndarray:
     """The table for a camera whose image is flipped left-right relative to the source camera.

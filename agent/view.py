@@ -3,12 +3,12 @@
 In its camera's image space (pixels): the JPEG frame every ``image_every``-th frame, the ring and
 zone circles (static), the detection with its heading, the robot's recent track, the current target,
 the gates found so far, and the greedy policy for the current target (``policy_field``). Beside it:
-learning curves per episode and the agent's events (``VisionAgent._event``).
+learning curves per episode and the agent's events (``agent.reporting.Reporter.event``).
 
 ``AgentView`` runs on its own thread (``ViewWorker``): the frame loop only hands it a call (a few
 microseconds) after the command has been sent, so logging never delays a command, and when the
 worker falls behind, calls are dropped (counted), never queued without bound. When the viewer is
-off, neither is built (``VisionAgent`` keeps None).
+off, neither is built (``agent.reporting.Reporter`` keeps None).
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ from protocol import messages as m
 from viewer import recording as rv
 
 from .config import LearningConfig
-from .online import observe_image
+from .image_state import observe_image
 
 
 @dataclass(frozen=True)

@@ -1,16 +1,16 @@
 """How many robots does the learnt policy lose from a start at the rim of the view, with and without
-the rim turn (``agent.online.rim_turn_action``, ``OnlineConfig.rim_turn_*``)?
+the rim turn (``agent.episode.RimTurn`` and ``rim_turn_action``, ``OnlineConfig.rim_turn_*``)?
 
     .venv/bin/python -m bench.rim_turn [--tests 2000] [--policy docs/first_agent_best.npz] [--json]
 
 A live agent starts an episode wherever the robot is: a new holder that took over because its
-predecessor died mid-route (issue 6) often has the robot in its outermost zone Z5, where one state
+predecessor died mid-route often has the robot in its outermost zone Z5, where one state
 spans about 1.2 m of floor. The script runs the greedy policy in the Gymnasium environment
 (``odvs/VisionAgent-v0``, the kernel's dynamics and reward) from the same seeded starts twice, side
-by side: the policy alone, and the rim turn first (the live agent's rule: while the robot lies in
-the band inside the rim and heads out, the slowest, sharpest-turning action inwards, at most
-``rim_turn_max_steps`` steps, then the policy). Start sets, each with a target at 60-180 px from
-the image centre (where the load test's goals lie):
+by side: the policy alone, and the rim turn first (the live agent's own ``RimTurn``: while the
+robot lies in the band inside the rim and heads out, the slowest, sharpest-turning action inwards,
+in the direction of its first step, at most ``rim_turn_max_steps`` steps, then the policy). Start
+sets, each with a target at 60-180 px from the image centre (where the load test's goals lie):
 
 * ``Z5``: the robot anywhere in the outermost zone (210-240 px), any heading;
 * ``outer 15 px``: 225-240 px, any heading;
@@ -47,24 +47,22 @@ class RimTurnBench:
     seed: int = 7
 
 
-def episode(env, q: np.ndarray, options: dict | None, seed: int, turn_rule) -> tuple[str, int]:
+def episode(env, q: np.ndarray, options: dict | None, seed: int, turn=None, turn_sign: int = 1) -> tuple[str, int]:
     """(outcome, steps) of one greedy episode from the start ``options`` (None: the test
-    distribution), with ``turn_rule(r, phi, turns_so_far, r_target) -> action | None`` at its
-    start (as the live agent: one direction for the whole turn, its first)."""
+    distribution), with the rim turn first when ``turn`` (an ``agent.episode.RimTurn``, the live
+    agent's own sequencing) is given; ``turn_sign``: which way the image turns for w > 0."""
     s, info = env.reset(seed=seed, options=options)
-    turning, turns, first = turn_rule is not None, 0, None
+    turning = turn is not None
+    if turning:
+        turn.reset()
     tu, tv = info["target"]
     r_target = math.hypot(tu - env.config.camera.cx, tv - env.config.camera.cy)
     term = trunc = False
     while not (term or trunc):
-        a = turn_rule(info["r_robot"], info["phi"], turns, r_target) if turning else None
+        a = turn.next(info["r_robot"], info["phi"], turn_sign, r_target) if turning else None
         if a is None:
             turning = False
             a = int(np.argmax(q[s]))
-        else:
-            first = a if first is None else first
-            a = first
-            turns += 1
         s, _, term, trunc, info = env.step(a)
     return info["outcome"], info["steps"]
 
@@ -74,7 +72,8 @@ def run(cfg: RimTurnBench, policy: str | Path = POLICY) -> dict:
 
     import agent.gym_env  # noqa: F401  (registers the environment)
     from agent.config import preset
-    from agent.online import OnlineConfig, rim_turn_action
+    from agent.episode import RimTurn
+    from agent.online import OnlineConfig
     from agent.policy_file import load_policy
 
     lcfg = preset("paper")
@@ -82,10 +81,7 @@ def run(cfg: RimTurnBench, policy: str | Path = POLICY) -> dict:
     q = load_policy(policy, expected_layout=lcfg.layout_id).q
     env = gymnasium.make("odvs/VisionAgent-v0", config=lcfg).unwrapped
 
-    def rule(r: float, phi: float, turns: int, r_target: float) -> int | None:
-        if turns >= online.rim_turn_max_steps:
-            return None
-        return rim_turn_action(lcfg, online, r, phi, 1, r_target)  # this camera is not mirrored
+    turn = RimTurn(lcfg, online)  # this camera is not mirrored: turn_sign 1
 
     out = {"config": asdict(cfg), "online": {k: getattr(online, k) for k in
                                               ("rim_turn_band_px", "rim_turn_until_deg", "rim_turn_max_steps")},
@@ -104,10 +100,10 @@ def run(cfg: RimTurnBench, policy: str | Path = POLICY) -> dict:
             starts.append({"robot": (cx + r * math.cos(az), cy + r * math.sin(az), hd),
                            "target": (cx + rt * math.cos(azt), cy + rt * math.sin(azt))})
         row = {}
-        for label, turn in (("policy alone", None), ("rim turn first", rule)):
+        for label, rim in (("policy alone", None), ("rim turn first", turn)):
             outcomes, steps = {}, []
             for i, opt in enumerate(starts):
-                o, n = episode(env, q, opt, cfg.seed * 100_000 + i, turn)
+                o, n = episode(env, q, opt, cfg.seed * 100_000 + i, rim)
                 outcomes[o] = outcomes.get(o, 0) + 1
                 if o == "success":
                     steps.append(n)

@@ -5,7 +5,7 @@ Run:  python -m bench.viewer_overhead [--frames N] [--repeats R] [--loop L] [--v
 
 Default: 10 rounds of 200 ticks per variant (2000 timed ticks each, a few seconds).
 
-Real ``agent.node.VisionAgent`` objects run their own frame loop body (``VisionAgent._tick``) in this
+Real ``agent.node.VisionAgent`` objects run their own frame loop body (``VisionAgent.tick``) in this
 process, side by side; nothing else runs (no Zenoh session, no world, no bridge):
 
 * ``off``: ``rerun="off"`` (the viewer is off, ``AgentView`` is never built);
@@ -235,17 +235,17 @@ def make_agent(v: Variant, images, fps: float, state_dir: Path, view_cfg, seed: 
     agent = VisionAgent(cfg)
     clock = FrameClock()
     agent.clock = clock
-    agent._start_policy(v.session)  # policy file -> own record v1 -> _use (learner; a save queued)
+    agent.keeper.start(v.session)  # policy file -> own record v1 -> the controller's table (a save queued)
     agent.frames = v.frames = FrameLoop(images, fps, clock)
     agent.pubs = {name: FakePublisher(keep=(name == "cmd")) for name in PUB_NAMES}
-    agent.session = v.session
-    agent.mode = "idle"
+    agent.started = True
     # holding the lease, as _on_lease leaves it after the bridge's state naming this agent
-    agent.my_epoch = 1
-    agent.lease = m.LeaseState(robot=cfg.robot, epoch=1, holder=agent.me, cause="claim", estop=False,
+    lease = agent.peers.lease
+    lease.my_epoch = 1
+    lease.state = m.LeaseState(robot=cfg.robot, epoch=1, holder=agent.me, cause="claim", estop=False,
                                t_wall=time.time())
-    agent.lease_rx = clock.now()
-    agent._publish_status(force=True)  # as run() does before the loop
+    lease.rx = clock.now()
+    agent.publish_status(force=True)  # as run() does before the loop
     v.agent = agent
 
 
@@ -258,11 +258,11 @@ def run_block(v: Variant, n: int, pace_s: float = 0.0) -> dict:
     no_cmd = 0
     w0, c0 = perf(), ptime()
     for _ in range(n):
-        agent.lease_rx = frames.next_t  # the bridge's heartbeat: the lease is confirmed
+        agent.peers.lease.rx = frames.next_t  # the bridge's heartbeat: the lease is confirmed
         cmd.first = None
         p0, th0 = ptime(), ttime()
         t0 = perf()
-        agent._tick(session)
+        agent.tick(session)
         t1 = perf()
         p1, th1 = ptime(), ttime()
         tick.append(1e3 * (t1 - t0))
@@ -275,10 +275,10 @@ def run_block(v: Variant, n: int, pace_s: float = 0.0) -> dict:
         if pace_s:
             time.sleep(pace_s)  # between frames, as a camera paces the loop (not in any tick)
     flush_ms = None
-    if agent.viewer.enabled:  # the block's background work (view thread, encoding, writing) is charged to it
+    if agent.report.viewer.enabled:  # the block's background work (view thread, encoding, writing) is charged to it
         f0 = perf()
-        agent.view_worker.drain()
-        agent.viewer.flush()
+        agent.report.view_worker.drain()
+        agent.report.viewer.flush()
         flush_ms = 1e3 * (perf() - f0)
     return {"tick": tick, "lat": lat, "cpu": cpu, "thr": thr, "no_cmd": no_cmd, "flush_ms": flush_ms,
             "wall_s": perf() - w0, "cpu_s": ptime() - c0}
@@ -458,7 +458,7 @@ def breakdown(v: Variant, n: int, pace_s: float = 0.0) -> dict:
 
     acc: dict[str, list[float]] = {}
     stack: list[str] = []
-    view, viewer = v.agent.view, v.agent.viewer
+    view, viewer = v.agent.report.view, v.agent.report.viewer
 
     def wrap(fn, name):
         def timed(*args, **kwargs):
@@ -553,17 +553,18 @@ def run(frames: int = 200, repeats: int = 10, loop: int = 300, variants=("off", 
         cmds = [[(c.seq, c.v, c.w) for c in (m.decode(m.Command, p) for p in v.agent.pubs["cmd"].payloads)]
                 for v in vs]
         agreement = {"identical": all(c == cmds[0] for c in cmds[1:]),
-                     "q_equal": all(np.array_equal(v.agent.learner.q, vs[0].agent.learner.q) for v in vs[1:]),
-                     "commands": len(cmds[0]), "episodes": [v.agent.learner.episodes for v in vs],
+                     "q_equal": all(np.array_equal(v.agent.controller.learner.q, vs[0].agent.controller.learner.q)
+                                    for v in vs[1:]),
+                     "commands": len(cmds[0]), "episodes": [v.agent.controller.learner.episodes for v in vs],
                      "lease_requests": [len(v.session.gets) for v in vs]}
         sums = [summary(v) for v in vs]
         bd = breakdown(vs[1], breakdown_ticks, pace_s) if breakdown_ticks else None
         prof_text = profile_ticks(vs[1], profile) if profile else ""
         recordings = {}
         for v in vs:
-            if v.agent.view_worker is not None:  # the calls still queued on the view thread first
-                v.agent.view_worker.close()
-            v.agent.viewer.close()  # flushes and closes the file
+            if v.agent.report.view_worker is not None:  # the calls still queued on the view thread first
+                v.agent.report.view_worker.close()
+            v.agent.report.viewer.close()  # flushes and closes the file
             if v.rrd is None:
                 continue
             counts = rrd_counts(v.rrd)

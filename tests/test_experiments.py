@@ -4,7 +4,8 @@ import json
 import pytest
 
 from agent.cli import main
-from agent.experiments import SIZES, episodes_to, run_experiments
+from agent.experiments import episodes_to, run_experiments
+from agent.sizes import SIZES
 
 ROW_KEYS = {"experiment", "scenario", "preset", "height_m", "start", "seeds", "episodes_mean", "success_mean",
             "success_std", "success_200_mean", "episodes_to_90", "episodes_to_95"}

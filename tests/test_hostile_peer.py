@@ -30,8 +30,7 @@ import pytest
 import zenoh
 
 from agent.config import preset
-from agent.node import RateLimitedLog
-from runtime.ratelimit import LogLimits
+from runtime.ratelimit import LogLimits, RateLimitedLog
 from protocol import keys
 from protocol import messages as m
 from robot_bridge.node import RateLimitedLog as BridgeLog

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from agent.live_cli import format_status
+from agent.site_tools import format_status
 from runtime.session import free_port
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -1,5 +1,7 @@
-"""Online learning (agent.online): image-space state and reward against the kernel, the one-decision
-learner against kernel.sarsa_episode (same Q-table bit for bit), and LEM by target choice."""
+"""Online learning: image-space state and reward against the kernel (agent.image_state), the
+one-decision learner (agent.learner) and the live episode step (agent.episode) against
+kernel.sarsa_episode (same Q-table bit for bit), the rim turn, and LEM by target choice
+(agent.practice)."""
 import math
 from dataclasses import replace
 
@@ -8,8 +10,11 @@ import pytest
 
 from agent import kernel as K
 from agent.config import preset
-from agent.online import (ABANDONED, OCCLUDED, RUNNING, OnlineConfig, OnlineEpisode, OnlineLearner,
-                          PracticeChooser, TurnSense, classify_lost, observe_image, rim_turn_action, step_outcome)
+from agent.episode import Episode, RimTurn, TurnSense, rim_turn_action
+from agent.image_state import ABANDONED, OCCLUDED, RUNNING, classify_lost, observe_image, step_outcome
+from agent.learner import OnlineLearner
+from agent.online import OnlineConfig
+from agent.practice import PracticeChooser
 from worldmodel.camera import CameraConfig
 
 STATUS = {K.RUNNING: "running", K.SUCCESS: "success", K.LEFT_VIEW: "left_view", K.HIT_TRIPOD: "hit_tripod"}
@@ -234,8 +239,9 @@ def test_learner_reproduces_sarsa_episode_bit_for_bit(name, zero_start):
 
 @pytest.mark.parametrize("name", ["paper", "noise-T5", "tuned-mirrored"])
 def test_image_pipeline_reproduces_sarsa_episode(name):
-    """The whole online path: pixel detections -> observe_image -> step_outcome -> OnlineEpisode ->
-    OnlineLearner, fed by the kernel's world, gives kernel.sarsa_episode's table bit for bit."""
+    """The whole online path: pixel detections -> observe_image -> step_outcome -> Episode (the live
+    episode step the controller runs) -> OnlineLearner, fed by the kernel's world, gives
+    kernel.sarsa_episode's table bit for bit."""
     cfg = _variants()[name]
     P = K.env_params(cfg)
     st = cfg.state
@@ -248,15 +254,15 @@ def test_image_pipeline_reproduces_sarsa_episode(name):
     got = []
     for x, y, psi, tu, tv, s in starts:
         pose = np.array([x, y, psi])
-        ep = OnlineEpisode(learner, (tu, tv), explore=True)
-        dec = ep.feed(K.observe(x, y, psi, tu, tv, P)[:3])
+        ep = Episode(learner, "practice", (tu, tv), explore=True)
+        dec = ep.feed(ep.observe(*K.observe(x, y, psi, tu, tv, P)[:3]))
         assert dec.status == "started" and learner.in_episode
         while True:
             status, r, _ = K.env_step(pose, dec.action, tu, tv, P, learner.rng)
             if status in (K.LEFT_VIEW, K.HIT_TRIPOD):
                 dec = ep.feed(None, lost_near="rim" if status == K.LEFT_VIEW else "tripod")
             else:
-                dec = ep.feed(K.observe(pose[0], pose[1], pose[2], tu, tv, P)[:3])
+                dec = ep.feed(ep.observe(*K.observe(pose[0], pose[1], pose[2], tu, tv, P)[:3]))
             assert dec.reward == r
             if dec.done:
                 break
@@ -328,32 +334,38 @@ def test_learner_guards_and_success_window():
         learner.replace_table(np.zeros((st.n_states, 15)))
 
 
+def _fed(ep, pose):
+    return ep.feed(None if pose is None else ep.observe(*pose))
+
+
 def test_episode_occlusion_waits_then_abandons():
+    """The occlusion rule (agent.episode): unseen away from the rim and the tripod, the robot is
+    held; the episode is abandoned on the occlusion_frames-th such decision in a row."""
     cfg = preset("paper")
     online = OnlineConfig(occlusion_frames=3)
     learner = OnlineLearner(np.zeros((cfg.state.n_states, 15)), cfg, online, seed=0)
-    ep = OnlineEpisode(learner, (400.0, 240.0))
-    assert ep.feed(None).status == "waiting"
-    d = ep.feed((320 + 120.0, 240.0, math.pi))
+    ep = Episode(learner, "practice", (400.0, 240.0))
+    assert _fed(ep, None).status == "waiting"
+    d = _fed(ep, (320 + 120.0, 240.0, math.pi))
     assert d.status == "started" and d.action is not None
-    d = ep.feed((320 + 118.0, 240.0, math.pi))
+    d = _fed(ep, (320 + 118.0, 240.0, math.pi))
     assert d.status == RUNNING and d.action is not None
     steps = learner.steps
-    assert ep.feed(None).status == OCCLUDED  # lost at r = 118 px: neither rim nor tripod
-    assert ep.feed(None).status == OCCLUDED
-    d = ep.feed((320 + 116.0, 240.0, math.pi))  # back: the transition spans the gap
+    assert _fed(ep, None).status == OCCLUDED  # lost at r = 118 px: neither rim nor tripod
+    assert _fed(ep, None).status == OCCLUDED
+    d = _fed(ep, (320 + 116.0, 240.0, math.pi))  # back: the transition spans the gap
     assert d.status == RUNNING and learner.steps == steps + 1
     for _ in range(2):
-        assert ep.feed(None).status == OCCLUDED
-    d = ep.feed(None)
+        assert _fed(ep, None).status == OCCLUDED
+    d = _fed(ep, None)
     assert d.done and d.status == ABANDONED and d.result.outcome == ABANDONED and not learner.in_episode
     # lost at the rim: a terminal failure
-    ep = OnlineEpisode(learner, (400.0, 240.0))
-    ep.feed((320 + 225.0, 240.0, 0.0))
-    d = ep.feed(None)
+    ep = Episode(learner, "practice", (400.0, 240.0))
+    _fed(ep, (320 + 225.0, 240.0, 0.0))
+    d = _fed(ep, None)
     assert d.done and d.status == "left_view" and d.reward == -60.0
     with pytest.raises(ValueError, match="targets lie in"):
-        OnlineEpisode(learner, (330.0, 240.0))
+        Episode(learner, "practice", (330.0, 240.0))
 
 
 # --- LEM online ------------------------------------------------------------------------------------------
@@ -529,7 +541,7 @@ def test_exploration_settings_validated(key, value):
         OnlineConfig(**{key: value})
 
 
-# --- the rim turn before an episode (issue 6: a takeover at the rim) ----------------------------------
+# --- the rim turn before an episode (a takeover at the rim) ------------------------------------------
 def test_the_rim_turn_applies_only_at_the_rim_heading_out_and_turns_inwards_slowly():
     cfg, on = preset("paper"), OnlineConfig()  # band 30 px (Z5), until |phi| >= 90 deg
     slow_left, slow_right = cfg.actions.pair(4), cfg.actions.pair(0)
@@ -593,9 +605,8 @@ def test_the_policy_loses_far_fewer_robots_from_the_rim_with_the_turn_first():
                        "target": (320 + rt * math.cos(azt), 240 + rt * math.sin(azt))})
 
     def lost(sign):
-        rule = None if sign is None else \
-            (lambda r, phi, n, rt: None if n >= on.rim_turn_max_steps else rim_turn_action(cfg, on, r, phi, sign, rt))
-        return sum(episode(env, q, opt, 1000 + i, rule)[0] == "left_view" for i, opt in enumerate(starts))
+        turn = None if sign is None else RimTurn(cfg, on)
+        return sum(episode(env, q, opt, 1000 + i, turn, sign or 1)[0] == "left_view" for i, opt in enumerate(starts))
 
     alone, turned, wrong = lost(None), lost(1), lost(-1)
     print(f"\nrim starts lost: policy alone {alone}/150, rim turn first {turned}/150, turning the wrong way {wrong}/150")
@@ -627,121 +638,25 @@ def test_turn_sense_follows_the_evidence_from_its_prior():
         TurnSense(evidence_rad=0.0)
 
 
-class _Pub:
-    """A publisher that keeps what it is given (commands decoded)."""
-
-    def __init__(self, kind: str):
-        self.kind, self.sent = kind, []
-
-    def put(self, data):
-        from protocol import messages as m
-
-        self.sent.append(m.decode(m.Command, data) if self.kind == "cmd" else data)
-
-
-def _offline_agent(tmp_path):
-    """A VisionAgent (not running, no Zenoh) holding the trained table, its publishers replaced by
-    ``_Pub``: its decisions can be driven with made-up detections."""
-    from agent.node import VisionAgent
-    from agent.policy_file import load_policy
-    from agent.settings import AgentConfig
-
-    agent = VisionAgent(AgentConfig(id="va1", state_dir=str(tmp_path)))
-    agent.pubs = {k: _Pub(k) for k in ("cmd", "goal_status", "det", "status", "gates")}
-    agent.q = load_policy("docs/first_agent_best.npz", expected_layout=agent.lcfg.layout_id).q.copy()
-    agent.learner = OnlineLearner(agent.q, agent.lcfg, agent.cfg.online, 1)
-    return agent
-
-
-def test_the_live_agent_turns_a_robot_at_its_rim_before_the_goal_episode_and_learns_its_turn_sense(tmp_path):
-    """agent.node wiring, without Zenoh: the holder's decisions on made-up detections. At the rim
-    heading out it sends the rim turn and starts no episode; once the heading points inwards the
-    goal episode starts. The heading changes it saw under the jog it commanded teach TurnSense."""
-    from protocol import messages as m
-
-    agent = _offline_agent(tmp_path)
-    cfg = agent.lcfg
-    agent.goal = m.Goal(robot="r1", goal_id="g", agent="va1", u=420.0, v=240.0, t_wall=0.0)
-    cx, cy = cfg.camera.cx, cfg.camera.cy
-
-    def decide(t, r, az, phi):
-        det = m.Detection(agent="va1", robot="r1", seq=1, frame_seq=1, t=t, seen=True, u=cx + r * math.cos(az),
-                          v=cy + r * math.sin(az), heading=math.remainder(az + phi, 2 * math.pi), confidence=0.9,
-                          radius_px=r, zone=4)
-        agent._decide(None, det, 0.0)
-        return agent.pubs["cmd"].sent[-1]
-
-    first = decide(0.0, 236.0, 0.0, 0.2)  # heading out, left of the radial: the slow left turn
-    assert (first.v, first.w) == pytest.approx((0.08, math.radians(60.0)))
-    assert agent.episode is None and agent.rim_turns == 1 and agent.rim_turn_steps == 1
-    assert agent.mode == "goal"  # what its status says while it turns
-    # The image is mirrored: each commanded jog turns the image heading the other way, 0.6 rad per
-    # decision. The turn keeps its first direction (the wrong one here) and still brings the heading
-    # round, through straight out; meanwhile the agent learns which way its image turns.
-    phi, t, cmd = 0.2, 0.0, first
-    for _ in range(agent.cfg.online.rim_turn_max_steps):
-        phi -= 0.6 * math.copysign(1.0, cmd.w)
-        t += 0.5
-        cmd = decide(t, 236.0, 0.0, phi)
-        if agent.episode is not None:
-            break
-        assert cmd.w == pytest.approx(first.w)  # one direction for the whole turn
-    assert agent.turn_sense.sign == -1 and agent.turn_sense.observations >= 2
-    assert abs(phi) >= math.pi / 2, f"still heading out (phi {phi:.2f}) when the episode started"
-    # Heading inwards now: the goal episode started (the policy's action), the turn is over.
-    assert agent.episode is not None and agent.episode.kind == "goal" and agent.rim_turn_steps == 0
-    assert agent.rim_turns == 1
-    # Within the budget only: a robot that keeps heading out starts its episode after max_steps turns.
-    agent._abandon("test")
-    steps = agent.cfg.online.rim_turn_max_steps
-    agent._sense_prev = None  # (the robot is put back by hand: no evidence from the jump)
-    for i in range(steps):
-        cmd = decide(10.0 + 0.5 * i, 236.0, 0.0, 0.1)
-        assert agent.episode is None
-        assert cmd.w < 0  # learnt: in this image, phi > 0 grows with w < 0
-    decide(10.0 + 0.5 * steps, 236.0, 0.0, 0.1)
-    assert agent.episode is not None and agent.rim_turns == 2
-
-
-def test_a_rim_turn_keeps_the_task_it_comes_before_and_ends_when_control_is_lost(tmp_path):
-    """The detour the agent decided on (the next agent did not see the robot at the gate) is still
-    the episode that starts after the turn (``_task`` hands a detour out only once), and losing the
-    lease in the middle of a turn ends it: no budget or heading evidence carries over to a new grant."""
-    from types import SimpleNamespace
-
-    from protocol import messages as m
-
-    agent = _offline_agent(tmp_path)
-    cfg = agent.lcfg
-    cx, cy = cfg.camera.cx, cfg.camera.cy
-
-    def det_at(t, r, phi, confidence=0.9):
-        return m.Detection(agent="va1", robot="r1", seq=1, frame_seq=1, t=t, seen=True, u=cx + r, v=cy,
-                           heading=phi, confidence=confidence, radius_px=r, zone=4)
-
-    agent.last_seen = det_at(0.0, 236.0, 0.1)
-    agent.detour = True
-    chosen = []
-    agent.chooser.choose = lambda *a, **k: chosen.append(a) or (400.0, 240.0, 0)  # an inner target
-    for i, phi in enumerate((0.1, 0.6, 1.1)):  # turning left, 0.5 rad a step
-        agent._decide(None, det_at(0.5 * i, 236.0, phi), 0.0)
-        assert agent.episode is None and agent._turn_task[0] == "detour"
-    agent._decide(None, det_at(1.5, 236.0, 1.7), 0.0)
-    assert agent.episode is not None and agent.episode.kind == "detour" and agent.rim_turns == 1
-    assert (agent.episode.tu, agent.episode.tv) == (400.0, 240.0) and len(chosen) == 1  # chosen once
-    assert agent._turn_task is None and agent.rim_turn_steps == 0
-
-    # A new turn, then the lease goes (another agent holds the robot now): the turn is over.
-    agent._abandon("test")
-    agent._decide(None, det_at(5.0, 236.0, 0.1), 0.0)
-    assert agent.rim_turn_steps == 1 and agent._sense_prev is not None
-    low = det_at(5.5, 236.0, 0.1, confidence=0.0)  # (too faint to claim with: no session needed)
-    agent._control(None, SimpleNamespace(t=5.5), low, 0.0, 5.5)
-    assert agent.rim_turn_steps == 0 and agent._turn_task is None and agent._sense_prev is None
-
-
 def test_no_rim_turn_when_the_target_itself_lies_in_the_band():
     """A gate can lie in the outermost zone: heading out towards it is then the way."""
     cfg, on = preset("paper"), OnlineConfig()
     assert rim_turn_action(cfg, on, 235.0, 0.0, 1, r_target=150.0) == 4
     assert rim_turn_action(cfg, on, 235.0, 0.0, 1, r_target=215.0) is None
+
+
+def test_the_rim_turn_keeps_its_first_direction_and_its_step_budget():
+    """RimTurn, the sequencing the controller and bench.rim_turn share: one direction for the whole
+    turn (its first step's), at most rim_turn_max_steps steps, counted turns, and reset."""
+    cfg, on = preset("paper"), OnlineConfig()
+    turn = RimTurn(cfg, on)
+    assert turn.next(235.0, 0.3, 1, 100.0) == 4 and turn.steps == 1 and turn.turns == 1
+    assert turn.next(235.0, -0.3, 1, 100.0) == 4  # phi changed sign: still the first direction
+    for _ in range(on.rim_turn_max_steps - 2):
+        assert turn.next(235.0, 0.3, 1, 100.0) == 4
+    assert turn.steps == on.rim_turn_max_steps
+    assert turn.next(235.0, 0.3, 1, 100.0) is None  # the budget is spent
+    turn.reset()
+    assert turn.next(235.0, -0.3, 1, 100.0) == 0 and turn.turns == 2  # a new turn, its own direction
+    turn.reset()
+    assert turn.next(235.0, math.radians(120.0), 1, 100.0) is None and turn.steps == 0 and turn.turns == 2

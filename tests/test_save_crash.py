@@ -164,17 +164,18 @@ def test_killed_while_saving_keeps_old_or_new_table(tmp_path):
             for f in (proc.stdout, proc.stderr):
                 f.close()
 
-    # The real agent's restart: VisionAgent restores the table the crashes left (its _start_policy
+    # The real agent's restart: its policy keeper restores the table the crashes left (``start``
     # returns before touching the session when it finds its own record) and queues a re-save.
     from agent.node import VisionAgent
     from agent.settings import AgentConfig
 
     agent = VisionAgent(AgentConfig(id=AGENT, state_dir=str(state)))
+    keeper = agent.keeper
     assert agent.cfg.own_policy_path == path
-    agent._start_policy(None)
-    assert agent.policy_origin == "restored" and agent.record.version == stored
-    assert np.array_equal(agent.q, expected_table(stored, shape, stored_noise))
-    assert agent._saver.get_nowait() is agent.record
+    keeper.start(None)
+    assert keeper.origin == "restored" and keeper.record.version == stored
+    assert np.array_equal(keeper.current.q, expected_table(stored, shape, stored_noise))
+    assert keeper._saves.get_nowait() is keeper.record
 
     elapsed = time.monotonic() - t0
     mid_write = phases["begin"] + phases["replacing"]

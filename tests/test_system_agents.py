@@ -642,6 +642,7 @@ def test_final_record_survives_a_slow_shutdown(tmp_path):
     cfg = AgentConfig(id="va1", state_dir=str(tmp_path / "state"), time_scale=SCALE,
                       zenoh=SessionConfig(listen=(f"tcp/127.0.0.1:{free_port()}",)))
     agent = VisionAgent(cfg)
+    keeper = agent.keeper
     ready = threading.Event()
     stop = threading.Event()
     original = agent._shutdown
@@ -657,14 +658,14 @@ def test_final_record_survives_a_slow_shutdown(tmp_path):
     th.start()
     try:
         assert ready.wait(30.0), "the agent never became ready"
-        assert agent.policy_origin == "restored" and agent.record.version == 1
-        agent.episodes_since_save = 1  # as _episode_over leaves it after a finished episode
+        assert keeper.origin == "restored" and keeper.record.version == 1
+        keeper.episodes_since_save = 1  # as PolicyKeeper.note leaves it after a finished episode
     finally:
         stop.set()  # what the SIGTERM handler of `odvs-agent run` does
         th.join(20.0)
     assert not th.is_alive() and result.get("rc") == 0
-    assert agent.record.version == 2, "the shutdown did not build a final record"
+    assert keeper.record.version == 2, "the shutdown did not build a final record"
     on_disk = load_policy(stored, expected_layout=LAYOUT)
-    print(f"\n[shutdown] final record v{agent.record.version}; on disk v{on_disk.version}")
-    bug_unless(on_disk.policy_id == agent.record.policy_id,
-               f"the final record v{agent.record.version} was built at shutdown but the disk holds v{on_disk.version}")
+    print(f"\n[shutdown] final record v{keeper.record.version}; on disk v{on_disk.version}")
+    bug_unless(on_disk.policy_id == keeper.record.policy_id,
+               f"the final record v{keeper.record.version} was built at shutdown but the disk holds v{on_disk.version}")

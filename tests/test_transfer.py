@@ -6,7 +6,8 @@ import pytest
 
 from agent.config import preset
 from agent.train import evaluate, train
-from agent.transfer import SCENARIOS, adopt, mirror_table, relearn, scenario_config
+from agent.config import SCENARIOS, scenario_config
+from agent.transfer import adopt, mirror_table, relearn
 
 
 @pytest.fixture(scope="module")

@@ -295,21 +295,22 @@ def test_agent_measures_its_ring_before_driving(video, tmp_path):
                                   "camera": {"source": f"file:{out}", "fps": 50.0, "ring": "auto", "ring_frames": 5}})
     agent = VisionAgent(cfg)
     assert agent.ring is None and agent.cam.cx == 320.0
-    agent._open_frames(None)
+    agent.open_frames(None)
     try:
         ring = agent.ring
         assert ring is not None and agent.cam is ring
         assert math.hypot(ring.cx - 327.0, ring.cy - 236.0) < 1.0
         assert (agent.detector.cfg.cx, agent.detector.cfg.cy) == (ring.cx, ring.cy)
         assert agent.detector.cfg.r_rim_px == min(ring.r, 240.0)
-        assert (agent.chooser.cx, agent.chooser.cy) == (ring.cx, ring.cy)
-        assert (agent.tracker.cx, agent.tracker.cy) == (ring.cx, ring.cy)
+        assert (agent.controller.chooser.cx, agent.controller.chooser.cy) == (ring.cx, ring.cy)
+        assert (agent.controller.driving.cx, agent.controller.driving.cy) == (ring.cx, ring.cy)
+        assert (agent.peers.tracker.cx, agent.peers.tracker.cy) == (ring.cx, ring.cy)
         frame = agent.frames.take(timeout=1.0)
         g = truth["truth"][frame.seq]
-        det = agent._detection(frame, Sighting(True, g["u"], g["v"], g["heading"], 1.0, 100, 16))
+        det = agent.detection(frame, Sighting(True, g["u"], g["v"], g["heading"], 1.0, 100, 16))
         assert det.radius_px == pytest.approx(math.hypot(g["u"] - 327.0, g["v"] - 236.0), abs=1.0)
     finally:
         agent.frames.close()
     missing = agent_config_from_dict({"camera": {"source": f"file:{tmp_path / 'gone.avi'}", "ring": "auto"}})
     with pytest.raises(VideoSourceError, match="no such file"):
-        VisionAgent(missing)._open_frames(None)
+        VisionAgent(missing).open_frames(None)

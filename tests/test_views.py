@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agent.config import preset
-from agent.online import observe_image
+from agent.image_state import observe_image
 from agent.view import AgentView, ViewConfig, policy_field, ring_strips
 from protocol import messages as m
 from viewer import recording as rv
@@ -219,8 +219,9 @@ def test_an_agent_with_the_viewer_off_never_imports_rerun():
             "from agent.node import VisionAgent\n"
             "from agent.settings import AgentConfig\n"
             "a = VisionAgent(AgentConfig())\n"
-            "assert a.view is None and a.view_worker is None and not a.viewer.enabled\n"
-            "a.viewer.close()\n"
+            "r = a.report\n"
+            "assert r.view is None and r.view_worker is None and not r.viewer.enabled\n"
+            "r.viewer.close()\n"
             "print('rerun' in sys.modules, 'rerun_bindings' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=str(ROOT), capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
