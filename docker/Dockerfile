@@ -36,6 +36,7 @@ COPY worldmodel/ worldmodel/
 COPY runtime/ runtime/
 COPY viewer/ viewer/
 COPY security/ security/
+COPY harness/ harness/
 RUN /opt/venv/bin/pip install --no-deps . \
     && /opt/venv/bin/pip check \
     && /opt/venv/bin/pip uninstall --yes setuptools wheel

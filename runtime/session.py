@@ -18,6 +18,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from harness.wait import WaitTimeout, wait_until
+
 
 @dataclass(frozen=True)
 class SessionConfig:
@@ -205,15 +207,18 @@ def open_session(sc: SessionConfig):
                            f"connect {list(sc.connect)}): {exc}") from None
 
 
+def _links(session) -> int:
+    info = session.info
+    return len(list(info.peers_zid())) + len(list(info.routers_zid()))
+
+
 def wait_for_peers(session, n: int = 1, timeout_s: float = 2.0) -> bool:
     """Wait (bounded) until the session has at least n peer or router links."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        info = session.info
-        if len(list(info.peers_zid())) + len(list(info.routers_zid())) >= n:
-            return True
-        time.sleep(0.002)
-    return False
+    try:
+        wait_until(lambda: _links(session) >= n, timeout_s, f"{n} Zenoh link(s)", 0.002)
+        return True
+    except WaitTimeout:
+        return False
 
 
 def settle_peers(session, timeout_s: float = 2.0, quiet_s: float = 0.15) -> int:
@@ -221,18 +226,18 @@ def settle_peers(session, timeout_s: float = 2.0, quiet_s: float = 0.15) -> int:
     (bounded by ``timeout_s``); returns that number. A short-lived tool joins through one seed,
     and gossip then links it to every other peer within a few ms: querying before that reaches
     only the seed (peers do not relay for other peers)."""
-    deadline = time.monotonic() + timeout_s
-    count, since = -1, time.monotonic()
-    while time.monotonic() < deadline:
-        info = session.info
-        n = len(list(info.peers_zid())) + len(list(info.routers_zid()))
-        now = time.monotonic()
-        if n != count:
-            count, since = n, now
-        elif n > 0 and now - since >= quiet_s:
-            break
-        time.sleep(0.01)
-    return max(count, 0)
+    seen = {"n": -1, "since": time.monotonic()}
+
+    def quiet() -> bool:
+        n, now = _links(session), time.monotonic()
+        if n != seen["n"]:
+            seen["n"], seen["since"] = n, now
+        return n > 0 and now - seen["since"] >= quiet_s
+    try:
+        wait_until(quiet, timeout_s, "the number of Zenoh links to settle", 0.01)
+    except WaitTimeout:
+        pass  # a tool goes on with the links it has (none: it reports that nothing answered)
+    return max(seen["n"], 0)
 
 
 def free_port(host: str = "127.0.0.1") -> int:
