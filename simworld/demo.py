@@ -8,8 +8,8 @@ the operator sends the robot to goals that need all three views, one after the o
 measures what happened from the traffic itself (leases, accepted commands, goal reports, ground
 truth). Every process is stopped by its PID at the end and must exit cleanly.
 
-This module starts the agents as programs (``python -m agent.cli run``); it does not import the
-agent package (simworld never does).
+The processes are started and watched by ``harness.site.ProcessSite``, as programs (``python -m
+agent.cli run``); this module does not import the agent package (simworld never does).
 """
 from __future__ import annotations
 
@@ -23,9 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
+from harness.observe import controller_violations
+from harness.site import ProcessSite
 from protocol import keys
 
-from .operator import Site, controller_violations
 from .world import camera_view, load_world
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -45,14 +46,15 @@ class Demo:
         self.scale = args.time_scale
         self.ids = [c.id for c in self.world.cameras]
         self.robot = self.world.robots[0].id
-        self.site: Site | None = None
+        self.site: ProcessSite | None = None
 
     @property
     def obs(self):
         return self.site.obs
 
     def _wait(self, what: str, cond, timeout_wall: float) -> bool:
-        return self.site.wait(lambda o: cond(), timeout_wall, what, tick=lambda: self._status_line(what))
+        """Did ``cond()`` hold within ``timeout_wall`` seconds (the status line ticking meanwhile)?"""
+        return self.site.saw(lambda o: cond(), timeout_wall, what, on_tick=lambda: self._status_line(what))
 
     def _edges(self) -> set:
         return self.site.edges()
@@ -98,7 +100,7 @@ class Demo:
                 return float(u), float(v)
         raise RuntimeError(f"no pixel of {cam_id} lies outside every other view")
 
-    def _run_goals(self, site: Site) -> list[dict]:
+    def _run_goals(self, site: ProcessSite) -> list[dict]:
         rng = np.random.default_rng(self.args.seed)
         ends = [self.ids[-1], self.ids[0]]
         results = []
@@ -243,8 +245,9 @@ class Demo:
 
     def _run(self, a, policy: Path, hub) -> dict:
         self.rerun_id = f"odvs-demo-{time.strftime('%Y%m%d-%H%M%S')}"
-        with Site(self.out, self.robot, self.scale, port=a.listen_port, rerun_dir=self.rerun_dir,
-                  rerun_url=hub.grpc_url if hub is not None else None, rerun_id=self.rerun_id) as site:
+        with ProcessSite(self.out, robot=self.robot, time_scale=self.scale, port=a.listen_port,
+                         rerun_dir=self.rerun_dir, rerun_url=hub.grpc_url if hub is not None else None,
+                         rerun_id=self.rerun_id) as site:
             self.site = site
             site.start_world(a.world)
             site.start_bridge()

@@ -2,7 +2,7 @@
 
 This kernel has no netem qdisc, so delay (and jitter) is added in user space. Run it with::
 
-    python -m tests.delay_relay --listen 0.0.0.0:7999 --to 10.77.0.2:7447 --delay-ms 100 [--jitter-ms J]
+    python -m harness.delay_relay --listen 0.0.0.0:7999 --to 10.77.0.2:7447 --delay-ms 100 [--jitter-ms J]
 
 Each chunk read from one side is written to the other side ``delay`` (plus a uniform jitter in
 [-J, +J]) after it was read, never before an earlier chunk of the same direction: an added delay
@@ -11,7 +11,7 @@ of 100 ms in each direction adds 200 ms to a round trip.
 ``--to original`` makes it a transparent relay: the destination of each accepted connection is the
 one its client asked for before an nftables ``redirect`` rule sent it here (``SO_ORIGINAL_DST``).
 ``--mark N`` sets ``SO_MARK`` on the relay's own outgoing connections, so the redirect rule can
-leave them alone. ``tests.netns.Net.delay`` uses both to put every TCP connection to or from one
+leave them alone. ``harness.netns.Net.delay`` uses both to put every TCP connection to or from one
 namespace through the relay, whatever addresses Zenoh's gossip hands out.
 
 The relay prints one line per connection (``relay: conn SRC -> DST``) on stderr, so a test can
@@ -172,7 +172,7 @@ async def serve(cfg: RelayConfig, ready=None) -> None:
 
 
 def config_from_args(argv: list[str] | None = None) -> RelayConfig:
-    p = argparse.ArgumentParser(prog="python -m tests.delay_relay", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m harness.delay_relay", description=__doc__.split("\n\n")[0])
     p.add_argument("--listen", required=True, help="HOST:PORT to accept connections on")
     p.add_argument("--to", required=True, help="HOST:PORT to forward to, or 'original' (transparent, after a redirect)")
     p.add_argument("--delay-ms", type=float, default=100.0, help="added to each direction (default 100)")

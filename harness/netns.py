@@ -6,7 +6,7 @@ One ``Net`` is a small LAN that a test creates and deletes again:
 - one namespace per **host**, with ``lo`` up and ``eth0`` (a veth whose other end is a port of
   ``br0``) at its own address ``10.77.<subnet>.<i>/24``;
 - an **observer** port: a veth from the namespace of the test process itself into the switch, at
-  ``10.77.<subnet>.254``, so the test's own Zenoh session (``Site``) sits on the switch side and
+  ``10.77.<subnet>.254``, so the test's own Zenoh session (``ProcessSite``) sits on the switch side and
   sees every host without being cut, delayed or dropped with them.
 
 Faults, each undone by ``heal`` / ``clear``:
@@ -14,7 +14,7 @@ Faults, each undone by ``heal`` / ``clear``:
 - ``cut(host)``: the host's ``eth0`` goes down (its cable pulled); ``heal(host)`` brings it back;
 - ``loss(host, percent)``: nftables drops that share of the packets leaving and/or entering
   ``eth0`` at random (``numgen random``), in an ``inet`` table of the host's namespace;
-- ``delay(host, ms)``: a ``tests.delay_relay`` process inside the host, and nftables ``redirect``
+- ``delay(host, ms)``: a ``harness.delay_relay`` process inside the host, and nftables ``redirect``
   rules there (``nat`` output and prerouting hooks), so that **every** TCP connection the host
   opens to the LAN and every one opened to it goes through the relay, which holds each chunk
   ``ms`` in each direction. The relay marks its own sockets (``SO_MARK``) and the rules skip
@@ -22,8 +22,14 @@ Faults, each undone by ``heal`` / ``clear``:
   endpoints in configuration. Only connections opened after ``delay`` are redirected (NAT acts
   on a connection's first packet), so impair a host before starting its processes.
 
-``NetSite`` is ``simworld.operator.Site`` on such a Net: the world, the bridge and the agents each
-in their own host, observed from the switch side.
+A ``harness.site.ProcessSite`` made with ``net=`` runs the world, the bridge and the agents each in
+their own host of such a Net, observed from the switch side.
+
+The LAN's /24 (``NetConfig.subnet``) is claimed for the Net's life: an flock on a file in
+``/tmp/odvs-nf-locks`` plus a check that the test process's own namespace has no address in it
+(the observer port puts one there). Two Nets at once, from two test runs on one machine, would
+otherwise give the root namespace two routes to one /24 and reach the wrong LAN. By default a free
+/24 is taken from ``NetConfig.auto_subnets``.
 
 Every name starts with ``NetConfig.prefix`` (``odvs-nf``) and a per-``Net`` suffix; ``down`` deletes
 all of it and is safe to call twice or after a half-made ``up``. ``unavailable()`` says why this
@@ -31,18 +37,20 @@ cannot run here (not root, no ``ip`` or ``nft``), for ``pytest.skip``.
 """
 from __future__ import annotations
 
+import fcntl
 import os
+import re
 import shutil
 import subprocess
 import sys
-import time
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from runtime.session import SessionConfig, open_session
-from simworld.operator import Site
+from .wait import WaitTimeout, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
+LOCK_DIR = Path(tempfile.gettempdir()) / "odvs-nf-locks"
 
 
 class NetError(RuntimeError):
@@ -55,7 +63,8 @@ class NetConfig:
 
     prefix: str = "odvs-nf"  # every namespace name starts with this
     net16: str = "10.77"  # the /16 this project's network-fault tests own
-    subnet: int = 1  # 10.77.<subnet>.0/24 for this LAN
+    subnet: int | None = None  # 10.77.<subnet>.0/24 for this LAN; None: a free one of auto_subnets
+    auto_subnets: tuple[int, int] = (100, 199)  # first and last /24 tried (older runs used fixed ones below)
     observer: bool = True  # give the test process an address on the switch (10.77.<subnet>.254)
     observer_index: int = 254
     cmd_timeout_s: float = 10.0  # each ip / nft command
@@ -71,8 +80,11 @@ class NetConfig:
     delay_table: str = "odvs_nf_delay"
 
     def __post_init__(self) -> None:
-        if not 0 <= self.subnet <= 255:
-            raise ValueError(f"NetConfig.subnet: expected 0..255, got {self.subnet}")
+        if self.subnet is not None and not 0 <= self.subnet <= 253:
+            raise ValueError(f"NetConfig.subnet: expected 0..253 or None, got {self.subnet}")
+        lo, hi = self.auto_subnets
+        if not 0 <= lo <= hi <= 253:
+            raise ValueError(f"NetConfig.auto_subnets: expected 0 <= first <= last <= 253, got {self.auto_subnets}")
         if not self.prefix.startswith("odvs-nf"):
             raise ValueError(f"NetConfig.prefix: must start with odvs-nf, got {self.prefix!r}")
 
@@ -96,8 +108,9 @@ def _check_host(name: str) -> None:
 class _Host:
     name: str
     ns: str
-    addr: str
+    index: int  # its address is 10.77.<subnet>.<index>
     port: str  # its port on the switch's bridge
+    addr: str = ""  # set once up() has claimed the subnet
     relay: subprocess.Popen | None = None
     relay_log: Path | None = None
     faults: set = field(default_factory=set)
@@ -117,13 +130,13 @@ class Net:
         self.suffix = suffix
         self._own_workdir = workdir is None  # deleted again in down()
         self.workdir = Path(workdir) if workdir else Path("/tmp") / f"{cfg.prefix}{suffix}"
-        base = f"{cfg.net16}.{cfg.subnet}"
         self.switch = f"{cfg.prefix}{suffix}-sw"
-        self.hosts = {h: _Host(h, f"{cfg.prefix}{suffix}-{h}", f"{base}.{i}", f"p{i}")
-                      for i, h in enumerate(hosts, start=1)}
-        self.observer_addr = f"{base}.{cfg.observer_index}" if cfg.observer else None
+        self.hosts = {h: _Host(h, f"{cfg.prefix}{suffix}-{h}", i, f"p{i}") for i, h in enumerate(hosts, start=1)}
+        self.subnet: int | None = None  # claimed by up()
+        self.observer_addr: str | None = None
         self._observer_if = f"nfo{suffix}"[:15]  # in the test process's namespace
         self._made: list[str] = []
+        self._lock = None  # the open, flocked file that holds the subnet
 
     # --- commands --------------------------------------------------------------------------------
     def _run(self, argv: list[str], check: bool = True, input: str | None = None) -> subprocess.CompletedProcess:
@@ -150,9 +163,43 @@ class Net:
         """Load an nftables script (``nft -f -``) in the host's namespace."""
         self._run(["ip", "netns", "exec", self.ns(host), "nft", "-f", "-"], input=script)
 
+    # --- the subnet ----------------------------------------------------------------------------
+    def _subnets_in_use(self) -> set[int]:
+        """The /24s of net16 with an address in this (the test process's) namespace."""
+        out = self._run(["ip", "-o", "-4", "addr", "show"], check=False).stdout
+        return {int(n) for n in re.findall(rf"inet {re.escape(self.cfg.net16)}\.(\d+)\.", out)}
+
+    def _claim_subnet(self) -> int:
+        LOCK_DIR.mkdir(exist_ok=True)
+        lo, hi = self.cfg.auto_subnets
+        wanted = [self.cfg.subnet] if self.cfg.subnet is not None else list(range(lo, hi + 1))
+        for n in wanted:
+            f = open(LOCK_DIR / f"{self.cfg.net16}.{n}.lock", "w")
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:  # another Net of this machine holds it
+                f.close()
+                continue
+            if self.cfg.observer and n in self._subnets_in_use():  # a Net that takes no lock holds it
+                f.close()
+                continue
+            self._lock = f
+            return n
+        raise NetError(f"no free subnet: {self.cfg.net16}.{wanted[0]}-{wanted[-1]}.0/24 are all in use on this machine")
+
+    def _release_subnet(self) -> None:
+        if self._lock is not None:
+            self._lock.close()  # closing the file releases its flock
+            self._lock = None
+
     # --- life ------------------------------------------------------------------------------------
     def up(self) -> "Net":
         self.workdir.mkdir(parents=True, exist_ok=True)
+        self.subnet = self._claim_subnet()
+        base = f"{self.cfg.net16}.{self.subnet}"
+        for h in self.hosts.values():
+            h.addr = f"{base}.{h.index}"
+        self.observer_addr = f"{base}.{self.cfg.observer_index}" if self.cfg.observer else None
         try:
             self._add_ns(self.switch)
             self._ip("-n", self.switch, "link", "add", "br0", "type", "bridge")
@@ -187,6 +234,7 @@ class Net:
         for ns in reversed(self._made):
             self._run(["ip", "netns", "del", ns], check=False)
         self._made = []
+        self._release_subnet()
         if self._own_workdir:
             shutil.rmtree(self.workdir, ignore_errors=True)
 
@@ -207,7 +255,10 @@ class Net:
         return self._host(host).ns
 
     def addr(self, host: str) -> str:
-        return self._host(host).addr
+        h = self._host(host)
+        if not h.addr:
+            raise NetError("the Net is not up: its addresses are known once up() has claimed a subnet")
+        return h.addr
 
     def exec_prefix(self, host: str) -> list[str]:
         """``ip netns exec NS``: it execs the command, so the PID stays the process's."""
@@ -282,17 +333,20 @@ class Net:
         self._stop_relay(h)
         h.relay_log = self.workdir / f"relay-{host}.log"
         h.relay_log.write_text("")
-        h.relay = self.python(host, ["-m", "tests.delay_relay", "--listen", f"0.0.0.0:{c.relay_port}", "--to",
+        h.relay = self.python(host, ["-m", "harness.delay_relay", "--listen", f"0.0.0.0:{c.relay_port}", "--to",
                                      "original", "--delay-ms", str(delay_ms), "--jitter-ms", str(jitter_ms),
                                      "--mark", str(c.relay_mark)], h.relay_log)
-        deadline = time.monotonic() + c.relay_ready_s
-        while "relay: listening" not in h.relay_log.read_text():
-            if h.relay.poll() is not None or time.monotonic() > deadline:
-                log = h.relay_log.read_text()
-                self._stop_relay(h)
-                raise NetError(f"the delay relay in {host} did not start: {log[-500:]}")
-            time.sleep(0.02)
-        net = f"{c.net16}.{self.cfg.subnet}.0/24"
+        relay = h.relay
+        try:  # its ready line, or its exit
+            wait_until(lambda: "relay: listening" in h.relay_log.read_text() or relay.poll() is not None,
+                       c.relay_ready_s, f"the delay relay in {host} to listen")
+        except WaitTimeout:
+            pass
+        if "relay: listening" not in h.relay_log.read_text():
+            log = h.relay_log.read_text()
+            self._stop_relay(h)
+            raise NetError(f"the delay relay in {host} did not start within {c.relay_ready_s:g} s: {log[-500:]}")
+        net = f"{c.net16}.{self.subnet}.0/24"
         self._clear_table(host, "ip", c.delay_table)
         self.nft(host, f"""table ip {c.delay_table} {{
   chain out {{ type nat hook output priority -100;
@@ -343,43 +397,3 @@ def leftovers(prefix: str = NetConfig.prefix) -> list[str]:
     r = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, timeout=10)
     return [line.split()[0] for line in r.stdout.splitlines() if line.startswith(prefix)]
 
-
-class NetSite(Site):
-    """``simworld.operator.Site`` with each process in its own host of a ``Net``.
-
-    The site's own session (the observer, which every process seeds from) listens on the Net's
-    observer address; each process listens on ``tcp/<its host's address>:<zenoh_port>`` and is given
-    ``--lease-ms``. ``hosts`` maps a process name of the site (``world``, ``bridge``, ``agent-va1``)
-    to a host of the Net. Everything else (observation, waiting, stopping by PID) is Site's.
-    """
-
-    def __init__(self, workdir, net: Net, hosts: dict[str, str], lease_ms: int, zenoh_port: int = 7447,
-                 **site_kw) -> None:
-        if net.observer_addr is None:
-            raise ValueError("NetSite needs a Net with an observer address")
-        super().__init__(workdir, **site_kw)
-        self.net, self.hosts, self.lease_ms, self.zenoh_port = net, dict(hosts), int(lease_ms), zenoh_port
-
-    def __enter__(self) -> "NetSite":
-        self.session = open_session(SessionConfig(listen=(f"tcp/{self.net.observer_addr}:{self.port}",),
-                                                  lease_ms=self.lease_ms))
-        self._subscribe()
-        return self
-
-    def zenoh_args(self) -> list[str]:
-        return []  # per host, in spawn
-
-    def endpoint(self, name: str) -> str:
-        return f"tcp/{self.net.addr(self.hosts[name])}:{self.zenoh_port}"
-
-    def spawn(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> subprocess.Popen:
-        if env:
-            raise ValueError(f"NetSite: extra environment for {name!r} is not supported in a namespace host")
-        if name not in self.hosts:
-            raise ValueError(f"NetSite: no host for process {name!r}; hosts: {sorted(self.hosts)}")
-        argv = [*argv, "--listen", self.endpoint(name), "--connect", f"tcp/{self.net.observer_addr}:{self.port}",
-                "--lease-ms", str(self.lease_ms)]
-        p = self.net.python(self.hosts[name], ["-m", *argv], self.workdir / "logs" / f"{name}.log")
-        self.procs[name] = p
-        self.started_wall[name] = time.time()
-        return p
