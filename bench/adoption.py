@@ -14,12 +14,12 @@ from __future__ import annotations
 import argparse
 import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-from simworld.operator import Site
+from harness.site import ProcessSite
+from protocol import keys
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -28,16 +28,14 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--joins", type=int, default=10)
     args = p.parse_args()
-    with tempfile.TemporaryDirectory() as tmp, Site(Path(tmp)) as site:
+    with tempfile.TemporaryDirectory() as tmp, ProcessSite(Path(tmp)) as site:
         site.start_agent("va1", policy=ROOT / "docs" / "first_agent_best.npz")
-        assert site.wait(lambda o: "va1" in o.status and o.status["va1"].policy_id, 60, "va1")
+        site.wait_status("va1", lambda s: s.policy_id, 60, "va1 with its policy")
         session_ms, process_s = [], []
         for i in range(args.joins):
             va = f"join{i}"
             site.start_agent(va, seed=i + 2)
-            if not site.wait(lambda o: va in o.status and o.status[va].policy_id and o.status[va].adopted_after_s >= 0,
-                             60, va):
-                raise SystemExit(f"{va} did not adopt a policy within 60 s")
+            site.wait_status(va, lambda s: s.policy_id and s.adopted_after_s >= 0, 60, f"{va} adopting a policy")
             with site.obs.lock:
                 st = site.obs.status[va]
                 session_ms.append(1000 * st.adopted_after_s)
@@ -46,7 +44,8 @@ def main() -> None:
             print(f"{va}: adopted {origin}'s policy {session_ms[-1]:.1f} ms after its session opened; "
                   f"{process_s[-1]:.2f} s after its process started", flush=True)
             site.stop(f"agent-{va}")
-            time.sleep(0.2)
+            # gone for its peers too before the next one joins (one joiner at a time)
+            site.wait(lambda o: keys.alive_agent(va) not in o.alive, 20, f"{va}'s token gone")
     p95 = float(np.percentile(session_ms, 95))
     print(f"\nadoption after session open: median {statistics.median(session_ms):.1f} ms, p95 {p95:.1f} ms, "
           f"max {max(session_ms):.1f} ms over {len(session_ms)} joins (target <= 100 ms: "

@@ -3,7 +3,7 @@
 Run:  python -m bench.load [--agents 16] [--robots 2] [--time-scale 1.0] [--duration 120] [--fps 10]
                            [--split-world] [--out docs/bench/load_16x2.json] [--json]
 
-It starts, each as its own process in Zenoh peer mode on 127.0.0.1 (``simworld.operator.Site``):
+It starts, each as its own process in Zenoh peer mode on 127.0.0.1 (``harness.site.ProcessSite``):
 the simulated world (``simworld/worlds/dvs16.toml``, or the part of it that ``--agents`` and
 ``--robots`` select), one bridge per robot and one agent per camera. Camera ``<robot>c<n>`` belongs
 to the group of agents that drive ``<robot>``; the first ``agents / robots`` cameras of each group
@@ -33,7 +33,7 @@ Measured over the measured phase only, from the processes and the traffic:
   two accepted controllers (``controller_violations``; must be 0);
 * the world's own count of frames it rendered late (its log line at exit, whole run).
 
-Every process is stopped by its PID at the end, also on Ctrl-C or SIGTERM (``Site.close``).
+Every process is stopped by its PID at the end, also on Ctrl-C or SIGTERM (``ProcessSite.close``).
 Timings are noisy on a shared machine: say what else ran (``uptime``) when quoting them.
 """
 from __future__ import annotations
@@ -56,7 +56,8 @@ import numpy as np
 from protocol import keys
 from protocol import messages as m
 from .procmem import proc_mem_mb
-from simworld.operator import DEMO_AGENT_CONFIG, SIM_BRIDGE_PROFILE, Site, controller_violations
+from harness.observe import controller_violations
+from harness.site import DEMO_AGENT_CONFIG, SIM_BRIDGE_PROFILE, ProcessSite
 from simworld.world import WorldConfig, camera_view, load_world
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -261,7 +262,7 @@ class LoadRun:
         self.world, self.owner = select_world(full, cfg.agents, cfg.robots)
         self.robot_ids = [r.id for r in self.world.robots]
         self.rng = np.random.default_rng(cfg.seed)
-        self.site: Site | None = None
+        self.site: ProcessSite | None = None
         self.forwarded: dict[str, list] = defaultdict(list)  # robot -> every accepted command, in order
         self.latency_ms: dict[str, list] = defaultdict(list)  # agent -> during the measured phase
         self.lease_events: list[m.LeaseState] = []  # every state that is not a heartbeat
@@ -306,7 +307,7 @@ class LoadRun:
             world_files["world"] = self.out_dir / "world.toml"
             world_files["world"].write_text(world_toml(self.world, self.cfg.fps))
         c = self.cfg
-        self.site = Site(self.out_dir, robot=self.robot_ids[0], time_scale=c.time_scale, robots=tuple(self.robot_ids),
+        self.site = ProcessSite(self.out_dir, robot=self.robot_ids[0], time_scale=c.time_scale, robots=tuple(self.robot_ids),
                          watch_detections=False, shared_memory=c.shared_memory)
         self.site.__enter__()
         try:
@@ -333,9 +334,8 @@ class LoadRun:
         for r in self.robot_ids:
             site.start_bridge(robot=r, config=c.bridge_config)
         up = [keys.ALIVE_SIM, *(keys.alive_bridge(r) for r in self.robot_ids)]
-        if not site.wait(lambda o: all(k in o.alive for k in up), c.start_timeout_s, "world and bridges"):
-            raise RuntimeError(f"the world or a bridge did not come up in {c.start_timeout_s:g} s; see "
-                               f"{self.out_dir / 'logs'}")
+        site.wait(lambda o: all(k in o.alive for k in up), c.start_timeout_s,
+                  f"the world and every bridge (see {self.out_dir / 'logs'})", detail=lambda: sorted(site.obs.alive))
         unknown = set(c.memtrace_agents) - {cam.id for cam in self.world.cameras}
         if unknown:
             raise ValueError(f"load.memtrace_agents: no such agent in this run: {sorted(unknown)}")
@@ -347,16 +347,12 @@ class LoadRun:
             site.start_agent(cam.id, policy=c.policy, seed=c.seed * 1000 + i + 1, config=c.agent_config,
                              robot=self.owner[cam.id], env=self.agent_env[cam.id], wrap=wrap)
         ids = [cam.id for cam in self.world.cameras]
-        if not site.wait(lambda o: all(a in o.status and o.status[a].policy_id for a in ids), c.start_timeout_s,
-                         "every agent with its policy", tick=self._drain):
-            with site.obs.lock:
-                missing = [a for a in ids if not (a in site.obs.status and site.obs.status[a].policy_id)]
-            raise RuntimeError(f"agents without a policy after {c.start_timeout_s:g} s: {missing}")
-        if not site.wait(lambda o: all(r in self.lease_latest and self.lease_latest[r][1].holder
-                                       for r in self.robot_ids), c.holder_timeout_s, "a holder per robot",
-                         tick=self._drain):
-            raise RuntimeError(f"not every robot had a lease holder after {c.holder_timeout_s:g} s: "
-                               f"{ {r: (s.holder if s else None) for r, (_, s) in self.lease_latest.items()} }")
+        site.wait(lambda o: all(a in o.status and o.status[a].policy_id for a in ids), c.start_timeout_s,
+                  "every agent with its policy", on_tick=self._drain,
+                  detail=lambda: f"without one: {[a for a in ids if not (a in site.obs.status and site.obs.status[a].policy_id)]}")
+        site.wait(lambda o: all(r in self.lease_latest and self.lease_latest[r][1].holder for r in self.robot_ids),
+                  c.holder_timeout_s, "a lease holder per robot", on_tick=self._drain,
+                  detail=lambda: {r: (s.holder if s else None) for r, (_, s) in self.lease_latest.items()})
 
     # --- what the operator reads ------------------------------------------------------------------
     def _drain(self) -> None:
@@ -487,7 +483,7 @@ class LoadRun:
                 next_sample += c.sample_s
                 if on_sample is not None:
                     on_sample(self, s)
-            time.sleep(c.tick_s)
+            time.sleep(c.tick_s)  # the operator's loop period
         self._drain()
         self.sample()
         self.measuring = False

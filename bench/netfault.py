@@ -3,8 +3,9 @@
     python -m bench.netfault goals [--goals 6] [--loss 10] [--delay-ms 50] [--camera-local] [--out FILE.json]
     python -m bench.netfault lease [--leases 500,1000,2000] [--cycles 5] [--soak-s 120] [--out FILE.json]
 
-Needs root, ``ip`` and ``nft``. Every process runs in its own network namespace (``tests.netns``:
-world, bridge, va1, va2 on one switch, the operator's session on the switch side), at time scale 1
+Needs root, ``ip`` and ``nft``. Every process runs in its own network namespace (``harness.netns``
+and ``harness.site.ProcessSite`` with ``net=``: world, bridge, va1, va2 on one switch, the
+operator's session on the switch side), at time scale 1
 (a real robot's clock: the bridge drops commands older than 0.25 s sim, so a delay must not be
 multiplied by a time scale).
 
@@ -38,9 +39,11 @@ from pathlib import Path
 
 import numpy as np
 
+from harness.netns import Net, NetConfig, unavailable
+from harness.observe import controller_violations
+from harness.site import ProcessSite
 from protocol import keys
 from simworld.world import camera_view, load_world
-from tests.netns import Net, NetConfig, NetSite, unavailable
 
 ROOT = Path(__file__).resolve().parent.parent
 WORLD = ROOT / "tests" / "data" / "world_two.toml"
@@ -64,12 +67,11 @@ class BenchConfig:
     start_xy_yaw: tuple[float, float, float] = (2.75, 0.0, 0.5)
     start_timeout_s: float = 60.0
     goal_timeout_s: float = 90.0  # wall, per goal
-    settle_s: float = 1.0  # after a goal, before the next one
+    goal_clear_timeout_s: float = 30.0  # wall: after a goal, until every agent reports it has none
     cycles: int = 5
     detect_timeout_s: float = 10.0
     rejoin_timeout_s: float = 30.0
     soak_s: float = 120.0
-    subnet: int = 41
     # the camera is wired to its agent's machine in a real site: the simulated world's frames to the
     # agents are then not impaired (only the agents' network links are); False: every link is
     camera_local: bool = False
@@ -131,17 +133,13 @@ def _impair(net: Net, cfg: BenchConfig, impaired: bool) -> None:
 def _start(site, cfg: BenchConfig, agents=AGENTS, practice: bool = False) -> None:
     site.start_world(WORLD, extra=["--encoding", "jpeg"])
     site.start_bridge()
-    if not site.wait(lambda o: keys.ALIVE_SIM in o.alive and keys.alive_bridge("r1") in o.alive, 30, "world+bridge"):
-        raise RuntimeError("world or bridge did not come up")
-    for _ in range(2):
-        site.place(*cfg.start_xy_yaw)
-        time.sleep(0.2)
+    site.wait_up(timeout_s=60)
+    site.place(*cfg.start_xy_yaw)
     for i, a in enumerate(agents):
         # the same fixed policy in every run (no on-line learning), so the runs compare the network only
         site.start_agent(a, policy=POLICY, seed=i + 1, extra=["--no-learn", *([] if practice else ["--no-practice"])])
-    if not site.wait(lambda o: o.leases and o.leases[-1][1].holder and set(agents) <= set(o.status),
-                     cfg.start_timeout_s, "a holder"):
-        raise RuntimeError(f"no agent took control within {cfg.start_timeout_s} s; see {site.workdir}/logs")
+    site.wait(lambda o: o.leases and o.leases[-1][1].holder and set(agents) <= set(o.status),
+              cfg.start_timeout_s, f"an agent taking control (see {site.workdir}/logs)")
 
 
 def _lease_events(site, t0: float) -> dict:
@@ -155,12 +153,11 @@ def _lease_events(site, t0: float) -> dict:
 
 def run_goals(cfg: BenchConfig, impaired: bool, work: Path) -> dict:
     route = goal_route(cfg)
-    net = Net(["world", "bridge", *AGENTS], f"g{os.getpid() % 10000}{int(impaired)}",
-              NetConfig(subnet=cfg.subnet + int(impaired)), workdir=work)
+    net = Net(["world", "bridge", *AGENTS], f"g{os.getpid() % 10000}{int(impaired)}", NetConfig(), workdir=work)
     try:
         net.up()
         _impair(net, cfg, impaired)
-        with NetSite(work, net, HOSTS, lease_ms=cfg.lease_ms, time_scale=cfg.time_scale) as site:
+        with ProcessSite(work, net=net, hosts=HOSTS, lease_ms=cfg.lease_ms, time_scale=cfg.time_scale) as site:
             watch = Watch(site)
             try:
                 _start(site, cfg)
@@ -171,8 +168,8 @@ def run_goals(cfg: BenchConfig, impaired: bool, work: Path) -> dict:
                     n0 = len(site.obs.goal_status)
                     t = time.time()
                     site.send_goal(gid, agent, u, v)
-                    ok = site.wait(lambda o: any(g.goal_id == gid and g.state == "reached" for g in o.goal_status[n0:]),
-                                   cfg.goal_timeout_s, gid, check_procs=True)
+                    ok = site.saw(lambda o: any(g.goal_id == gid and g.state == "reached" for g in o.goal_status[n0:]),
+                                  cfg.goal_timeout_s, gid)
                     took = (time.time() - t) * cfg.time_scale
                     if not ok:
                         site.cancel_goal(gid)
@@ -182,13 +179,14 @@ def run_goals(cfg: BenchConfig, impaired: bool, work: Path) -> dict:
                                   "sim_s": round(took, 2), "miss_m": round(math.hypot(tr.x - x, tr.y - y), 3)})
                     print(f"  {'impaired' if impaired else 'clean   '} {gid} in {agent}'s view at ({x:.2f}, {y:.2f}): "
                           f"{'reached' if ok else 'NOT reached'} after {took:.1f} s", file=sys.stderr, flush=True)
-                    time.sleep(cfg.settle_s)
+                    t_end = time.time()  # the next goal once every agent has dropped this one
+                    site.wait(lambda o: all(a in o.status and o.status[a].t_wall > t_end and o.status[a].goal_id is None
+                                            for a in AGENTS), cfg.goal_clear_timeout_s, f"every agent done with {gid}")
                 lost = {a: len(watch.since(t0, "DELETE", keys.alive_agent(a))) for a in AGENTS}
                 events = _lease_events(site, t0)
                 relayed = {a: net.relayed(a) for a in AGENTS} if impaired else {}
                 dropped = {a: net.dropped(a) for a in AGENTS} if impaired else {}
                 with site.obs.lock:
-                    from simworld.operator import controller_violations
                     violations = controller_violations(site.obs.forwarded)
                     accepted = len([f for f in site.obs.forwarded if f.t_wall >= t0])
             finally:
@@ -234,39 +232,39 @@ def run_lease(cfg: BenchConfig, lease_ms: int, work: Path) -> dict:
     """Detection of a cut, then a soak under impairment, both at ``lease_ms``."""
     c = BenchConfig(**{**asdict(cfg), "lease_ms": lease_ms})
     detect, bridge_seen = [], []
-    net = Net(["world", "bridge", *AGENTS], f"l{os.getpid() % 10000}{lease_ms // 100}",
-              NetConfig(subnet=cfg.subnet + 2), workdir=work / f"detect{lease_ms}")
+    net = Net(["world", "bridge", *AGENTS], f"l{os.getpid() % 10000}{lease_ms // 100}", NetConfig(),
+              workdir=work / f"detect{lease_ms}")
     try:
         net.up()
-        with NetSite(work / f"detect{lease_ms}", net, {k: v for k, v in HOSTS.items() if k != "agent-va2"},
-                     lease_ms=lease_ms, time_scale=c.time_scale) as site:
+        with ProcessSite(work / f"detect{lease_ms}", net=net, hosts={k: v for k, v in HOSTS.items() if k != "agent-va2"},
+                         lease_ms=lease_ms, time_scale=c.time_scale) as site:
             watch = Watch(site)
             try:
                 _start(site, c, agents=("va1",), practice=True)
                 for _ in range(c.cycles):
                     holds = lambda o: o.leases and o.leases[-1][1].holder == "va1"  # noqa: E731
-                    if not site.wait(holds, c.rejoin_timeout_s / 2, "va1 holds", check_procs=False):
+                    if not site.saw(holds, c.rejoin_timeout_s / 2, "va1 holds", check_procs=False):
                         site.place(*c.start_xy_yaw)  # practice may have left the robot where va1 cannot see it
-                        if not site.wait(holds, c.rejoin_timeout_s / 2, "va1 holds", check_procs=False):
+                        if not site.saw(holds, c.rejoin_timeout_s / 2, "va1 holds", check_procs=False):
                             detect.append(None)
                             bridge_seen.append("va1 did not hold before the cut")
                             continue
                     n = len(site.obs.leases)
                     t = time.time()
                     net.cut("va1")
-                    site.wait(lambda o: keys.alive_agent("va1") not in o.alive, c.detect_timeout_s, "gone",
-                              check_procs=False)
+                    site.saw(lambda o: keys.alive_agent("va1") not in o.alive, c.detect_timeout_s, "gone",
+                             check_procs=False)
                     gone = watch.since(t, "DELETE", keys.alive_agent("va1"))
                     detect.append(round(gone[0] - t, 3) if gone else None)
                     # the bridge's own reaction may come a little after the observer's (bounded wait)
-                    site.wait(lambda o: any(x.cause != "heartbeat" for _, x in o.leases[n:]), c.detect_timeout_s,
-                              "the bridge's next lease state", check_procs=False)
+                    site.saw(lambda o: any(x.cause != "heartbeat" for _, x in o.leases[n:]), c.detect_timeout_s,
+                             "the bridge's next lease state", check_procs=False)
                     with site.obs.lock:
                         ch = [(w, x.cause) for w, x in site.obs.leases[n:] if x.cause != "heartbeat"]
                     bridge_seen.append((round(ch[0][0] - t, 3), ch[0][1]) if ch else None)
                     net.heal("va1")
-                    site.wait(lambda o: keys.alive_agent("va1") in o.alive, c.rejoin_timeout_s, "back",
-                              check_procs=False)
+                    site.saw(lambda o: keys.alive_agent("va1") in o.alive, c.rejoin_timeout_s, "back",
+                             check_procs=False)
             finally:
                 watch.close()
                 for h in AGENTS:
@@ -278,17 +276,18 @@ def run_lease(cfg: BenchConfig, lease_ms: int, work: Path) -> dict:
           f"state {bridge_seen}", file=sys.stderr, flush=True)
     soak = {}
     if c.soak_s > 0:
-        net = Net(["world", "bridge", *AGENTS], f"s{os.getpid() % 10000}{lease_ms // 100}",
-                  NetConfig(subnet=cfg.subnet + 3), workdir=work / f"soak{lease_ms}")
+        net = Net(["world", "bridge", *AGENTS], f"s{os.getpid() % 10000}{lease_ms // 100}", NetConfig(),
+                  workdir=work / f"soak{lease_ms}")
         try:
             net.up()
             _impair(net, c, True)
-            with NetSite(work / f"soak{lease_ms}", net, HOSTS, lease_ms=lease_ms, time_scale=c.time_scale) as site:
+            with ProcessSite(work / f"soak{lease_ms}", net=net, hosts=HOSTS, lease_ms=lease_ms,
+                             time_scale=c.time_scale) as site:
                 watch = Watch(site)
                 try:
                     _start(site, c, practice=True)
                     t0 = time.time()
-                    site.wait(lambda o: False, c.soak_s, "soak", check_procs=True)
+                    site.run_for(c.soak_s, "the soak under impairment")
                     lost = {a: len(watch.since(t0, "DELETE", keys.alive_agent(a))) for a in AGENTS}
                     others = len(watch.since(t0, "DELETE")) - sum(lost.values())
                     soak = {"seconds": c.soak_s, "agent_tokens_lost": lost, "other_tokens_lost": others,

@@ -43,7 +43,7 @@ class PeerMemoryConfig:
     generations: int = 4  # sender processes, one after another, per mode (>= 2)
     versions: int = 3  # records each sender publishes (the first goes before the pool exists: >= 2 to map it)
     gap_s: float = 1.0  # wall seconds between two records of a sender
-    join_s: float = 1.5  # a sender waits this long for its links before the first record
+    join_timeout_s: float = 30.0  # bound for a sender to know the agent's subscriber before its first record
     settle_s: float = 3.0  # after the agent's first status, and after each sender exits, before a sample
     sender_timeout_s: float = 60.0  # a sender that has not exited by then is killed and the run fails
     same_origin: bool = False  # True: every generation publishes the same origin (a restarted peer), else gen0, gen1, ...
@@ -54,7 +54,7 @@ class PeerMemoryConfig:
                              f"second half), got {self.generations!r}")
         if not (isinstance(self.versions, int) and self.versions >= 1):
             raise ValueError(f"peer_memory.versions: must be an integer >= 1, got {self.versions!r}")
-        for key in ("gap_s", "join_s", "settle_s", "sender_timeout_s"):
+        for key in ("gap_s", "join_timeout_s", "settle_s", "sender_timeout_s"):
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and v > 0):
                 raise ValueError(f"peer_memory.{key}: must be a number > 0, got {v!r}")
@@ -68,7 +68,7 @@ def per_generation(samples: list[dict]) -> dict[str, float]:
     return {k: round((samples[-1][k] - samples[mid][k]) / n, 2) for k in MEM_FIELDS.values()}
 
 
-def sender(port: int, origin: str, versions: int, gap_s: float, join_s: float, shared_memory: bool,
+def sender(port: int, origin: str, versions: int, gap_s: float, join_timeout_s: float, shared_memory: bool,
            first_version: int = 1) -> int:
     """One sender process generation: join the site, publish ``versions`` records of ``origin``
     (versions ``first_version``, ...: a restarted peer goes on from its last version), exit."""
@@ -76,6 +76,7 @@ def sender(port: int, origin: str, versions: int, gap_s: float, join_s: float, s
 
     from agent.config import preset
     from agent.policy_file import load_policy
+    from harness.wait import wait_until
     from protocol import keys
     from protocol.policy_record import encode_record
     from runtime.session import SessionConfig, open_session
@@ -86,22 +87,25 @@ def sender(port: int, origin: str, versions: int, gap_s: float, join_s: float, s
     base = load_policy(POLICY, expected_layout=layout)
     rng = np.random.default_rng(sum(origin.encode()))
     with open_session(SessionConfig(connect=(f"tcp/127.0.0.1:{port}",), shared_memory=shared_memory)) as s:
-        time.sleep(join_s)
+        pub = s.declare_publisher(keys.policy(origin), congestion_control=zenoh.CongestionControl.BLOCK)
+        # linked to the agent (gossip, through the seed) once the agent's record subscriber is known
+        wait_until(lambda: pub.matching_status.matching, join_timeout_s, "the agent's policy subscriber", 0.01)
         parent = None
         for v in range(first_version, first_version + versions):
             rec = peer_record(base.q, layout, origin, v, parent, rng)
             parent = rec.policy_id
-            s.put(keys.policy(origin), encode_record(rec), congestion_control=zenoh.CongestionControl.BLOCK)
-            time.sleep(gap_s)
+            pub.put(encode_record(rec))
+            time.sleep(gap_s)  # pacing: one record a gap, as a learning peer publishes them
+        pub.undeclare()
     return 0
 
 
 def run_mode(cfg: PeerMemoryConfig, shared_memory: bool, workdir: Path) -> dict:
-    from simworld.operator import Site
+    from harness.site import ProcessSite
 
     mode = "on" if shared_memory else "off"
     samples: list[dict] = []
-    with Site(workdir / mode, time_scale=1.0, shared_memory=shared_memory) as site:
+    with ProcessSite(workdir / mode, time_scale=1.0, shared_memory=shared_memory) as site:
         pid = start_one_agent(site, cfg.settle_s)
         samples.append(proc_mem_mb(pid))
         for g in range(cfg.generations):
@@ -117,7 +121,7 @@ def run_mode(cfg: PeerMemoryConfig, shared_memory: bool, workdir: Path) -> dict:
                 raise RuntimeError(f"sender {g} did not exit within {cfg.sender_timeout_s} s") from None
             if rc != 0:
                 raise RuntimeError(f"sender {g} exited with {rc}")
-            time.sleep(cfg.settle_s)
+            time.sleep(cfg.settle_s)  # part of the measurement: the agent's memory after it has settled
             samples.append(proc_mem_mb(pid))
         with site.obs.lock:
             status = site.obs.status.get("va1")
@@ -143,8 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         p.error(str(exc))
     if a.sender:
-        return sender(int(a.sender[0]), a.sender[1], cfg.versions, cfg.gap_s, cfg.join_s, a.shared_memory == "on",
-                      a.first_version)
+        return sender(int(a.sender[0]), a.sender[1], cfg.versions, cfg.gap_s, cfg.join_timeout_s,
+                      a.shared_memory == "on", a.first_version)
     res: dict = {"config": asdict(cfg)}
     with tempfile.TemporaryDirectory(prefix="odvs-peermem-") as tmp:
         for shm in (False, True):

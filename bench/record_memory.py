@@ -60,9 +60,8 @@ def start_one_agent(site, settle_s: float) -> int:
     site.start_world(WORLD)
     site.start_bridge()
     site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
-    if not site.wait(lambda o: "va1" in o.status, 60, "va1 reports"):
-        raise RuntimeError("the agent did not start")
-    time.sleep(settle_s)
+    site.wait_status("va1", lambda s: s.policy_id, 120, "va1 reporting with its policy")
+    time.sleep(settle_s)  # part of the measurement: the first sample is taken after start-up has settled
     return site.procs["agent-va1"].pid
 
 
@@ -76,19 +75,17 @@ def rss_mb(pid: int) -> float:
 
 
 def run(cfg: RecordMemoryConfig, workdir: Path) -> dict:
-    import zenoh
-
     from agent.config import preset
     from agent.policy_file import load_policy
     from protocol import keys
     from protocol.policy_record import encode_record
-    from simworld.operator import Site
+    from harness.site import ProcessSite
 
     layout = preset("paper").layout_id
     src = load_policy(POLICY, expected_layout=layout)
     rng = np.random.default_rng(cfg.seed)
     samples: list[float] = []
-    with Site(workdir, time_scale=1.0) as site:
+    with ProcessSite(workdir, time_scale=1.0) as site:
         pid = start_one_agent(site, cfg.settle_s)
         samples.append(rss_mb(pid))
         parents: dict[str, str] = {}
@@ -96,8 +93,8 @@ def run(cfg: RecordMemoryConfig, workdir: Path) -> dict:
             origin = f"vx{i % cfg.origins}"
             rec = peer_record(src.q, layout, origin, i // cfg.origins + 1, parents.get(origin), rng, cfg.sparse)
             parents[origin] = rec.policy_id
-            site.session.put(keys.policy(origin), encode_record(rec), congestion_control=zenoh.CongestionControl.BLOCK)
-            time.sleep(cfg.gap_s)
+            site.put(keys.policy(origin), encode_record(rec), "the agent's policy subscriber")
+            time.sleep(cfg.gap_s)  # pacing: one version a gap (the agent stores each within ms), then a sample
             samples.append(rss_mb(pid))
         with site.obs.lock:
             status = site.obs.status.get("va1")
