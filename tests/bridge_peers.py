@@ -11,20 +11,11 @@ import time
 from protocol import keys
 from protocol.messages import (Command, Forwarded, LeaseReply, LeaseRequest, LeaseState, WheelCommand, decode,
                                encode)
+from harness.wait import WaitTimeout, wait_until
 from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
 
 PERIOD_S = 0.05  # the agents' command period in ``drive``
-
-
-def wait_until(pred, timeout_s: float = 3.0, step_s: float = 0.01):
-    """pred's first truthy value within timeout_s (bounded polling), else its last value."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(step_s)
-    return pred()
+HEARD_S = 10.0  # default bound for a lease state to be heard (they come at least every heartbeat)
 
 
 class BridgePeers:
@@ -46,18 +37,18 @@ class BridgePeers:
             s.declare_subscriber(keys.forwarded(robot), lambda x: self.forwarded.append(
                 decode(Forwarded, x.payload.to_bytes()))),
         ]
-        assert wait_for_peers(s, 1, 5.0), "the bridge's session was not reached"
-        assert self.wait_bridge_token(5.0), "no bridge liveliness token"
+        assert wait_for_peers(s, 1, 20.0), "the bridge's session was not reached"
+        self.wait_bridge_token(20.0)
         # declarations reach us before the token does; one heartbeat proves the data path too
-        assert wait_until(lambda: self.states, 3.0), "no LeaseState heard"
+        wait_until(lambda: self.states, HEARD_S, "a first LeaseState from the bridge")
 
     @property
     def lease_states(self) -> list[LeaseState]:
         return [m for _, m in list(self.states)]
 
-    def wait_bridge_token(self, timeout_s: float) -> bool:
-        return bool(wait_until(lambda: any(r.ok is not None for r in self.session.liveliness().get(
-            keys.alive_bridge(self.robot), timeout=0.5)), timeout_s, 0.05))
+    def wait_bridge_token(self, timeout_s: float) -> None:
+        wait_until(lambda: any(r.ok is not None for r in self.session.liveliness().get(
+            keys.alive_bridge(self.robot), timeout=0.5)), timeout_s, f"the liveliness token of {self.robot}'s bridge", 0.05)
 
     def close(self) -> None:
         self.tokens.clear()
@@ -80,14 +71,19 @@ class BridgePeers:
         assert len(replies) == 1 and replies[0].ok is not None, f"{op}: replies {replies!r}"
         return decode(LeaseReply, replies[0].ok.payload.to_bytes())
 
-    def claim(self, agent: str, timeout_s: float = 3.0) -> LeaseReply:
-        """Claim, retrying only while the bridge has not yet seen this agent's token."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            r = self.request(agent, "claim")
-            if r.ok or "liveliness" not in r.reason or time.monotonic() > deadline:
-                return r
-            time.sleep(0.02)
+    def claim(self, agent: str, timeout_s: float = 10.0) -> LeaseReply:
+        """Claim, retrying only while the bridge has not yet seen this agent's token (bounded);
+        the last reply."""
+        last: list[LeaseReply] = []
+
+        def answered() -> bool:
+            last[:] = [self.request(agent, "claim")]
+            return last[0].ok or "liveliness" not in last[0].reason
+        try:
+            wait_until(answered, timeout_s, f"the bridge to see {agent}'s token", 0.02)
+        except WaitTimeout:
+            pass  # the caller asserts on the refusal
+        return last[0]
 
     def command(self, agent: str, epoch: int, v: float, w: float) -> None:
         self.seq[agent] = self.seq.get(agent, 0) + 1
@@ -100,15 +96,17 @@ class BridgePeers:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             self.command(agent, epoch, v, w)
-            time.sleep(PERIOD_S)
+            time.sleep(PERIOD_S)  # pacing: one command per control period
 
-    def state_after(self, t: float, pred, timeout_s: float = 3.0) -> LeaseState | None:
-        """The first state heard at or after monotonic time t that satisfies pred."""
-        return wait_until(lambda: next((m for (ta, m) in list(self.states) if ta >= t and pred(m)), None), timeout_s)
+    def state_after(self, t: float, pred, timeout_s: float = HEARD_S, what: str = "a lease state") -> LeaseState:
+        """The first state heard at or after monotonic time t that satisfies pred (``WaitTimeout``
+        naming ``what`` and the last state heard otherwise)."""
+        return wait_until(lambda: next((m for (ta, m) in list(self.states) if ta >= t and pred(m)), None), timeout_s,
+                          what, detail=lambda: self.states[-1][1] if self.states else "none heard")
 
-    def heard(self, pred, timeout_s: float = 3.0) -> LeaseState | None:
+    def heard(self, pred, timeout_s: float = HEARD_S, what: str = "a lease state") -> LeaseState:
         """The first LeaseState heard from now on that satisfies pred."""
-        return self.state_after(time.monotonic(), pred, timeout_s)
+        return self.state_after(time.monotonic(), pred, timeout_s, what)
 
 
 @contextlib.contextmanager

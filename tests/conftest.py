@@ -12,6 +12,40 @@ settings.register_profile("odvs", deadline=None, max_examples=100)
 settings.load_profile("odvs")
 
 
+@pytest.fixture
+def make_site(tmp_path):
+    """Opens ``harness.site.ProcessSite`` sites for one test: ``make_site(**options)`` (in
+    ``tmp_path`` unless ``workdir=`` is given). At teardown, pass or fail, every site it made is
+    closed (every process it started stopped by its PID: SIGTERM, then SIGKILL after a bound; its
+    session closed) and none of those PIDs may still run."""
+    from harness.site import ProcessSite
+
+    sites = []
+
+    def make(workdir=None, **options):
+        site = ProcessSite(workdir if workdir is not None else tmp_path, **options)
+        sites.append(site)
+        return site.open()
+
+    yield make
+    for site in sites:
+        site.close()
+    left = [name for site in sites for name in site.running()]
+    assert not left, f"processes still running after the test: {left}"
+
+
+@pytest.fixture(scope="session")
+def site_authority(tmp_path_factory):
+    """A site authority (``odvs-site init``): agents va1-va3, robot r1, every node at 127.0.0.1;
+    its directory. Shared by the tests of mutual TLS, the ACL and signed pushes (read only)."""
+    from security import cli as site_cli
+
+    d = tmp_path_factory.mktemp("site") / "site"
+    assert site_cli.main(["init", "--dir", str(d), "--site", "test", "--agents", "va1,va2,va3", "--robots", "r1",
+                          "--ip", "127.0.0.1", "--json"]) == 0
+    return d
+
+
 @pytest.fixture(scope="session")
 def demo():
     """The demo world (simworld/worlds/demo.toml)."""

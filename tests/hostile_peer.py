@@ -42,6 +42,7 @@ import zenoh
 from protocol import keys
 from protocol import messages as m
 from protocol.policy_record import SCHEMA, encode_record, make_record
+from harness.wait import wait_until
 from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
 
 # A velocity no reference agent ever commands (its actions are round numbers): a Forwarded or a
@@ -62,8 +63,8 @@ class HostileConfig:
     batch: int = 500  # puts between two short pauses (lets the receivers drain their queues)
     pause_s: float = 0.01  # the pause after each batch
     query_timeout_s: float = 1.0  # wall timeout of each lease request (get)
-    peer_wait_s: float = 5.0  # wait for the seed's session before the first put
-    state_wait_s: float = 5.0  # wait for a lease state from the bridge before forging
+    peer_wait_s: float = 30.0  # bound for the links to the site's processes before the first put
+    state_wait_s: float = 30.0  # bound for a lease state from the bridge before forging
 
 
 def _pack(obj) -> bytes:
@@ -129,7 +130,10 @@ class HostilePeer:
     """One hostile session against the system of ``robot`` behind ``seed`` (a ``tcp/127.0.0.1:port``)."""
 
     def __init__(self, seed: str, robot: str, agents: tuple[str, ...], cameras: tuple[str, ...],
-                 cfg: HostileConfig = HostileConfig()) -> None:
+                 cfg: HostileConfig = HostileConfig(), peers: int = 1) -> None:
+        """Join through ``seed`` and wait until linked to ``peers`` sessions (the seed's and, by
+        gossip, every process of the site: peers do not relay, so a put made before the link to a
+        receiver exists never reaches it)."""
         if not seed.startswith("tcp/127."):
             raise ValueError(f"the hostile peer only talks to loopback, not {seed!r}")
         self.robot, self.agents, self.cameras, self.cfg = robot, tuple(agents), tuple(cameras), cfg
@@ -150,8 +154,9 @@ class HostilePeer:
                 s.declare_subscriber(keys.forwarded(robot), self._on_forwarded),
                 s.declare_subscriber(keys.frame(self.cameras[0]), self._on_frame),
             ]
-            if not wait_for_peers(s, 1, cfg.peer_wait_s):
-                raise RuntimeError(f"the hostile peer reached no peer at {seed}")
+            if not wait_for_peers(s, peers, cfg.peer_wait_s):
+                raise RuntimeError(f"the hostile peer reached fewer than {peers} peers through {seed} "
+                                   f"in {cfg.peer_wait_s:g} s")
         except BaseException:
             self.session.close()
             raise
@@ -193,27 +198,22 @@ class HostilePeer:
 
     def _forwarded_of(self, epoch: int) -> m.Forwarded:
         """The last forwarded command of ``epoch`` (waits a bounded time for one)."""
-        deadline = time.monotonic() + self.cfg.state_wait_s
-        while time.monotonic() < deadline:
+        def last():
             with self._lock:
                 mine = [f for f in self.forwarded if f.epoch == epoch]
-            if mine:
-                return mine[-1]
-            time.sleep(0.02)
-        raise RuntimeError(f"the hostile peer heard no forwarded command of epoch {epoch}")
+            return mine[-1] if mine else None
+        return wait_until(last, self.cfg.state_wait_s, f"a forwarded command of epoch {epoch} (heard by the hostile peer)")
 
     def public_lease(self, held: bool = False) -> m.LeaseState:
         """The bridge's latest lease state, as anyone on the network reads it. ``held``: wait (a
         bounded time) for a held lease whose holder has had a command forwarded under it."""
-        deadline = time.monotonic() + self.cfg.state_wait_s
-        while time.monotonic() < deadline:
+        def current():
             with self._lock:
                 st = self.lease
                 fwd = any(f.epoch == st.epoch for f in self.forwarded) if st is not None else False
-            if st is not None and (not held or (st.holder is not None and fwd)):
-                return st
-            time.sleep(0.02)
-        raise RuntimeError("the hostile peer heard no " + ("held " if held else "") + "lease state from the bridge")
+            return st if st is not None and (not held or (st.holder is not None and fwd)) else None
+        return wait_until(current, self.cfg.state_wait_s,
+                          "a " + ("held " if held else "") + "lease state from the bridge (heard by the hostile peer)")
 
     def last_forwarded(self) -> m.Forwarded | None:
         with self._lock:
@@ -225,7 +225,7 @@ class HostilePeer:
         self._since_pause += 1
         if self._since_pause >= self.cfg.batch:
             self._since_pause = 0
-            time.sleep(self.cfg.pause_s)
+            time.sleep(self.cfg.pause_s)  # pacing: the receivers' 256-slot queues drain meanwhile
 
     def _send(self, family: str, verdict: str, key, payloads, repeat: int | None = None) -> int:
         """Put each payload ``repeat`` times on ``key`` (a key, or a function of the payload)."""

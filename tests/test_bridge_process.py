@@ -23,7 +23,8 @@ from protocol import keys
 from protocol.messages import LeaseReply, LeaseRequest, decode, encode
 from runtime.session import free_port
 
-from bridge_peers import BridgePeers as World, wait_until
+from bridge_peers import BridgePeers as World
+from harness.wait import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = "r1"
@@ -49,9 +50,8 @@ class BridgeProcess:
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
         if wait_ready:
-            line = wait_until(lambda: next((ln for ln in self.lines if "ready" in ln), None), 15.0)
-            assert line, f"no ready line; stderr: {self.stderr()}"
-            self.ready_line = line
+            self.ready_line = wait_until(lambda: next((ln for ln in self.lines if "ready" in ln), None), 60.0,
+                                         "the bridge's ready line", detail=self.stderr)
 
     def _read(self) -> None:
         for line in self.proc.stdout:
@@ -157,37 +157,38 @@ def test_claims_race_commands_forwarded_fenced_watchdog_quiet_expiry(bridge, wor
         world.command("va1", r.epoch, 0.2, 0.4)
         world.command("va2", r.epoch, -0.5, -2.0)
         world.command("va2", r.epoch + 1, -0.5, -2.0)
-        time.sleep(PERIOD_S)
+        time.sleep(PERIOD_S)  # pacing: one command each per control period
     t_last = time.monotonic()
     sent_by_holder = world.seq["va1"]
     wheels = [w for _, w in world.wheels[n_before:]]
     assert any(w.v == pytest.approx(0.2) and w.w == pytest.approx(0.4) for w in wheels), wheels[-5:]
     assert all(w.v >= 0 and w.w >= 0 for w in wheels), "a fenced command reached the wheels"
-    fwd = wait_until(lambda: len(world.forwarded) >= sent_by_holder and world.forwarded, 2.0)
+    fwd = wait_until(lambda: len(world.forwarded) >= sent_by_holder and world.forwarded, 10.0,
+                     "every command of the holder forwarded")
     assert len(fwd) == sent_by_holder and {f.agent for f in fwd} == {"va1"}
     assert all(f.epoch == r.epoch and 0.0 <= f.latency_s < 1.0 for f in fwd)
-    st = world.state_after(t_last, lambda m: m.fenced >= 2 * sent_by_holder - 2)
-    assert st is not None and st.accepted >= sent_by_holder and st.holder == "va1", world.states[-1]
+    st = world.state_after(t_last, lambda m: m.fenced >= 2 * sent_by_holder - 2, what="every fenced command counted")
+    assert st.accepted >= sent_by_holder and st.holder == "va1", world.states[-1]
 
     # the watchdog: zeros within watchdog + ramp (0.125 s for w 0.4) + a tick, then quiet
     first_zero = wait_until(lambda: next((ta for ta, w in list(world.wheels)
-                                          if ta > t_last and w.v == 0 and w.w == 0), None), 3.0)
-    assert first_zero is not None
+                                          if ta > t_last and w.v == 0 and w.w == 0), None), 10.0,
+                            "the watchdog's first zero")
     to_zero = first_zero - t_last
     print(f"watchdog: last command -> first zero {to_zero:.3f} s (bound {WATCHDOG_S + 0.125 + PERIOD_S:.3f} s + slack)")
     assert to_zero <= WATCHDOG_S + 0.125 + PERIOD_S + SLACK_S
-    time.sleep(BURST_S + 0.4)
+    time.sleep(BURST_S + 0.4)  # the stop burst and a little after it (under test)
     after = [(ta, w) for ta, w in list(world.wheels) if ta >= first_zero]
     assert all(w.v == 0 and w.w == 0 for _, w in after), "non-zero after the watchdog stop"
     burst = after[-1][0] - first_zero
     assert BURST_S - SLACK_S <= burst <= BURST_S + SLACK_S, burst
     n = len(world.wheels)
-    time.sleep(0.3)
+    time.sleep(0.3)  # quiet after the burst: nothing for this long (under test)
     assert len(world.wheels) == n, "not quiet after the stop burst"
 
     # the lease lapses lease_s after the last accepted command
-    exp = world.state_after(t_last, lambda m: m.cause == "expired")
-    assert exp is not None and exp.holder is None and exp.epoch == r.epoch and not exp.moving
+    exp = world.state_after(t_last, lambda m: m.cause == "expired", what="the lease expiring")
+    assert exp.holder is None and exp.epoch == r.epoch and not exp.moving
     assert world.claim("va2").ok
 
 
@@ -201,24 +202,24 @@ def test_handoff_fences_old_holder_and_holder_left_revokes(bridge, world):
     t0 = time.monotonic()
     h = world.request("va1", "handoff", r1.epoch, successor="va2")
     assert h.ok and h.holder == "va2" and h.epoch > r1.epoch
-    st = world.state_after(t0, lambda m: m.cause == "handoff")
-    assert st is not None and (st.holder, st.epoch) == ("va2", h.epoch)
+    st = world.state_after(t0, lambda m: m.cause == "handoff", what="the hand-off's lease state")
+    assert (st.holder, st.epoch) == ("va2", h.epoch)
     fenced0 = st.fenced
     accepted0 = st.accepted
     for _ in range(5):  # the old holder, a frozen loop still sending its old epoch
         world.command("va1", r1.epoch, 0.5, 0.0)
     world.drive("va2", h.epoch, 0.05, 0.0, 0.15)
     t1 = time.monotonic()
-    st = world.state_after(t1, lambda m: m.cause == "heartbeat")
-    assert st is not None and st.fenced == fenced0 + 5 and st.accepted > accepted0 and st.holder == "va2"
+    st = world.state_after(t1, lambda m: m.cause == "heartbeat", what="a heartbeat")
+    assert st.fenced == fenced0 + 5 and st.accepted > accepted0 and st.holder == "va2"
     assert all(f.agent == "va1" and f.epoch == r1.epoch or f.agent == "va2" and f.epoch == h.epoch
                for f in world.forwarded)
 
     # the holder's liveliness token goes: revoked at once, robot brought to rest
     t2 = time.monotonic()
     world.leave("va2")
-    gone = world.state_after(t2, lambda m: m.cause == "holder_left")
-    assert gone is not None and gone.holder is None and gone.epoch == h.epoch
+    gone = world.state_after(t2, lambda m: m.cause == "holder_left", what="the holder_left lease state")
+    assert gone.holder is None and gone.epoch == h.epoch
     t_gone = next(ta for ta, m in world.states if ta >= t2 and m.cause == "holder_left")
     print(f"\nholder token undeclared -> LeaseState holder_left heard after {(t_gone - t2) * 1e3:.1f} ms")
     r = world.request("va2", "claim")
@@ -237,21 +238,22 @@ def test_estop_cli_latches_until_reset(bridge, world, tmp_path):
                          text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == f"odvs-bridge {ROBOT}: e-stop ENGAGED (epoch {r.epoch}, holder none)"
-    st = world.state_after(t0, lambda m: m.cause == "estop")
-    assert st is not None and st.estop and st.holder is None
+    st = world.state_after(t0, lambda m: m.cause == "estop", what="the e-stop's lease state")
+    assert st.estop and st.holder is None
     t_e = next(ta for ta, m in world.states if ta >= t0 and m.cause == "estop")
-    zero = wait_until(lambda: next((ta for ta, w in list(world.wheels) if ta >= t_e - 0.01 and w.v == 0), None), 2.0)
-    assert zero is not None and zero - t_e < 0.1  # immediate zero, no ramp
+    zero = wait_until(lambda: next((ta for ta, w in list(world.wheels) if ta >= t_e - 0.01 and w.v == 0), None), 10.0,
+                      "a zero wheel command after the e-stop")
+    assert zero - t_e < 0.1  # immediate zero, no ramp
     # latched: claims refused, commands dropped, and it stays so
     for _ in range(3):
         c = world.request("va1", "claim")
         assert not c.ok and "e-stop" in c.reason
         world.command("va1", r.epoch, 0.3, 0.0)
-        time.sleep(0.1)
+        time.sleep(0.1)  # pacing
     n = len(world.wheels)
-    time.sleep(BURST_S + 0.3)
+    time.sleep(BURST_S + 0.3)  # it stays so: nothing but zeros for this long (under test)
     assert all(w.v == 0 for _, w in world.wheels[n - 1:])
-    hb = world.state_after(time.monotonic(), lambda m: m.cause == "heartbeat")
+    hb = world.state_after(time.monotonic(), lambda m: m.cause == "heartbeat", what="a heartbeat")
     assert hb.estop
 
     out = subprocess.run([sys.executable, "-m", "robot_bridge.cli", "estop", "--robot", ROBOT, "--connect",
@@ -287,7 +289,7 @@ def test_malformed_requests_and_commands_are_refused_not_fatal(bridge, world):
         world.session.put(keys.estop(ROBOT), payload)
     assert world.claim("va1").ok  # still alive and answering
     assert bridge.proc.poll() is None
-    assert "malformed" in wait_until(lambda: bridge.stderr() if "malformed" in bridge.stderr() else "", 2.0)
+    wait_until(lambda: "malformed" in bridge.stderr(), 10.0, "the bridge logging the malformed messages")
 
 
 def test_restart_keeps_epochs_increasing_sigterm_exits_0_with_zero(tmp_path, procs):
@@ -316,12 +318,12 @@ def test_restart_keeps_epochs_increasing_sigterm_exits_0_with_zero(tmp_path, pro
         end = time.monotonic() + 0.4
         while time.monotonic() < end:
             w.command("va2", h.epoch, 0.3, 0.5)
-            time.sleep(PERIOD_S)
+            time.sleep(PERIOD_S)  # pacing
         assert w.wheels[-1][1].v > 0, b1.stderr()[-3000:]
         t0 = time.perf_counter()
         assert b1.terminate() == 0
         print(f"\nSIGTERM -> exit in {time.perf_counter() - t0:.3f} s")
-        assert wait_until(lambda: w.wheels[-1][1].v == 0 and w.wheels[-1][1].w == 0, 1.0)
+        wait_until(lambda: w.wheels[-1][1].v == 0 and w.wheels[-1][1].w == 0, 10.0, "a zero as the last wheel command")
         assert b1.lines[-1].startswith(f"odvs-bridge {ROBOT}: stopped (epoch {h.epoch}; accepted ")
     finally:
         w.close()
@@ -352,17 +354,17 @@ def test_time_scale_keeps_safety_proportions(tmp_path, procs):
         end = time.monotonic() + 0.2
         while time.monotonic() < end:
             w.command("va1", r.epoch, 0.2, 0.0)
-            time.sleep(PERIOD_S / scale)
+            time.sleep(PERIOD_S / scale)  # pacing
         t_last = time.monotonic()
-        first_zero = wait_until(lambda: next((ta for ta, m in list(w.wheels) if ta > t_last and m.v == 0), None), 3.0)
-        assert first_zero is not None
+        first_zero = wait_until(lambda: next((ta for ta, m in list(w.wheels) if ta > t_last and m.v == 0), None), 10.0,
+                                "the watchdog's first zero")
         to_zero = first_zero - t_last
         bound = (WATCHDOG_S + 0.2 / 2.5 + PERIOD_S) / scale
         print(f"\nscale {scale:g}: last command -> first zero {to_zero:.3f} s wall (bound {bound:.3f} s + slack)")
         assert to_zero <= bound + SLACK_S
-        exp = w.state_after(t_last, lambda m: m.cause == "expired")
+        w.state_after(t_last, lambda m: m.cause == "expired", what="the lease expiring")
         t_exp = next(ta for ta, m in w.states if ta >= t_last and m.cause == "expired")
-        assert exp is not None and LEASE_S / scale - 0.05 <= t_exp - t_last <= LEASE_S / scale + SLACK_S
+        assert LEASE_S / scale - 0.05 <= t_exp - t_last <= LEASE_S / scale + SLACK_S
     finally:
         w.close()
     assert b.terminate() == 0

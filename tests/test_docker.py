@@ -40,6 +40,8 @@ from pathlib import Path
 
 import pytest
 
+from harness.wait import wait_until
+
 REPO = Path(__file__).resolve().parents[1]
 DOCKER = REPO / "docker"
 ENTRYPOINT = DOCKER / "entrypoint.py"
@@ -452,16 +454,20 @@ class Proc:
             self.lines.append(line.rstrip("\n"))
 
     def wait_line(self, needle: str, timeout_s: float) -> str:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            hit = next((ln for ln in self.lines if needle in ln), None)
-            if hit:
-                return hit
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.05)
-        raise AssertionError(f"{self.name}: no line with {needle!r} (exit {self.proc.poll()}); "
-                             f"stdout {self.lines}; stderr {self.stderr()[-2000:]}")
+        """The first stdout line containing ``needle`` (bounded; fails at once when the process exits)."""
+        def hit():
+            line = next((ln for ln in self.lines if needle in ln), None)
+            if line is None and self.proc.poll() is not None:
+                raise AssertionError(f"{self.name} exited with {self.proc.poll()} before a line with {needle!r}; "
+                                     f"stdout {self.lines}; stderr {self.stderr()[-2000:]}")
+            return line
+        return wait_until(hit, timeout_s, f"{self.name}: a line with {needle!r}", 0.05,
+                          detail=lambda: f"stdout {self.lines}; stderr {self.stderr()[-2000:]}")
+
+    def wait_stderr(self, needle: str, timeout_s: float) -> None:
+        """Until ``needle`` appears in the process's stderr (bounded)."""
+        wait_until(lambda: needle in self.stderr(), timeout_s, f"{self.name}: {needle!r} on stderr", 0.2,
+                   detail=lambda: self.stderr()[-2000:])
 
     def health(self) -> subprocess.CompletedProcess:
         return subprocess.run([*self.prefix, sys.executable, str(ENTRYPOINT), "health"], capture_output=True,
@@ -528,7 +534,8 @@ def test_every_role_starts_through_the_entrypoint_is_healthy_and_stops_cleanly(t
         assert h.returncode == 0 and h.stdout.startswith("healthy:"), (p.name, h.stdout, h.stderr)
         pid = json.loads((p.run_dir / "entrypoint.json").read_text())["pid"]
         assert pid == p.proc.pid, "the entrypoint must exec the process (same PID), so SIGTERM reaches it"
-    time.sleep(1.0)  # the agent drives a little: the bridge grants a lease and persists its epoch
+    # the agent drives a little: the bridge grants a lease and persists its epoch
+    wait_until(lambda: (state["bridge"] / "r1.epoch.json").is_file(), 60, "the bridge persisting a granted epoch")
     codes = {p.name: p.stop() for p in (agent, bridge, hub, world)}
     assert codes == {"va1": 0, "bridge": 0, "hub": 0, "world": 0}, {p.name: p.stderr()[-1500:] for p in procs}
     assert agent.wait_line("odvs-agent va1: stopped", 1) and bridge.wait_line("odvs-bridge r1: stopped", 1)
@@ -555,9 +562,7 @@ def test_health_of_a_client_that_does_not_listen_follows_its_router_link(tmp_pat
         assert h.returncode == 0 and "linked to its router" in h.stdout, h.stdout
     finally:
         router.close()
-    deadline = time.monotonic() + 15
-    while time.monotonic() < deadline and bridge.health().returncode == 0:
-        time.sleep(0.2)
+    wait_until(lambda: bridge.health().returncode != 0, 30, "the health check noticing the router is gone", 0.2)
     h = bridge.health()
     assert h.returncode == 1 and "holds no TCP link" in h.stdout, h.stdout
     assert bridge.stop() == 0
@@ -663,10 +668,7 @@ def test_compose_services_form_one_site_on_a_bridge_network(tmp_path, procs):
         assert "listening tcp/0.0.0.0:7447" in bridge.wait_line("odvs-bridge r1: ready", 60)
         va1.wait_line("odvs-agent va1: ready", 60)
         va2.wait_line("odvs-agent va2: ready", 60)
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and "adopted va1's policy" not in va2.stderr():
-            time.sleep(0.2)
-        assert "adopted va1's policy" in va2.stderr(), va2.stderr()[-2000:]
+        va2.wait_stderr("adopted va1's policy", 60)
         for p in procs:
             h = p.health()
             assert h.returncode == 0 and "127.0.0.1:7447 accepting" in h.stdout, (p.name, h.stdout, h.stderr)
@@ -786,10 +788,7 @@ def test_compose_tls_services_form_one_site_on_mutual_tls(tmp_path, procs):
         world.wait_line("odvs-sim: ready", 60)
         assert "listening tls/0.0.0.0:7447" in bridge.wait_line("odvs-bridge r1: ready", 60)
         va2.wait_line("odvs-agent va2: ready", 60)
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and "adopted va1's policy" not in va2.stderr():
-            time.sleep(0.2)
-        assert "adopted va1's policy" in va2.stderr(), va2.stderr()[-2000:]
+        va2.wait_stderr("adopted va1's policy", 60)
         seed = f"tls/{net.addr['world']}:7447"
         st = subprocess.run([*net.exec_prefix("va1"), str(BIN / "odvs-agent"), "status", "--connect", seed,
                              "--tls-dir", str(site / "nodes" / "operator"), "--json"],

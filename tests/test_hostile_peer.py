@@ -1,5 +1,5 @@
 """A hostile peer on every key (issue 6): a running system (world, bridge, two agents, real
-processes on 127.0.0.1 at 4x simulated time, ``simworld.operator.Site``) is attacked by
+processes on 127.0.0.1 at 4x simulated time, ``harness.site.ProcessSite``) is attacked by
 ``tests/hostile_peer.HostilePeer`` on every key of ``protocol/keys.py``.
 
 One module-scoped system is started and attacked once (the ``attacked`` fixture: about 40 s of
@@ -30,18 +30,19 @@ import pytest
 import zenoh
 
 from agent.config import preset
+from harness.observe import controller_violations
+from harness.site import ProcessSite
 from agent.node import RateLimitedLog
 from runtime.ratelimit import LogLimits
 from protocol import keys
 from protocol import messages as m
 from robot_bridge.node import RateLimitedLog as BridgeLog
 from simworld.node import Refusals, SimRunConfig, World
-from simworld.operator import Site, controller_violations
 from simworld.world import camera_view, load_world
 
 from hostile_peer import MARK_V, MARK_W, HostileConfig, HostilePeer, mutants
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(600)  # the module's system starts in the first test's setup
 
 ROOT = Path(__file__).resolve().parent.parent
 WORLD = ROOT / "tests" / "data" / "world_two.toml"
@@ -50,9 +51,9 @@ LAYOUT = preset("paper").layout_id
 SCALE = 4.0
 AGENTS = ("va1", "va2")
 OVERLAP = (2.75, 0.0)  # seen by both va1 and va2
-START_S = 60.0  # wall seconds for the processes to start and a holder to drive (2 shared cores)
+START_S = 120.0  # wall seconds for the processes to start and a holder to drive (2 shared cores)
 SEQ_AHEAD = 40  # the forged holder command's seq is this far ahead of the last one forwarded
-GOAL_WAIT_S = 60.0  # wall seconds for the goal after the attack (a bound: 2-25 s measured)
+GOAL_WAIT_S = 120.0  # wall seconds for the goal after the attack (a bound: 2-25 s measured)
 RECOVERED_AFTER_S = 1.0  # "driving again": commands accepted this long (wall) after a forgery (> lease_s wall)
 GAP_SPAN_S = 2.0  # wall seconds after a forgery in which the pause in accepted commands is measured
 SEED_EPOCH = 40  # the bridge starts with this highest epoch, so that stale epochs exist
@@ -63,7 +64,7 @@ BRIDGE_LOG_INTERVAL_S = BridgeLog(None).limits.interval_s  # the bridge's rate l
 class Attack:
     """What the fixture measured before, during and after the attack."""
 
-    site: Site
+    site: ProcessSite
     hostile: HostilePeer
     t0: float  # wall time the attack started
     t1: float  # ... and ended
@@ -81,15 +82,15 @@ class Attack:
 
 
 # ------------------------------------------------------------------------------------------ helpers
-def _store_path(site: Site) -> Path:
+def _store_path(site: ProcessSite) -> Path:
     return site.workdir / "state" / "bridge" / "r1.epoch.json"
 
 
-def _policy_path(site: Site, agent: str) -> Path:
+def _policy_path(site: ProcessSite, agent: str) -> Path:
     return site.workdir / "state" / agent / "policy.npz"
 
 
-def _bridge_states(site: Site, since: int = 0) -> list[m.LeaseState]:
+def _bridge_states(site: ProcessSite, since: int = 0) -> list[m.LeaseState]:
     """Lease states heard by the operator since index ``since``, minus the hostile peer's forgeries
     (it keeps the bytes it sent; everything else comes from the bridge)."""
     with site.obs.lock:
@@ -98,7 +99,7 @@ def _bridge_states(site: Site, since: int = 0) -> list[m.LeaseState]:
     return [x for x in states if m.encode(x) not in forged]
 
 
-def _served(site: Site, timeout: float = 1.0) -> dict[str, set[str]]:
+def _served(site: ProcessSite, timeout: float = 1.0) -> dict[str, set[str]]:
     """origin -> the policy_ids every replica serves (the operator session's get, target ALL)."""
     from protocol.policy_record import decode_record
 
@@ -111,7 +112,7 @@ def _served(site: Site, timeout: float = 1.0) -> dict[str, set[str]]:
     return out
 
 
-def _served_wire(site: Site, timeout: float = 1.0) -> dict[str, bytes]:
+def _served_wire(site: ProcessSite, timeout: float = 1.0) -> dict[str, bytes]:
     out: dict[str, bytes] = {}
     for reply in site.session.get(keys.ALL_POLICIES, target=zenoh.QueryTarget.ALL,
                                   consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
@@ -120,20 +121,20 @@ def _served_wire(site: Site, timeout: float = 1.0) -> dict[str, bytes]:
     return out
 
 
-def _log_tail(site: Site, name: str, offset: int) -> list[str]:
+def _log_tail(site: ProcessSite, name: str, offset: int) -> list[str]:
     with open(site.workdir / "logs" / f"{name}.log", "rb") as f:
         f.seek(offset)
         return f.read().decode("utf-8", "replace").splitlines()
 
 
-def _driving(site: Site, since: int, holder: str | None = None, n: int = 5):
+def _driving(site: ProcessSite, since: int, holder: str | None = None, n: int = 5):
     """A predicate: at least n commands accepted since index ``since`` (from ``holder`` if given)."""
     def cond(o) -> bool:
         return sum(1 for f in o.forwarded[since:] if holder is None or f.agent == holder) >= n
     return cond
 
 
-def _longest_gap(site: Site, t_from: float, span_s: float) -> float:
+def _longest_gap(site: ProcessSite, t_from: float, span_s: float) -> float:
     """The longest pause (wall s) between two accepted commands of real agents, from ``t_from``
     to ``t_from + span_s`` (the bridge's accept times, Forwarded.t_wall)."""
     with site.obs.lock:
@@ -149,21 +150,19 @@ def attacked(tmp_path_factory):
     store = workdir / "state" / "bridge" / "r1.epoch.json"
     store.parent.mkdir(parents=True)
     store.write_text(json.dumps({"schema": "odvs-bridge-epoch/1", "robot": "r1", "highest_epoch": SEED_EPOCH}) + "\n")
-    with Site(workdir, time_scale=SCALE) as site:
+    with ProcessSite(workdir, time_scale=SCALE) as site:
         site.start_world(WORLD)
         site.start_bridge()
-        assert site.wait(lambda o: keys.ALIVE_SIM in o.alive and keys.alive_bridge("r1") in o.alive, START_S,
-                         "world and bridge")
-        for _ in range(2):  # the first put can race the world's subscriber declaration
-            site.place(*OVERLAP, 0.5)
-            time.sleep(0.2)
+        site.wait_up(timeout_s=START_S)
+        site.place(*OVERLAP, 0.5)
         for i, a in enumerate(AGENTS):
             site.start_agent(a, policy=POLICY, extra=["--no-practice"], seed=i + 1)
-        assert site.wait(lambda o: all(a in o.status and o.status[a].peers == 1 and o.status[a].policy_id
-                                       for a in AGENTS) and len(o.forwarded) > 10, START_S, "a driving holder")
-        assert site.wait(lambda o: all(_policy_path(site, a).exists() for a in AGENTS), 10, "policy files")
-        time.sleep(0.5)  # the initial saves are complete (written by rename)
-        with HostilePeer(f"tcp/127.0.0.1:{site.port}", "r1", AGENTS, AGENTS, HostileConfig()) as hp:
+        site.wait(lambda o: all(a in o.status and o.status[a].peers == 1 and o.status[a].policy_id
+                                for a in AGENTS) and len(o.forwarded) > 10, START_S, "a driving holder")
+        # the initial saves are complete once the files exist (each is written by rename)
+        site.wait(lambda o: all(_policy_path(site, a).exists() for a in AGENTS), 30, "policy files")
+        # linked to the operator and every process before its first put
+        with HostilePeer(site.seed, "r1", AGENTS, AGENTS, HostileConfig(), peers=len(site.procs) + 1) as hp:
             site.hostile_states = hp._mine  # the operator's view of the lease minus the forgeries
             lease = hp.public_lease(held=True)
             genuine = _served_wire(site)
@@ -195,7 +194,11 @@ def attacked(tmp_path_factory):
             hp.attack_policies(src.q, LAYOUT, genuine)
             hp.attack_sim()
             att.t1 = time.time()
-            time.sleep(1.0)  # let the receivers drain their queues
+            # the receivers have drained what was sent: each agent and the bridge reports from a
+            # loop that has run on for a while after the last hostile message
+            site.wait(lambda o: all(a in o.status and o.status[a].t_wall > att.t1 + 1.0 for a in AGENTS)
+                      and any(x.t_wall > att.t1 + 1.0 for x in _bridge_states(site, att.n_leases_before)),
+                      60, "fresh reports of every agent and the bridge after the attack")
             hp.drop_tokens()
             att.sent = dict(hp.sent)
             print(f"\n[hostile] sent {sum(hp.sent.values())} messages in {att.t1 - att.t0:.1f} s wall: "
@@ -210,13 +213,13 @@ def test_nothing_crashes_and_the_system_still_does_its_job(attacked):
         assert p.poll() is None, f"{name} died during the attack (exit {p.returncode}); see its log"
     assert attacked.granted == 0, f"{attacked.granted} of {attacked.requests} hostile lease requests were granted"
     # the tokens the hostile peer borrowed and dropped: nobody left
-    assert site.wait(lambda o: all(o.status[a].peers == 1 and o.status[a].t_wall > attacked.t1 + 0.5 for a in AGENTS),
-                     10, "fresh statuses with one peer each"), {a: site.obs.status[a].peers for a in AGENTS}
+    site.wait(lambda o: all(o.status[a].peers == 1 and o.status[a].t_wall > attacked.t1 + 0.5 for a in AGENTS),
+              30, "fresh statuses with one peer each", detail=lambda: {a: site.obs.status[a].peers for a in AGENTS})
     assert {keys.alive_agent(a) for a in AGENTS} <= site.obs.alive
     # the holder still drives
     with site.obs.lock:
         n0 = len(site.obs.forwarded)
-    assert site.wait(_driving(site, n0, n=10), 10, "accepted commands after the attack")
+    site.wait(_driving(site, n0, n=10), 30, "accepted commands after the attack")
     with site.obs.lock:
         during = site.obs.forwarded[attacked.n_forwarded_before:]
         holder = during[-1].agent
@@ -234,11 +237,9 @@ def test_nothing_crashes_and_the_system_still_does_its_job(attacked):
     assert visible
     t_goal = time.time()
     site.send_goal("after-attack", holder, u, v)
-    reached = site.wait(lambda o: any(g.goal_id == "after-attack" and g.state == "reached" for g in o.goal_status),
-                        GOAL_WAIT_S, "the goal after the attack reached")
-    with site.obs.lock:
-        states = [(g.agent, g.state) for g in site.obs.goal_status if g.goal_id == "after-attack"]
-    assert reached, states
+    site.wait(lambda o: any(g.goal_id == "after-attack" and g.state == "reached" for g in o.goal_status),
+              GOAL_WAIT_S, "the goal after the attack reached",
+              detail=lambda: [(g.agent, g.state) for g in site.obs.goal_status if g.goal_id == "after-attack"])
     print(f"[hostile] goal after the attack reached in {time.time() - t_goal:.1f} s wall by {holder}")
     # the same goal replayed: every agent has forgotten it for good
     with site.obs.lock:
@@ -246,7 +247,7 @@ def test_nothing_crashes_and_the_system_still_does_its_job(attacked):
     t_replay = time.time()
     hp._put(keys.goal("r1"), m.encode(m.Goal(robot="r1", goal_id="after-attack", agent=holder, u=u, v=v,
                                              t_wall=t_replay)))
-    assert site.wait(lambda o: all(o.status[a].t_wall > t_replay + 0.2 for a in AGENTS), 10, "statuses after the replay")
+    site.wait(lambda o: all(o.status[a].t_wall > t_replay + 0.2 for a in AGENTS), 30, "statuses after the replay")
     with site.obs.lock:
         again = [g for g in site.obs.goal_status[n_gs:] if g.goal_id == "after-attack"]
         goal_ids = {site.obs.status[a].goal_id for a in AGENTS}
@@ -265,8 +266,8 @@ def test_no_stored_state_changes(attacked):
     grants = [x for x in _bridge_states(site, attacked.n_leases_before) if x.cause in ("claim", "handoff")]
     assert all(x.holder in AGENTS for x in grants), [(x.cause, x.holder, x.epoch) for x in grants]
     t_now = time.time()
-    assert site.wait(lambda o: any(x.t_wall > t_now for x in _bridge_states(site, attacked.n_leases_before)), 5,
-                     "a fresh lease state")
+    site.wait(lambda o: any(x.t_wall > t_now for x in _bridge_states(site, attacked.n_leases_before)), 30,
+              "a fresh lease state")
     latest = [x for x in _bridge_states(site, attacked.n_leases_before) if x.t_wall > t_now][-1]
     store = json.loads(_store_path(site).read_text())
     assert store == {"schema": "odvs-bridge-epoch/1", "robot": "r1", "highest_epoch": latest.epoch}, (store, latest)
@@ -292,7 +293,7 @@ def test_forgeries_that_only_transport_acl_can_stop(attacked):
     """Well-formed forgeries built from public traffic get through content checks. This test
     pins the gap down (docs/hostile-peers.md): when the ACL lands, flip these into denials."""
     site, hp = attacked.site, attacked.hostile
-    assert site.wait(_driving(site, len(site.obs.forwarded)), 10, "a driving holder")
+    site.wait(_driving(site, len(site.obs.forwarded)), 30, "a driving holder")
     # 1. a command in the holder's name, current epoch and a seq a little ahead of the last one
     # forwarded (the holder sends about 40 a second at 4x): accepted and forwarded, and the holder's
     # own commands up to that seq are then dropped as out of order
@@ -300,11 +301,10 @@ def test_forgeries_that_only_transport_acl_can_stop(attacked):
         n0 = len(site.obs.forwarded)
     forged = hp.forge_holder_command(seq_ahead=SEQ_AHEAD)
     t_forged = time.time()
-    got = site.wait(lambda o: any(f.v_req == MARK_V and f.agent == forged.agent for f in o.forwarded[n0:]), 5,
-                    "the forged command forwarded")
-    assert got, "content checks stopped a holder-id forgery: update docs/hostile-peers.md"
-    assert site.wait(_driving(site, n0 + 1), 15, "driving again after the forged command")
-    time.sleep(GAP_SPAN_S)
+    site.wait(lambda o: any(f.v_req == MARK_V and f.agent == forged.agent for f in o.forwarded[n0:]), 20,
+              "the forged holder command forwarded (if content checks stopped it: update docs/hostile-peers.md)")
+    site.wait(_driving(site, n0 + 1), 30, "driving again after the forged command")
+    time.sleep(GAP_SPAN_S)  # the window in which the pause is measured (a printed figure)
     print(f"[hostile] forged holder command (seq +{SEQ_AHEAD}): accepted; longest pause in accepted commands "
           f"{_longest_gap(site, t_forged, GAP_SPAN_S):.2f} s wall")
     # 2. a release in the holder's name: the bridge frees the robot; the agents take it back
@@ -313,12 +313,12 @@ def test_forgeries_that_only_transport_acl_can_stop(attacked):
     rep = hp.forge_release()
     assert rep is not None and rep.ok, rep
     t_forged = time.time()
-    assert site.wait(lambda o: any(x.cause == "claim" for x in _bridge_states(site, n_leases)), 15,
-                     "a new claim after the forged release")
+    site.wait(lambda o: any(x.cause == "claim" for x in _bridge_states(site, n_leases)), 30,
+              "a new claim after the forged release")
     with site.obs.lock:
         n1 = len(site.obs.forwarded)
-    assert site.wait(_driving(site, n1), 10, "driving again")
-    time.sleep(GAP_SPAN_S)
+    site.wait(_driving(site, n1), 30, "driving again")
+    time.sleep(GAP_SPAN_S)  # the window in which the pause is measured (a printed figure)
     print(f"[hostile] forged release: accepted; longest pause in accepted commands "
           f"{_longest_gap(site, t_forged, GAP_SPAN_S):.2f} s wall")
     # 3. a lease state at a far future epoch naming the other agent as holder: the real holder stops
@@ -332,8 +332,8 @@ def test_forgeries_that_only_transport_acl_can_stop(attacked):
         n2 = len(site.obs.forwarded)
     hp.forge_lease_state(holder=other)
     t_forged = time.time()
-    assert site.wait(lambda o: sum(f.t_wall > t_forged + RECOVERED_AFTER_S for f in o.forwarded[n2:]) >= 5, 20,
-                     "driving again after the forged lease state")
+    site.wait(lambda o: sum(f.t_wall > t_forged + RECOVERED_AFTER_S for f in o.forwarded[n2:]) >= 5, 40,
+              "driving again after the forged lease state")
     with site.obs.lock:
         violations = controller_violations(site.obs.forwarded[attacked.n_forwarded_before:])
     assert violations == 0
@@ -361,8 +361,8 @@ def test_every_rejection_is_counted_per_kind_and_logged_without_flooding(attacke
     # live: each agent's status counts at least what it had to refuse
     for a in AGENTS:
         want = sum(n for k, n in hp.agent_expected(a).items())
-        assert site.wait(lambda o: o.status[a].rejected - attacked.status_before[a].rejected >= want, 10,
-                         f"{a} counts its refusals"), (a, site.obs.status[a].rejected, want)
+        site.wait(lambda o: o.status[a].rejected - attacked.status_before[a].rejected >= want, 30,
+                  f"{a} counts its {want} refusals", detail=lambda: site.obs.status[a].rejected)
     # stop everything (SIGTERM): each process writes its counts by kind on the way out
     for name in [f"agent-{a}" for a in AGENTS] + ["bridge", "world"]:
         assert site.stop(name) == 0, f"{name} did not stop cleanly"

@@ -1,6 +1,6 @@
 """Network faults with real hosts: the world, the bridge and two agents each in its own network
-namespace on one switch (``tests.netns``), with their own addresses, and the test's own Zenoh
-session on the switch side as the observer.
+namespace on one switch (``harness.netns``), with their own addresses, and the test's own Zenoh
+session on the switch side as the observer (``harness.site.ProcessSite`` with ``net=``).
 
 First the harness itself is checked (a cut really cuts, the nftables loss really drops about the
 share asked for, the delay relay really adds its delay to a round trip, both ways). Then one
@@ -30,9 +30,10 @@ from pathlib import Path
 
 import pytest
 
-from tests.netns import Net, NetConfig, NetSite, leftovers, unavailable
+from harness.netns import Net, NetConfig, leftovers, unavailable
+from harness.site import ProcessSite
 
-pytestmark = [pytest.mark.timeout(240), pytest.mark.skipif(unavailable() is not None, reason=str(unavailable()))]
+pytestmark = [pytest.mark.timeout(600), pytest.mark.skipif(unavailable() is not None, reason=str(unavailable()))]
 
 ROOT = Path(__file__).resolve().parent.parent
 WORLD = ROOT / "tests" / "data" / "world_two.toml"
@@ -48,14 +49,14 @@ class Scenario:
     lease_ms: int = 1000  # Zenoh link lease of every process (see docs/network-faults.md)
     overlap_xy: tuple[float, float] = (2.75, 0.0)  # world_two: seen by va1 and va2
     overlap_yaw: float = 0.5
-    start_timeout_s: float = 40.0  # wall, until the holder drives with both agents up
+    start_timeout_s: float = 120.0  # wall, until the holder drives with both agents up
     moving_v: float = 0.05  # m/s: "the robot is moving"
     watchdog_s: float = 0.5  # sim, the bridge's default
     bridge_lease_s: float = 1.0  # sim, the bridge's default
-    fence_timeout_s: float = 10.0  # wall
+    fence_timeout_s: float = 20.0  # wall
     partition_s: float = 2.0  # wall, the holder stays cut off this long after it was fenced
-    rejoin_timeout_s: float = 20.0  # wall, heal -> the healed agent's token is back
-    resume_timeout_s: float = 30.0  # wall, the healed agent drives again
+    rejoin_timeout_s: float = 40.0  # wall, heal -> the healed agent's token is back
+    resume_timeout_s: float = 60.0  # wall, the healed agent drives again
     detect_slack_s: float = 0.5  # wall, on top of the lease, for the detection bound
     inflight_s: float = 0.2  # wall: a command already sent when the link went down may still be accepted this late
 
@@ -118,7 +119,7 @@ def _round_trips(addr: str, port: int, n: int, timeout_s: float = 10.0) -> list[
 
 @pytest.fixture
 def net(tmp_path):
-    n = Net(["a", "b"], _suffix("h"), NetConfig(subnet=31), workdir=tmp_path)
+    n = Net(["a", "b"], _suffix("h"), NetConfig(), workdir=tmp_path)
     try:
         n.up()
     except Exception as exc:  # noqa: BLE001 - a sandbox without namespaces is a skip, not a failure
@@ -201,10 +202,6 @@ def _holder(o):
     return o.leases[-1][1].holder if o.leases else None
 
 
-def _place(site, x, y, yaw):
-    for _ in range(2):  # the first put can race the world's subscriber
-        site.place(x, y, yaw)
-        time.sleep(0.2)
 
 
 @pytest.fixture(scope="module")
@@ -218,7 +215,7 @@ def partition(tmp_path_factory):
     if why:
         pytest.skip(why)
     work = tmp_path_factory.mktemp("netns_partition")
-    net = Net(["world", "bridge", "va1", "va2"], _suffix("p"), NetConfig(subnet=32), workdir=work)
+    net = Net(["world", "bridge", "va1", "va2"], _suffix("p"), NetConfig(), workdir=work)
     try:
         net.up()
     except Exception as exc:  # noqa: BLE001
@@ -228,7 +225,7 @@ def partition(tmp_path_factory):
     alive_log: list = []  # (wall, kind, key)
     lock = threading.Lock()
     try:
-        with NetSite(work, net, HOSTS, lease_ms=S.lease_ms, time_scale=S.time_scale) as site:
+        with ProcessSite(work, net=net, hosts=HOSTS, lease_ms=S.lease_ms, time_scale=S.time_scale) as site:
             def on_alive(sample):
                 with lock:
                     alive_log.append((time.time(), str(sample.kind), str(sample.key_expr)))
@@ -252,12 +249,12 @@ def _run_partition(site, net, rec, alive_log, lock, zenoh) -> None:
 
     site.start_world(WORLD, extra=["--encoding", "jpeg"])
     site.start_bridge()
-    assert site.wait(lambda o: keys.ALIVE_SIM in o.alive and keys.alive_bridge("r1") in o.alive, 30, "world+bridge")
-    _place(site, *S.overlap_xy, S.overlap_yaw)
+    site.wait_up(timeout_s=60)
+    site.place(*S.overlap_xy, S.overlap_yaw)
     for i, va in enumerate(("va1", "va2")):
         site.start_agent(va, policy=POLICY, seed=i + 1)
-    assert site.wait(lambda o: _holder(o) is not None and o.truth and abs(o.truth[-1].v) > S.moving_v
-                     and {"va1", "va2"} <= set(o.status), S.start_timeout_s, "a driving holder, both agents up")
+    site.wait(lambda o: _holder(o) is not None and o.truth and abs(o.truth[-1].v) > S.moving_v
+              and {"va1", "va2"} <= set(o.status), S.start_timeout_s, "a driving holder, both agents up")
     # 1. cut the driving holder off
     with site.obs.lock:
         first = site.obs.leases[-1][1]
@@ -272,12 +269,14 @@ def _run_partition(site, net, rec, alive_log, lock, zenoh) -> None:
     net.cut(h1)
     rec["t_cut_done_wall"] = time.time()  # the `ip` command has returned: the link is down
     # (c) the robot comes to rest; (a) the bridge fences the holder
-    site.wait(lambda o: any(t.v == 0.0 and t.w == 0.0 for t in o.truth[n_truth:]), S.fence_timeout_s,
-              "robot at rest", check_procs=False)
-    site.wait(lambda o: any(x.epoch > rec["first_epoch"] or x.holder != h1 for _, x in o.leases[n_lease:]),
-              S.fence_timeout_s, "fenced", check_procs=False)
-    site.wait(lambda o: keys.alive_agent(h1) not in o.alive, S.fence_timeout_s, "token gone", check_procs=False)
-    time.sleep(S.partition_s)
+    # (each wait answers: each scenario test asserts what it needs from the record, so one missed
+    # step does not hide the others)
+    site.saw(lambda o: any(t.v == 0.0 and t.w == 0.0 for t in o.truth[n_truth:]), S.fence_timeout_s,
+             "robot at rest", check_procs=False)
+    site.saw(lambda o: any(x.epoch > rec["first_epoch"] or x.holder != h1 for _, x in o.leases[n_lease:]),
+             S.fence_timeout_s, "fenced", check_procs=False)
+    site.saw(lambda o: keys.alive_agent(h1) not in o.alive, S.fence_timeout_s, "token gone", check_procs=False)
+    time.sleep(S.partition_s)  # the partition itself: the holder stays cut off this long (under test)
     with site.obs.lock:
         rest = next((t.t for t in site.obs.truth[n_truth:] if t.v == 0.0 and t.w == 0.0), None)
         rec["rest_after_cut_sim"] = None if rest is None else rest - rec["t_cut_sim"]
@@ -295,7 +294,7 @@ def _run_partition(site, net, rec, alive_log, lock, zenoh) -> None:
     # 2. heal; the healed agent rejoins; then cut the other one, so only the healed agent can drive
     rec["t_heal_wall"] = time.time()
     net.heal(h1)
-    site.wait(lambda o: keys.alive_agent(h1) in o.alive, S.rejoin_timeout_s, "rejoined", check_procs=False)
+    site.saw(lambda o: keys.alive_agent(h1) in o.alive, S.rejoin_timeout_s, "rejoined", check_procs=False)
     with lock:
         back = [w for w, k, key in alive_log if key == keys.alive_agent(h1) and "PUT" in k and w > rec["t_heal_wall"]]
     rec["rejoined_after_heal_s"] = back[0] - rec["t_heal_wall"] if back else None
@@ -304,13 +303,13 @@ def _run_partition(site, net, rec, alive_log, lock, zenoh) -> None:
         n_lease2 = len(site.obs.leases)
     net.cut(h2)
     rec["t_cut2_wall"] = time.time()
-    _place(site, *S.overlap_xy, S.overlap_yaw)
+    site.place(*S.overlap_xy, S.overlap_yaw)
 
     def resumed(o):
         grants = [x for _, x in o.leases[n_lease2:] if x.holder == h1 and x.epoch > rec["max_epoch_before_heal"]]
         return bool(grants) and any(f.agent == h1 and f.epoch == grants[0].epoch for f in o.forwarded[n_fwd_heal:])
 
-    site.wait(resumed, S.resume_timeout_s, "the healed agent drives", check_procs=False)
+    site.saw(resumed, S.resume_timeout_s, "the healed agent drives", check_procs=False)
     with site.obs.lock:
         grants = [(w, x) for w, x in site.obs.leases[n_lease2:] if x.holder == h1 and
                   x.epoch > rec["max_epoch_before_heal"]]
@@ -385,7 +384,7 @@ def test_a_partitioned_holder_is_fenced(partition):
 
 def test_at_no_moment_are_two_controllers_accepted(partition):
     r = partition
-    from simworld.operator import controller_violations
+    from harness.observe import controller_violations
 
     found = holder_violations(r["leases"], r["forwarded"])
     assert found == [], found
@@ -441,14 +440,12 @@ class Impaired:
     loss_percent: float = 10.0
     delay_ms: float = 50.0  # each direction: +100 ms on every round trip of the agent
     accepted: int = 20  # accepted commands to wait for
-    timeout_s: float = 45.0
+    timeout_s: float = 120.0
 
 
 def test_control_works_through_loss_and_delay_and_every_link_goes_through_the_relay(tmp_path):
-    from protocol import keys
-
     c = Impaired()
-    net = Net(["world", "bridge", "va1"], _suffix("i"), NetConfig(subnet=33), workdir=tmp_path)
+    net = Net(["world", "bridge", "va1"], _suffix("i"), NetConfig(), workdir=tmp_path)
     try:
         net.up()
     except Exception as exc:  # noqa: BLE001
@@ -458,15 +455,15 @@ def test_control_works_through_loss_and_delay_and_every_link_goes_through_the_re
         net.delay("va1", c.delay_ms)
         net.loss("va1", c.loss_percent)
         hosts = {k: v for k, v in HOSTS.items() if k != "agent-va2"}
-        with NetSite(tmp_path, net, hosts, lease_ms=c.lease_ms, time_scale=c.time_scale) as site:
+        with ProcessSite(tmp_path, net=net, hosts=hosts, lease_ms=c.lease_ms, time_scale=c.time_scale) as site:
             site.start_world(WORLD, extra=["--encoding", "jpeg"])
             site.start_bridge()
-            assert site.wait(lambda o: keys.ALIVE_SIM in o.alive and keys.alive_bridge("r1") in o.alive, 30, "up")
-            _place(site, *S.overlap_xy, S.overlap_yaw)
+            site.wait_up(timeout_s=60)
+            site.place(*S.overlap_xy, S.overlap_yaw)
             site.start_agent("va1", policy=POLICY, seed=1)
             t0 = time.monotonic()
-            assert site.wait(lambda o: sum(f.agent == "va1" for f in o.forwarded) >= c.accepted, c.timeout_s,
-                             "va1 drives through the impairment")
+            site.wait(lambda o: sum(f.agent == "va1" for f in o.forwarded) >= c.accepted, c.timeout_s,
+                      "va1 drives through the impairment")
             took = time.monotonic() - t0
             with site.obs.lock:
                 latency = sorted(f.latency_s for f in site.obs.forwarded if f.agent == "va1")

@@ -28,6 +28,7 @@ from runtime.session import SessionConfig, free_port
 from robot_bridge.config import BridgeConfig
 
 from bridge_peers import BridgePeers as Agents, bridge_in_thread as run_in_thread
+from harness.wait import WaitTimeout
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = "r1"
@@ -99,15 +100,15 @@ def test_driver_lane_events_and_commands_follow_what_the_bridge_publishes(tmp_pa
                 agents.command("va1", r1.epoch, 0.2, 0.4)
                 agents.command("va2", r1.epoch, -0.5, 0.0)
                 n_fenced += 1
-                time.sleep(PERIOD_S)
+                time.sleep(PERIOD_S)  # pacing: one command each per control period
             # all judged before the hand-off (a query may overtake puts: they take other threads)
-            assert agents.heard(lambda m: m.fenced >= n_fenced), "the fenced commands were not all counted"
+            agents.heard(lambda m: m.fenced >= n_fenced, what="every fenced command counted")
             h = agents.request("va1", "handoff", r1.epoch, successor="va2")
             assert h.ok and h.holder == "va2", h
             agents.drive("va2", h.epoch, 0.1, 0.0, 0.3)
             time.sleep(cfg.watchdog_s + 0.3)  # silent past the watchdog, well within the lease
             assert agents.request("va2", "release", h.epoch).ok
-            assert agents.heard(lambda m: m.cause == "heartbeat" and m.holder is None), "no heartbeat after release"
+            agents.heard(lambda m: m.cause == "heartbeat" and m.holder is None, what="a heartbeat after the release")
             states = agents.lease_states
         finally:
             agents.close()
@@ -160,15 +161,17 @@ def test_estop_and_holder_left_change_the_driver_lane_like_the_lease_log(tmp_pat
                 heard = None
                 for _ in range(10):  # repeated until confirmed, as odvs-bridge estop does
                     agents.session.put(keys.estop(ROBOT), msg)
-                    heard = agents.heard(lambda m: m.cause == cause, 0.3)
-                    if heard:
+                    try:
+                        heard = agents.heard(lambda m: m.cause == cause, 0.3, f"the {cause} confirmed")
                         break
+                    except WaitTimeout:
+                        continue
                 assert heard is not None, f"no {cause} confirmed"
             r2 = agents.claim("va2")
             assert r2.ok and r2.epoch > r1.epoch, r2
             agents.leave("va2")
-            assert agents.heard(lambda m: m.cause == "holder_left"), "no holder_left"
-            assert agents.heard(lambda m: m.cause == "heartbeat"), "no heartbeat after holder_left"
+            agents.heard(lambda m: m.cause == "holder_left", what="the holder_left lease state")
+            agents.heard(lambda m: m.cause == "heartbeat", what="a heartbeat after holder_left")
             states = agents.lease_states
         finally:
             agents.close()
@@ -200,14 +203,24 @@ def test_a_bad_rerun_mode_is_refused_naming_the_option():
 def test_off_never_imports_rerun():
     """The whole ``odvs-bridge run`` path with the default --rerun (off), SIGTERM once it runs."""
     script = textwrap.dedent(f"""
-        import os, signal, sys, threading, time
+        import os, signal, sys, threading
         from robot_bridge import cli
 
+        ready = threading.Event()
+
+        class Out:  # stdout, watched for the bridge's ready line
+            def write(self, text):
+                if ": ready (" in text:
+                    ready.set()
+                return sys.__stdout__.write(text)
+
+            def flush(self):
+                sys.__stdout__.flush()
+
+        sys.stdout = Out()
+
         def stop_when_running():
-            deadline = time.monotonic() + 30
-            while signal.getsignal(signal.SIGTERM) is signal.SIG_DFL and time.monotonic() < deadline:
-                time.sleep(0.02)
-            time.sleep(0.5)
+            ready.wait(30)  # bounded; SIGTERM then, ready or not
             os.kill(os.getpid(), signal.SIGTERM)
 
         threading.Thread(target=stop_when_running, daemon=True).start()

@@ -34,6 +34,7 @@ from protocol import keys
 from protocol import messages as m
 from security import authority as S
 from security import cli as site_cli
+from harness.wait import WaitTimeout, wait_until
 from runtime.session import SessionConfig, free_port, open_session, wait_for_peers, zenoh_config
 
 pytestmark = pytest.mark.timeout(120)
@@ -42,21 +43,19 @@ ROOT = Path(__file__).resolve().parent.parent
 AGENTS = ("va1", "va2", "va3")
 HONEST = ("va1", "va2", "va3", "bridge-r1", "world", "viewer", "operator")
 ROGUES = {"rogue-viewer": "viewer", "rogue-va1": "va1", "rogue-va2": "va2"}  # session -> the certificate it holds
-LINK_WAIT_S = 5.0  # bound for a link that should come up (they take ~10-100 ms here)
+LINK_WAIT_S = 20.0  # bound for a link (or a declaration) that should come up (they take ~10-100 ms here)
 NO_LINK_WAIT_S = 1.5  # how long a refused peer is watched for a link that must not appear
-ARRIVE_S = 2.0  # bound for an allowed sample to arrive
+ARRIVE_S = 10.0  # bound for an allowed sample to arrive
 AFTER_S = 0.3  # after the allowed one arrived, how much longer a forbidden one is waited for
-SETTLE_S = 0.2  # after declaring a subscriber, before the first put (ZENOH_NOTES)
+REFUSED_WATCH_S = 2.0  # with no allowed one to wait for: how long a put that may be refused is watched
+DECLARE_WAIT_S = 5.0  # how long a subscriber's declaration is waited for where an ACL may withhold it
 
 
 # ------------------------------------------------------------------------------------ fixtures
 @pytest.fixture(scope="module")
-def site_dir(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("site") / "site"
-    code = site_cli.main(["init", "--dir", str(d), "--site", "test", "--agents", ",".join(AGENTS),
-                          "--robots", "r1", "--ip", "127.0.0.1", "--json"])
-    assert code == 0
-    return d
+def site_dir(site_authority) -> Path:
+    """The shared site authority (conftest: agents va1-va3, robot r1, site "test", 127.0.0.1)."""
+    return site_authority
 
 
 def node_dir(site_dir: Path, name: str) -> str:
@@ -72,13 +71,11 @@ def _peers(session) -> int:
     return len(list(session.info.peers_zid()))
 
 
-def _wait(cond, timeout: float, step: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
+def _matched(entities, what: str, timeout_s: float = LINK_WAIT_S) -> None:
+    """Until every publisher or querier in ``entities`` knows a matching subscriber or queryable:
+    the declaration has reached its session, so what is then not delivered was refused, not early."""
+    wait_until(lambda: all(e.matching_status.matching for e in entities), timeout_s, what, 0.005,
+               detail=lambda: [str(e.key_expr) for e in entities if not e.matching_status.matching])
 
 
 @pytest.fixture(scope="module")
@@ -96,8 +93,8 @@ def mesh(site_dir):
             sessions[name] = _tls_session(site_dir, cert, listen=[f"tls/127.0.0.1:{free_port()}"], connect=[seed],
                                           acl=False)
         n = len(sessions) - 1
-        assert _wait(lambda: all(_peers(s) >= n for s in sessions.values()), 20.0), \
-            {k: _peers(s) for k, s in sessions.items()}
+        wait_until(lambda: all(_peers(s) >= n for s in sessions.values()), 60.0, "every session linked to all others",
+                   detail=lambda: {k: _peers(s) for k, s in sessions.items()})
         yield sessions
     finally:
         for s in sessions.values():
@@ -105,8 +102,9 @@ def mesh(site_dir):
 
 
 def _deliveries(mesh, receiver: str, key: str, sends: list[tuple[str, str]], allowed: set[str]) -> set[str]:
-    """Subscribe ``receiver`` to ``key``; each (sender, key) of ``sends`` puts its sender's name; wait
-    until every ``allowed`` sender arrived (bounded), then ``AFTER_S`` more. Returns who arrived."""
+    """Subscribe ``receiver`` to ``key``; once every sender knows that subscriber, each (sender, key)
+    of ``sends`` puts its sender's name; wait until every ``allowed`` sender arrived (bounded), then
+    ``AFTER_S`` more. Returns who arrived."""
     got: set[str] = set()
     lock = threading.Lock()
 
@@ -114,15 +112,20 @@ def _deliveries(mesh, receiver: str, key: str, sends: list[tuple[str, str]], all
         with lock:
             got.add(sample.payload.to_bytes().decode())
     sub = mesh[receiver].declare_subscriber(key, on)
+    pubs = [(sender, mesh[sender].declare_publisher(k)) for sender, k in sends]
     try:
-        time.sleep(SETTLE_S)
-        for sender, k in sends:
-            mesh[sender].put(k, sender.encode())
-        with lock:
-            pass
-        _wait(lambda: allowed <= got, ARRIVE_S)
-        time.sleep(AFTER_S)
+        _matched([p for _, p in pubs], f"{receiver}'s subscriber on {key} known to every sender")
+        for sender, pub in pubs:
+            pub.put(sender.encode())
+
+        def arrived():
+            with lock:
+                return allowed <= got
+        wait_until(arrived, ARRIVE_S, f"{sorted(allowed)} arriving at {receiver}", detail=lambda: sorted(got))
+        time.sleep(AFTER_S)  # the window in which a forbidden put would show up (the thing under test)
     finally:
+        for _, pub in pubs:
+            pub.undeclare()
         sub.undeclare()
     with lock:
         return set(got)
@@ -267,15 +270,16 @@ def test_a_peer_without_a_site_certificate_gets_no_link_while_a_certified_one_do
             with open_session(sc) as s:
                 linked = wait_for_peers(s, 1, NO_LINK_WAIT_S)
                 s.put(keys.command("r1", "va1"), what.encode())
-                time.sleep(0.1)
+                time.sleep(0.1)  # the put of a peer with no link goes nowhere; it is given the chance anyway
             assert not linked, f"{what}: got a link to the mTLS peer"
         assert _peers(target) == 0 and got == []
         # the control: a certified agent links and its command arrives
         with _tls_session(site_dir, "va1", connect=[ep]) as ok:
             assert wait_for_peers(ok, 1, LINK_WAIT_S)
-            time.sleep(SETTLE_S)
-            ok.put(keys.command("r1", "va1"), b"va1")
-            assert _wait(lambda: got == [b"va1"], ARRIVE_S), got
+            pub = ok.declare_publisher(keys.command("r1", "va1"))
+            _matched([pub], "the mTLS peer's command subscriber known to the certified agent")
+            pub.put(b"va1")
+            wait_until(lambda: got == [b"va1"], ARRIVE_S, "the certified agent's command", detail=lambda: got)
         sub.undeclare()
 
 
@@ -344,12 +348,15 @@ def test_an_agent_bound_to_its_robot_cannot_command_or_claim_another(mesh):
             got_q.add(str(q.key_expr))
         q.reply(str(q.key_expr), b"ok")
     qbl = mesh["bridge-r1"].declare_queryable("odvs/robot/*/lease/request/va1", on_query)
+    queriers = [mesh["rogue-va1"].declare_querier(keys.lease_request(r, "va1")) for r in ("r2", "r1")]
     try:
-        time.sleep(SETTLE_S)
+        _matched(queriers, "the bridge's lease-request queryable known to the rogue")
         for r in ("r2", "r1"):
             replies += [rep for rep in mesh["rogue-va1"].get(keys.lease_request(r, "va1"), timeout=ARRIVE_S)
                         if rep.ok is not None]
     finally:
+        for q in queriers:
+            q.undeclare()
         qbl.undeclare()
     assert got_q == {keys.lease_request("r1", "va1")}, got_q
     assert len(replies) == 1
@@ -424,10 +431,15 @@ def test_a_viewer_cannot_claim_a_lease_and_only_the_bridge_grants(mesh):
     def forged(query):
         with query:
             query.reply(query.key_expr, b"rogue-va2")
-    qs = [mesh["bridge-r1"].declare_queryable(keys.lease_requests("r1"), grant),
-          mesh["rogue-va2"].declare_queryable(keys.lease_requests("r1"), forged)]
+    askers = ("rogue-viewer", "rogue-va2", "va1")
+    queriers = [mesh[who].declare_querier(keys.lease_request("r1", "va1")) for who in askers]
+    qs = [mesh["bridge-r1"].declare_queryable(keys.lease_requests("r1"), grant)]
     try:
-        time.sleep(SETTLE_S)
+        # the bridge's queryable first, alone: once every asker knows a queryable, it knows the bridge's
+        _matched(queriers, "the bridge's lease queryable known to every asker")
+        for q in queriers:
+            q.undeclare()
+        qs.append(mesh["rogue-va2"].declare_queryable(keys.lease_requests("r1"), forged))
 
         def ask(who, as_agent="va1"):
             return sorted(r.ok.payload.to_bytes().decode() for r in
@@ -452,13 +464,19 @@ def test_no_agent_may_subscribe_to_ground_truth(mesh):
                 got[name] += 1
         return on
     subs = [mesh[name].declare_subscriber(keys.sim_truth("r1"), counter(name)) for name in got]
+    pub = mesh["world"].declare_publisher(keys.sim_truth("r1"))
     try:
-        time.sleep(SETTLE_S)
+        _matched([pub], "the viewer's truth subscriber known to the world")
         for _ in range(5):
-            mesh["world"].put(keys.sim_truth("r1"), b"truth")
-        _wait(lambda: got["viewer"] == 5, ARRIVE_S)
-        time.sleep(AFTER_S)
+            pub.put(b"truth")
+
+        def counted():
+            with lock:
+                return got["viewer"] == 5
+        wait_until(counted, ARRIVE_S, "5 truth samples at the viewer", detail=lambda: dict(got))
+        time.sleep(AFTER_S)  # the window in which the agent's would show up (the thing under test)
     finally:
+        pub.undeclare()
         for s in subs:
             s.undeclare()
     assert got == {"viewer": 5, "rogue-va1": 0}
@@ -477,12 +495,12 @@ def test_presence_tokens_are_bound_to_their_node_and_a_leave_still_arrives(mesh)
               mesh["va1"].liveliness().declare_token(keys.alive_agent("va1"))]
     sub = mesh["va3"].liveliness().declare_subscriber(keys.ALL_ALIVE, on, history=True)
     try:
-        _wait(lambda: keys.alive_agent("va1") in seen, ARRIVE_S)
-        time.sleep(AFTER_S)
+        wait_until(lambda: keys.alive_agent("va1") in seen, ARRIVE_S, "va1's token at va3")
+        time.sleep(AFTER_S)  # the window in which a forged token would show up (the thing under test)
         with lock:
             assert seen == {keys.alive_agent("va1")}
         tokens.pop().undeclare()  # the leave the bridge revokes a lease on (holder_left) gets through
-        assert _wait(lambda: keys.alive_agent("va1") in left, ARRIVE_S)
+        wait_until(lambda: keys.alive_agent("va1") in left, ARRIVE_S, "va1's leave at va3")
     finally:
         sub.undeclare()
         for t in tokens:
@@ -498,9 +516,17 @@ def _put_arrives(site_dir, acl: dict, sender: str) -> bool:
     with open_session(target_sc) as target, _tls_session(site_dir, sender, connect=[ep], acl=False) as peer:
         sub = target.declare_subscriber(keys.commands("r1"), lambda s: got.append(s.payload.to_bytes()))
         assert wait_for_peers(peer, 1, LINK_WAIT_S)
-        time.sleep(SETTLE_S)
-        peer.put(keys.command("r1", sender if sender.startswith("va") else "va1"), sender.encode())
-        _wait(lambda: got, ARRIVE_S)
+        pub = peer.declare_publisher(keys.command("r1", sender if sender.startswith("va") else "va1"))
+        try:  # an ACL that denies everything also withholds the subscriber's declaration: then no match
+            _matched([pub], "the target's command subscriber known to the sender", DECLARE_WAIT_S)
+        except WaitTimeout:
+            pass
+        pub.put(sender.encode())
+        try:
+            wait_until(lambda: got, REFUSED_WATCH_S, f"{sender}'s command at the target")
+        except WaitTimeout:
+            pass  # refused (the caller says whether it should have been)
+        pub.undeclare()
         sub.undeclare()
     return bool(got)
 
@@ -584,32 +610,6 @@ def test_the_acl_names_the_writers_of_every_key_of_protocol_keys(site_dir):
 
 
 # ------------------------------------------------------------------------------ the whole system
-class TlsSite:
-    """``simworld.operator.Site`` with every process on mutual TLS + the site ACL: the operator's
-    observing session is the ``operator`` node, each process gets its node's ``--tls-dir``."""
-
-    NODE_OF = {"world": "world", "bridge": "bridge-r1"}
-
-    @staticmethod
-    def make(workdir: Path, site_dir: Path, **kw):
-        from simworld.operator import Site
-
-        class _Site(Site):
-            def __enter__(self):
-                self.session = open_session(SessionConfig(listen=(f"tls/127.0.0.1:{self.port}",),
-                                                          tls_dir=node_dir(site_dir, "operator")))
-                self._subscribe()
-                return self
-
-            def zenoh_args(self):
-                return ["--listen", f"tls/127.0.0.1:{free_port()}", "--connect", f"tls/127.0.0.1:{self.port}"]
-
-            def spawn(self, name, argv, env=None):
-                node = TlsSite.NODE_OF.get(name, name.removeprefix("agent-"))
-                return super().spawn(name, [*argv, "--tls-dir", node_dir(site_dir, node)], env=env)
-        return _Site(workdir, **kw)
-
-
 SYSTEM_WORLD = ROOT / "tests" / "data" / "world_two.toml"
 SYSTEM_POLICY = ROOT / "docs" / "first_agent_best.npz"
 SYSTEM_SCALE = 4.0
@@ -618,63 +618,64 @@ INJECT_SEQ = 10**12  # far above any real sequence number: an injected command i
 
 
 @pytest.mark.slow
-def test_the_system_runs_on_mtls_with_the_acl_and_only_the_holder_commands(site_dir, tmp_path):
-    with TlsSite.make(tmp_path, site_dir, time_scale=SYSTEM_SCALE) as site:
-        site.start_world(SYSTEM_WORLD)
-        site.start_bridge()
-        assert site.wait(lambda o: keys.ALIVE_SIM in o.alive and keys.alive_bridge("r1") in o.alive, 30,
-                         "world + bridge on mTLS")
-        for _ in range(2):  # the first placement can race the world's subscriber declaration
-            site.place(*SYSTEM_PLACE)
-            time.sleep(0.2)
-        assert site.wait(lambda o: o.truth and abs(o.truth[-1].x - SYSTEM_PLACE[0]) < 0.05, 10, "robot placed")
-        for i, va in enumerate(("va1", "va2")):
-            site.start_agent(va, policy=SYSTEM_POLICY, seed=i + 1)
-        assert site.wait(lambda o: sum(1 for f in o.forwarded if f.agent in ("va1", "va2")) > 20, 40,
-                         "an agent driving the robot over mTLS")
-        with site.obs.lock:
-            start = site.obs.truth[-1]
-            holder, epoch = site.obs.leases[-1][1].holder, site.obs.leases[-1][1].epoch
-        assert holder in ("va1", "va2")
-        assert site.wait(lambda o: math.hypot(o.truth[-1].x - start.x, o.truth[-1].y - start.y) > 0.02, 20,
-                         "the robot moving")
+@pytest.mark.timeout(300)
+def test_the_system_runs_on_mtls_with_the_acl_and_only_the_holder_commands(site_dir, make_site):
+    """World, bridge and two agents as processes, every link mutual TLS with the site ACL (the
+    operator's session is the ``operator`` node)."""
+    site = make_site(tls_site=site_dir, time_scale=SYSTEM_SCALE)
+    site.start_world(SYSTEM_WORLD)
+    site.start_bridge()
+    site.wait_up(timeout_s=60)
+    site.place_and_wait(*SYSTEM_PLACE)
+    for i, va in enumerate(("va1", "va2")):
+        site.start_agent(va, policy=SYSTEM_POLICY, seed=i + 1)
+    site.wait(lambda o: sum(1 for f in o.forwarded if f.agent in ("va1", "va2")) > 20, 90,
+              "an agent driving the robot over mTLS")
+    with site.obs.lock:
+        start = site.obs.truth[-1]
+        holder = site.obs.leases[-1][1].holder
+    assert holder in ("va1", "va2")
+    site.wait(lambda o: math.hypot(o.truth[-1].x - start.x, o.truth[-1].y - start.y) > 0.02, 60, "the robot moving")
 
-        def inject(cert: str, seq0: int, on_own_key: bool = False) -> tuple[int, int]:
-            """Commands under the holder's id and epoch from a rogue with ``cert`` (no ACL of its own),
-            on the holder's command key (or on ``cert``'s own): (sent, accepted by the bridge). The
-            agents may hand the robot over meanwhile: while ``cert`` itself holds the lease its
-            command would be legitimate, so none is sent then."""
-            sent = 0
-            with _tls_session(site_dir, cert, connect=[f"tls/127.0.0.1:{site.port}"], acl=False) as rogue:
-                assert wait_for_peers(rogue, 1, LINK_WAIT_S)
-                time.sleep(0.3)  # gossip links it to the bridge too
-                for k in range(10):
-                    with site.obs.lock:
-                        ls = site.obs.leases[-1][1]
-                    if ls.holder == cert:
-                        time.sleep(0.05)
-                        continue
-                    cmd = m.Command(robot="r1", agent=ls.holder or holder, epoch=max(ls.epoch, 1), seq=seq0 + k,
-                                    v=0.0, w=0.0, t_wall=time.time(), rx_wall=time.time())
-                    rogue.put(keys.command("r1", cert if on_own_key else cmd.agent), m.encode(cmd))
-                    sent += 1
-                    time.sleep(0.05)
-                time.sleep(0.5)
-            with site.obs.lock:
-                return sent, sum(1 for f in site.obs.forwarded if seq0 <= f.seq < seq0 + 10)
-
-        def other_agent() -> str:  # the agent that does not hold the robot now
-            with site.obs.lock:
-                return "va2" if site.obs.leases[-1][1].holder == "va1" else "va1"
-        results = {"viewer": inject("viewer", INJECT_SEQ),  # a viewer certificate: dropped by the bridge's ACL
-                   # another agent's certificate on the holder's key: dropped by the ACL (the key names the agent)
-                   "other on the holder's key": inject(other_agent(), 2 * INJECT_SEQ),
-                   # ... and on its own key, in the holder's name: dropped by the bridge (key and payload differ)
-                   "other on its own key": inject(other_agent(), 3 * INJECT_SEQ, on_own_key=True)}
-        assert all(sent >= 5 and accepted == 0 for sent, accepted in results.values()), results
-        print("injected commands (sent, accepted):", results)
+    def inject(cert: str, seq0: int, on_own_key: bool = False) -> tuple[int, int]:
+        """Commands under the holder's id and epoch from a rogue with ``cert`` (no ACL of its own),
+        on the holder's command key (or on ``cert``'s own): (sent, accepted by the bridge). The
+        agents may hand the robot over meanwhile: while ``cert`` itself holds the lease its
+        command would be legitimate, so none is sent then."""
+        sent = 0
+        with _tls_session(site_dir, cert, connect=[site.seed], acl=False) as rogue:
+            assert wait_for_peers(rogue, 1, LINK_WAIT_S)
+            # the bridge's command subscriber (the only one) known to the rogue: gossip linked it
+            probe = rogue.declare_publisher(keys.command("r1", cert))
+            _matched([probe], "the bridge's command subscriber known to the rogue")
+            probe.undeclare()
+            for k in range(10):
+                with site.obs.lock:
+                    ls = site.obs.leases[-1][1]
+                if ls.holder == cert:
+                    time.sleep(0.05)  # pacing: while cert itself holds, its command would be legitimate
+                    continue
+                cmd = m.Command(robot="r1", agent=ls.holder or holder, epoch=max(ls.epoch, 1), seq=seq0 + k,
+                                v=0.0, w=0.0, t_wall=time.time(), rx_wall=time.time())
+                rogue.put(keys.command("r1", cert if on_own_key else cmd.agent), m.encode(cmd))
+                sent += 1
+                time.sleep(0.05)  # pacing: one command per control tick, as an agent sends them
+            time.sleep(0.5)  # the window in which an accepted injection would be forwarded (under test)
         with site.obs.lock:
-            assert site.obs.bad == 0
+            return sent, sum(1 for f in site.obs.forwarded if seq0 <= f.seq < seq0 + 10)
+
+    def other_agent() -> str:  # the agent that does not hold the robot now
+        with site.obs.lock:
+            return "va2" if site.obs.leases[-1][1].holder == "va1" else "va1"
+    results = {"viewer": inject("viewer", INJECT_SEQ),  # a viewer certificate: dropped by the bridge's ACL
+               # another agent's certificate on the holder's key: dropped by the ACL (the key names the agent)
+               "other on the holder's key": inject(other_agent(), 2 * INJECT_SEQ),
+               # ... and on its own key, in the holder's name: dropped by the bridge (key and payload differ)
+               "other on its own key": inject(other_agent(), 3 * INJECT_SEQ, on_own_key=True)}
+    assert all(sent >= 5 and accepted == 0 for sent, accepted in results.values()), results
+    print("injected commands (sent, accepted):", results)
+    with site.obs.lock:
+        assert site.obs.bad == 0
 
 
 # --------------------------------------------------------------------------- what it costs (bench)
@@ -716,11 +717,13 @@ def test_bench_link_setup_and_latency_of_tcp_mtls_and_mtls_with_acl(site_dir):
             assert wait_for_peers(c, 1, LINK_WAIT_S)
             sub = s.declare_subscriber(keys.commands("r1"), lambda x: lat.append(
                 time.perf_counter() - float(x.payload.to_bytes()[:24].decode())))
-            time.sleep(SETTLE_S)
+            pub = c.declare_publisher(keys.command("r1", "va1"))
+            _matched([pub], f"{mode}: the subscriber known to the sender")
             for _ in range(cfg.messages):
-                c.put(keys.command("r1", "va1"), f"{time.perf_counter():<24.9f}".encode().ljust(cfg.payload, b" "))
-                time.sleep(cfg.gap_s)
-            _wait(lambda: len(lat) >= cfg.messages, ARRIVE_S)
+                pub.put(f"{time.perf_counter():<24.9f}".encode().ljust(cfg.payload, b" "))
+                time.sleep(cfg.gap_s)  # pacing (latency, not throughput)
+            wait_until(lambda: len(lat) >= cfg.messages, ARRIVE_S, f"{mode}: every message")
+            pub.undeclare()
             sub.undeclare()
         assert len(lat) == cfg.messages, f"{mode}: {len(lat)} of {cfg.messages} arrived"
         lat.sort()

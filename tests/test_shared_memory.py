@@ -21,7 +21,8 @@ ROOT = Path(__file__).resolve().parent.parent
 # A receiver that listens, then a sender (another process) that puts 20 messages of 40 KB (a JPEG
 # frame's size); the receiver prints how many arrived and its mapped shared and locked memory in kB.
 _RECEIVER = textwrap.dedent("""
-    import os, sys, time
+    import os, sys
+    from harness.wait import WaitTimeout, wait_until
     from runtime.session import SessionConfig, open_session
     port, mode = sys.argv[1], sys.argv[2]
     kw = {} if mode == "default" else {"shared_memory": mode == "on"}
@@ -29,9 +30,10 @@ _RECEIVER = textwrap.dedent("""
     with open_session(SessionConfig(listen=(f"tcp/127.0.0.1:{port}",), **kw)) as s:
         sub = s.declare_subscriber("odvs/test/shm", lambda smp: got.append(len(smp.payload.to_bytes())))
         print("ready", flush=True)
-        deadline = time.monotonic() + 20
-        while len(got) < 20 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        try:
+            wait_until(lambda: len(got) >= 20, 60, "20 messages")
+        except WaitTimeout:
+            pass  # the count printed below says how many came
         status = {l.split(":")[0]: int(l.split()[1]) for l in open("/proc/self/status")
                   if l.startswith(("RssShmem:", "VmLck:"))}
         print(len(got), status["RssShmem"], status["VmLck"], flush=True)
@@ -39,16 +41,18 @@ _RECEIVER = textwrap.dedent("""
 """)
 _SENDER = textwrap.dedent("""
     import sys, time
-    from runtime.session import SessionConfig, open_session, wait_for_peers
+    from harness.wait import wait_until
+    from runtime.session import SessionConfig, open_session
     port, mode = sys.argv[1], sys.argv[2]
     kw = {} if mode == "default" else {"shared_memory": mode == "on"}
     with open_session(SessionConfig(connect=(f"tcp/127.0.0.1:{port}",), **kw)) as s:
-        wait_for_peers(s, 1, 5.0)
-        time.sleep(0.5)
+        pub = s.declare_publisher("odvs/test/shm")
+        wait_until(lambda: pub.matching_status.matching, 30, "the receiver's subscriber")
         for i in range(20):
-            s.put("odvs/test/shm", bytes(40_000))
-            time.sleep(0.05)
-        time.sleep(0.5)
+            pub.put(bytes(40_000))
+            time.sleep(0.05)  # pacing, as frames come
+        time.sleep(0.5)  # the last messages get this long to leave before the session closes
+        pub.undeclare()
 """)
 
 
@@ -60,9 +64,9 @@ def _exchange(mode: str) -> tuple[int, int, int]:
     rx = subprocess.Popen([sys.executable, "-c", _RECEIVER, port, mode], stdout=subprocess.PIPE, text=True, env=env)
     try:
         assert rx.stdout.readline().strip() == "ready"
-        tx = subprocess.run([sys.executable, "-c", _SENDER, port, mode], env=env, timeout=30)
+        tx = subprocess.run([sys.executable, "-c", _SENDER, port, mode], env=env, timeout=90)
         assert tx.returncode == 0
-        out, _ = rx.communicate(timeout=30)
+        out, _ = rx.communicate(timeout=90)
     finally:
         if rx.poll() is None:
             rx.kill()

@@ -16,7 +16,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -31,7 +30,6 @@ from agent.policy_file import load_policy, save_policy
 from agent.policy_store import PolicyStore
 from agent.settings import AgentConfig, SecurityConfig, agent_config_from_dict
 from protocol import keys
-from protocol import messages as m
 from security import authority as S
 from security import cli as site_cli
 from protocol.policy_record import (
@@ -46,15 +44,16 @@ from protocol.policy_record import (
     encode_record,
     make_record,
 )
+from harness.wait import WaitTimeout
 from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
 
 pytestmark = pytest.mark.timeout(120)
 
 ROOT = Path(__file__).resolve().parent.parent
 LAYOUT = "test-layout"
-STATUS_WAIT_S = 25.0  # bound for an agent process to report (start, numba cache load) or to adopt
+STATUS_WAIT_S = 60.0  # bound for an agent process to report (start, numba cache load) or to adopt
 ADOPT_WAIT_S = 8.0  # the joining agents' adopt_wait_wall_s: they ask until the first reply (a loaded machine)
-REFUSE_WAIT_S = 3.0  # how long a refused push is watched for an adoption that must not happen
+REFUSE_WAIT_S = 20.0  # bound for a refused push to be counted in the agent's status
 
 
 def _record(seed: int, layout: str = LAYOUT, shape=(6, 3), **kw):
@@ -228,81 +227,9 @@ def test_sign_policy_writes_a_detached_signature_that_push_reads_back(tmp_path, 
 
 # ----------------------------------------------------------------------------------- live agents
 @pytest.fixture(scope="module")
-def site_dir(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("pushsite") / "site"
-    assert site_cli.main(["init", "--dir", str(d), "--site", "push", "--agents", "va1,va2,va3", "--robots", "r1",
-                          "--json"]) == 0
-    return d
-
-
-def _nd(site_dir: Path, name: str) -> str:
-    return str(site_dir / S.NODES_DIR / name)
-
-
-class Agents:
-    """Agent processes (no world: a policy push needs none), and an operator session that watches
-    their status reports; every process ended by its PID, the session closed."""
-
-    def __init__(self, site_dir: Path, workdir: Path) -> None:
-        self.site_dir, self.workdir = site_dir, workdir
-        self.port = free_port()
-        self.status: dict[str, m.AgentStatus] = {}
-        self.lock = threading.Lock()
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.session = open_session(SessionConfig(listen=(f"tls/127.0.0.1:{self.port}",),
-                                                  tls_dir=_nd(site_dir, "operator")))
-        self.sub = self.session.declare_subscriber(keys.ALL_STATUS, self._on_status)
-
-    def _on_status(self, sample) -> None:
-        st_, _ = m.try_decode(m.AgentStatus, sample.payload.to_bytes())
-        if st_ is not None:
-            with self.lock:
-                self.status[st_.agent] = st_
-
-    def seed(self) -> str:
-        return f"tls/127.0.0.1:{self.port}"
-
-    def start(self, agent: str, *extra: str) -> None:
-        conf = self.workdir / "agent.toml"
-        conf.write_text(f"[agent]\nadopt_wait_wall_s = {ADOPT_WAIT_S}\n")
-        log = open(self.workdir / f"{agent}.log", "w")
-        env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
-        self.procs[agent] = subprocess.Popen(
-            [sys.executable, "-m", "agent.cli", "run", "--id", agent, "--state-dir", str(self.workdir / "state"),
-             "--listen", f"tls/127.0.0.1:{free_port()}", "--connect", self.seed(), "--tls-dir",
-             _nd(self.site_dir, agent), "--config", str(conf), "--no-learn", "--no-practice", *extra],
-            stdout=log, stderr=subprocess.STDOUT, cwd=str(ROOT), env=env)
-        log.close()
-
-    def stop(self, agent: str) -> None:
-        p = self.procs.pop(agent)
-        if p.poll() is None:
-            p.terminate()
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=5)
-        with self.lock:
-            self.status.pop(agent, None)
-
-    def wait(self, cond, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                if cond(self.status):
-                    return True
-            for name, p in self.procs.items():
-                assert p.poll() is None, f"{name} exited: {(self.workdir / (name + '.log')).read_text()[-2000:]}"
-            time.sleep(0.05)
-        with self.lock:
-            return cond(self.status)
-
-    def close(self) -> None:
-        for a in list(self.procs):
-            self.stop(a)
-        self.sub.undeclare()
-        self.session.close()
+def site_dir(site_authority) -> Path:
+    """The shared site authority (conftest: agents va1-va3, robot r1, 127.0.0.1)."""
+    return site_authority
 
 
 def _paper_record(seed: int):
@@ -311,21 +238,29 @@ def _paper_record(seed: int):
     return make_record(q, layout=lc.layout_id, preset="paper", created_unix=time.time())
 
 
-def _push_cli(site_dir: Path, agents: Agents, f: Path, *extra: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "agent.cli", "policy", "push", str(f), "--connect", agents.seed(),
-                           "--tls-dir", _nd(site_dir, "operator"), "--wait-s", "4", "--json", *extra],
+def _push_cli(site, f: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "agent.cli", "policy", "push", str(f), *site.tool_args(),
+                           "--wait-s", "4", "--json", *extra],
                           capture_output=True, text=True, cwd=str(ROOT), timeout=60,
                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
 
 
 @pytest.mark.slow
-def test_only_site_signed_pushes_are_adopted_by_a_running_fleet(site_dir, tmp_path, other):
+@pytest.mark.timeout(300)
+def test_only_site_signed_pushes_are_adopted_by_a_running_fleet(site_dir, tmp_path, other, make_site):
+    """Agent processes (no world: a policy push needs none) on mutual TLS with the site ACL; the
+    site's session (node ``operator``) watches their status reports."""
     poisoned = _paper_record(66)
     p_origin = keys.pushed_origin(poisoned.policy_id)
-    agents = Agents(site_dir, tmp_path)
+    site = make_site(tls_site=site_dir)
+    conf = tmp_path / "agent.toml"
+    conf.write_text(f"[agent]\nadopt_wait_wall_s = {ADOPT_WAIT_S}\n")
+
+    def start(agent: str, *extra: str) -> None:
+        site.start_agent(agent, config=conf, extra=["--no-learn", "--no-practice", *extra])
     # a rogue holding a valid *agent* certificate re-serves a poisoned, unsigned "pushed" record
     rogue_ep = f"tls/127.0.0.1:{free_port()}"
-    rogue = open_session(SessionConfig(listen=(rogue_ep,), connect=(agents.seed(),), tls_dir=_nd(site_dir, "va2"),
+    rogue = open_session(SessionConfig(listen=(rogue_ep,), connect=(site.seed,), tls_dir=str(site.node_dir("va2")),
                                        acl="off"))
 
     def serve(query):
@@ -333,58 +268,55 @@ def test_only_site_signed_pushes_are_adopted_by_a_running_fleet(site_dir, tmp_pa
             query.reply(keys.policy(p_origin), encode_record(poisoned))
     rogue_q = rogue.declare_queryable(keys.ALL_POLICIES, serve, complete=False)
     try:
-        assert wait_for_peers(rogue, 1, 5.0)
+        assert wait_for_peers(rogue, 1, 20.0)
         # the control: an agent told not to verify adopts the poisoned table at its join
-        agents.start("va3", "--site-public-key", "off", "--connect", rogue_ep)
-        assert agents.wait(lambda s: "va3" in s and s["va3"].policy_origin == p_origin, STATUS_WAIT_S), agents.status
-        agents.stop("va3")
+        start("va3", "--site-public-key", "off", "--connect", rogue_ep)
+        site.wait_status("va3", lambda s: s.policy_origin == p_origin, STATUS_WAIT_S, "va3 adopting the poisoned table")
+        site.stop("agent-va3")
         # with the site key (from its --tls-dir) the same join refuses it and starts from zero
-        agents.start("va1", "--connect", rogue_ep)
-        assert agents.wait(lambda s: "va1" in s and s["va1"].policy_origin is not None, STATUS_WAIT_S), agents.status
-        with agents.lock:
-            va1 = agents.status["va1"]
+        start("va1", "--connect", rogue_ep)
+        va1 = site.wait_status("va1", lambda s: s.policy_origin is not None, STATUS_WAIT_S, "va1 with a policy")
         assert va1.policy_origin == "zero" and va1.rejected >= 1, va1
         rogue_q.undeclare()
 
         def origin_after(label: str, rejected_before: int) -> tuple[str | None, int]:
-            agents.wait(lambda s: s["va1"].rejected > rejected_before, REFUSE_WAIT_S)
-            time.sleep(1.2)  # one more status period: an adoption would show by now
-            with agents.lock:
-                return agents.status["va1"].policy_origin, agents.status["va1"].rejected
+            try:
+                seen = site.wait_status("va1", lambda s: s.rejected > rejected_before, REFUSE_WAIT_S,
+                                        f"va1 counting the {label} push")
+            except WaitTimeout:
+                seen = site.status("va1")  # not counted: the caller's assertion says so
+            # one more status period after that report: an adoption would show by now
+            st = site.wait_status("va1", lambda s: s.t_wall > seen.t_wall + 1.2, STATUS_WAIT_S,
+                                  "va1's next status report")
+            return st.policy_origin, st.rejected
 
         # a signed push through the command line is adopted
         good = _paper_record(1)
         f = tmp_path / "good.npz"
         save_policy(f, good)
-        out = _push_cli(site_dir, agents, f, "--sign-key", str(site_dir / S.SIGN_KEY))
+        out = _push_cli(site, f, "--sign-key", str(site_dir / S.SIGN_KEY))
         assert out.returncode == 0, out.stdout + out.stderr
         g_origin = keys.pushed_origin(good.policy_id)
-        assert agents.wait(lambda s: s["va1"].policy_origin == g_origin, STATUS_WAIT_S)
-        rejected = agents.status["va1"].rejected
+        rejected = site.wait_status("va1", lambda s: s.policy_origin == g_origin, STATUS_WAIT_S,
+                                    "va1 adopting the signed push").rejected
         # an unsigned push through the command line is refused, and the command says nobody adopted it
         bad = tmp_path / "unsigned.npz"
         save_policy(bad, _paper_record(2))
-        out = _push_cli(site_dir, agents, bad)
+        out = _push_cli(site, bad)
         assert out.returncode == 1 and '"adopted_by": []' in out.stdout, out.stdout + out.stderr
         origin, now_rejected = origin_after("unsigned", rejected)
         assert origin == g_origin and now_rejected > rejected
-        # signed by another key, and a different table under the genuine signature: refused
-        op = open_session(SessionConfig(connect=(agents.seed(),), tls_dir=_nd(site_dir, "operator")))
-        try:
-            assert wait_for_peers(op, 1, 5.0)
-            time.sleep(0.3)
-            third = _paper_record(3)
-            genuine = encode_record(third, S.sign_policy(site_dir.joinpath(S.SIGN_KEY).read_bytes(), third))
-            tampered = _retable(genuine, third.q * 0.0 + 5.0)
-            for label, wire in (("wrong key", _signed_wire(other, third)), ("tampered table", tampered)):
-                rec = decode_record(wire)
-                op.put(keys.policy(keys.pushed_origin(rec.policy_id)), wire)
-                before = rejected = now_rejected
-                origin, now_rejected = origin_after(label, before)
-                assert origin == g_origin, f"{label}: adopted {origin}"
-                assert now_rejected > before, f"{label}: not counted"
-        finally:
-            op.close()
+        # signed by another key, and a different table under the genuine signature, put by the
+        # operator's session: refused
+        third = _paper_record(3)
+        genuine = encode_record(third, S.sign_policy(site_dir.joinpath(S.SIGN_KEY).read_bytes(), third))
+        tampered = _retable(genuine, third.q * 0.0 + 5.0)
+        for label, wire in (("wrong key", _signed_wire(other, third)), ("tampered table", tampered)):
+            rec = decode_record(wire)
+            site.put(keys.policy(keys.pushed_origin(rec.policy_id)), wire, "va1's policy subscriber")
+            before = rejected = now_rejected
+            origin, now_rejected = origin_after(label, before)
+            assert origin == g_origin, f"{label}: adopted {origin}"
+            assert now_rejected > before, f"{label}: not counted"
     finally:
         rogue.close()
-        agents.close()

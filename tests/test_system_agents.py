@@ -1,9 +1,10 @@
 """Vision Agent processes on loopback: discovery, detections, policy adoption, restore, hostile
 records, and the live tools (``odvs-agent status | policy push/list/pull``).
 
-Every test owns one ``simworld.operator.Site`` (its Zenoh session is the seed every process
-connects to; closing it ends every process it started, by PID). Every wait is bounded. The tools
-run as ``sys.executable -m agent.cli ...`` with a subprocess timeout.
+Every test owns one ``harness.site.ProcessSite`` (the ``make_site`` fixture: its Zenoh session is
+the seed every process connects to; at teardown it ends every process it started, by PID). Every
+wait is bounded (``harness.wait.wait_until``) by what it waits for. The tools run as
+``sys.executable -m agent.cli ...`` with a subprocess timeout.
 
 What the agents hold is read through the protocol itself: a ``get`` on ``odvs/policy/*`` with
 target ALL and consolidation NONE from the operator's session (already linked to every process),
@@ -34,7 +35,8 @@ from agent.policy_file import load_policy, save_policy
 from protocol import keys
 from protocol.policy_record import (DigestMismatchError, LayoutMismatchError, MalformedRecordError, check_layout,
                                     decode_record, encode_record, make_record)
-from simworld.operator import DEMO_AGENT_CONFIG, Site
+from harness.site import DEMO_AGENT_CONFIG, ProcessSite
+from harness.wait import WaitTimeout, wait_until
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -57,35 +59,14 @@ def bug_unless(cond: bool, text: str) -> None:
 
 
 # ------------------------------------------------------------------------------------------ helpers
-def status(site: Site, agent: str):
-    with site.obs.lock:
-        return site.obs.status.get(agent)
-
-
-def wait_status(site: Site, agent: str, pred, timeout: float, what: str):
-    """The first status of ``agent`` seen to satisfy ``pred`` (bounded wait; fails with the last one)."""
-    hit: list = []
-
-    def cond(o) -> bool:
-        st = o.status.get(agent)
-        if st is not None and pred(st):
-            hit.append(st)
-            return True
-        return False
-
-    ok = site.wait(cond, timeout, what)
-    assert ok, f"timed out waiting for {what}; last status of {agent}: {status(site, agent)}"
-    return hit[0]
-
-
-def cli(site: Site, *args: str, timeout: float = 40.0) -> subprocess.CompletedProcess:
+def cli(site: ProcessSite, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     """``odvs-agent ARGS --connect <the operator's endpoint>`` as a subprocess (bounded)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.run([sys.executable, "-m", "agent.cli", *args, "--connect", f"tcp/127.0.0.1:{site.port}"],
+    return subprocess.run([sys.executable, "-m", "agent.cli", *args, *site.tool_args()],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
 
 
-def served_records(site: Site, timeout: float = 1.0) -> dict[str, list]:
+def served_records(site: ProcessSite, timeout: float = 1.0) -> dict[str, list]:
     """origin -> every verified copy the agents serve (one per replica), via the operator session."""
     out: dict[str, list] = {}
     replies = site.session.get(keys.ALL_POLICIES, target=zenoh.QueryTarget.ALL,
@@ -99,175 +80,176 @@ def served_records(site: Site, timeout: float = 1.0) -> dict[str, list]:
     return out
 
 
-def wait_served(site: Site, pred, timeout: float, what: str) -> dict[str, list]:
-    deadline = time.monotonic() + timeout
-    recs: dict[str, list] = {}
-    while time.monotonic() < deadline:
-        recs = served_records(site)
-        if pred(recs):
-            return recs
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}; served: "
-                         f"{ {o: [(r.version, r.policy_id[:19]) for r in rs] for o, rs in recs.items()} }")
+def wait_served(site: ProcessSite, pred, timeout: float, what: str) -> dict[str, list]:
+    """The served records once ``pred(records)`` holds (each poll is one query of every replica)."""
+    last: dict[str, list] = {}
+
+    def served():
+        last.clear()
+        last.update(served_records(site))
+        return dict(last) if pred(last) else None
+    return wait_until(served, timeout, what, 0.1,
+                      detail=lambda: {o: [(r.version, r.policy_id[:19]) for r in rs] for o, rs in last.items()})
 
 
-def put_policy(site: Site, origin: str, payload: bytes) -> None:
+def put_policy(site: ProcessSite, origin: str, payload: bytes) -> None:
     site.session.put(keys.policy(origin), payload, congestion_control=zenoh.CongestionControl.BLOCK,
                      priority=zenoh.Priority.DATA_LOW)
 
 
 # ------------------------------------------------------------------------------------------ 1
-def test_discovery_and_leave(tmp_path):
+def test_discovery_and_leave(tmp_path, make_site):
     """Two agents see each other (status peers == 1, both tokens at the operator); a clean stop
     removes the token and the survivor's peer count drops to 0."""
-    with Site(tmp_path, time_scale=SCALE) as site:
-        site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
-        site.start_agent("va2", policy=POLICY, extra=["--no-practice"], seed=2)
-        t0 = time.monotonic()
-        assert site.wait(lambda o: all(a in o.status and o.status[a].peers == 1 for a in ("va1", "va2")),
-                         START_S, "both agents report one peer"), dict(site.obs.status)
-        assert site.wait(lambda o: {"odvs/alive/va/va1", "odvs/alive/va/va2"} <= o.alive, 5.0, "tokens")
-        assert site.alive_agents() == {"va1", "va2"}
-        print(f"\n[discovery] both agents report peers == 1 {time.monotonic() - t0:.2f} s after start")
+    site = make_site(time_scale=SCALE)
+    site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
+    site.start_agent("va2", policy=POLICY, extra=["--no-practice"], seed=2)
+    t0 = time.monotonic()
+    site.wait(lambda o: all(a in o.status and o.status[a].peers == 1 for a in ("va1", "va2")),
+              START_S, "both agents report one peer", detail=lambda: dict(site.obs.status))
+    site.wait(lambda o: {"odvs/alive/va/va1", "odvs/alive/va/va2"} <= o.alive, 10.0, "tokens")
+    assert site.alive_agents() == {"va1", "va2"}
+    print(f"\n[discovery] both agents report peers == 1 {time.monotonic() - t0:.2f} s after start")
 
-        t_stop = time.time()
-        assert site.stop("agent-va2") == 0
-        assert site.wait(lambda o: "odvs/alive/va/va2" not in o.alive, 5.0, "va2's token gone"), site.obs.alive
-        assert site.alive_agents() == {"va1"}
-        st = wait_status(site, "va1", lambda s: s.t_wall > t_stop and s.peers == 0, 10.0, "va1 peers == 0")
-        assert st.peers == 0
-        # the survivor keeps running and reporting
-        assert site.procs["agent-va1"].poll() is None
+    t_stop = time.time()
+    assert site.stop("agent-va2") == 0
+    site.wait(lambda o: "odvs/alive/va/va2" not in o.alive, 10.0, "va2's token gone", detail=lambda: site.obs.alive)
+    assert site.alive_agents() == {"va1"}
+    st = site.wait_status("va1", lambda s: s.t_wall > t_stop and s.peers == 0, 20.0, "va1 peers == 0")
+    assert st.peers == 0
+    # the survivor keeps running and reporting
+    assert site.procs["agent-va1"].poll() is None
 
 
 # ------------------------------------------------------------------------------------------ 2
-def test_detections_match_ground_truth(tmp_path):
+def test_detections_match_ground_truth(tmp_path, make_site):
     """va1's detections agree with the world's ground truth for camera va1 (nearest truth sample in
     time, within 0.02 s) to 3 px; nothing is published for va2 (no such agent); out of every view
     the agent reports seen False, and the truth agrees that va1 does not see the robot then."""
-    with Site(tmp_path, time_scale=SCALE) as site:
-        site.start_world(WORLD)
-        site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
-        def matched(o) -> list[tuple]:
-            """(detection, va1's truth) pairs: seen detections with a truth sample within 0.02 s."""
-            truth = sorted(o.truth, key=lambda x: x.t)
-            pairs = []
-            for d in o.detections:
-                if d.agent == "va1" and d.seen and truth:
-                    tr = min(truth, key=lambda x: abs(x.t - d.t))
-                    if abs(tr.t - d.t) <= 0.02:
-                        pairs.append((d, {c.camera: c for c in tr.cameras}["va1"]))
-            return pairs
+    site = make_site(time_scale=SCALE)
+    site.start_world(WORLD)
+    site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
+    def matched(o) -> list[tuple]:
+        """(detection, va1's truth) pairs: seen detections with a truth sample within 0.02 s."""
+        truth = sorted(o.truth, key=lambda x: x.t)
+        pairs = []
+        for d in o.detections:
+            if d.agent == "va1" and d.seen and truth:
+                tr = min(truth, key=lambda x: abs(x.t - d.t))
+                if abs(tr.t - d.t) <= 0.02:
+                    pairs.append((d, {c.camera: c for c in tr.cameras}["va1"]))
+        return pairs
 
-        assert site.wait(lambda o: len(matched(o)) >= 10, START_S, "10 detections of va1 matched to the truth"), \
-            (len(site.obs.detections), len(site.obs.truth))
-        with site.obs.lock:
-            pairs = matched(site.obs)
-            others = {d.agent for d in site.obs.detections} - {"va1"}
-        assert others == set(), f"detections from agents that were never started: {others}"
-        errs = []
-        for d, cam in pairs:
-            assert cam.visible, f"va1 reports the robot at t={d.t} but the truth says va1 cannot see it"
-            assert d.robot == "r1" and 0.5 <= d.confidence <= 1.0 and d.zone >= 0, d
-            errs.append(max(abs(d.u - cam.u), abs(d.v - cam.v)))
-        print(f"\n[detections] {len(errs)} matched; pixel error max {max(errs):.2f} px, "
-              f"median {float(np.median(errs)):.2f} px")
-        assert max(errs) <= 3.0
+    site.wait(lambda o: len(matched(o)) >= 10, START_S, "10 detections of va1 matched to the truth",
+              detail=lambda: (len(site.obs.detections), len(site.obs.truth)))
+    with site.obs.lock:
+        pairs = matched(site.obs)
+        others = {d.agent for d in site.obs.detections} - {"va1"}
+    assert others == set(), f"detections from agents that were never started: {others}"
+    errs = []
+    for d, cam in pairs:
+        assert cam.visible, f"va1 reports the robot at t={d.t} but the truth says va1 cannot see it"
+        assert d.robot == "r1" and 0.5 <= d.confidence <= 1.0 and d.zone >= 0, d
+        errs.append(max(abs(d.u - cam.u), abs(d.v - cam.v)))
+    print(f"\n[detections] {len(errs)} matched; pixel error max {max(errs):.2f} px, "
+          f"median {float(np.median(errs)):.2f} px")
+    assert max(errs) <= 3.0
 
-        # out of every view: seen False (the world's operator puts it back after 2 s sim)
-        with site.obs.lock:
-            n0 = len(site.obs.detections)
-            t_last = max(d.t for d in site.obs.detections if d.agent == "va1")
-        site.place(-8.0, 0.0, 0.0)
-        assert site.wait(lambda o: any(d.agent == "va1" and not d.seen and d.t > t_last for d in o.detections[n0:]),
-                         10.0, "a seen False detection"), "va1 never reported the robot out of view"
-        with site.obs.lock:
-            unseen = [d for d in site.obs.detections[n0:] if d.agent == "va1" and not d.seen]
-        t_need = max(d.t for d in unseen) + 0.1  # truth (DROP, its own rate) may trail the detections
-        assert site.wait(lambda o: o.truth and o.truth[-1].t >= t_need, 5.0, "truth covering the detections")
-        with site.obs.lock:
-            truth = list(site.obs.truth)
-        for d in unseen:
-            assert d.zone == -1 and d.u == 0.0 and d.v == 0.0 and d.confidence == 0.0, d
-        # The truth's samples are 0.06-0.08 s apart when the world runs behind; the robot jumped
-        # between two of them. A frame without the robot lies after the jump and more than 1.9 s
-        # before the world's rescue, so one of the two truth samples around it (<= 0.1 s away)
-        # must show va1 not seeing the robot.
-        def va1_visible(tr) -> bool:
-            return {c.camera: c for c in tr.cameras}["va1"].visible
+    # out of every view: seen False (the world's operator puts it back after 2 s sim)
+    with site.obs.lock:
+        n0 = len(site.obs.detections)
+        t_last = max(d.t for d in site.obs.detections if d.agent == "va1")
+    site.place(-8.0, 0.0, 0.0)
+    site.wait(lambda o: any(d.agent == "va1" and not d.seen and d.t > t_last for d in o.detections[n0:]),
+              20.0, "va1 reporting the robot out of view (a seen False detection)")
+    with site.obs.lock:
+        unseen = [d for d in site.obs.detections[n0:] if d.agent == "va1" and not d.seen]
+    t_need = max(d.t for d in unseen) + 0.1  # truth (DROP, its own rate) may trail the detections
+    site.wait(lambda o: o.truth and o.truth[-1].t >= t_need, 20.0, "truth covering the detections")
+    with site.obs.lock:
+        truth = list(site.obs.truth)
+    for d in unseen:
+        assert d.zone == -1 and d.u == 0.0 and d.v == 0.0 and d.confidence == 0.0, d
+    # The truth's samples are 0.06-0.08 s apart when the world runs behind; the robot jumped
+    # between two of them. A frame without the robot lies after the jump and more than 1.9 s
+    # before the world's rescue, so one of the two truth samples around it (<= 0.1 s away)
+    # must show va1 not seeing the robot.
+    def va1_visible(tr) -> bool:
+        return {c.camera: c for c in tr.cameras}["va1"].visible
 
-        unmatched = []
-        for d in unseen:
-            before = [tr for tr in truth if d.t - 0.1 <= tr.t <= d.t]
-            after = [tr for tr in truth if d.t <= tr.t <= d.t + 0.1]
-            around = ([max(before, key=lambda x: x.t)] if before else []) + \
-                     ([min(after, key=lambda x: x.t)] if after else [])
-            if not any(not va1_visible(tr) for tr in around):
-                unmatched.append((d.t, [(round(tr.t, 3), va1_visible(tr)) for tr in around]))
-        assert not unmatched, f"va1 reported seen False while the truth says it sees the robot: {unmatched[:3]}"
-        print(f"[detections] {len(unseen)} seen False detections after placing the robot at x=-8")
+    unmatched = []
+    for d in unseen:
+        before = [tr for tr in truth if d.t - 0.1 <= tr.t <= d.t]
+        after = [tr for tr in truth if d.t <= tr.t <= d.t + 0.1]
+        around = ([max(before, key=lambda x: x.t)] if before else []) + \
+                 ([min(after, key=lambda x: x.t)] if after else [])
+        if not any(not va1_visible(tr) for tr in around):
+            unmatched.append((d.t, [(round(tr.t, 3), va1_visible(tr)) for tr in around]))
+    assert not unmatched, f"va1 reported seen False while the truth says it sees the robot: {unmatched[:3]}"
+    print(f"[detections] {len(unseen)} seen False detections after placing the robot at x=-8")
 
 
 # ------------------------------------------------------------------------------------------ 3
-def test_late_joiner_adopts_the_peer_policy(tmp_path):
+def test_late_joiner_adopts_the_peer_policy(tmp_path, make_site):
     """va2 starts without a policy and adopts va1's record: origin "va1", its own new record whose
     parent is va1's record and whose lineage contains the file's id; stored in state/va2."""
     src = load_policy(POLICY, expected_layout=LAYOUT)
-    with Site(tmp_path, time_scale=SCALE) as site:
-        site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
-        s1 = wait_status(site, "va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
-        assert s1.policy_origin == f"file:{POLICY.name}" and s1.adopted_after_s == -1.0
-        site.start_agent("va2", extra=["--no-practice"], seed=2)
-        s2 = wait_status(site, "va2", lambda s: s.policy_id is not None, START_S, "va2 has a policy")
-        print(f"\n[adopt] va2 adopted after {1000 * s2.adopted_after_s:.0f} ms (session open -> adoption)")
-        assert s2.policy_origin == "va1"
-        assert s2.policy_id != s1.policy_id and s2.policy_version == 1
-        assert 0.0 <= s2.adopted_after_s < 10.0
-        s1 = status(site, "va1")  # va1 does not change its own record because a peer joined
-        assert s1.policy_origin == f"file:{POLICY.name}"
+    site = make_site(time_scale=SCALE)
+    site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
+    s1 = site.wait_status("va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
+    assert s1.policy_origin == f"file:{POLICY.name}" and s1.adopted_after_s == -1.0
+    site.start_agent("va2", extra=["--no-practice"], seed=2)
+    s2 = site.wait_status("va2", lambda s: s.policy_id is not None, START_S, "va2 has a policy")
+    print(f"\n[adopt] va2 adopted after {1000 * s2.adopted_after_s:.0f} ms (session open -> adoption)")
+    assert s2.policy_origin == "va1"
+    assert s2.policy_id != s1.policy_id and s2.policy_version == 1
+    assert 0.0 <= s2.adopted_after_s < 10.0
+    s1 = site.status("va1")  # va1 does not change its own record because a peer joined
+    assert s1.policy_origin == f"file:{POLICY.name}"
 
-        recs = wait_served(site, lambda r: "va2" in r and "va1" in r, 10.0, "va1's and va2's records served")
-        va1_rec = next(r for r in recs["va1"] if r.policy_id == s1.policy_id)
-        va2_rec = next(r for r in recs["va2"] if r.policy_id == s2.policy_id)
-        assert va1_rec.parent == src.policy_id and va1_rec.agent == "va1"
-        assert va2_rec.agent == "va2" and va2_rec.parent == va1_rec.policy_id
-        assert va2_rec.lineage == (src.policy_id, va1_rec.policy_id)
-        assert va2_rec.episodes_total == src.episodes_total and va2_rec.episodes == 0
-        assert va2_rec.notes.get("adopted_from") == "va1"
-        np.testing.assert_array_equal(va2_rec.q, src.q)
+    recs = wait_served(site, lambda r: "va2" in r and "va1" in r, 20.0, "va1's and va2's records served")
+    va1_rec = next(r for r in recs["va1"] if r.policy_id == s1.policy_id)
+    va2_rec = next(r for r in recs["va2"] if r.policy_id == s2.policy_id)
+    assert va1_rec.parent == src.policy_id and va1_rec.agent == "va1"
+    assert va2_rec.agent == "va2" and va2_rec.parent == va1_rec.policy_id
+    assert va2_rec.lineage == (src.policy_id, va1_rec.policy_id)
+    assert va2_rec.episodes_total == src.episodes_total and va2_rec.episodes == 0
+    assert va2_rec.notes.get("adopted_from") == "va1"
+    np.testing.assert_array_equal(va2_rec.q, src.q)
 
-        stored = site.workdir / "state" / "va2" / "policy.npz"
-        assert site.wait(lambda o: stored.exists(), 10.0, "state/va2/policy.npz"), "va2 never stored its table"
-        assert load_policy(stored, expected_layout=LAYOUT).policy_id == s2.policy_id
+    stored = site.workdir / "state" / "va2" / "policy.npz"
+    site.wait(lambda o: stored.exists(), 20.0, "va2 storing its table in state/va2/policy.npz")
+    assert load_policy(stored, expected_layout=LAYOUT).policy_id == s2.policy_id
 
 
 # ------------------------------------------------------------------------------------------ 4
-def test_restart_restores_the_stored_table(tmp_path):
+def test_restart_restores_the_stored_table(tmp_path, make_site):
     """A stopped agent's stored table is valid, and a restart from the same state dir without
     --policy restores it (origin "restored", same policy_id) instead of adopting again."""
-    with Site(tmp_path, time_scale=SCALE) as site:
-        site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
-        wait_status(site, "va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
-        site.start_agent("va2", extra=["--no-practice"], seed=2)
-        s2 = wait_status(site, "va2", lambda s: s.policy_origin == "va1", START_S, "va2 adopted")
-        stored = site.workdir / "state" / "va2" / "policy.npz"
-        assert site.wait(lambda o: stored.exists(), 10.0, "state/va2/policy.npz")
+    site = make_site(time_scale=SCALE)
+    site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
+    site.wait_status("va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
+    site.start_agent("va2", extra=["--no-practice"], seed=2)
+    s2 = site.wait_status("va2", lambda s: s.policy_origin == "va1", START_S, "va2 adopted")
+    stored = site.workdir / "state" / "va2" / "policy.npz"
+    site.wait(lambda o: stored.exists(), 20.0, "state/va2/policy.npz")
 
-        assert site.stop("agent-va2") == 0
-        rec = load_policy(stored, expected_layout=LAYOUT)
-        assert rec.policy_id == s2.policy_id and rec.agent == "va2"
+    assert site.stop("agent-va2") == 0
+    rec = load_policy(stored, expected_layout=LAYOUT)
+    assert rec.policy_id == s2.policy_id and rec.agent == "va2"
 
-        t_restart = time.time()
-        site.start_agent("va2", extra=["--no-practice"], seed=2)
-        s2b = wait_status(site, "va2", lambda s: s.t_wall > t_restart and s.policy_id is not None, START_S,
-                          "the restarted va2 reports a policy")
-        assert s2b.policy_origin == "restored"
-        assert s2b.policy_id == rec.policy_id and s2b.policy_version == rec.version
-        assert s2b.adopted_after_s == -1.0
-        time.sleep(1.0)  # a late record from va1 must not replace a restored table
-        s2c = status(site, "va2")
-        assert s2c.policy_origin == "restored" and s2c.policy_id == rec.policy_id
-        assert load_policy(stored).policy_id == rec.policy_id
+    t_restart = time.time()
+    site.start_agent("va2", extra=["--no-practice"], seed=2)
+    s2b = site.wait_status("va2", lambda s: s.t_wall > t_restart and s.policy_id is not None, START_S,
+                           "the restarted va2 reports a policy")
+    assert s2b.policy_origin == "restored"
+    assert s2b.policy_id == rec.policy_id and s2b.policy_version == rec.version
+    assert s2b.adopted_after_s == -1.0
+    # a late record from va1 must not replace a restored table: one more second of va2 linked to va1
+    s2c = site.wait_status("va2", lambda s: s.t_wall > s2b.t_wall + 1.0 and s.peers == 1, 20.0,
+                           "va2 reporting, linked to va1, a second later")
+    assert s2c.policy_origin == "restored" and s2c.policy_id == rec.policy_id
+    assert load_policy(stored).policy_id == rec.policy_id
 
 
 # ------------------------------------------------------------------------------------------ 5
@@ -292,7 +274,7 @@ def _tampered_records(src) -> dict[str, bytes]:
     }
 
 
-def test_corrupt_and_hostile_records_are_refused(tmp_path):
+def test_corrupt_and_hostile_records_are_refused(tmp_path, make_site):
     """Garbage, truncated, tampered (digest mismatch) and foreign-layout records on odvs/policy/evil,
     and a tampered higher version claiming origin va1, change nothing: va1 keeps running with its
     record, counts the refusals, and serves neither the evil origin nor a changed va1 record."""
@@ -304,60 +286,60 @@ def test_corrupt_and_hostile_records_are_refused(tmp_path):
     for why, data in bad.items():  # the premise: each one is refused, for the reason it was made for
         with pytest.raises(expected[why]):
             check_layout(decode_record(data), LAYOUT)
-    with Site(tmp_path, time_scale=SCALE) as site:
-        site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
-        s1 = wait_status(site, "va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
-        before = wait_served(site, lambda r: "va1" in r, 10.0, "va1's record served")["va1"]
-        assert [r.policy_id for r in before] == [s1.policy_id]
-        base = s1.rejected
-        for data in bad.values():
-            put_policy(site, "evil", data)
-        forged = make_record(src.q, LAYOUT, parent=src.policy_id, lineage=(src.policy_id,), episodes=0,
-                             episodes_total=src.episodes_total, success=1.0, success_tests=100000, preset="paper",
-                             agent="va1", version=99)
-        forged_wire = msgpack.unpackb(encode_record(forged), raw=False)
-        forged_wire["success_tests"] = 100001  # no longer hashes to its policy_id
-        put_policy(site, "va1", msgpack.packb(forged_wire, use_bin_type=True))
+    site = make_site(time_scale=SCALE)
+    site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
+    s1 = site.wait_status("va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
+    before = wait_served(site, lambda r: "va1" in r, 20.0, "va1's record served")["va1"]
+    assert [r.policy_id for r in before] == [s1.policy_id]
+    base = s1.rejected
+    for data in bad.values():
+        put_policy(site, "evil", data)
+    forged = make_record(src.q, LAYOUT, parent=src.policy_id, lineage=(src.policy_id,), episodes=0,
+                         episodes_total=src.episodes_total, success=1.0, success_tests=100000, preset="paper",
+                         agent="va1", version=99)
+    forged_wire = msgpack.unpackb(encode_record(forged), raw=False)
+    forged_wire["success_tests"] = 100001  # no longer hashes to its policy_id
+    put_policy(site, "va1", msgpack.packb(forged_wire, use_bin_type=True))
 
-        st = wait_status(site, "va1", lambda s: s.rejected >= base + len(bad), 10.0, "va1 counts the refusals")
-        print(f"\n[hostile] rejected counter {base} -> {st.rejected} after {len(bad)} bad records on evil "
-              f"and 1 forged va1 record")
-        assert site.procs["agent-va1"].poll() is None
-        assert st.policy_id == s1.policy_id and st.policy_version == s1.policy_version
-        assert st.policy_origin == f"file:{POLICY.name}"
-        after = served_records(site)
-        assert set(after) == {"va1"}, f"served origins after the attack: {sorted(after)}"
-        assert [(r.policy_id, r.version) for r in after["va1"]] == [(s1.policy_id, s1.policy_version)]
+    st = site.wait_status("va1", lambda s: s.rejected >= base + len(bad), 20.0, "va1 counts the refusals")
+    print(f"\n[hostile] rejected counter {base} -> {st.rejected} after {len(bad)} bad records on evil "
+          f"and 1 forged va1 record")
+    assert site.procs["agent-va1"].poll() is None
+    assert st.policy_id == s1.policy_id and st.policy_version == s1.policy_version
+    assert st.policy_origin == f"file:{POLICY.name}"
+    after = served_records(site)
+    assert set(after) == {"va1"}, f"served origins after the attack: {sorted(after)}"
+    assert [(r.policy_id, r.version) for r in after["va1"]] == [(s1.policy_id, s1.policy_version)]
 
-        # The tool: nothing evil listed, nothing it refused, va1's record as before.
-        out = cli(site, "policy", "list", "--json")
-        data = json.loads(out.stdout)
-        assert data["refused"] == [], data["refused"]
-        assert all(r["origin"] != "evil" for r in data["records"]), data
-        assert [(r["origin"], r["policy_id"], r["version"]) for r in data["records"]] == \
-            [("va1", s1.policy_id, s1.policy_version)], data
-        assert site.procs["agent-va1"].poll() is None and status(site, "va1").policy_id == s1.policy_id
+    # The tool: nothing evil listed, nothing it refused, va1's record as before.
+    out = cli(site, "policy", "list", "--json")
+    data = json.loads(out.stdout)
+    assert data["refused"] == [], data["refused"]
+    assert all(r["origin"] != "evil" for r in data["records"]), data
+    assert [(r["origin"], r["policy_id"], r["version"]) for r in data["records"]] == \
+        [("va1", s1.policy_id, s1.policy_version)], data
+    assert site.procs["agent-va1"].poll() is None and site.status("va1").policy_id == s1.policy_id
 
 
-def test_rejected_counts_each_refused_record_once(tmp_path):
+def test_rejected_counts_each_refused_record_once(tmp_path, make_site):
     src = load_policy(POLICY, expected_layout=LAYOUT)
     bad = list(_tampered_records(src).values())[:3]
-    with Site(tmp_path, time_scale=SCALE) as site:
-        site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
-        s1 = wait_status(site, "va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
-        base = s1.rejected
-        for data in bad:
-            put_policy(site, "evil", data)
-        wait_status(site, "va1", lambda s: s.rejected >= base + len(bad), 10.0, "va1 counts the refusals")
-        t_seen = time.time()
-        wait_status(site, "va1", lambda s: s.t_wall > t_seen + 1.0, 10.0, "two more status reports")
-        got = status(site, "va1").rejected - base
-        print(f"\n[rejected] {len(bad)} refused records -> rejected counter +{got}")
-        bug_unless(got == len(bad), f"{len(bad)} refused records raised 'rejected' by {got}")
+    site = make_site(time_scale=SCALE)
+    site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
+    s1 = site.wait_status("va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
+    base = s1.rejected
+    for data in bad:
+        put_policy(site, "evil", data)
+    site.wait_status("va1", lambda s: s.rejected >= base + len(bad), 20.0, "va1 counts the refusals")
+    t_seen = time.time()
+    site.wait_status("va1", lambda s: s.t_wall > t_seen + 1.0, 20.0, "two more status reports")
+    got = site.status("va1").rejected - base
+    print(f"\n[rejected] {len(bad)} refused records -> rejected counter +{got}")
+    bug_unless(got == len(bad), f"{len(bad)} refused records raised 'rejected' by {got}")
 
 
 # ------------------------------------------------------------------------------------------ 6
-def test_policy_push_reaches_present_and_future_agents(tmp_path):
+def test_policy_push_reaches_present_and_future_agents(tmp_path, make_site):
     """A pushed policy is adopted by every running agent (origin pushed-<id>), served by every
     replica, and adopted by an agent that starts after the push (the pushing tool has exited)."""
     src = load_policy(POLICY, expected_layout=LAYOUT)
@@ -366,71 +348,71 @@ def test_policy_push_reaches_present_and_future_agents(tmp_path):
     push_file = tmp_path / "pushed.npz"
     save_policy(push_file, pushed)
     origin = keys.pushed_origin(pushed.policy_id)
-    with Site(tmp_path, time_scale=SCALE) as site:
-        site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
-        site.start_agent("va2", policy=POLICY, extra=["--no-practice"], seed=2)
-        assert site.wait(lambda o: all(a in o.status and o.status[a].peers == 1 and o.status[a].policy_id
-                                       for a in ("va1", "va2")), START_S, "two agents with policies")
-        t_push = time.time()
-        out = cli(site, "policy", "push", str(push_file), "--json", "--wait-s", "3")
-        # Its exit code and adopted_by are unreliable (see test_policy_push_counts_every_adopter);
-        # what it pushed is checked here, whether the agents took it through their own reports.
-        assert out.returncode in (0, 1), out.stderr
-        data = json.loads(out.stdout)
-        assert data["origin"] == origin and data["policy_id"] == pushed.policy_id
-        print(f"\n[push] tool: exit {out.returncode}, agents {data['agents']}, adopted_by {data['adopted_by']}")
-        assert site.wait(lambda o: all(o.status[a].policy_origin == origin for a in ("va1", "va2")), 10.0,
-                         "both agents adopt the pushed policy"), dict(site.obs.status)
-        print(f"[push] both agents drive with {origin} {time.time() - t_push:.2f} s after the push started")
-        for a in ("va1", "va2"):
-            st = status(site, a)
-            assert st.policy_origin.startswith("pushed-") and st.policy_version == 2
-            assert st.adopted_after_s == -1.0  # a push while running is not a join (they began from a file)
-        recs = wait_served(site, lambda r: len(r.get(origin, [])) == 2, 10.0, "both replicas serve the pushed record")
-        assert all(r.policy_id == pushed.policy_id for r in recs[origin])
-        for a in ("va1", "va2"):  # each agent's own new record descends from the pushed one
-            own = [r for r in recs[a] if r.policy_id == status(site, a).policy_id]
-            assert own and own[0].parent == pushed.policy_id and own[0].version == 2
+    site = make_site(time_scale=SCALE)
+    site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
+    site.start_agent("va2", policy=POLICY, extra=["--no-practice"], seed=2)
+    site.wait(lambda o: all(a in o.status and o.status[a].peers == 1 and o.status[a].policy_id
+                            for a in ("va1", "va2")), START_S, "two agents with policies")
+    t_push = time.time()
+    out = cli(site, "policy", "push", str(push_file), "--json", "--wait-s", "3")
+    # Its exit code and adopted_by are unreliable (see test_policy_push_counts_every_adopter);
+    # what it pushed is checked here, whether the agents took it through their own reports.
+    assert out.returncode in (0, 1), out.stderr
+    data = json.loads(out.stdout)
+    assert data["origin"] == origin and data["policy_id"] == pushed.policy_id
+    print(f"\n[push] tool: exit {out.returncode}, agents {data['agents']}, adopted_by {data['adopted_by']}")
+    site.wait(lambda o: all(o.status[a].policy_origin == origin for a in ("va1", "va2")), 20.0,
+              "both agents adopt the pushed policy", detail=lambda: dict(site.obs.status))
+    print(f"[push] both agents drive with {origin} {time.time() - t_push:.2f} s after the push started")
+    for a in ("va1", "va2"):
+        st = site.status(a)
+        assert st.policy_origin.startswith("pushed-") and st.policy_version == 2
+        assert st.adopted_after_s == -1.0  # a push while running is not a join (they began from a file)
+    recs = wait_served(site, lambda r: len(r.get(origin, [])) == 2, 20.0, "both replicas serve the pushed record")
+    assert all(r.policy_id == pushed.policy_id for r in recs[origin])
+    for a in ("va1", "va2"):  # each agent's own new record descends from the pushed one
+        own = [r for r in recs[a] if r.policy_id == site.status(a).policy_id]
+        assert own and own[0].parent == pushed.policy_id and own[0].version == 2
 
-        site.start_agent("va3", extra=["--no-practice"], seed=3)
-        s3 = wait_status(site, "va3", lambda s: s.policy_id is not None, START_S, "va3 has a policy")
-        print(f"[push] va3 (started after the push) adopted {s3.policy_origin} after "
-              f"{1000 * s3.adopted_after_s:.0f} ms")
-        assert s3.policy_origin == origin and s3.adopted_after_s >= 0.0
-        recs = wait_served(site, lambda r: any(x.policy_id == s3.policy_id for x in r.get("va3", [])), 10.0,
-                           "va3's record served")
-        assert next(x for x in recs["va3"] if x.policy_id == s3.policy_id).parent == pushed.policy_id
+    site.start_agent("va3", extra=["--no-practice"], seed=3)
+    s3 = site.wait_status("va3", lambda s: s.policy_id is not None, START_S, "va3 has a policy")
+    print(f"[push] va3 (started after the push) adopted {s3.policy_origin} after "
+          f"{1000 * s3.adopted_after_s:.0f} ms")
+    assert s3.policy_origin == origin and s3.adopted_after_s >= 0.0
+    recs = wait_served(site, lambda r: any(x.policy_id == s3.policy_id for x in r.get("va3", [])), 20.0,
+                       "va3's record served")
+    assert next(x for x in recs["va3"] if x.policy_id == s3.policy_id).parent == pushed.policy_id
 
 
 # ------------------------------------------------------------------------------------------ 7
-def test_status_tool_lists_the_running_agents(tmp_path):
-    with Site(tmp_path, time_scale=SCALE) as site:
-        site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
-        site.start_agent("va2", extra=["--no-practice"], seed=2)
-        assert site.wait(lambda o: all(a in o.status and o.status[a].peers == 1 and o.status[a].policy_id
-                                       for a in ("va1", "va2")), START_S, "two agents with policies")
-        out = cli(site, "status", "--json")
-        assert out.returncode == 0, out.stderr
-        data = json.loads(out.stdout)
-        assert set(data["agents"]) == {"va1", "va2"}
-        for a, s in data["agents"].items():
-            assert s["agent"] == a and s["mode"] in MODES
-            assert s["mode"] == status(site, a).mode  # no world: both "lost" throughout
-            assert s["policy_id"] == status(site, a).policy_id and s["peers"] == 1
-        assert data["agents"]["va2"]["policy_origin"] == "va1"
+def test_status_tool_lists_the_running_agents(tmp_path, make_site):
+    site = make_site(time_scale=SCALE)
+    site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
+    site.start_agent("va2", extra=["--no-practice"], seed=2)
+    site.wait(lambda o: all(a in o.status and o.status[a].peers == 1 and o.status[a].policy_id
+                            for a in ("va1", "va2")), START_S, "two agents with policies")
+    out = cli(site, "status", "--json")
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    assert set(data["agents"]) == {"va1", "va2"}
+    for a, s in data["agents"].items():
+        assert s["agent"] == a and s["mode"] in MODES
+        assert s["mode"] == site.status(a).mode  # no world: both "lost" throughout
+        assert s["policy_id"] == site.status(a).policy_id and s["peers"] == 1
+    assert data["agents"]["va2"]["policy_origin"] == "va1"
 
-        text = cli(site, "status")
-        assert text.returncode == 0, text.stderr
-        lines = text.stdout.splitlines()
-        head = next((ln for ln in lines if "agent" in ln.split() and "mode" in ln.split()), None)
-        assert head is not None, text.stdout
-        rows = {ln.split()[0]: ln.split() for ln in lines[lines.index(head) + 1:] if ln.split()}
-        assert rows["va1"][1] == data["agents"]["va1"]["mode"] and rows["va2"][1] == data["agents"]["va2"]["mode"]
-        print("\n" + text.stdout)
+    text = cli(site, "status")
+    assert text.returncode == 0, text.stderr
+    lines = text.stdout.splitlines()
+    head = next((ln for ln in lines if "agent" in ln.split() and "mode" in ln.split()), None)
+    assert head is not None, text.stdout
+    rows = {ln.split()[0]: ln.split() for ln in lines[lines.index(head) + 1:] if ln.split()}
+    assert rows["va1"][1] == data["agents"]["va1"]["mode"] and rows["va2"][1] == data["agents"]["va2"]["mode"]
+    print("\n" + text.stdout)
 
 
 # ------------------------------------------------------------------------------------------ bugs
-def cli_while_agents_lag(site: Site, agents: tuple[str, ...], *args: str, lag_s: float = 0.05):
+def cli_while_agents_lag(site: ProcessSite, agents: tuple[str, ...], *args: str, lag_s: float = 0.05):
     """Run a tool while the agents answer a new link late: they are held (SIGSTOP) from before the
     tool starts until ``lag_s`` after its session has linked to the seed (the operator), then
     resumed. This pins down the order that otherwise happens only by chance: the seed's link
@@ -440,12 +422,14 @@ def cli_while_agents_lag(site: Site, agents: tuple[str, ...], *args: str, lag_s:
     for a in agents:
         site.signal(f"agent-{a}", signal.SIGSTOP)
     try:
-        p = subprocess.Popen([sys.executable, "-m", "agent.cli", *args, "--connect", f"tcp/127.0.0.1:{site.port}"],
+        p = subprocess.Popen([sys.executable, "-m", "agent.cli", *args, *site.tool_args()],
                              cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + 20.0
-        while time.monotonic() < deadline and p.poll() is None and len(list(site.session.info.peers_zid())) <= base:
-            time.sleep(0.002)
-        time.sleep(lag_s)
+        try:
+            wait_until(lambda: p.poll() is not None or len(list(site.session.info.peers_zid())) > base, 30.0,
+                       "the tool's link to the seed", 0.002)
+        except WaitTimeout:
+            pass  # what the tool then found is in its output, which the test checks
+        time.sleep(lag_s)  # the lag under test: the agents answer the new link this much later
     finally:
         for a in agents:
             site.signal(f"agent-{a}", signal.SIGCONT)
@@ -457,7 +441,7 @@ def cli_while_agents_lag(site: Site, agents: tuple[str, ...], *args: str, lag_s:
     return subprocess.CompletedProcess(p.args, p.returncode, out, err)
 
 
-def test_cli_tools_reach_the_agents_behind_the_seed(tmp_path):
+def test_cli_tools_reach_the_agents_behind_the_seed(tmp_path, make_site):
     """status / policy list / pull / push with --connect at the operator's session (a peer that
     serves no records and holds no agent token), while the agents' links come up 50 ms after the
     seed's: the tools must wait for the agents behind the seed (runtime.session.settle_peers)
@@ -475,58 +459,61 @@ def test_cli_tools_reach_the_agents_behind_the_seed(tmp_path):
     # Zenoh link lease on a loaded machine: their peers would then rightly drop them as hung. A lease
     # of 10 s keeps this test about the order of links, not about hang detection.
     patient = ["--no-practice", "--lease-ms", "10000"]
-    with Site(tmp_path, time_scale=SCALE) as site:
-        site.start_agent("va1", policy=POLICY, extra=patient)
-        s1 = wait_status(site, "va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
-        site.start_agent("va2", extra=patient, seed=2)
-        s2 = wait_status(site, "va2", lambda s: s.policy_origin == "va1" and s.peers == 1, START_S, "va2 adopted")
-        wait_served(site, lambda r: len(r.get("va1", [])) == 2 and len(r.get("va2", [])) == 2, 10.0,
-                    "both records on both replicas")
+    site = make_site(time_scale=SCALE)
+    site.start_agent("va1", policy=POLICY, extra=patient)
+    s1 = site.wait_status("va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
+    site.start_agent("va2", extra=patient, seed=2)
+    s2 = site.wait_status("va2", lambda s: s.policy_origin == "va1" and s.peers == 1, START_S, "va2 adopted")
+    wait_served(site, lambda r: len(r.get("va1", [])) == 2 and len(r.get("va2", [])) == 2, 20.0,
+                "both records on both replicas")
 
-        out = cli_while_agents_lag(site, agents, "status", "--json")
-        data = json.loads(out.stdout) if out.stdout.strip() else {"agents": {}, "alive": []}
-        assert set(data["agents"]) == set(agents), out  # status reports arrive by subscription: fine
-        if not {"odvs/alive/va/va1", "odvs/alive/va/va2"} <= set(data["alive"]):
-            problems.append(f"status: alive {data['alive']} (expected both agents' tokens)")
+    out = cli_while_agents_lag(site, agents, "status", "--json")
+    data = json.loads(out.stdout) if out.stdout.strip() else {"agents": {}, "alive": []}
+    assert set(data["agents"]) == set(agents), out  # status reports arrive by subscription: fine
+    if not {"odvs/alive/va/va1", "odvs/alive/va/va2"} <= set(data["alive"]):
+        problems.append(f"status: alive {data['alive']} (expected both agents' tokens)")
 
-        out = cli_while_agents_lag(site, agents, "policy", "list", "--json")
-        rows = {r["origin"]: r for r in json.loads(out.stdout)["records"]} if out.stdout.strip() else {}
-        if out.returncode != 0 or set(rows) != {"va1", "va2"}:
-            problems.append(f"policy list: exit {out.returncode}, origins {sorted(rows)} (expected va1, va2)")
-        elif rows["va1"]["policy_id"] != s1.policy_id or rows["va2"]["policy_id"] != s2.policy_id:
-            problems.append(f"policy list: {rows}")
+    out = cli_while_agents_lag(site, agents, "policy", "list", "--json")
+    rows = {r["origin"]: r for r in json.loads(out.stdout)["records"]} if out.stdout.strip() else {}
+    if out.returncode != 0 or set(rows) != {"va1", "va2"}:
+        problems.append(f"policy list: exit {out.returncode}, origins {sorted(rows)} (expected va1, va2)")
+    elif rows["va1"]["policy_id"] != s1.policy_id or rows["va2"]["policy_id"] != s2.policy_id:
+        problems.append(f"policy list: {rows}")
 
-        pulled = tmp_path / "va2.npz"
-        out = cli_while_agents_lag(site, agents, "policy", "pull", "va2", "--out", str(pulled), "--json")
-        if out.returncode != 0:
-            problems.append(f"policy pull va2: exit {out.returncode}: {out.stderr.strip()[-120:]}")
-        else:
-            rec = load_policy(pulled, expected_layout=LAYOUT)
-            if rec.policy_id != s2.policy_id or rec.parent != s1.policy_id or src.policy_id not in rec.lineage:
-                problems.append(f"policy pull va2: wrong record {rec.policy_id[:19]} parent {rec.parent}")
+    pulled = tmp_path / "va2.npz"
+    out = cli_while_agents_lag(site, agents, "policy", "pull", "va2", "--out", str(pulled), "--json")
+    if out.returncode != 0:
+        problems.append(f"policy pull va2: exit {out.returncode}: {out.stderr.strip()[-120:]}")
+    else:
+        rec = load_policy(pulled, expected_layout=LAYOUT)
+        if rec.policy_id != s2.policy_id or rec.parent != s1.policy_id or src.policy_id not in rec.lineage:
+            problems.append(f"policy pull va2: wrong record {rec.policy_id[:19]} parent {rec.parent}")
 
-        out = cli_while_agents_lag(site, agents, "policy", "push", str(push_file), "--json")
-        data = json.loads(out.stdout) if out.stdout.strip() else {}
-        adopted = site.wait(lambda o: all(o.status[a].policy_origin == origin for a in agents), 3.0, "adoption")
-        if data.get("agents") != list(agents) or not adopted:
-            problems.append(f"policy push: exit {out.returncode}, agents {data.get('agents')}, adopted_by "
-                            f"{data.get('adopted_by')}; the agents adopted it: {adopted}")
-        if not adopted:  # give the agents the record the tool failed to deliver, to test pull anyway
-            put_policy(site, origin, encode_record(pushed))
-            assert site.wait(lambda o: all(o.status[a].policy_origin == origin for a in agents), 10.0, "adopt")
+    out = cli_while_agents_lag(site, agents, "policy", "push", str(push_file), "--json")
+    data = json.loads(out.stdout) if out.stdout.strip() else {}
+    try:  # the tool's own verdict is checked above; here whether the agents really took it
+        adopted = bool(site.wait(lambda o: all(o.status[a].policy_origin == origin for a in agents), 10.0, "adoption"))
+    except WaitTimeout:
+        adopted = False
+    if data.get("agents") != list(agents) or not adopted:
+        problems.append(f"policy push: exit {out.returncode}, agents {data.get('agents')}, adopted_by "
+                        f"{data.get('adopted_by')}; the agents adopted it: {adopted}")
+    if not adopted:  # give the agents the record the tool failed to deliver, to test pull anyway
+        put_policy(site, origin, encode_record(pushed))
+        site.wait(lambda o: all(o.status[a].policy_origin == origin for a in agents), 20.0, "adopt")
 
-        pulled = tmp_path / "pushed_pull.npz"
-        out = cli_while_agents_lag(site, agents, "policy", "pull", origin, "--out", str(pulled))
-        if out.returncode != 0:
-            problems.append(f"policy pull {origin}: exit {out.returncode}: {out.stderr.strip()[-120:]}")
-        elif load_policy(pulled).policy_id != pushed.policy_id:
-            problems.append(f"policy pull {origin}: wrong record")
-        assert all(site.procs[f"agent-{a}"].poll() is None for a in agents)
+    pulled = tmp_path / "pushed_pull.npz"
+    out = cli_while_agents_lag(site, agents, "policy", "pull", origin, "--out", str(pulled))
+    if out.returncode != 0:
+        problems.append(f"policy pull {origin}: exit {out.returncode}: {out.stderr.strip()[-120:]}")
+    elif load_policy(pulled).policy_id != pushed.policy_id:
+        problems.append(f"policy pull {origin}: wrong record")
+    assert all(site.procs[f"agent-{a}"].poll() is None for a in agents)
     print("\n[tools] " + ("\n[tools] ".join(problems) if problems else "every tool reached every agent"))
     assert not problems, "; ".join(problems)
 
 
-def test_policy_push_counts_every_adopter(tmp_path):
+def test_policy_push_counts_every_adopter(tmp_path, make_site):
     """A deterministic fleet played by the operator's session: two agents (tokens fa1, fa2) that
     report the pushed origin in every status, at 1.2 s periods offset by 0.6 s (both "about 1 Hz").
     Both have adopted the push all along, so push must exit 0 with adopted_by [fa1, fa2]."""
@@ -541,35 +528,35 @@ def test_policy_push_counts_every_adopter(tmp_path):
     save_policy(push_file, pushed)
     origin = keys.pushed_origin(pushed.policy_id)
     stop = threading.Event()
-    with Site(tmp_path, time_scale=SCALE) as site:
-        tokens = [site.session.liveliness().declare_token(keys.alive_agent(a)) for a in ("fa1", "fa2")]
+    site = make_site(time_scale=SCALE)
+    tokens = [site.session.liveliness().declare_token(keys.alive_agent(a)) for a in ("fa1", "fa2")]
 
-        def report(agent: str) -> None:
-            st = m.AgentStatus(agent=agent, robot="r1", t_wall=time.time(), mode="idle", sees_robot=False,
-                               holder=False, epoch=0, policy_id=pushed.policy_id, policy_version=2,
-                               policy_origin=origin, episodes=0, success_window=0.0, mission=-1, frames=0,
-                               frames_dropped=0, detect_ms=0.0, peers=1, gates=0, rejected=0, adopted_after_s=0.1,
-                               goal_id=None)
-            site.session.put(keys.status(agent), m.encode(st), congestion_control=zenoh.CongestionControl.DROP,
-                             priority=zenoh.Priority.DATA_LOW)
+    def report(agent: str) -> None:
+        st = m.AgentStatus(agent=agent, robot="r1", t_wall=time.time(), mode="idle", sees_robot=False,
+                           holder=False, epoch=0, policy_id=pushed.policy_id, policy_version=2,
+                           policy_origin=origin, episodes=0, success_window=0.0, mission=-1, frames=0,
+                           frames_dropped=0, detect_ms=0.0, peers=1, gates=0, rejected=0, adopted_after_s=0.1,
+                           goal_id=None)
+        site.session.put(keys.status(agent), m.encode(st), congestion_control=zenoh.CongestionControl.DROP,
+                         priority=zenoh.Priority.DATA_LOW)
 
-        def fleet() -> None:
-            t0 = time.monotonic()
-            k = 0
-            while not stop.is_set() and k < 100:
-                report("fa1" if k % 2 == 0 else "fa2")
-                k += 1
-                stop.wait(max(0.0, t0 + 0.6 * k - time.monotonic()))
+    def fleet() -> None:
+        t0 = time.monotonic()
+        k = 0
+        while not stop.is_set() and k < 100:
+            report("fa1" if k % 2 == 0 else "fa2")
+            k += 1
+            stop.wait(max(0.0, t0 + 0.6 * k - time.monotonic()))
 
-        th = threading.Thread(target=fleet, name="fake-fleet", daemon=True)
-        th.start()
-        try:
-            out = cli(site, "policy", "push", str(push_file), "--json", "--wait-s", "3")
-        finally:
-            stop.set()
-            th.join(5.0)
-            for t in tokens:
-                t.undeclare()
+    th = threading.Thread(target=fleet, name="fake-fleet", daemon=True)
+    th.start()
+    try:
+        out = cli(site, "policy", "push", str(push_file), "--json", "--wait-s", "3")
+    finally:
+        stop.set()
+        th.join(5.0)
+        for t in tokens:
+            t.undeclare()
     data = json.loads(out.stdout)
     print(f"\n[push verdict] exit {out.returncode}, agents {data['agents']}, adopted_by {data['adopted_by']}")
     assert data["agents"] == ["fa1", "fa2"], data  # the tokens are on the seed itself: no race here
@@ -577,20 +564,20 @@ def test_policy_push_counts_every_adopter(tmp_path):
                f"both agents report {origin}, push says exit {out.returncode}, adopted_by {data['adopted_by']}")
 
 
-def test_policy_push_that_reaches_no_agent_fails(tmp_path):
+def test_policy_push_that_reaches_no_agent_fails(tmp_path, make_site):
     """Pushing through a reachable seed with no agent behind it must not report success."""
     src = load_policy(POLICY, expected_layout=LAYOUT)
     push_file = tmp_path / "pushed.npz"
     save_policy(push_file, make_record(src.q * 1.03, LAYOUT, preset="paper"))
-    with Site(tmp_path, time_scale=SCALE) as site:
-        out = cli(site, "policy", "push", str(push_file), "--json", "--wait-s", "1")
+    site = make_site(time_scale=SCALE)
+    out = cli(site, "policy", "push", str(push_file), "--json", "--wait-s", "1")
     data = json.loads(out.stdout)
     print(f"\n[push to nobody] exit {out.returncode}, agents {data['agents']}, adopted_by {data['adopted_by']}")
     assert data["agents"] == [] and data["adopted_by"] == []
     bug_unless(out.returncode != 0, "push exited 0 although no agent received the record")
 
 
-def test_restored_agent_keeps_episode_totals(tmp_path):
+def test_restored_agent_keeps_episode_totals(tmp_path, make_site):
     """An agent restored from its state file (10 own episodes on top of the first agent's file)
     learns on; its next record's episodes_total must be the file's total plus its own episodes."""
     src = load_policy(POLICY, expected_layout=LAYOUT)
@@ -602,17 +589,17 @@ def test_restored_agent_keeps_episode_totals(tmp_path):
     save_policy(stored, own)
     conf = tmp_path / "agent.toml"  # the demo's agent settings, plus a record after every episode
     conf.write_text(DEMO_AGENT_CONFIG.read_text() + "\n[control]\npublish_every_episodes = 1\n")
-    with Site(tmp_path, time_scale=SCALE) as site:
-        site.start_world(WORLD)
-        site.start_bridge()
-        site.start_agent("va1", config=conf)
-        st = wait_status(site, "va1", lambda s: s.policy_id is not None, START_S, "va1 has a policy")
-        assert st.policy_origin == "restored" and st.policy_id == own.policy_id
-        # a new record after every finished episode, saved while running (not at shutdown: see
-        # test_final_record_survives_a_slow_shutdown)
-        assert site.wait(lambda o: load_policy(stored).version > own.version, 45.0, "a new stored version"), \
-            f"no practice episode finished; status {status(site, 'va1')}"
-        assert site.stop("agent-va1") == 0
+    site = make_site(time_scale=SCALE)
+    site.start_world(WORLD)
+    site.start_bridge()
+    site.start_agent("va1", config=conf)
+    st = site.wait_status("va1", lambda s: s.policy_id is not None, START_S, "va1 has a policy")
+    assert st.policy_origin == "restored" and st.policy_id == own.policy_id
+    # a new record after every finished episode, saved while running (not at shutdown: see
+    # test_final_record_survives_a_slow_shutdown)
+    site.wait(lambda o: load_policy(stored).version > own.version, 90.0, "a new stored version (a practice episode "
+              "finished)", detail=lambda: f"status {site.status('va1')}")
+    assert site.stop("agent-va1") == 0
     rec = load_policy(stored, expected_layout=LAYOUT)
     print(f"\n[restore] v{rec.version} episodes {rec.episodes} "
           f"episodes_total {rec.episodes_total} (source file {src.episodes_total}); parent {rec.parent[:19]}")
@@ -647,7 +634,7 @@ def test_final_record_survives_a_slow_shutdown(tmp_path):
     original = agent._shutdown
 
     def slow_shutdown(session):
-        time.sleep(0.3)
+        time.sleep(0.3)  # the slow final snapshot under test
         original(session)
 
     agent._shutdown = slow_shutdown

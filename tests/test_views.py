@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from harness.wait import wait_until
 from agent.config import preset
 from agent.online import observe_image
 from agent.view import AgentView, ViewConfig, policy_field, ring_strips
@@ -200,10 +201,7 @@ def test_the_view_worker_never_blocks_drops_when_full_and_survives_a_failing_cal
     assert time.perf_counter() - t0 < 0.05  # submit never waited
     assert w.dropped == 6
     gate.set()
-    for _ in range(500):
-        if len(calls) == 4:
-            break
-        time.sleep(0.01)
+    wait_until(lambda: len(calls) == 4, 10.0, "the call in progress and the 3 queued ones run")
     w.submit("boom")
     w.submit("frame", 99)
     w.close()
