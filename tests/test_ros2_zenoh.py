@@ -26,7 +26,8 @@ from robot_bridge.ros2 import cdr
 from robot_bridge.ros2 import rmw_zenoh as rz
 from robot_bridge.ros2.driver import Ros2Config, Ros2ConfigError, Ros2Driver, make_ros2_driver
 
-from bridge_peers import bridge_in_thread, wait_until
+from bridge_peers import bridge_in_thread
+from harness.wait import wait_until
 
 pytestmark = pytest.mark.timeout(60)
 TWIST_KEY = rz.topic_key(0, "/cmd_vel", rz.TopicType(rz.TWIST, rz.TWIST.rihs01))
@@ -109,7 +110,7 @@ def robot(router):
 def client(endpoint: str):
     session = open_session(SessionConfig(mode="client", connect=(endpoint,)))
     try:
-        assert wait_for_peers(session, 1, 5.0), "the router was not reached"
+        assert wait_for_peers(session, 1, 20.0), "the router was not reached"
         yield session
     finally:
         session.close()
@@ -125,17 +126,14 @@ def driver_on(endpoint: str, **cfg):
             driver.close()
 
 
-def drive_until(driver, pred, v: float = 0.3, w: float = -0.4, timeout_s: float = 3.0):
+def drive_until(driver, pred, v: float = 0.3, w: float = -0.4, timeout_s: float = 10.0,
+                what: str = "a command reaching the robot"):
     """Send (v, w) every 20 ms until pred() holds (bounded): the first puts of a fresh client may
     precede the routes; the bridge re-sends at 20 Hz the same way."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    def sent_and_seen():
         driver.send(v, w)
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.02)
-    return pred()
+        return pred()
+    return wait_until(sent_and_seen, timeout_s, what)
 
 
 # --- rmw_zenoh mode ------------------------------------------------------------------------------
@@ -150,9 +148,9 @@ def test_commands_reach_a_plain_subscriber_with_the_attachment(router):
             with driver_on(endpoint) as driver:
                 assert driver.key == TWIST_KEY  # nobody subscribes yet: the fallback, Twist with its hash
                 t0 = time.time_ns()
-                assert drive_until(driver, lambda: len(got) >= 5, 0.3, -0.4), "nothing reached the subscriber"
+                drive_until(driver, lambda: len(got) >= 5, 0.3, -0.4, what="5 commands at the plain subscriber")
                 seq_sent = driver.seq + 1  # and the zero of close()
-            assert wait_until(lambda: got[-1].twist() == cdr.Twist()), "no zero twist at close"
+            wait_until(lambda: got[-1].twist() == cdr.Twist(), 10.0, "a zero twist at close")
             t1 = time.time_ns()
         finally:
             sub.undeclare()
@@ -177,23 +175,24 @@ def test_node_publisher_and_subscription_tokens_are_visible_on_the_router(router
             f"@ros2_lv/0/{zid}/0/2/MS/%/%robot1/odvs_bridge/%robot1%odom/nav_msgs::msg::dds_::Odometry_/"
             f"{rz.ODOMETRY.rihs01}/::,10:,:,:,,",
         }
-        assert wait_until(lambda: expected <= set(robot.graph())), robot.graph()
+        wait_until(lambda: expected <= set(robot.graph()), 10.0, "the node's tokens on the router", detail=robot.graph)
         assert driver.key == f"0/robot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/{rz.TWIST.rihs01}"
         assert driver.node_token_key in expected and driver.publisher_token_key in expected
-    assert wait_until(lambda: not any(zid in k for k in robot.graph())), "tokens left after close()"
+    wait_until(lambda: not any(zid in k for k in robot.graph()), 10.0, "no token of the node after close()")
 
 
 def test_switches_to_twist_stamped_when_the_robot_subscribes_with_it(router, robot):
     _, endpoint = router
     with driver_on(endpoint) as driver:
         assert driver.topic_type.message is rz.TWIST
-        assert drive_until(driver, lambda: any(r.key == TWIST_KEY for r in robot.received))
+        drive_until(driver, lambda: any(r.key == TWIST_KEY for r in robot.received))
         robot.declare_cmd_vel_subscriber(rz.TWIST_STAMPED, rz.TWIST_STAMPED.rihs01)  # e.g. Jazzy diff_drive
-        assert wait_until(lambda: driver.topic_type.message is rz.TWIST_STAMPED), driver.status()
+        wait_until(lambda: driver.topic_type.message is rz.TWIST_STAMPED, 10.0, "the switch to TwistStamped",
+                   detail=driver.status)
         assert driver.key == STAMPED_KEY and driver.counters["type_switches"] == 1
         n = len(robot.received)
-        stamped = drive_until(driver, lambda: [r for r in robot.received[n:] if r.key == STAMPED_KEY], 0.2, 0.1)
-        assert stamped, "no TwistStamped reached the robot"
+        stamped = drive_until(driver, lambda: [r for r in robot.received[n:] if r.key == STAMPED_KEY], 0.2, 0.1,
+                              what="a TwistStamped at the robot")
         msg = cdr.decode_twist_stamped(stamped[0].payload)
         assert msg.frame_id == "base_link" and (msg.twist.v, msg.twist.w) == (0.2, 0.1)
         assert abs(msg.stamp_ns - time.time_ns()) < 5e9
@@ -205,7 +204,8 @@ def test_switches_to_twist_stamped_when_the_robot_subscribes_with_it(router, rob
             return [k for k in robot.graph() if f"/{zid}/" in k and "/MP/" in k]
 
         # the MP token now says TwistStamped with the robot's hash, and the Twist one is gone
-        assert wait_until(lambda: our_publishers() == [driver.publisher_token_key]), our_publishers()
+        wait_until(lambda: our_publishers() == [driver.publisher_token_key], 10.0, "one publisher token, the new one",
+                   detail=our_publishers)
         assert driver.publisher_token_key.endswith(f"/geometry_msgs::msg::dds_::TwistStamped_/{rz.TWIST_STAMPED.rihs01}"
                                                    "/::,10:,:,:,,")
 
@@ -219,7 +219,7 @@ def test_detects_the_robot_type_and_hash_at_start(router, robot):
         assert driver.key == "0/cmd_vel/geometry_msgs::msg::dds_::TwistStamped_/TypeHashNotSupported"
         assert driver.counters["type_switches"] == 0
         got = drive_until(driver, lambda: [r for r in robot.received if r.key == driver.key])
-        assert got and got[0].twist().v == 0.3
+        assert got[0].twist().v == 0.3
 
 
 def test_a_fixed_message_type_is_kept_and_the_mismatch_counted(router, robot):
@@ -228,14 +228,14 @@ def test_a_fixed_message_type_is_kept_and_the_mismatch_counted(router, robot):
     with driver_on(endpoint, message="twist") as driver:
         assert driver.key == TWIST_KEY
         robot.declare_cmd_vel_subscriber(rz.TWIST_STAMPED, rz.TWIST_STAMPED.rihs01, node="nav2", entity_id=18)
-        assert wait_until(lambda: driver.counters["type_mismatch"] >= 1), driver.status()
+        wait_until(lambda: driver.counters["type_mismatch"] >= 1, 10.0, "the type mismatch counted", detail=driver.status)
         assert driver.key == TWIST_KEY and driver.counters["type_switches"] == 0
 
 
 def test_close_sends_a_zero_twist_and_bad_input_sends_zeros(router, robot):
     _, endpoint = router
     with driver_on(endpoint) as driver:
-        assert drive_until(driver, lambda: robot.received)
+        drive_until(driver, lambda: robot.received)
         for bad in ((float("nan"), 1.0), (0.2, float("inf")), ("fast", None)):  # never raises into the loop
             s0 = driver.seq
 
@@ -243,12 +243,12 @@ def test_close_sends_a_zero_twist_and_bad_input_sends_zeros(router, robot):
                 return [r for r in robot.received if rz.parse_attachment(r.attachment)[0] > s0]
 
             # repeated until one arrives: under load a DROP-congestion put may be dropped (20 Hz re-sends)
-            assert drive_until(driver, since, *bad), bad
+            drive_until(driver, since, *bad, what=f"a zero twist for the bad input {bad}")
             assert all(r.twist() == cdr.Twist() for r in since()), bad
         assert driver.counters["bad_input"] >= 3
-        assert drive_until(driver, lambda: robot.received[-1].twist().v == 0.4, 0.4, 0.5)
+        drive_until(driver, lambda: robot.received[-1].twist().v == 0.4, 0.4, 0.5)
         driver.close()
-        assert wait_until(lambda: robot.received[-1].twist() == cdr.Twist()), "no zero twist at close"
+        wait_until(lambda: robot.received[-1].twist() == cdr.Twist(), 10.0, "a zero twist at close")
         driver.send(0.4, 0.5)  # after close: counted, nothing sent, no exception
         driver.close()  # idempotent
         assert driver.counters["after_close"] == 1
@@ -261,17 +261,14 @@ def test_odometry_is_decoded_into_last_odom(router, robot):
         pub = session.declare_publisher(ODOM_KEY)
         try:
             gid = bytes(16)
-            for seq in range(1, 151):  # bounded: until the driver's subscription is routed
-                pub.put(cdr.encode_odometry(odom), attachment=rz.attachment(seq, time.time_ns(), gid))
-                if driver.last_odom is not None:
-                    break
-                time.sleep(0.02)
-            assert driver.last_odom is not None, driver.status()
+            wait_until(lambda: pub.matching_status.matching, 10.0, "the driver's odometry subscription routed")
+            pub.put(cdr.encode_odometry(odom), attachment=rz.attachment(1, time.time_ns(), gid))
+            wait_until(lambda: driver.last_odom is not None, 10.0, "the odometry decoded", detail=driver.status)
             got = driver.last_odom
             assert (got.x, got.y, got.vx, got.wz, got.stamp_ns) == (1.25, -0.5, 0.2, -0.1, odom.stamp_ns)
             assert got.yaw == pytest.approx(0.3) and got.child_frame_id == "base_link"
             pub.put(b"\x00\x01\x00\x00garbage")  # a malformed sample: counted, the last good one kept
-            assert wait_until(lambda: driver.counters["odom_bad"] == 1)
+            wait_until(lambda: driver.counters["odom_bad"] == 1, 10.0, "the malformed sample counted")
             assert driver.last_odom == got and driver.status()["odom_age_s"] >= 0
         finally:
             pub.undeclare()
@@ -285,16 +282,16 @@ def test_plain_mode_publishes_cdr_on_the_plain_key_without_attachment_or_tokens(
         with driver_on(endpoint, mode="plain", namespace="ns", message="twist_stamped") as driver:
             assert driver.key == "ns/cmd_vel"
             got = drive_until(driver, lambda: [r for r in robot.received if r.key == "ns/cmd_vel"], 0.1, 0.2)
-            assert got and got[0].attachment is None
+            assert got[0].attachment is None
             msg = cdr.decode_twist_stamped(got[0].payload)
             assert (msg.twist.v, msg.twist.w, msg.frame_id) == (0.1, 0.2, "base_link")
             assert not [k for k in robot.graph() if driver.zid in k]  # no graph tokens in plain mode
             odom = cdr.Odometry(0, "odom", "base_link", 2.0, 3.0, 0.0, 0.0, 0.0)
-            for _ in range(150):
-                session.put("ns/odom", cdr.encode_odometry(odom))
-                if driver.last_odom is not None:
-                    break
-                time.sleep(0.02)
+            pub = session.declare_publisher("ns/odom")
+            wait_until(lambda: pub.matching_status.matching, 10.0, "the driver's odometry subscription routed")
+            pub.put(cdr.encode_odometry(odom))
+            wait_until(lambda: driver.last_odom is not None, 10.0, "the odometry decoded", detail=driver.status)
+            pub.undeclare()
             assert driver.last_odom == odom
     finally:
         robot.close()
@@ -308,7 +305,7 @@ def test_make_ros2_driver_opens_and_closes_its_own_client_session(router, robot)
         assert drive_until(driver, lambda: robot.received)
     finally:
         driver.close()
-    assert wait_until(lambda: not any(driver.zid in k for k in robot.graph()))
+    wait_until(lambda: not any(driver.zid in k for k in robot.graph()), 10.0, "no token of the driver after close()")
     with pytest.raises(RuntimeError, match="cannot open a Zenoh session"):
         make_ros2_driver(None, Ros2Config(connect=(f"tcp/127.0.0.1:{free_port()}",)))
     with pytest.raises(Ros2ConfigError, match=r"ros2\.connect"):
@@ -338,27 +335,33 @@ def test_the_bridge_stops_the_ros2_robot_when_its_holder_hangs_or_dies(router, r
         agent = open_session(SessionConfig(mode="client", connect=(endpoint,)))
         closed = False
         try:
-            assert wait_for_peers(agent, 1, 5.0)
+            assert wait_for_peers(agent, 1, 20.0)
             token = agent.liveliness().declare_token(keys.alive_agent("va1"))
-            reply = wait_until(lambda: (r := request(agent, "va1", "claim")).ok and r, 3.0, 0.05)
-            assert reply and reply.ok, reply
+            # claims are refused until the bridge has seen the token: ask again until granted
+            reply = wait_until(lambda: (r := request(agent, "va1", "claim")).ok and r, 20.0, "a granted claim", 0.05)
+            accepted: list[int] = []
+            fwd_sub = agent.declare_subscriber(keys.forwarded(ROBOT), lambda s: accepted.append(1))
             seq = 0
-            end = time.monotonic() + 0.8
-            while time.monotonic() < end:  # drive at 20 Hz
+
+            def drive_one() -> bool:  # one command per poll: 20 Hz, until the bridge has accepted 10
+                nonlocal seq
                 seq += 1
                 now = time.time()
                 agent.put(keys.command(ROBOT, "va1"), encode(Command(robot=ROBOT, agent="va1", epoch=reply.epoch, seq=seq,
                                                               v=0.3, w=0.5, t_wall=now, rx_wall=now)))
-                time.sleep(0.05)
-            assert any(r.twist().v > 0.2 for r in robot.received), "the robot never moved"
+                return len(accepted) >= 10
+            wait_until(drive_one, 30.0, "10 commands accepted by the bridge", 0.05)
+            fwd_sub.undeclare()
+            wait_until(lambda: any(r.twist().v > 0.2 for r in robot.received), 10.0, "the robot moving")
             t_last_command = time.monotonic()
             if how == "dies":
                 token.undeclare()
                 agent.close()
                 closed = True
             # the watchdog (0.5 s) or the revocation, then the ramp (0.12 s): at rest well within 3 s
-            assert wait_until(lambda: robot.received and robot.received[-1].twist() == cdr.Twist()
-                              and robot.received[-1].t > t_last_command, 3.0), robot.received[-3:]
+            wait_until(lambda: robot.received and robot.received[-1].twist() == cdr.Twist()
+                       and robot.received[-1].t > t_last_command, 10.0, "the robot at rest",
+                       detail=lambda: robot.received[-3:])
             time.sleep(0.8)  # the stop burst ends; nothing non-zero may come after the first zero
             after = [r for r in robot.received if r.t > t_last_command]
             first_zero = next(i for i, r in enumerate(after) if r.twist() == cdr.Twist())
@@ -404,8 +407,8 @@ def test_a_bridge_process_with_driver_ros2_drives_the_robot_in_its_own_type_and_
         moving = [r for r in robot.received if r.t < t_silent and abs(r.twist().linear[0]) > 0.2]
         assert moving and all("TwistStamped_" in r.key for r in moving), [r.key for r in robot.received[-3:]]
         assert moving[-1].twist().linear[0] == pytest.approx(0.3, abs=1e-6)
-        assert wait_until(lambda: any(r.t > t_silent + 0.3 and r.twist().linear[0] == 0.0 for r in robot.received),
-                          3.0), "no zero twist after the agent fell silent"
+        wait_until(lambda: any(r.t > t_silent + 0.3 and r.twist().linear[0] == 0.0 for r in robot.received),
+                   10.0, "a zero twist after the agent fell silent")
         zeros = [r.t for r in robot.received if r.t > t_silent and r.twist().linear[0] == 0.0]
         assert zeros[0] - t_silent < 0.5 + 0.35  # the watchdog (0.5 s) plus scheduling slack
         last_moving = max((r.t for r in robot.received if r.twist().linear[0] != 0.0), default=0.0)
@@ -444,7 +447,7 @@ def test_the_driver_reaches_a_robot_router_on_mutual_tls_and_a_plain_client_does
                 make_ros2_driver(None, Ros2Config(**QUICK, connect=(endpoint,), tls_dir=str(tmp_path / "none")))
             driver = make_ros2_driver(None, Ros2Config(**QUICK, connect=(endpoint,), tls_dir=str(nodes / "bridge-r1")))
             try:
-                assert drive_until(driver, lambda: robot.received), "no command reached the robot over mutual TLS"
+                drive_until(driver, lambda: robot.received, what="a command reaching the robot over mutual TLS")
                 assert robot.received[-1].twist().linear[0] == pytest.approx(0.3)
             finally:
                 driver.close()

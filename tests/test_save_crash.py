@@ -8,8 +8,10 @@ version's table; the next child resumes from it. Leftover temporary files must n
 
 Speed: two spare children are kept warm (imported, waiting on stdin), so a round costs the kill
 delay plus the verification, not a Python start. Every third child writes a large table
-(~0.7 MB, ~80 ms per save) and is killed within 0-120 ms, the others a 2 kB table (~6 ms per
-save) killed within 0-30 ms, so kills land in every phase of the write.
+(~0.7 MB, ~80 ms per save on a quiet machine) and is killed within 0-1.5 save times, the others a
+2 kB table (~6 ms per save) killed within 0-5 save times, so kills land in every phase of the
+write. A save time is measured first, here and now (``_save_s``): on a busy machine saves are
+slower, and delays in quiet-machine milliseconds would kill nearly every child in its first save.
 """
 from __future__ import annotations
 
@@ -55,6 +57,36 @@ def _line(proc: subprocess.Popen, want: str) -> list[str]:
     return line.split()
 
 
+def _save_s(tmp: Path, noise: bool, saves: int = 5) -> float:
+    """The median wall time of one ``save_own`` here and now: a child saves ``saves`` versions
+    undisturbed into its own state directory, then is killed."""
+    child = _spawn(tmp, noise)
+    try:
+        _line(child, "ready")
+        child.stdin.write("1\n")
+        child.stdin.flush()
+        _line(child, "loaded")
+        began: dict[int, int] = {}
+        took: list[float] = []
+        for _ in range(10 * saves):  # bounded: the child prints 4 lines per save (trace on)
+            event = child.stdout.readline().split()
+            if not event:
+                break
+            if event[0] == "begin":
+                began[int(event[1])] = int(event[2])
+            elif event[0] == "saved":
+                took.append((int(event[2]) - began[int(event[1])]) / 1e9)
+                if len(took) == saves:
+                    break
+        assert took, f"the calibration child saved nothing; stderr: {child.stderr.read()[-2000:]}"
+        return statistics.median(took)
+    finally:
+        child.kill()
+        child.wait(10.0)
+        for f in (child.stdin, child.stdout, child.stderr):
+            f.close()
+
+
 def _tmp_files(folder: Path) -> set[str]:
     return {p.name for p in folder.glob(".policy.npz.*.tmp")} if folder.exists() else set()
 
@@ -66,6 +98,9 @@ def test_killed_while_saving_keeps_old_or_new_table(tmp_path):
     lcfg = preset(PRESET)
     layout, shape = lcfg.layout_id, (lcfg.state.n_states, lcfg.actions.n)
     rng = random.Random(6)
+    # the kill delay in units of this machine's save time now (quiet: ~6 ms small, ~80 ms large)
+    max_delay_s = {False: 5 * _save_s(tmp_path / "calibrate-small", False),
+                   True: 1.5 * _save_s(tmp_path / "calibrate-large", True)}
     t0 = time.monotonic()
 
     n_spawned = 0
@@ -98,8 +133,8 @@ def test_killed_while_saving_keeps_old_or_new_table(tmp_path):
             assert loaded == stored, f"round {rnd}: the child restored v{loaded}, the disk held v{stored}"
             first = _line(child, "begin")
             assert int(first[1]) == start
-            delay = rng.uniform(0.0, 0.120 if child.noise else 0.030)
-            time.sleep(delay)
+            delay = rng.uniform(0.0, max_delay_s[child.noise])
+            time.sleep(delay)  # the random kill moment (under test)
             t_kill = time.monotonic_ns()
             os.kill(child.pid, signal.SIGKILL)
             child.wait(10.0)
@@ -182,6 +217,8 @@ def test_killed_while_saving_keeps_old_or_new_table(tmp_path):
           f"saves completed per child: median {statistics.median(saves_per_child)}, max {max(saves_per_child)}")
     print(f"[save-crash] phase at kill: {dict(phases)} -> {mid_write} kills while a write was in progress; "
           f"disk kept: {dict(outcomes)}; temp files left behind (never loaded): {tmp_left}")
+    print(f"[save-crash] save time measured first: small {max_delay_s[False] / 5 * 1e3:.1f} ms, large "
+          f"{max_delay_s[True] / 1.5 * 1e3:.1f} ms (kill delays drawn in 0-5 and 0-1.5 of them)")
     print(f"[save-crash] kill delay after the first 'begin' ms: min {min(delays_ms):.1f} "
           f"median {statistics.median(delays_ms):.1f} max {max(delays_ms):.1f}")
     print(f"[save-crash] {len(save_ms)} completed saves, ms each: min {min(save_ms):.1f} "

@@ -32,7 +32,7 @@ from robot_bridge.config import BridgeConfig, BridgeConfigError, load_bridge_con
 from robot_bridge.drivers import DRIVER_KINDS, UdpDriver, make_driver
 from robot_bridge.emulator import RobotEmulator, RobotModel
 
-from bridge_peers import wait_until
+from harness.wait import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
@@ -144,22 +144,28 @@ def raw():
     s.close()
 
 
-def drive(d: UdpDriver, v: float, w: float, seconds: float, period: float = 0.02) -> None:
+def drive(d: UdpDriver, v: float, w: float, seconds: float, period: float = 0.02, emu=None) -> None:
+    """Send (v, w) every ``period`` for ``seconds``; with ``emu``, then wait until the emulator has
+    taken the last datagram (UDP is asynchronous: on a busy machine it may still be on its way)."""
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         d.send(v, w)
-        time.sleep(period)
+        time.sleep(period)  # pacing: a command every period, as the node sends them
+    if emu is not None:
+        wait_until(lambda: emu.state().last_seq == d.seq, 10.0, f"the emulator taking seq {d.seq}",
+                   detail=emu.state)
 
 
 def test_driver_moves_the_robot_and_hears_its_telemetry(emu):
     d = UdpDriver(*emu.address, ttl_ms=300)
     try:
-        assert wait_until(lambda: emu.state().last_seq == 1, 2.0)  # the seq-1 stop on construction
-        drive(d, 0.3, 0.5, 0.3)
+        wait_until(lambda: emu.state().last_seq == 1, 10.0, "the driver's seq-1 stop on construction")
+        drive(d, 0.3, 0.5, 0.3, emu=emu)
         s = emu.state()
         assert (s.v, s.w) == (pytest.approx(0.3), 0.5) and s.x > 0.03 and s.yaw > 0.05
         assert s.counters["accepted"] == d.seq and s.counters["stale"] == 0
-        t = wait_until(lambda: d.telemetry if d.telemetry and d.telemetry.ack_seq == d.seq else None, 2.0)
+        t = wait_until(lambda: d.telemetry if d.telemetry and d.telemetry.ack_seq == d.seq else None, 10.0,
+                       "telemetry acknowledging the last command")
         assert t is not None and t.status == 0 and t.vx == pytest.approx(0.3) and t.x > 0
         assert t.battery_v == pytest.approx(12.6)
         assert d.counters["telemetry"] > 3 and d.counters["sent"] == d.seq
@@ -168,7 +174,8 @@ def test_driver_moves_the_robot_and_hears_its_telemetry(emu):
         d.close()
     assert not d._reader.is_alive()
     # close sent a stop: UDP is asynchronous, so wait (bounded) for the emulator to have taken it
-    s = wait_until(lambda: (st := emu.state()).v == 0.0 and st.counters["accepted"] == d.seq and st, 2.0)
+    s = wait_until(lambda: (st := emu.state()).v == 0.0 and st.counters["accepted"] == d.seq and st, 10.0,
+                   "the emulator taking close's stop", detail=emu.state)
     assert s and s.v == 0.0 and s.counters["accepted"] == d.seq, emu.state()
     with pytest.raises(RuntimeError, match="after close"):
         d.send(0.1, 0.0)
@@ -180,14 +187,15 @@ def test_replayed_and_older_datagrams_are_dropped_and_counted(emu, raw):
         drive(d, 0.2, 0.0, 0.15)
         while d.seq < 8:  # (a loaded machine sends fewer in 0.15 s) enough history for the replays below
             drive(d, 0.2, 0.0, 0.02)
+        wait_until(lambda: emu.state().last_seq == d.seq, 10.0, f"the emulator taking seq {d.seq}")
         last = d.seq
         for seq in (last, last - 1, last - 5, 2):  # a duplicate and replays, reversing the robot
             raw.sendto(cmd(seq, vx=-0.5), emu.address)
-        assert wait_until(lambda: emu.state().counters["stale"] == 4, 2.0)
+        wait_until(lambda: emu.state().counters["stale"] == 4, 10.0, "4 stale datagrams counted", detail=emu.state)
         s = emu.state()
         assert s.v == pytest.approx(0.2) and s.last_seq == last and s.counters["accepted"] == last
         d.send(0.2, 0.0)
-        assert wait_until(lambda: emu.state().last_seq == last + 1, 2.0)
+        wait_until(lambda: emu.state().last_seq == last + 1, 10.0, "the next command accepted")
     finally:
         d.close()
 
@@ -195,16 +203,17 @@ def test_replayed_and_older_datagrams_are_dropped_and_counted(emu, raw):
 def test_corrupt_datagrams_are_dropped_by_reason(emu, raw):
     d = UdpDriver(*emu.address)
     try:
-        drive(d, 0.1, 0.0, 0.1)
+        drive(d, 0.1, 0.0, 0.1, emu=emu)
         good = cmd(d.seq + 1, vx=-0.4)
         flipped = [bytes(good[:i]) + bytes([good[i] ^ 0x10]) + good[i + 1:] for i in (0, 2, 5, 13, 26)]
         for data in (*flipped, good[:20], good + b"x", b""):
             raw.sendto(data, emu.address)
         want = {"magic": 1, "version": 1, "crc": 3, "length": 3}
-        assert wait_until(lambda: all(emu.state().counters[k] == n for k, n in want.items()), 2.0), emu.state()
+        wait_until(lambda: all(emu.state().counters[k] == n for k, n in want.items()), 10.0,
+                   f"the corrupt datagrams counted by reason {want}", detail=emu.state)
         assert emu.state().v == pytest.approx(0.1)
         raw.sendto(good, emu.address)  # the same seq, intact: the corrupt copies consumed nothing
-        assert wait_until(lambda: emu.state().v == pytest.approx(-0.4), 2.0)
+        wait_until(lambda: emu.state().v == pytest.approx(-0.4), 10.0, "the intact datagram applied")
     finally:
         d.close()
 
@@ -212,18 +221,20 @@ def test_corrupt_datagrams_are_dropped_by_reason(emu, raw):
 def test_ttl_lapse_stops_the_robot_within_ttl(emu):
     d = UdpDriver(*emu.address, ttl_ms=200)
     try:
-        assert wait_until(lambda: emu.state().last_seq == 1, 2.0)
+        wait_until(lambda: emu.state().last_seq == 1, 10.0, "the driver's seq-1 stop on construction")
         t_send = time.monotonic()  # the emulator's clock is time.monotonic too
         d.send(0.3, 0.0)  # and then nothing, as if the bridge had died
-        assert wait_until(lambda: emu.state().moving, 1.0)
-        s = wait_until(lambda: (lambda st: st if not st.moving else None)(emu.state()), 0.2 + 1.0, 0.005)
+        wait_until(lambda: emu.state().moving, 10.0, "the robot moving")
+        # the TTL is the emulator's own clock; this only bounds how long we look
+        s = wait_until(lambda: (lambda st: st if not st.moving else None)(emu.state()), 10.0, "the robot at rest", 0.005)
         t_seen = time.monotonic()
         assert s is not None and s.watchdog_stopped and s.counters["ttl_stops"] == 1
         print(f"\nTTL 200 ms: send -> robot at rest {(s.rest_since - t_send) * 1e3:.1f} ms "
               f"(seen after {(t_seen - t_send) * 1e3:.1f} ms)")
         assert 0.2 <= s.rest_since - t_send <= 0.2 + 0.1
         assert s.x == pytest.approx(0.3 * 0.2, abs=0.3 * 0.1)
-        t = wait_until(lambda: d.telemetry if d.telemetry and d.telemetry.watchdog_stopped else None, 1.0)
+        t = wait_until(lambda: d.telemetry if d.telemetry and d.telemetry.watchdog_stopped else None, 10.0,
+                       "telemetry reporting the TTL stop")
         assert t is not None and t.vx == 0.0
     finally:
         d.close()
@@ -234,25 +245,25 @@ def test_estop_latches_and_clears(emu):
     try:
         drive(d, 0.3, 0.0, 0.1)
         d.estop(True)  # the core latched: at once, no send needed
-        assert wait_until(lambda: emu.state().estopped, 1.0)
+        wait_until(lambda: emu.state().estopped, 10.0, "the emulator e-stopped")
         assert emu.state().v == 0.0
         for _ in range(5):  # the node keeps passing; a send while latched is an e-stop with zeros
             d.estop(True)
             d.send(0.3, 0.0)
-            time.sleep(0.02)
+            time.sleep(0.02)  # pacing, as the node's loop calls it
         assert emu.state().v == 0.0 and emu.state().estopped
-        assert wait_until(lambda: d.telemetry.estopped, 1.0)
+        wait_until(lambda: d.telemetry.estopped, 10.0, "telemetry reporting the e-stop")
         d._sock.send(cmd(rbp.next_seq(d.seq), vx=0.3))  # motion from the robot's view: ignored, latched
         d.seq = rbp.next_seq(d.seq)
-        assert wait_until(lambda: emu.state().counters["ignored_estopped"] == 1, 1.0)
+        wait_until(lambda: emu.state().counters["ignored_estopped"] == 1, 10.0, "the motion ignored while latched")
         assert emu.state().v == 0.0
         d.estop(False)
-        assert wait_until(lambda: not emu.state().estopped, 1.0)
+        wait_until(lambda: not emu.state().estopped, 10.0, "the e-stop cleared")
         assert emu.state().v == 0.0  # a clear never moves the robot
         for _ in range(5):
             d.estop(False)
-            time.sleep(0.02)
-        drive(d, 0.25, 0.0, 0.06)
+            time.sleep(0.02)  # pacing, as the node's loop calls it
+        drive(d, 0.25, 0.0, 0.06, emu=emu)
         assert emu.state().v == pytest.approx(0.25)
         c = emu.state().counters
         assert (c["estops"], c["clears"]) == (1, 1)
@@ -266,8 +277,8 @@ def test_seq_wraps_around(emu):
         for seq in (0x70000000, 0xE0000000, 0xFFFFFFFC):  # as after 6.8 years at 20 Hz, each jump newer
             d.seq = seq
             d.send(0.0, 0.0)
-            assert wait_until(lambda: emu.state().last_seq == seq + 1, 1.0)
-        drive(d, 0.1, 0.0, 0.15)
+            wait_until(lambda: emu.state().last_seq == seq + 1, 10.0, f"seq {seq + 1} accepted")
+        drive(d, 0.1, 0.0, 0.15, emu=emu)
         s = emu.state()
         assert d.seq < 100 and s.last_seq == d.seq and s.counters["stale"] == 0 and s.v == pytest.approx(0.1)
     finally:
@@ -281,7 +292,7 @@ def test_a_restarted_bridge_is_heard_even_after_a_high_seq(emu):
     old.close()
     new = UdpDriver(*emu.address)  # its seq-1 stop restarts the robot's window
     try:
-        drive(new, 0.2, 0.0, 0.1)
+        drive(new, 0.2, 0.0, 0.1, emu=emu)
         s = emu.state()
         assert s.counters["restarts"] == 1 and s.counters["stale"] == 0 and s.v == pytest.approx(0.2)
     finally:
@@ -301,7 +312,7 @@ def test_driver_restarts_when_the_robot_acks_a_newer_seq_and_counts_bad_telemetr
         for data in bad:
             raw.sendto(data, peer)
         raw.sendto(good, peer)
-        assert wait_until(lambda: d.telemetry is not None, 2.0)
+        wait_until(lambda: d.telemetry is not None, 10.0, "the good telemetry heard")
         assert {k: d.counters[f"bad_telemetry_{k}"] for k in ("length", "magic", "version", "crc")} == \
             {"length": 1, "magic": 2, "version": 1, "crc": 1}
         for _ in range(3):
@@ -310,7 +321,7 @@ def test_driver_restarts_when_the_robot_acks_a_newer_seq_and_counts_bad_telemetr
         time.sleep(UdpDriver.RESTART_HOLDOFF_S)  # telemetry right after a restart is not trusted
         # the robot still remembers a previous bridge's seq 70000: ours would all be dropped as stale
         raw.sendto(rbp.encode_telemetry(rbp.TelemetryDatagram(status=0, ack_seq=70000, t_ms=6)), peer)
-        assert wait_until(lambda: d.telemetry.ack_seq == 70000, 2.0)
+        wait_until(lambda: d.telemetry.ack_seq == 70000, 10.0, "telemetry acknowledging seq 70000")
         d.send(0.1, 0.0)
         first, second = rbp.decode_command(raw.recv(64)), rbp.decode_command(raw.recv(64))
         assert (first.seq, first.flags, first.vx) == (1, 0, 0.0)  # a stop with seq 1, then the command
@@ -371,7 +382,7 @@ def test_make_driver_builds_the_udp_driver(emu):
                                                     udp_ttl_ms=400))
     try:
         assert isinstance(d, UdpDriver) and d.ttl_ms == 400
-        assert wait_until(lambda: emu.state().last_seq == 1, 2.0)
+        wait_until(lambda: emu.state().last_seq == 1, 10.0, "the driver's seq-1 stop on construction")
     finally:
         d.close()
     with pytest.raises(ValueError, match="udp_host"):
@@ -426,7 +437,8 @@ class Proc:
         return self.err_path.read_text()
 
     def line(self, pred, timeout_s: float):
-        return wait_until(lambda: next((ln for ln in list(self.lines) if pred(ln)), None), timeout_s)
+        return wait_until(lambda: next((ln for ln in list(self.lines) if pred(ln)), None), timeout_s,
+                          "a line of the process", detail=lambda: (self.lines[-3:], self.stderr()[-500:]))
 
     def signal(self, sig: int) -> None:
         if self.proc.poll() is None:
@@ -480,35 +492,35 @@ def test_bridge_and_emulated_robot_stop_when_the_agent_or_the_bridge_dies(tmp_pa
     emu = Proc(tmp_path, "robot", ["-m", "robot_bridge.cli", "emulate-robot", "--listen", "127.0.0.1:0",
                                    "--json-status-every", "0.02", "--json"])
     procs.append(emu)
-    ready = wait_until(lambda: next((o for _, o in list(emu.json) if o["event"] == "ready"), None), 15.0)
-    assert ready, emu.stderr()
+    ready = wait_until(lambda: next((o for _, o in list(emu.json) if o["event"] == "ready"), None), 30.0,
+                       "the emulator's ready line", detail=emu.stderr)
     port = ready["port"]
 
     def status(pred, after_wall: float, timeout_s: float):
         return wait_until(lambda: next((o for _, o in list(emu.json) if o["event"] == "status"
-                                        and o["t_wall"] >= after_wall and pred(o)), None), timeout_s, 0.005)
+                                        and o["t_wall"] >= after_wall and pred(o)), None), timeout_s,
+                          "an emulator status line", 0.005, detail=lambda: emu.json[-1:])
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     bridge = Proc(tmp_path, "bridge", ["-m", "robot_bridge.cli", "run", "--robot", "r1", "--listen", endpoint,
                                        "--state-dir", str(tmp_path / "state"), "--driver", "udp",
                                        "--robot-addr", f"127.0.0.1:{port}", "--udp-ttl-ms", str(int(ttl_s * 1000))])
     procs.append(bridge)
-    assert bridge.line(lambda ln: "ready" in ln, 15.0), bridge.stderr()
-    assert status(lambda o: o["ack_seq"] >= 1 and o["peer"], time.time() - 60, 5.0), "the bridge's stop never came"
+    bridge.line(lambda ln: "ready" in ln, 30.0)
+    status(lambda o: o["ack_seq"] >= 1 and o["peer"], time.time() - 60, 20.0)  # the bridge's first stop
 
     def agent(name: str) -> Proc:
         a = Proc(tmp_path, name, ["-c", AGENT, str(REPO / "tests"), endpoint, name, str(v), "0.0"])
         procs.append(a)
-        assert a.line(lambda ln: ln.startswith("driving"), 20.0), (a.lines, a.stderr())
+        a.line(lambda ln: ln.startswith("driving"), 60.0)
         t0 = time.time()
-        moving = status(lambda o: o["v"] == pytest.approx(v, abs=1e-6), t0, 5.0)
-        assert moving and not moving["estopped"], (emu.json[-1:], bridge.stderr())
-        time.sleep(0.3)
+        moving = status(lambda o: o["v"] == pytest.approx(v, abs=1e-6), t0, 20.0)
+        assert not moving["estopped"], (emu.json[-1:], bridge.stderr())
+        time.sleep(0.3)  # the agent drives on a little before the fault (part of the scenario)
         return a
 
     def at_rest_after(t: float, what: str, bound_s: float) -> dict:
-        rest = status(lambda o: not o["moving"] and o["rest_since_wall"] is not None, t, 5.0)
-        assert rest is not None, emu.json[-1:]
+        rest = status(lambda o: not o["moving"] and o["rest_since_wall"] is not None, t, 20.0)
         to_rest = rest["rest_since_wall"] - t
         print(f"{what} -> robot at rest after {to_rest:.3f} s (bound {bound_s:.3f} s + slack)")
         assert to_rest <= bound_s + SLACK_S
@@ -536,11 +548,11 @@ def test_bridge_and_emulated_robot_stop_when_the_agent_or_the_bridge_dies(tmp_pa
     t0 = time.time()
     out = run_cli("estop", "--robot", "r1", "--connect", endpoint, "--reason", "udp test")
     assert out.returncode == 0, out.stderr
-    assert status(lambda o: o["estopped"], t0, 3.0), emu.json[-1:]
+    status(lambda o: o["estopped"], t0, 20.0)
     t0 = time.time()
     out = run_cli("estop", "--robot", "r1", "--connect", endpoint, "--reset")
     assert out.returncode == 0, out.stderr
-    assert status(lambda o: not o["estopped"], t0, 3.0), emu.json[-1:]
+    status(lambda o: not o["estopped"], t0, 20.0)
 
     # 4. a new agent drives, then the bridge dies (SIGKILL, no zero sent): the robot's own TTL stops it
     agent("va3")
@@ -560,8 +572,8 @@ def test_bridge_and_emulated_robot_stop_when_the_agent_or_the_bridge_dies(tmp_pa
 def test_emulate_robot_cli_text_lines(tmp_path, procs):
     emu = Proc(tmp_path, "robot", ["-m", "robot_bridge.cli", "emulate-robot", "--listen", "127.0.0.1:0"])
     procs.append(emu)
-    ready = emu.line(lambda ln: "ready" in ln, 15.0)
-    assert ready and ready.startswith("odvs-bridge emulate-robot: ready (RBP/1 on udp/127.0.0.1:"), emu.stderr()
+    ready = emu.line(lambda ln: "ready" in ln, 30.0)
+    assert ready.startswith("odvs-bridge emulate-robot: ready (RBP/1 on udp/127.0.0.1:"), emu.stderr()
     assert ready.endswith(", telemetry 20 Hz)")
     port = int(ready.split("udp/127.0.0.1:")[1].split(",")[0])
     d = UdpDriver("127.0.0.1", port)
@@ -570,10 +582,10 @@ def test_emulate_robot_cli_text_lines(tmp_path, procs):
         bad = bytearray(cmd(d.seq + 1))
         bad[20] ^= 1
         d._sock.send(bytes(bad))
-        assert wait_until(lambda: d.telemetry is not None, 2.0)
+        wait_until(lambda: d.telemetry is not None, 10.0, "telemetry heard")
     finally:
         d.close()
-    time.sleep(0.1)
+    time.sleep(0.1)  # close's stop datagram reaches the emulator before its SIGTERM (text mode shows nothing to wait on)
     emu.signal(signal.SIGTERM)
     assert emu.wait() == 0
     last = emu.lines[-1]
