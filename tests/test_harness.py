@@ -1,0 +1,189 @@
+"""The harness every process-level test and benchmark stands on (``harness/``).
+
+- ``wait_until``: returns the predicate's value, is bounded in time and in calls, and names what it
+  waited for (and the last state) when it gives up;
+- ``ProcessSite``: a process that dies ends a wait at once, naming its log; every process is
+  stopped by its PID on close; an operator put waits for a subscriber instead of being lost;
+- ``Net`` (root): two nets at once never share a /24 (a run beside another run on one machine);
+- the layering: no package the distribution installs, nor ``bench``, imports ``tests``; none but
+  ``bench`` itself imports ``bench``; ``harness`` imports no process's package.
+"""
+from __future__ import annotations
+
+import ast
+import json
+import math
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from harness.wait import WaitTimeout, wait_until
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# --- wait_until -----------------------------------------------------------------------------------------
+def test_wait_until_returns_the_first_truthy_value():
+    calls = []
+
+    def pred():
+        calls.append(1)
+        return len(calls) >= 3 and {"n": len(calls)}
+    assert wait_until(pred, 5.0, "three calls", 0.001) == {"n": 3}
+    assert len(calls) == 3
+
+
+def test_wait_until_gives_up_naming_what_it_waited_for_and_the_last_state():
+    t0 = time.monotonic()
+    with pytest.raises(WaitTimeout, match=r"waiting for the bridge's token; last: \['odvs/alive/sim'\]"):
+        wait_until(lambda: None, 0.2, "the bridge's token", 0.01, detail=lambda: ["odvs/alive/sim"])
+    assert 0.2 <= time.monotonic() - t0 < 2.0
+    assert issubclass(WaitTimeout, TimeoutError)
+
+
+def test_wait_until_is_bounded_in_calls_as_well_as_time():
+    calls = []
+    with pytest.raises(WaitTimeout):
+        wait_until(lambda: calls.append(1), 0.1, "never", 0.02)
+    assert 2 <= len(calls) <= math.ceil(0.1 / 0.02) + 2
+
+
+def test_wait_until_sees_a_condition_met_at_the_deadline():
+    flag = threading.Event()
+    threading.Timer(0.05, flag.set).start()
+    assert wait_until(flag.is_set, 0.06, "the flag", 1.0)  # one sleep past the set, then the last look
+
+
+def test_wait_until_refuses_bad_bounds_and_passes_on_what_a_tick_raises():
+    with pytest.raises(ValueError, match="timeout_s"):
+        wait_until(lambda: True, float("nan"), "x")
+    with pytest.raises(ValueError, match="step_s"):
+        wait_until(lambda: True, 1.0, "x", 0.0)
+
+    def tick():
+        raise RuntimeError("agent-va1 exited with 3")
+    with pytest.raises(RuntimeError, match="exited with 3"):
+        wait_until(lambda: False, 5.0, "x", 0.01, on_tick=tick)
+
+
+# --- ProcessSite ----------------------------------------------------------------------------------------
+def test_a_process_that_dies_ends_a_wait_at_once_naming_its_log(make_site):
+    site = make_site()
+    site.spawn("doomed", ["json.tool", str(ROOT / "no-such-file.json")])  # exits 2 at once (usage)
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"doomed exited with 2; see .*logs/doomed\.log"):
+        site.wait(lambda o: False, 60.0, "something that never comes")
+    assert time.monotonic() - t0 < 30.0
+    assert "no-such-file.json" in (site.workdir / "logs" / "doomed.log").read_text()
+
+
+def test_close_stops_every_process_by_its_pid_and_a_running_name_is_not_reused(make_site):
+    site = make_site()
+    p = site.spawn("sleeper", ["timeit", "-n", "1", "import time; time.sleep(120)"])
+    with pytest.raises(ValueError, match="still running"):
+        site.spawn("sleeper", ["timeit", "-n", "1", "pass"])
+    assert site.running() == [f"sleeper (pid {p.pid})"]
+    t0 = time.monotonic()
+    codes = site.close()
+    assert codes == {"sleeper": -15} and p.returncode == -15  # SIGTERM, by its PID
+    assert site.running() == [] and time.monotonic() - t0 < 15.0
+    assert site.close() == {"sleeper": -15}  # idempotent
+
+
+def test_an_operator_put_waits_for_a_subscriber_and_then_arrives(make_site):
+    from runtime.session import SessionConfig, open_session
+
+    site = make_site()
+    with pytest.raises(WaitTimeout, match="a subscriber of odvs/test/x"):
+        site.put("odvs/test/x", b"lost", timeout_s=0.3)
+    got: list[bytes] = []
+    with open_session(SessionConfig(connect=(site.seed,))) as peer:
+        sub = peer.declare_subscriber("odvs/test/*", lambda s: got.append(s.payload.to_bytes()))
+        site.put("odvs/test/x", b"first")  # no settle sleep: the put waits for the declaration
+        wait_until(lambda: got, 10.0, "the put")
+        sub.undeclare()
+    assert got == [b"first"]
+
+
+def test_options_that_do_not_go_together_are_refused(tmp_path):
+    from harness.site import ProcessSite
+
+    with pytest.raises(ValueError, match="net and hosts go together"):
+        ProcessSite(tmp_path, hosts={"world": "w"})
+    with pytest.raises(ValueError, match="lease_ms"):
+        ProcessSite(tmp_path, lease_ms=0)
+
+
+# --- Net (root) -----------------------------------------------------------------------------------------
+def test_two_nets_at_once_claim_different_subnets(tmp_path):
+    from harness.netns import Net, NetConfig, NetError, leftovers, unavailable
+
+    why = unavailable()
+    if why:
+        pytest.skip(why)
+    cfg = NetConfig(auto_subnets=(200, 201))
+    a = Net(["h"], f"{__import__('os').getpid() % 100000}sa", cfg, workdir=tmp_path / "a")
+    b = Net(["h"], f"{__import__('os').getpid() % 100000}sb", cfg, workdir=tmp_path / "b")
+    c = Net(["h"], f"{__import__('os').getpid() % 100000}sc", cfg, workdir=tmp_path / "c")
+    try:
+        a.up()
+        b.up()
+        assert {a.subnet, b.subnet} == {200, 201}
+        assert a.addr("h") != b.addr("h") and a.observer_addr != b.observer_addr
+        with pytest.raises(NetError, match="no free subnet"):
+            c.up()
+        a.down()
+        c.up()  # a's /24 is free again
+        assert c.subnet == a.subnet
+    finally:
+        for n in (a, b, c):
+            n.down()
+    assert not [ns for ns in leftovers() if any(ns.startswith(f"{n.cfg.prefix}{n.suffix}") for n in (a, b, c))]
+
+
+# --- layering -------------------------------------------------------------------------------------------
+def _imported_packages(folder: Path) -> dict[str, set[str]]:
+    """file -> the top-level names it imports (every import statement, lazy ones too)."""
+    out = {}
+    for f in folder.rglob("*.py"):
+        names = set()
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                names |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names.add(node.module.split(".")[0])
+        out[str(f.relative_to(ROOT))] = names
+    return out
+
+
+def test_nothing_installed_and_no_benchmark_imports_the_tests_and_only_bench_imports_bench():
+    installed = {p for p in tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+                 if "." not in p}
+    assert "harness" in installed
+    bad = []
+    for pkg in sorted(installed | {"bench"}):
+        for f, names in _imported_packages(ROOT / pkg).items():
+            if "tests" in names:
+                bad.append(f"{f} imports tests")
+            if "bench" in names and pkg != "bench":
+                bad.append(f"{f} imports bench")
+    assert not bad, bad
+
+
+def test_harness_starts_processes_as_programs_and_imports_none_of_their_packages():
+    for f, names in _imported_packages(ROOT / "harness").items():
+        assert not names & {"agent", "robot_bridge", "simworld", "viewer", "worldmodel", "tests", "bench"}, (f, names)
+
+
+def test_the_processes_peer_waits_build_on_harness_wait_without_zenoh():
+    """``runtime.session`` (every process) uses ``harness.wait``; importing both loads no Zenoh."""
+    code = ("import json, sys, harness.wait, runtime.session; "
+            "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'harness'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout) == ["harness", "harness.wait"]
