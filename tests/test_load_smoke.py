@@ -179,6 +179,7 @@ def test_memtrace_runs_a_module_records_what_python_holds_and_keeps_its_exit_cod
 
     out = tmp_path / "m.jsonl"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
+    # the traced program: holds 8 MB for 1.2 s (memtrace records every 0.2 s), then exits 3
     code = "import time\nx = [bytearray(1 << 20) for _ in range(8)]\ntime.sleep(1.2)\nraise SystemExit(3)\n"
     (tmp_path / "holdmem.py").write_text(code)
     env["PYTHONPATH"] += os.pathsep + str(tmp_path)

@@ -155,7 +155,7 @@ def test_loss_rule_drops_about_the_share_asked_for(net):
         # a datagram dropped by an output rule fails its sendto with EPERM: count on
         send = (f"import socket,time\ns=socket.socket(socket.AF_INET,socket.SOCK_DGRAM)\n"
                 f"for i in range({n_sent}):\n try: s.sendto(b'x',('{net.addr('b')}',9101))\n"
-                f" except PermissionError: pass\n time.sleep(0.001)\n")
+                f" except PermissionError: pass\n time.sleep(0.001)\n")  # pacing: 1 kHz
         subprocess.run([*net.exec_prefix("a"), sys.executable, "-c", send], check=True, timeout=30)
         got = int(rx.communicate(timeout=10)[0].split()[-1])
         dropped = net.dropped("a")

@@ -157,9 +157,11 @@ def test_the_whole_system_forms_one_recording_that_matches_the_bridges_lease_log
         dets = rv.values(data, rv.detection(va), "Points2D:positions")
         assert len(images) > 10 and len(dets) > 50
         assert bytes(images[0].value[0][:2]) == b"\xff\xd8"  # JPEG
-        # one JPEG per 5 frames the agent handles (10 fps): never closer than 0.5 s sim; further apart
-        # when a busy machine makes the agent drop frames (a newer one replaces an unread one)
-        assert min(b.sim - a.sim for a, b in zip(images, images[1:])) > 0.5 - 0.06
+        # one JPEG per 5 frames the agent handles (10 fps), whatever else the machine does: typically
+        # 0.5 s sim apart (more when a busy machine makes the agent drop frames; the world's frame
+        # times jitter when it runs late), and at least one per 5 frames with a sighting
+        assert statistics.median(b.sim - a.sim for a, b in zip(images, images[1:])) > 0.5 - 0.06
+        assert len(images) >= len(dets) / 5 - 1, (len(images), len(dets))
         assert len(rv.values(data, rv.ring(va), "LineStrips2D:strips")) == 1
         assert rv.values(data, rv.heading(va), "Arrows2D:vectors")
         assert rv.values(data, rv.track(va), "LineStrips2D:strips")

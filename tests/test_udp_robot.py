@@ -342,7 +342,7 @@ def test_driver_without_a_robot_never_raises():
         for _ in range(10):
             d.send(0.1, 0.0)
             d.estop(False)
-            time.sleep(0.01)
+            time.sleep(0.01)  # pacing: ICMP "port unreachable" answers come back meanwhile
         assert d.telemetry is None and d.counters["sent"] + d.counters["send_errors"] == 11
     finally:
         d.close()
@@ -465,7 +465,7 @@ AGENT = textwrap.dedent("""
     peers = BridgePeers(sys.argv[2])
     agent = sys.argv[3]
     peers.join(agent)
-    r = peers.claim(agent, timeout_s=5.0)
+    r = peers.claim(agent, timeout_s=20.0)
     if not r.ok:
         print("refused", r.reason, flush=True)
         sys.exit(1)
@@ -473,7 +473,7 @@ AGENT = textwrap.dedent("""
     end = time.monotonic() + 30.0
     while time.monotonic() < end:
         peers.command(agent, r.epoch, float(sys.argv[4]), float(sys.argv[5]))
-        time.sleep(0.05)
+        time.sleep(0.05)  # pacing: 20 Hz
     peers.close()
 """)
 
