@@ -206,21 +206,25 @@ def test_off_never_imports_rerun():
         import os, signal, sys, threading
         from robot_bridge import cli
 
-        ready = threading.Event()
+        class Watched:  # a stream that notes when a line it passes on contains ``needle``
+            def __init__(self, stream, needle):
+                self.stream, self.needle, self.seen = stream, needle, threading.Event()
 
-        class Out:  # stdout, watched for the bridge's ready line
             def write(self, text):
-                if ": ready (" in text:
-                    ready.set()
-                return sys.__stdout__.write(text)
+                if self.needle in text:
+                    self.seen.set()
+                return self.stream.write(text)
 
             def flush(self):
-                sys.__stdout__.flush()
+                self.stream.flush()
 
-        sys.stdout = Out()
+        # running: its ready line printed and its first lease state logged (the test reads both)
+        sys.stdout = Watched(sys.__stdout__, ": ready (")
+        sys.stderr = Watched(sys.__stderr__, "(start)")
 
         def stop_when_running():
-            ready.wait(30)  # bounded; SIGTERM then, ready or not
+            sys.stdout.seen.wait(30)  # bounded; SIGTERM then, running or not
+            sys.stderr.seen.wait(30)
             os.kill(os.getpid(), signal.SIGTERM)
 
         threading.Thread(target=stop_when_running, daemon=True).start()
