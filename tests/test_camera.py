@@ -29,7 +29,9 @@ def test_rim_sees_4_5_m_at_1_8_m():
 def test_inverse_of_forward(r, h, xi):
     cam = CameraConfig(height_m=h, xi=xi)
     rho = cam.floor_radius(r)
-    assert cam.image_radius(rho) == pytest.approx(r, abs=1e-7)
+    # the closed-form inverse loses a little to cancellation (g^2 - a (1 - xi^2)) as xi -> 0: at most
+    # 2.2e-6 px (xi ~ 7e-9, on a 400-point grid of xi); 1e-5 px is still far below a pixel
+    assert cam.image_radius(rho) == pytest.approx(r, abs=1e-5)
 
 
 @given(r=st.floats(1.0, 240.0), h=st.floats(0.5, 5.0), h2=st.floats(0.5, 5.0))
@@ -130,4 +132,7 @@ def test_compiled_projection_agrees_with_the_camera_model(x, y, psi, mirrored, h
     ku, kv, khd, r, *_ = K.observe(x, y, psi, 320.0, 100.0, P)
     assert (ku, kv) == pytest.approx((u, v), abs=1e-9)
     assert math.remainder(khd - hd, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
-    assert K.unproject(u, v, hd, P) == pytest.approx(tuple(cam.unproject(u, v, hd)), abs=1e-9)
+    kx, ky, kpsi = K.unproject(u, v, hd, P)
+    mx, my, mpsi = cam.unproject(u, v, hd)
+    assert (kx, ky) == pytest.approx((mx, my), abs=1e-9)
+    assert math.remainder(kpsi - mpsi, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)  # pi and -pi are one heading
