@@ -76,7 +76,7 @@ def sender(port: int, origin: str, versions: int, gap_s: float, join_timeout_s: 
 
     from agent.config import preset
     from agent.policy_file import load_policy
-    from harness.wait import wait_until
+    from runtime.wait import wait_until
     from protocol import keys
     from protocol.policy_record import encode_record
     from runtime.session import SessionConfig, open_session

@@ -47,7 +47,7 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .wait import WaitTimeout, wait_until
+from runtime.wait import WaitTimeout, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 LOCK_DIR = Path(tempfile.gettempdir()) / "odvs-nf-locks"

@@ -22,7 +22,7 @@ How the processes are linked, chosen when the site is made:
 ``lease_ms`` gives the operator's session and every process that Zenoh link lease
 (``--lease-ms``): how soon a hung or cut-off peer is dropped.
 
-Waiting: ``wait(cond, timeout_s, what)`` is ``harness.wait.wait_until`` over ``Observed`` (read
+Waiting: ``wait(cond, timeout_s, what)`` is ``runtime.wait.wait_until`` over ``Observed`` (read
 under its lock) that also fails at once, naming the log, when a process exits unexpectedly.
 Puts of the operator (``place``, ``send_goal``, ``put``) first wait until the operator's session
 knows a matching subscriber: a put before the subscriber's declaration has arrived is lost.
@@ -46,7 +46,7 @@ from protocol import messages as m
 from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
 
 from .observe import Observed, subscribe
-from .wait import WaitTimeout, wait_until
+from runtime.wait import WaitTimeout, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 WORLDS = ROOT / "simworld" / "worlds"

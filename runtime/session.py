@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from harness.wait import WaitTimeout, wait_until
+from runtime.wait import WaitTimeout, wait_until
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ import time
 from protocol import keys
 from protocol.messages import (Command, Forwarded, LeaseReply, LeaseRequest, LeaseState, WheelCommand, decode,
                                encode)
-from harness.wait import WaitTimeout, wait_until
+from runtime.wait import WaitTimeout, wait_until
 from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
 
 PERIOD_S = 0.05  # the agents' command period in ``drive``

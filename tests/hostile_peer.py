@@ -42,7 +42,7 @@ import zenoh
 from protocol import keys
 from protocol import messages as m
 from protocol.policy_record import SCHEMA, encode_record, make_record
-from harness.wait import wait_until
+from runtime.wait import wait_until
 from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
 
 # A velocity no reference agent ever commands (its actions are round numbers): a Forwarded or a

@@ -24,7 +24,7 @@ from protocol.messages import LeaseReply, LeaseRequest, decode, encode
 from runtime.session import free_port
 
 from bridge_peers import BridgePeers as World
-from harness.wait import wait_until
+from runtime.wait import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = "r1"

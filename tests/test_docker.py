@@ -40,7 +40,7 @@ from pathlib import Path
 
 import pytest
 
-from harness.wait import wait_until
+from runtime.wait import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 DOCKER = REPO / "docker"

@@ -1,28 +1,24 @@
-"""The harness every process-level test and benchmark stands on (``harness/``).
+"""The harness every process-level test and benchmark stands on (``harness/``, and the one bounded
+wait ``runtime.wait``):
 
 - ``wait_until``: returns the predicate's value, is bounded in time and in calls, and names what it
   waited for (and the last state) when it gives up;
 - ``ProcessSite``: a process that dies ends a wait at once, naming its log; every process is
   stopped by its PID on close; an operator put waits for a subscriber instead of being lost;
-- ``Net`` (root): two nets at once never share a /24 (a run beside another run on one machine);
-- the layering: no package the distribution installs, nor ``bench``, imports ``tests``; none but
-  ``bench`` itself imports ``bench``; ``harness`` imports no process's package.
+- ``Net`` (root): two nets at once never share a /24 (a run beside another run on one machine).
+
+The harness's place in the layering (it imports no process's package) is in ``tests/test_layering.py``.
 """
 from __future__ import annotations
 
-import ast
-import json
 import math
-import subprocess
-import sys
 import threading
 import time
-import tomllib
 from pathlib import Path
 
 import pytest
 
-from harness.wait import WaitTimeout, wait_until
+from runtime.wait import WaitTimeout, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -144,46 +140,3 @@ def test_two_nets_at_once_claim_different_subnets(tmp_path):
         for n in (a, b, c):
             n.down()
     assert not [ns for ns in leftovers() if any(ns.startswith(f"{n.cfg.prefix}{n.suffix}") for n in (a, b, c))]
-
-
-# --- layering -------------------------------------------------------------------------------------------
-def _imported_packages(folder: Path) -> dict[str, set[str]]:
-    """file -> the top-level names it imports (every import statement, lazy ones too)."""
-    out = {}
-    for f in folder.rglob("*.py"):
-        names = set()
-        for node in ast.walk(ast.parse(f.read_text())):
-            if isinstance(node, ast.Import):
-                names |= {a.name.split(".")[0] for a in node.names}
-            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                names.add(node.module.split(".")[0])
-        out[str(f.relative_to(ROOT))] = names
-    return out
-
-
-def test_nothing_installed_and_no_benchmark_imports_the_tests_and_only_bench_imports_bench():
-    installed = {p for p in tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
-                 if "." not in p}
-    assert "harness" in installed
-    bad = []
-    for pkg in sorted(installed | {"bench"}):
-        for f, names in _imported_packages(ROOT / pkg).items():
-            if "tests" in names:
-                bad.append(f"{f} imports tests")
-            if "bench" in names and pkg != "bench":
-                bad.append(f"{f} imports bench")
-    assert not bad, bad
-
-
-def test_harness_starts_processes_as_programs_and_imports_none_of_their_packages():
-    for f, names in _imported_packages(ROOT / "harness").items():
-        assert not names & {"agent", "robot_bridge", "simworld", "viewer", "worldmodel", "tests", "bench"}, (f, names)
-
-
-def test_the_processes_peer_waits_build_on_harness_wait_without_zenoh():
-    """``runtime.session`` (every process) uses ``harness.wait``; importing both loads no Zenoh."""
-    code = ("import json, sys, harness.wait, runtime.session; "
-            "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'harness'))))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout) == ["harness", "harness.wait"]

@@ -5,7 +5,8 @@
   on the static import graph (every ``import`` statement, also inside functions) and on the modules
   a real ``odvs-agent run`` process loads (``python -X importtime``).
 - protocol imports nothing of the project but itself; robot_bridge never imports agent or
-  simworld; simworld never imports agent; production code and bench never import tests.
+  simworld; simworld never imports agent; production code and bench never import tests; only
+  simworld's demo, the tests and bench use the harness, which imports no process's package.
 """
 from __future__ import annotations
 
@@ -170,15 +171,28 @@ def _modules(package: str) -> list[str]:
 @pytest.mark.parametrize(("package", "forbidden"), [
     ("protocol", ("agent", "robot_bridge", "simworld", "worldmodel", "runtime", "viewer", "security", "harness",
                   "bench", "tests", "zenoh", "cryptography", "rerun", "cv2")),
-    ("robot_bridge", ("agent", "simworld", "bench", "tests")),
-    ("simworld", ("agent", "bench", "tests")),
-    ("worldmodel", ("agent", "simworld", "protocol", "bench", "tests")),
-    ("runtime", ("agent", "simworld", "robot_bridge", "bench", "tests")),
-    ("viewer", ("agent", "simworld", "robot_bridge", "bench", "tests")),
-    ("security", ("simworld", "robot_bridge", "bench", "tests")),
-    ("agent", ("bench", "tests", "robot_bridge")),
+    ("robot_bridge", ("agent", "simworld", "harness", "bench", "tests")),
+    ("simworld", ("agent", "bench", "tests")),  # its demo starts a site with the harness
+    ("worldmodel", ("agent", "simworld", "protocol", "harness", "bench", "tests")),
+    ("runtime", ("agent", "simworld", "robot_bridge", "harness", "bench", "tests")),
+    ("viewer", ("agent", "simworld", "robot_bridge", "harness", "bench", "tests")),
+    ("security", ("simworld", "robot_bridge", "harness", "bench", "tests")),
+    ("agent", ("bench", "tests", "robot_bridge", "harness")),
+    # the harness starts processes as programs: it imports none of their packages
+    ("harness", ("agent", "robot_bridge", "simworld", "viewer", "worldmodel", "bench", "tests")),
+    ("bench", ("tests",)),
 ])
 def test_dependency_direction(package, forbidden):
     found = closure(_modules(package))
     bad = violations(found, forbidden)
     assert not bad, f"{package} reaches what it must not:\n" + "\n".join(bad)
+
+
+def test_every_process_s_session_helpers_load_no_zenoh_until_used():
+    """``runtime.session`` (imported by every process and tool) and its bounded waits import zenoh
+    only inside the functions that need it."""
+    code = ("import json, sys, runtime.wait, runtime.session; "
+            "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'harness'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"

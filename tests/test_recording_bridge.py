@@ -28,7 +28,7 @@ from runtime.session import SessionConfig, free_port
 from robot_bridge.config import BridgeConfig
 
 from bridge_peers import BridgePeers as Agents, bridge_in_thread as run_in_thread
-from harness.wait import WaitTimeout
+from runtime.wait import WaitTimeout
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = "r1"

@@ -27,7 +27,7 @@ from robot_bridge.ros2 import rmw_zenoh as rz
 from robot_bridge.ros2.driver import Ros2Config, Ros2ConfigError, Ros2Driver, make_ros2_driver
 
 from bridge_peers import bridge_in_thread
-from harness.wait import wait_until
+from runtime.wait import wait_until
 
 pytestmark = pytest.mark.timeout(60)
 TWIST_KEY = rz.topic_key(0, "/cmd_vel", rz.TopicType(rz.TWIST, rz.TWIST.rihs01))

@@ -34,7 +34,7 @@ from protocol import keys
 from protocol import messages as m
 from security import authority as S
 from security import cli as site_cli
-from harness.wait import WaitTimeout, wait_until
+from runtime.wait import WaitTimeout, wait_until
 from runtime.session import SessionConfig, free_port, open_session, wait_for_peers, zenoh_config
 
 pytestmark = pytest.mark.timeout(120)

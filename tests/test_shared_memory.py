@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # frame's size); the receiver prints how many arrived and its mapped shared and locked memory in kB.
 _RECEIVER = textwrap.dedent("""
     import os, sys
-    from harness.wait import WaitTimeout, wait_until
+    from runtime.wait import WaitTimeout, wait_until
     from runtime.session import SessionConfig, open_session
     port, mode = sys.argv[1], sys.argv[2]
     kw = {} if mode == "default" else {"shared_memory": mode == "on"}
@@ -41,7 +41,7 @@ _RECEIVER = textwrap.dedent("""
 """)
 _SENDER = textwrap.dedent("""
     import sys, time
-    from harness.wait import wait_until
+    from runtime.wait import wait_until
     from runtime.session import SessionConfig, open_session
     port, mode = sys.argv[1], sys.argv[2]
     kw = {} if mode == "default" else {"shared_memory": mode == "on"}

@@ -44,7 +44,7 @@ from protocol.policy_record import (
     encode_record,
     make_record,
 )
-from harness.wait import WaitTimeout
+from runtime.wait import WaitTimeout
 from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
 
 pytestmark = pytest.mark.timeout(120)

@@ -3,7 +3,7 @@ records, and the live tools (``odvs-agent status | policy push/list/pull``).
 
 Every test owns one ``harness.site.ProcessSite`` (the ``make_site`` fixture: its Zenoh session is
 the seed every process connects to; at teardown it ends every process it started, by PID). Every
-wait is bounded (``harness.wait.wait_until``) by what it waits for. The tools run as
+wait is bounded (``runtime.wait.wait_until``) by what it waits for. The tools run as
 ``sys.executable -m agent.cli ...`` with a subprocess timeout.
 
 What the agents hold is read through the protocol itself: a ``get`` on ``odvs/policy/*`` with
@@ -36,7 +36,7 @@ from protocol import keys
 from protocol.policy_record import (DigestMismatchError, LayoutMismatchError, MalformedRecordError, check_layout,
                                     decode_record, encode_record, make_record)
 from harness.site import DEMO_AGENT_CONFIG, ProcessSite
-from harness.wait import WaitTimeout, wait_until
+from runtime.wait import WaitTimeout, wait_until
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -32,7 +32,7 @@ from robot_bridge.config import BridgeConfig, BridgeConfigError, load_bridge_con
 from robot_bridge.drivers import DRIVER_KINDS, UdpDriver, make_driver
 from robot_bridge.emulator import RobotEmulator, RobotModel
 
-from harness.wait import wait_until
+from runtime.wait import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from harness.wait import wait_until
+from runtime.wait import wait_until
 from agent.config import preset
 from agent.image_state import observe_image
 from agent.view import AgentView, ViewConfig, policy_field, ring_strips

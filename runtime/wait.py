@@ -9,7 +9,8 @@ how long, and (``detail``) the state it last saw, so a failure says what did not
 A wait is bounded by what it waits for: on a busy machine it simply takes longer to succeed, and
 its timeout is only the point at which waiting longer would not help. Give timeouts with room.
 
-Standard library only: ``runtime.session`` builds its peer waits on it too.
+Standard library only. The processes' own peer waits (``runtime.session``) and the test and bench
+harness (``harness``) build on it.
 """
 from __future__ import annotations
 
