@@ -9,7 +9,8 @@
 #   docker run --rm -e ODVS_ID=va1 odvs:0.1.0 print agent   # the command line it would run
 #
 # Two stages: "build" makes a virtual environment with the project and its pinned dependencies
-# (pyproject.toml pins the direct ones, docker/constraints.txt every transitive one); "runtime"
+# (pyproject.toml pins the direct ones; docker/requirements.lock, made by docker/lock.py with
+# pip-tools, pins every one with the sha256 of its files, checked at install); "runtime"
 # copies only that environment onto a fresh slim base: no compiler, no wheel cache, no source tree.
 # Every dependency ships a manylinux wheel for linux/amd64 and linux/arm64, so nothing is compiled.
 
@@ -22,12 +23,10 @@ ENV PIP_NO_CACHE_DIR=1 \
     PIP_ROOT_USER_ACTION=ignore
 WORKDIR /src
 RUN python -m venv /opt/venv
-# The dependencies first, from pyproject.toml itself: this layer stays cached while only code changes.
+# The dependencies first, from the lock: this layer stays cached while only code changes.
 COPY pyproject.toml README.md ./
-COPY docker/constraints.txt docker/constraints.txt
-RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
-        > /tmp/requirements.txt \
-    && /opt/venv/bin/pip install --requirement /tmp/requirements.txt --constraint docker/constraints.txt
+COPY docker/requirements.lock docker/requirements.lock
+RUN /opt/venv/bin/pip install --require-hashes --no-deps --requirement docker/requirements.lock
 COPY agent/ agent/
 COPY protocol/ protocol/
 COPY simworld/ simworld/

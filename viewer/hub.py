@@ -36,7 +36,7 @@ def rerun_binary() -> str:
     try:
         import rerun_cli
     except ImportError as exc:
-        raise HubError("rerun-sdk is not installed in this environment: run `make setup`") from exc
+        raise HubError("rerun-sdk is not installed in this environment: run `make venv` (or pip install the project)") from exc
     path = os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
     if not os.access(path, os.X_OK):
         raise HubError(f"the rerun viewer binary is missing or not executable: {path}")
