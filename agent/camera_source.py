@@ -14,16 +14,16 @@ the first frames (``agent.ring_finder``) when the agent is told to (``ring = "au
 """
 from __future__ import annotations
 
-import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Literal, Protocol
 
 import numpy as np
 
 from protocol import keys
 from protocol import messages as m
+from runtime.config import Count, NonNegative, Positive, int_between, section
 
 from .perception import image_of
 from .ring_finder import Ring, RingNotFound, find_ring_frames
@@ -139,11 +139,7 @@ def parse_source(spec: str) -> tuple[str, str]:
     return kind, target
 
 
-def _finite(x: object) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-@dataclass(frozen=True)
+@section("camera")
 class CaptureConfig:
     """Where an agent's frames come from and where its ring is [ours] (the ``[camera]`` section).
 
@@ -152,37 +148,23 @@ class CaptureConfig:
     agent drives, and the states, the detector and the viewer use the measured centre."""
 
     source: str = "zenoh"  # zenoh | device:N | file:PATH | url:URL
-    fps: float = 0.0  # file: play at this rate (0: the file's own); device: ask the camera for it (0: its default)
+    fps: NonNegative = 0.0  # file: play at this rate (0: the file's own); device: ask the camera for it (0: its default)
     loop: bool = False  # file: start again at its end (else the source is exhausted there)
-    ring: str = "config"  # config | auto
-    ring_frames: int = 10  # frames the ring is measured in (the median of their estimates)
-    ring_timeout_s: float = 10.0  # wall seconds to wait for those frames
-    ring_tolerance_px: float = 12.0  # a measured radius this far from the state layout's rim is warned about
-    open_timeout_s: float = 5.0  # url: bound on opening the stream and on each read (wall seconds)
-    reconnect: int = 5  # device/url: reopen attempts in a row after the stream fails, then it is exhausted
-    reconnect_wait_s: float = 1.0  # wall seconds between reopen attempts
+    ring: Literal["config", "auto"] = "config"  # config | auto
+    ring_frames: int_between(1, 1000) = 10  # frames the ring is measured in (the median of their estimates)
+    ring_timeout_s: Positive = 10.0  # wall seconds to wait for those frames
+    ring_tolerance_px: Positive = 12.0  # a measured radius this far from the state layout's rim is warned about
+    open_timeout_s: Positive = 5.0  # url: bound on opening the stream and on each read (wall seconds)
+    reconnect: Count = 5  # device/url: reopen attempts in a row after the stream fails, then it is exhausted
+    reconnect_wait_s: Positive = 1.0  # wall seconds between reopen attempts
 
     def __post_init__(self) -> None:
         kind, _ = parse_source(self.source)
-        if not (_finite(self.fps) and self.fps >= 0):
-            raise ValueError(f"camera.fps: must be a number >= 0, got {self.fps!r}")
         if self.fps > 0 and kind not in ("file", "device"):
             raise ValueError(f"camera.fps: applies to a file: or device: source, not to {self.source!r} "
                              f"(its rate is the sender's)")
-        if not isinstance(self.loop, bool):
-            raise ValueError(f"camera.loop: must be true or false, got {self.loop!r}")
         if self.loop and kind != "file":
             raise ValueError(f"camera.loop: only a file: source can loop, the source is {self.source!r}")
-        if self.ring not in ("config", "auto"):
-            raise ValueError(f"camera.ring: 'config' (the preset's cx, cy) or 'auto' (measured), got {self.ring!r}")
-        if not (isinstance(self.ring_frames, int) and not isinstance(self.ring_frames, bool)
-                and 1 <= self.ring_frames <= 1000):
-            raise ValueError(f"camera.ring_frames: must be an int in [1, 1000], got {self.ring_frames!r}")
-        for key in ("ring_timeout_s", "ring_tolerance_px", "open_timeout_s", "reconnect_wait_s"):
-            if not (_finite(getattr(self, key)) and getattr(self, key) > 0):
-                raise ValueError(f"camera.{key}: must be a number > 0, got {getattr(self, key)!r}")
-        if not (isinstance(self.reconnect, int) and not isinstance(self.reconnect, bool) and self.reconnect >= 0):
-            raise ValueError(f"camera.reconnect: must be an int >= 0, got {self.reconnect!r}")
 
     @property
     def kind(self) -> str:

@@ -8,32 +8,39 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import field, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
+from msgspec import Meta
+
+from runtime.config import (
+    ConfigError,
+    Count,
+    Fraction,
+    Layer,
+    PositiveInt,
+    Provenance,
+    Schema,
+    Step,
+    between,
+    load,
+    read_toml,
+    section,
+)
 from worldmodel.camera import CameraConfig
 from worldmodel.kinematics import RobotConfig
 
 from .state import StateConfig
 
 
-@dataclass(frozen=True)
+@section("actions")
 class ActionConfig:
     """15 actions, index a = 5 * i_v + i_w [paper pairs; ours values]."""
 
-    v_mps: tuple[float, ...] = (0.08, 0.20, 0.50)
-    w_deg_s: tuple[float, ...] = (-60.0, -30.0, 0.0, 30.0, 60.0)
-    dt_s: float = 0.5  # [ours] control step
-
-    def __post_init__(self) -> None:
-        if not self.v_mps or any(v <= 0 for v in self.v_mps):
-            raise ValueError(f"actions.v_mps: need positive speeds, got {self.v_mps!r}")
-        if not self.w_deg_s:
-            raise ValueError("actions.w_deg_s: empty")
-        if not self.dt_s > 0:
-            raise ValueError(f"actions.dt_s: must be > 0, got {self.dt_s!r}")
+    v_mps: Annotated[tuple[Annotated[float, Meta(gt=0, le=10)], ...], Meta(min_length=1)] = (0.08, 0.20, 0.50)
+    w_deg_s: Annotated[tuple[between(-720, 720), ...], Meta(min_length=1)] = (-60.0, -30.0, 0.0, 30.0, 60.0)
+    dt_s: between(1e-3, 60) = 0.5  # [ours] control step
 
     @property
     def n(self) -> int:
@@ -63,130 +70,98 @@ class ActionConfig:
         return f"odvs-actions/1 v={v} w={w} dt={self.dt_s:g}"
 
 
-@dataclass(frozen=True)
+@section("reward")
 class RewardConfig:
     """Reward and termination (SPEC section 3)."""
 
     success: float = 10.0  # [paper]
     failure: float = -60.0  # [paper] left the view or hit the tripod
     shaping_scale: float = 0.25  # [ours] r = 0.25 (rho_v + rho_th)
-    level_span: float = 2.0  # [ours] rho_v = 1 - |l(v) - l*(D')| / 2
-    wanted_level: tuple[int, ...] = (1, 1, 2, 2, 3, 3, 3)  # [ours] l* for D4, D8, D12, D30, D60, D120, D240
+    level_span: Annotated[float, Meta(gt=0)] = 2.0  # [ours] rho_v = 1 - |l(v) - l*(D')| / 2
+    wanted_level: tuple[PositiveInt, ...] = (1, 1, 2, 2, 3, 3, 3)  # [ours] l* for D4, D8, D12, D30, D60, D120, D240
     tripod_along_arc: bool = True  # [ours] check the whole step's arc against the tripod
-    max_steps: int = 200  # [ours] timeout: a truncation, not a terminal state
-
-    def __post_init__(self) -> None:
-        if not self.max_steps >= 1:
-            raise ValueError(f"reward.max_steps: must be >= 1, got {self.max_steps!r}")
+    max_steps: PositiveInt = 200  # [ours] timeout: a truncation, not a terminal state
 
 
-@dataclass(frozen=True)
+@section("sarsa")
 class SarsaConfig:
     """SARSA(lambda) with replacing traces (paper eq. 1)."""
 
-    alpha: float = 0.5  # [paper]
-    gamma: float = 0.95  # [paper]
-    lam: float = 0.02  # [paper]
-    traces: str = "paper"  # "paper": e(s_t,a_t)=1, others decay; "singh-sutton": also clear e(s_t, a != a_t)
-    trace_cutoff: float = 1e-10  # [ours] traces below this are dropped (exact to this tolerance)
+    alpha: Step = 0.5  # [paper]
+    gamma: Annotated[float, Meta(gt=0, lt=1)] = 0.95  # [paper]
+    lam: Fraction = 0.02  # [paper]
+    traces: Literal["paper", "singh-sutton"] = "paper"  # "paper": e(s_t,a_t)=1, others decay; "singh-sutton": also clear e(s_t, a != a_t)
+    trace_cutoff: between(0, 1) = 1e-10  # [ours] traces below this are dropped (exact to this tolerance)
     # [ours, beyond the paper] the world is symmetric under a left-right reflection, so Q(s, a) and
     # Q(M s, M a) (mirrored angles, opposite jog) are one value: every update goes to both.
     mirror_sharing: bool = False
 
-    def __post_init__(self) -> None:
-        if not 0 < self.alpha <= 1:
-            raise ValueError(f"sarsa.alpha: must be in (0, 1], got {self.alpha!r}")
-        if not 0 < self.gamma < 1:
-            raise ValueError(f"sarsa.gamma: must be in (0, 1), got {self.gamma!r}")
-        if not 0 <= self.lam <= 1:
-            raise ValueError(f"sarsa.lam: must be in [0, 1], got {self.lam!r}")
-        if self.traces not in ("paper", "singh-sutton"):
-            raise ValueError(f"sarsa.traces: 'paper' or 'singh-sutton', got {self.traces!r}")
-        if not self.trace_cutoff >= 0:
-            raise ValueError(f"sarsa.trace_cutoff: must be >= 0, got {self.trace_cutoff!r}")
 
-
-@dataclass(frozen=True)
+@section("epsilon")
 class EpsilonConfig:
     """eps_n = floor + amplitude * exp(-n / tau), n the global episode index [ours]."""
 
-    floor: float = 0.01
-    amplitude: float = 0.29
-    tau_episodes: float = 4000.0
+    floor: Fraction = 0.01
+    amplitude: Fraction = 0.29
+    tau_episodes: Annotated[float, Meta(gt=0)] = 4000.0
 
     def __post_init__(self) -> None:
-        if not (0 <= self.floor <= 1 and 0 <= self.floor + self.amplitude <= 1 and self.amplitude >= 0):
-            raise ValueError(f"epsilon: floor and floor + amplitude must lie in [0, 1], got {self.floor!r}, {self.amplitude!r}")
-        if not self.tau_episodes > 0:
-            raise ValueError(f"epsilon.tau_episodes: must be > 0, got {self.tau_episodes!r}")
+        if not self.floor + self.amplitude <= 1:
+            raise ValueError(f"epsilon.amplitude: floor + amplitude must be <= 1, got {self.floor!r} + {self.amplitude!r}")
 
     def at(self, n: int) -> float:
         return self.floor + self.amplitude * math.exp(-n / self.tau_episodes)
 
 
-@dataclass(frozen=True)
+@section("lem")
 class LemConfig:
     """Learning from Easy Missions (SPEC section 4)."""
 
-    missions: str = "first"  # "first": S_k = {D, Z_R, Z_T, Theta} (1120); "distance": S_k = {D} (7)
-    delta_t: int = 14  # [paper] episodes per mission before the shift test (re-learning: 1800-2200)
-    cap_factor: int = 10  # [ours] safeguard: at most cap_factor * delta_t episodes per mission
-    zone_order: tuple[int, ...] = (2, 1, 3, 0, 4)  # [ours] Z3, Z2, Z4, Z1, Z5 (0-based), for Z_R and Z_T
+    missions: Literal["first", "distance"] = "first"  # "first": S_k = {D, Z_R, Z_T, Theta} (1120); "distance": S_k = {D} (7)
+    delta_t: PositiveInt = 14  # [paper] episodes per mission before the shift test (re-learning: 1800-2200)
+    cap_factor: PositiveInt = 10  # [ours] safeguard: at most cap_factor * delta_t episodes per mission
+    zone_order: tuple[Count, ...] = (2, 1, 3, 0, 4)  # [ours] Z3, Z2, Z4, Z1, Z5 (0-based), for Z_R and Z_T
     positive_theta_first: bool = True  # [ours] of two sectors with the same |Theta|, + comes first
-    max_start_tries: int = 20000  # [ours] rejection-sampling bound for a mission's start state
+    max_start_tries: PositiveInt = 20000  # [ours] rejection-sampling bound for a mission's start state
     skip_empty: bool = True  # [derived] skip missions no configuration can reach
     # [ours, beyond the paper] after the curriculum, this many episodes from the test distribution
     # (random target and start), learning with polish_alpha; 0 (the paper) turns it off.
-    polish_episodes: int = 0
-    polish_alpha: float = 0.5
-    polish_epsilon: float = -1.0  # a fixed epsilon for the polish phase; < 0: the global schedule goes on
-
-    def __post_init__(self) -> None:
-        if self.missions not in ("first", "distance"):
-            raise ValueError(f"lem.missions: 'first' or 'distance', got {self.missions!r}")
-        if not (isinstance(self.delta_t, int) and self.delta_t >= 1):
-            raise ValueError(f"lem.delta_t: must be an integer >= 1, got {self.delta_t!r}")
-        if not (isinstance(self.cap_factor, int) and self.cap_factor >= 1):
-            raise ValueError(f"lem.cap_factor: must be an integer >= 1, got {self.cap_factor!r}")
-        if not (isinstance(self.polish_episodes, int) and self.polish_episodes >= 0):
-            raise ValueError(f"lem.polish_episodes: must be an integer >= 0, got {self.polish_episodes!r}")
-        if not 0 < self.polish_alpha <= 1:
-            raise ValueError(f"lem.polish_alpha: must be in (0, 1], got {self.polish_alpha!r}")
-        if not self.max_start_tries >= 1:
-            raise ValueError(f"lem.max_start_tries: must be >= 1, got {self.max_start_tries!r}")
+    polish_episodes: Count = 0
+    polish_alpha: Step = 0.5
+    polish_epsilon: between(-1, 1) = -1.0  # a fixed epsilon for the polish phase; < 0: the global schedule goes on
 
 
-@dataclass(frozen=True)
+@section("evaluation")
 class EvalConfig:
     """Greedy evaluation and checkpoints [paper: 200 tests; ours: the rest]."""
 
-    tests: int = 200  # [paper]
-    report_tests: int = 2000  # [ours] the figure any "best" choice is made on
-    checkpoint_every: int = 0  # [ours] episodes between learning-curve checkpoints (0: none)
-    checkpoint_tests: int = 500  # [ours] validation episodes per checkpoint
+    tests: PositiveInt = 200  # [paper]
+    report_tests: PositiveInt = 2000  # [ours] the figure any "best" choice is made on
+    checkpoint_every: Count = 0  # [ours] episodes between learning-curve checkpoints (0: none)
+    checkpoint_tests: PositiveInt = 500  # [ours] validation episodes per checkpoint
     keep_best: bool = False  # [ours] re-learning keeps the best-validated table (never ends below its start)
     # [ours] a later table replaces the kept one only when its validation success is higher by more
     # than this (over 4000 paired validation episodes, about two standard errors of the difference),
     # so noise cannot demote a good start.
-    keep_best_margin: float = 0.005
+    keep_best_margin: Fraction = 0.005
     # [ours] before a kept table replaces a copied start for good, both play this many fresh paired
     # episodes; the start stays unless the kept table's success is higher by more than acceptance_z
     # standard errors of the paired difference (0 tests: no acceptance test).
-    acceptance_tests: int = 0
-    acceptance_z: float = 2.0
+    acceptance_tests: Count = 0
+    acceptance_z: between(0, 100) = 2.0
 
 
-@dataclass(frozen=True)
+@section("adopt")
 class AdoptConfig:
     """How a new agent decides whether a copied table fits its camera [ours]."""
 
     enabled: bool = True  # off: re-learning starts from the copy as it is (the paper)
-    probe_tests: int = 100  # greedy probe episodes on the new camera before re-learning (counted)
-    min_success: float = 0.5  # below this the copy is judged not to fit
+    probe_tests: Count = 100  # greedy probe episodes on the new camera before re-learning (counted)
+    min_success: Fraction = 0.5  # below this the copy is judged not to fit
     try_mirror: bool = True  # also probe the left-right mirrored table (a flipped image)
 
 
-@dataclass(frozen=True)
+@section(None)
 class LearningConfig:
     """Everything one Vision Agent's learning depends on."""
 
@@ -292,80 +267,41 @@ def preset(name: str) -> LearningConfig:
 
 
 # --- TOML ---------------------------------------------------------------------------------------
-_SECTIONS = {f.name: f for f in dataclasses.fields(LearningConfig) if f.name != "name"}
+# A learning TOML file: top-level ``preset = "..."`` (the base, default "paper") and ``name``, and
+# the sections of ``LearningConfig`` (camera, robot, state, actions, reward, sarsa, epsilon, lem,
+# evaluation, adopt). The loader is ``runtime.config``'s, as for every configuration.
+SCHEMA = Schema(LearningConfig)
+SECTIONS = tuple(s for s in SCHEMA.keys() if s is not None)
 
 
-def _list_item(source: str, where: str, old: tuple, value: Any) -> Any:
-    """One item of a list field, checked against the kind of the default's items (numbers stay
-    numbers: a str or bool among floats is an error naming the key, not a TypeError later)."""
-    if old and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in old):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{source}: {where} must be a list of numbers, got item {value!r}")
-        return float(value) if any(isinstance(x, float) for x in old) else value
-    return value
+def _preset_of(layers: list[Layer]) -> tuple[str, str]:
+    """The preset named by the layers (the last one wins) and which layer named it."""
+    name, source = "paper", "default"
+    for layer in layers:
+        if "preset" in layer.data:
+            name, source = layer.data.pop("preset"), layer.keysources.get("preset", layer.source)
+    if name not in PRESETS:
+        raise ConfigError(source, "preset", f"unknown preset {name!r}; known: {', '.join(sorted(PRESETS))}")
+    return name, source
+
+
+def load_learning(layers: list[Layer], base: LearningConfig | None = None) -> tuple[LearningConfig, Provenance]:
+    """A learning configuration from layers (files, --set, ...) over a preset; the result and where
+    each key came from."""
+    layers = [Layer(x.source, dict(x.data), dict(x.keysources)) for x in layers]
+    named = any("preset" in x.data for x in layers)
+    name, source = _preset_of(layers)
+    if base is None or named:
+        base = preset(name)
+    tag = f"preset {base.name}" if source == "default" else f"preset {name} ({source})"
+    sources = {k if s is None else f"{s}.{k}": tag for s, keys in SCHEMA.keys().items() for k in keys}
+    return load(SCHEMA, layers, base, sources)
 
 
 def config_from_dict(data: dict, base: LearningConfig | None = None, source: str = "config") -> LearningConfig:
-    """Apply a nested dict (as read from TOML) onto a preset; every unknown key or bad value is an
-    error naming the key. ``preset = "NAME"`` at the top level chooses the base."""
-    data = dict(data)
-    if "preset" in data:
-        try:
-            base = preset(str(data.pop("preset")))
-        except ValueError as e:
-            raise ValueError(f"{source}: preset: {e}") from None
-    cfg = base or preset("paper")
-    changes: dict[str, Any] = {}
-    if "name" in data:
-        changes["name"] = str(data.pop("name"))
-    for section, values in data.items():
-        if section not in _SECTIONS:
-            raise ValueError(f"{source}: unknown section [{section}]; known: {', '.join(sorted(_SECTIONS))}")
-        if not isinstance(values, dict):
-            raise ValueError(f"{source}: [{section}] must be a table")
-        current = getattr(cfg, section)
-        known = {f.name: f for f in dataclasses.fields(current)}
-        kw = {}
-        for key, value in values.items():
-            if key not in known:
-                raise ValueError(f"{source}: unknown key {section}.{key}; known: {', '.join(sorted(known))}")
-            old = getattr(current, key)
-            if isinstance(old, tuple):
-                if not isinstance(value, list):
-                    raise ValueError(f"{source}: {section}.{key} must be a list")
-                value = tuple(_list_item(source, f"{section}.{key}", old, v) for v in value)
-            elif isinstance(old, bool):
-                if not isinstance(value, bool):
-                    raise ValueError(f"{source}: {section}.{key} must be true or false, got {value!r}")
-            elif isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-            elif type(old) is not type(value):
-                raise ValueError(f"{source}: {section}.{key} must be {type(old).__name__}, got {value!r}")
-            kw[key] = value
-        try:
-            changes[section] = replace(current, **kw)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"{source}: {e}") from None
-    try:
-        return replace(cfg, **changes)
-    except ValueError as e:
-        raise ValueError(f"{source}: {e}") from None
-
-
-def read_toml(path: str | Path) -> dict:
-    """A TOML file as a dict; a missing or malformed file is a ValueError naming it."""
-    path = Path(path)
-    try:
-        text = path.read_bytes().decode("utf-8")
-        return tomllib.loads(text)
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such configuration file") from None
-    except OSError as e:  # a directory, no permission, ...
-        raise ValueError(f"{path}: cannot read: {e.strerror or e}") from None
-    except UnicodeDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML: not UTF-8 ({e.reason} at byte {e.start})") from None
-    except (ValueError, RecursionError) as e:  # TOMLDecodeError; int() of > 4300 digits; deep nesting
-        raise ValueError(f"{path}: not valid TOML: {type(e).__name__}: {str(e)[:200]}") from None
+    """Apply a nested dict (as read from TOML) onto a preset (``preset`` key, else ``base``, else
+    paper); every unknown key or bad value is a ``ConfigError`` naming ``source`` and the key."""
+    return load_learning([Layer(source, dict(data))], base)[0]
 
 
 def load_config(path: str | Path) -> LearningConfig:

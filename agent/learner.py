@@ -39,7 +39,7 @@ class OnlineLearner:
         learner.end(0.0, terminal=False, outcome=) # timeout/abandoned: no terminal update, traces dropped
 
     ``q`` is the live table: a private float64 copy of the table given (the caller's array is never
-    written). With ``online.learn`` False it never changes. The step size is ``online.alpha``;
+    written). With ``online.learn`` False it never changes. The step size,
     gamma, lambda, the trace variant, the cutoff and mirror sharing come from ``cfg.sarsa``.
     ``rng`` is the splitmix64 stream (the kernel's) from which action choices are drawn."""
 
@@ -53,7 +53,7 @@ class OnlineLearner:
         self._q = np.array(q, dtype=np.float64, order="C", copy=True)
         if not np.all(np.isfinite(self._q)):
             raise ValueError("q: contains non-finite values")
-        self._L = sarsa.learn_params(cfg)._replace(alpha=float(self.online.alpha))
+        self._L = sarsa.learn_params(cfg)
         self._gl = self._L.gamma * self._L.lam
         n_buf = cfg.reward.max_steps + 2
         self._tr_s = np.zeros(n_buf, np.int64)

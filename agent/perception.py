@@ -24,57 +24,57 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Annotated
 
 import cv2
 import numpy as np
+from msgspec import Meta
 
 from protocol.messages import Frame
+from runtime.config import (
+    Count,
+    NonNegative,
+    Positive,
+    PositiveInt,
+    int_between,
+    section,
+)
 
 __all__ = ["DetectorConfig", "Sighting", "Detector", "image_of", "NOT_SEEN"]
 
 
-def _is_int(x: object) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+# hue 0-179 (OpenCV's degrees / 2), saturation 0-255, value 0-255
+HSV = tuple[int_between(0, 179), int_between(0, 255), int_between(0, 255)]
 
 
-def _is_num(x: object) -> bool:
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-@dataclass(frozen=True)
+@section("detector")
 class DetectorConfig:
     """What the robot looks like and where the image ring is. OpenCV HSV scale: hue 0-179 (degrees
     / 2), saturation and value 0-255. A hue range whose low end exceeds its high end wraps through 0
     (red straddles it). Defaults match simworld.render's default colours: body BGR (40, 40, 220)
     is hue 0, S 208, V 220; marker BGR (60, 220, 60) is hue 60, S 185, V 220."""
 
-    body_hsv_lo: tuple[int, int, int] = (165, 110, 70)
-    body_hsv_hi: tuple[int, int, int] = (15, 255, 255)
-    marker_hsv_lo: tuple[int, int, int] = (45, 110, 70)
-    marker_hsv_hi: tuple[int, int, int] = (80, 255, 255)
+    body_hsv_lo: HSV = (165, 110, 70)
+    body_hsv_hi: HSV = (15, 255, 255)
+    marker_hsv_lo: HSV = (45, 110, 70)
+    marker_hsv_hi: HSV = (80, 255, 255)
     # Pixels whose hue lies between the body's and the marker's (edge pixels blending the two
     # colours, after blur or JPEG) belong to the robot too; the split between body and marker is
     # at this hue, halfway between red and green, so blended pixels are shared fairly.
-    split_hue: int = 30
-    min_area_px: int = 15  # smaller blobs are noise (the smallest robot image, at the rim of a 2.4 m camera, is ~50 px)
-    max_area_px: int = 4000  # larger ones are not the robot (the largest, next to a 1.8 m tripod, is ~700 px)
-    marker_fraction: float = 0.16  # marker area / robot area as drawn (0.4^2)
-    window_px: int = 96  # tracking window side; the robot image is at most ~30 px across
-    blur_px: int = 3  # box blur before thresholding (odd; 1 = none): cuts sigma-40 noise to ~13
-    cx: float = 320.0
-    cy: float = 240.0
-    r_blind_px: float = 10.0
-    r_rim_px: float = 240.0
-    lost_after: int = 5  # frames after the last sighting during which the window is still tried first
+    split_hue: int_between(0, 179) = 30
+    min_area_px: PositiveInt = 15  # smaller blobs are noise (the smallest robot image, at the rim of a 2.4 m camera, is ~50 px)
+    max_area_px: PositiveInt = 4000  # larger ones are not the robot (the largest, next to a 1.8 m tripod, is ~700 px)
+    marker_fraction: Annotated[float, Meta(gt=0, lt=1)] = 0.16  # marker area / robot area as drawn (0.4^2)
+    window_px: int_between(16, 4096) = 96  # tracking window side; the robot image is at most ~30 px across
+    blur_px: int_between(1, 15) = 3  # box blur before thresholding (odd; 1 = none): cuts sigma-40 noise to ~13
+    cx: NonNegative = 320.0
+    cy: NonNegative = 240.0
+    r_blind_px: NonNegative = 10.0
+    r_rim_px: Positive = 240.0
+    lost_after: Count = 5  # frames after the last sighting during which the window is still tried first
     coarse_search: bool = True  # full search at half resolution, then a full-resolution window
 
     def __post_init__(self) -> None:
-        for key in ("body_hsv_lo", "body_hsv_hi", "marker_hsv_lo", "marker_hsv_hi"):
-            val = getattr(self, key)
-            ok = (isinstance(val, tuple) and len(val) == 3 and all(_is_int(c) for c in val)
-                  and 0 <= val[0] <= 179 and 0 <= val[1] <= 255 and 0 <= val[2] <= 255)
-            if not ok:
-                raise ValueError(f"detector.{key}: must be 3 ints (hue 0-179, sat 0-255, val 0-255), got {val!r}")
         for lo, hi in (("body_hsv_lo", "body_hsv_hi"), ("marker_hsv_lo", "marker_hsv_hi")):
             a, b = getattr(self, lo), getattr(self, hi)
             if a[1] > b[1] or a[2] > b[2]:
@@ -82,27 +82,12 @@ class DetectorConfig:
         if self.marker_hsv_lo[0] > self.marker_hsv_hi[0]:
             raise ValueError(f"detector.marker_hsv_lo: the marker's hue range must not wrap, got "
                              f"{self.marker_hsv_lo[0]} > {self.marker_hsv_hi[0]}")
-        if not (_is_int(self.split_hue) and 0 <= self.split_hue <= 179):
-            raise ValueError(f"detector.split_hue: must be an int in [0, 179], got {self.split_hue!r}")
-        if not (_is_int(self.min_area_px) and 1 <= self.min_area_px):
-            raise ValueError(f"detector.min_area_px: must be an int >= 1, got {self.min_area_px!r}")
-        if not (_is_int(self.max_area_px) and self.max_area_px > self.min_area_px):
-            raise ValueError(f"detector.max_area_px: must be an int > min_area_px, got {self.max_area_px!r}")
-        if not (_is_num(self.marker_fraction) and 0 < self.marker_fraction < 1):
-            raise ValueError(f"detector.marker_fraction: must be in (0, 1), got {self.marker_fraction!r}")
-        if not (_is_int(self.window_px) and 16 <= self.window_px <= 4096):
-            raise ValueError(f"detector.window_px: must be an int in [16, 4096], got {self.window_px!r}")
-        if not (_is_int(self.blur_px) and self.blur_px >= 1 and self.blur_px % 2 == 1 and self.blur_px <= 15):
-            raise ValueError(f"detector.blur_px: must be an odd int in [1, 15], got {self.blur_px!r}")
-        for key in ("cx", "cy", "r_blind_px", "r_rim_px"):
-            if not _is_num(getattr(self, key)):
-                raise ValueError(f"detector.{key}: must be a finite number, got {getattr(self, key)!r}")
-        if not 0 <= self.r_blind_px < self.r_rim_px:
-            raise ValueError(f"detector.r_blind_px: must be in [0, r_rim_px), got {self.r_blind_px!r}")
-        if not (_is_int(self.lost_after) and self.lost_after >= 0):
-            raise ValueError(f"detector.lost_after: must be an int >= 0, got {self.lost_after!r}")
-        if not isinstance(self.coarse_search, bool):
-            raise ValueError(f"detector.coarse_search: must be a bool, got {self.coarse_search!r}")
+        if not self.max_area_px > self.min_area_px:
+            raise ValueError(f"detector.max_area_px: must be > min_area_px ({self.min_area_px}), got {self.max_area_px!r}")
+        if self.blur_px % 2 != 1:
+            raise ValueError(f"detector.blur_px: must be odd, got {self.blur_px!r}")
+        if not self.r_blind_px < self.r_rim_px:
+            raise ValueError(f"detector.r_blind_px: must be < r_rim_px ({self.r_rim_px:g}), got {self.r_blind_px!r}")
 
 
 @dataclass(frozen=True)

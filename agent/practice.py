@@ -24,8 +24,8 @@ class PracticeChooser:
     "first" (lem.first_missions in curriculum order; the current one for a robot is the first
     unfinished mission whose Z_R is the robot's zone), "none" (no curriculum). Unreachable missions
     are skipped. A mission ends by lem.shift_due on its value history V_k (sum over its rows of
-    max_a Q), tested from ``online.delta_t`` episodes on with ``online.alpha``, or after
-    ``online.cap`` episodes. When all are done, targets come from the test distribution (uniform
+    max_a Q), tested from ``lem.delta_t`` episodes on with ``sarsa.alpha``, or after
+    ``lem.cap_factor * lem.delta_t`` episodes (the agent's learning configuration). When all are done, targets come from the test distribution (uniform
     over the image area of Z2..Z5 with d > 4 px); ``choose`` then returns mission index -1."""
 
     def __init__(self, cfg: LearningConfig, online: OnlineConfig | None = None, seed: int = 0,
@@ -198,10 +198,10 @@ class PracticeChooser:
         values = self.history[k]
         values.append(self.mission_value(k, q))
         sarsa = self.cfg.sarsa
-        if t >= self.online.delta_t and shift_due(values[t], values[t - self.online.delta_t],
-                                                  self.online.alpha, sarsa.gamma):
+        lem = self.cfg.lem
+        if t >= lem.delta_t and shift_due(values[t], values[t - lem.delta_t], sarsa.alpha, sarsa.gamma):
             self.finished[k] = "shift"
-        elif t >= self.online.cap:
+        elif t >= lem.cap_factor * lem.delta_t:
             self.finished[k] = "cap"
         return self.finished[k]
 

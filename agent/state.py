@@ -15,35 +15,38 @@ that left the view or hit the tripod; it has no row.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+from msgspec import Meta
+
+from runtime.config import Count, NonNegative, Positive, int_between, section
 
 
-@dataclass(frozen=True)
+@section("state")
 class StateConfig:
     """Class edges of the state variables. Changing any of them changes the layout id."""
 
-    d_edges_px: tuple[float, ...] = (4.0, 8.0, 12.0, 30.0, 60.0, 120.0, 240.0)  # [paper] Table I
-    zone_edges_px: tuple[float, ...] = (10.0, 40.0, 100.0, 160.0, 210.0, 240.0)  # [ours] Z1..Z5
-    first_target_zone: int = 1  # [ours] targets only in Z2..Z5 (0-based index of Z2)
-    theta_sectors: int = 8  # [ours] 45 degree sectors centred on 0
-    phi_sectors: int = 6  # [ours] 60 degree sectors centred on 0
+    d_edges_px: Annotated[tuple[Positive, ...], Meta(min_length=2)] = (4.0, 8.0, 12.0, 30.0, 60.0, 120.0, 240.0)  # [paper] Table I
+    zone_edges_px: Annotated[tuple[NonNegative, ...], Meta(min_length=3)] = (10.0, 40.0, 100.0, 160.0, 210.0, 240.0)  # [ours] Z1..Z5
+    first_target_zone: Count = 1  # [ours] targets only in Z2..Z5 (0-based index of Z2)
+    theta_sectors: int_between(2, 360) = 8  # [ours] 45 degree sectors centred on 0
+    phi_sectors: int_between(2, 360) = 6  # [ours] 60 degree sectors centred on 0
 
     def __post_init__(self) -> None:
         def increasing(t):
             return all(b > a for a, b in zip(t, t[1:]))
 
-        if len(self.d_edges_px) < 2 or not increasing(self.d_edges_px) or self.d_edges_px[0] <= 0:
-            raise ValueError(f"state.d_edges_px: need >= 2 increasing positive edges, got {self.d_edges_px!r}")
-        if len(self.zone_edges_px) < 3 or not increasing(self.zone_edges_px):
-            raise ValueError(f"state.zone_edges_px: need >= 3 increasing edges, got {self.zone_edges_px!r}")
-        if not 0 <= self.first_target_zone < self.n_zones:
-            raise ValueError(f"state.first_target_zone: must be in [0, {self.n_zones}), got {self.first_target_zone!r}")
+        if not increasing(self.d_edges_px):
+            raise ValueError(f"state.d_edges_px: need increasing edges, got {self.d_edges_px!r}")
+        if not increasing(self.zone_edges_px):
+            raise ValueError(f"state.zone_edges_px: need increasing edges, got {self.zone_edges_px!r}")
+        if not self.first_target_zone < self.n_zones:
+            raise ValueError(f"state.first_target_zone: must be < the number of zones ({self.n_zones}), "
+                             f"got {self.first_target_zone!r}")
         for key in ("theta_sectors", "phi_sectors"):
-            n = getattr(self, key)
-            if not (isinstance(n, int) and n >= 2 and n % 2 == 0):
-                raise ValueError(f"state.{key}: need an even integer >= 2 (sectors symmetric about 0), got {n!r}")
+            if getattr(self, key) % 2:
+                raise ValueError(f"state.{key}: need an even number (sectors symmetric about 0), got {getattr(self, key)!r}")
 
     # --- sizes -------------------------------------------------------------------------------
     @property

@@ -18,36 +18,27 @@ import queue
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 
 from protocol import messages as m
+from runtime.config import Positive, PositiveInt, int_between, section
 from viewer import recording as rv
 
 from .config import LearningConfig
 from .image_state import observe_image
 
 
-@dataclass(frozen=True)
+@section("view")
 class ViewConfig:
     """How much an agent logs when its viewer is on [ours]: enough to see, cheap enough to keep
     the control loop within 5% (BENCHMARKS.md, "Rerun overhead")."""
 
-    image_every: int = 5  # log every n-th camera frame as a JPEG (2 Hz at 10 fps)
-    jpeg_quality: int = 70
-    path_points: int = 150  # detections kept in the drawn track (15 s at 10 fps)
-    policy_period_s: float = 5.0  # at most one greedy-policy picture per this many simulated seconds
-    policy_step_px: int = 32  # grid spacing of the policy picture
-
-    def __post_init__(self) -> None:
-        for key in ("image_every", "path_points", "policy_step_px"):
-            if not (isinstance(getattr(self, key), int) and getattr(self, key) >= 1):
-                raise ValueError(f"view.{key}: must be an int >= 1, got {getattr(self, key)!r}")
-        if not (isinstance(self.jpeg_quality, int) and 1 <= self.jpeg_quality <= 100):
-            raise ValueError(f"view.jpeg_quality: must be an int in [1, 100], got {self.jpeg_quality!r}")
-        if not self.policy_period_s > 0:
-            raise ValueError(f"view.policy_period_s: must be > 0, got {self.policy_period_s!r}")
+    image_every: PositiveInt = 5  # log every n-th camera frame as a JPEG (2 Hz at 10 fps)
+    jpeg_quality: int_between(1, 100) = 70
+    path_points: PositiveInt = 150  # detections kept in the drawn track (15 s at 10 fps)
+    policy_period_s: Positive = 5.0  # at most one greedy-policy picture per this many simulated seconds
+    policy_step_px: PositiveInt = 32  # grid spacing of the policy picture
 
 
 def ring_strips(lcfg: LearningConfig, cx: float, cy: float, n: int = 96) -> list[list[list[float]]]:

@@ -15,36 +15,34 @@ from __future__ import annotations
 import json
 import socket
 import time
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import field
+from typing import Annotated, Any, Literal
 
+from msgspec import Meta
+
+from runtime.config import int_between, section
 from runtime.wait import WaitTimeout, wait_until
 
+# a Zenoh endpoint: protocol/address, e.g. tcp/127.0.0.1:7447 or tls/host:7447
+Endpoint = Annotated[str, Meta(pattern=r"^[a-z0-9]+/.+", max_length=300)]
 
-@dataclass(frozen=True)
+
+@section("zenoh")
 class SessionConfig:
     """One process's Zenoh settings (every value can come from TOML or the command line)."""
 
-    mode: str = "peer"  # peer on a LAN of camera machines; client towards a router
-    listen: tuple[str, ...] = ()  # e.g. ("tcp/127.0.0.1:7447",); a peer must listen to be reachable
-    connect: tuple[str, ...] = ()  # seeds; gossip links every peer once one link exists
+    mode: Literal["peer", "client", "router"] = "peer"  # peer on a LAN of camera machines; client towards a router
+    listen: tuple[Endpoint, ...] = ()  # e.g. ("tcp/127.0.0.1:7447",); a peer must listen to be reachable
+    connect: tuple[Endpoint, ...] = ()  # seeds; gossip links every peer once one link exists
     multicast: bool = False  # multicast scouting: off unless a LAN wants it
     multicast_interface: str = "auto"
     # transport/link/tx/lease: a hung or cut-off peer (no FIN: SIGSTOP, power cut, WLAN drop) is
-    # noticed after this long (0: Zenoh's default, 10 s). 1000 ms measured in network namespaces
-    # (docs/network-faults.md): detection 0.95-1.15 s; under 10 % loss + 100 ms round trip about one
-    # spurious drop per 2 minutes (500 ms: 6-15; 2000 ms: none). The robot never waits for it:
-    # the bridge's own lease and watchdog stop it first.
-    lease_ms: int = 1000
-    keep_alive: int = 4  # transport/link/tx/keep_alive: keep-alives sent per lease period
-    # transport/shared_memory/enabled. Zenoh's default is on: between processes of one host every
-    # message over 3 KB goes through a 16 MiB pool of the sender's, which each receiver maps and
-    # mlocks on first use and keeps for its whole life, also after the sender exits (upstream
-    # eclipse-zenoh/zenoh#2787, #1700). Measured here (bench.peer_memory): +17.3 MB locked in every
-    # receiver per sending process generation, so 16 agents on one host grew in steps of ~19 MB
-    # each time a peer first sent its record twice. Off by default: camera machines talk over the
-    # network, where shared memory is never used, and local traffic (frames, records) is far below
-    # what loopback TCP carries (docs/load.md, "Shared memory").
+    # noticed after this long (0: Zenoh's default, 10 s); the measurement behind 1000 ms is in
+    # docs/network-faults.md. The robot never waits for it: the bridge's lease and watchdog stop it first.
+    lease_ms: int_between(0, 3_600_000) = 1000
+    keep_alive: int_between(1, 100) = 4  # transport/link/tx/keep_alive: keep-alives sent per lease period
+    # transport/shared_memory/enabled. Zenoh's default is on; off here because each receiver keeps
+    # every sender's pool locked for its whole life (docs/load.md, "Shared memory", has the figures).
     shared_memory: bool = False
     extra: tuple[tuple[str, Any], ...] = field(default=())  # further (key, value) json5 inserts
     # mutual TLS and access control (docs/security.md); all empty: plain TCP, no ACL
@@ -55,25 +53,10 @@ class SessionConfig:
     acl: str = ""  # the site ACL (json5); default <tls_dir>/acl.json5 when it exists; "off": none
 
     def __post_init__(self) -> None:
-        if self.mode not in ("peer", "client", "router"):
-            raise ValueError(f"zenoh.mode: expected peer, client or router, got {self.mode!r}")
-        for name in ("listen", "connect"):
-            value = getattr(self, name)
-            if isinstance(value, str) or not isinstance(value, (list, tuple)) or \
-                    not all(isinstance(e, str) and "/" in e for e in value):
-                raise ValueError(f"zenoh.{name}: expected a list of endpoints like 'tcp/127.0.0.1:7447', got {value!r}")
-            object.__setattr__(self, name, tuple(value))
+        for name in ("listen", "connect"):  # code may pass lists
+            object.__setattr__(self, name, tuple(getattr(self, name)))
         if self.mode == "client" and not self.connect:
             raise ValueError("zenoh.connect: a client needs at least one router endpoint")
-        if isinstance(self.lease_ms, bool) or not isinstance(self.lease_ms, int) or self.lease_ms < 0:
-            raise ValueError(f"zenoh.lease_ms: expected an int >= 0, got {self.lease_ms!r}")
-        if isinstance(self.keep_alive, bool) or not isinstance(self.keep_alive, int) or not 1 <= self.keep_alive <= 100:
-            raise ValueError(f"zenoh.keep_alive: expected an int from 1 to 100, got {self.keep_alive!r}")
-        if not isinstance(self.shared_memory, bool):
-            raise ValueError(f"zenoh.shared_memory: expected true or false, got {self.shared_memory!r}")
-        for name in ("tls_dir", "tls_ca", "tls_cert", "tls_key", "acl"):
-            if not isinstance(getattr(self, name), str):
-                raise ValueError(f"zenoh.{name}: expected a path string, got {getattr(self, name)!r}")
         explicit = [n for n in ("tls_ca", "tls_cert", "tls_key") if getattr(self, n)]
         if explicit and not self.tls_dir and len(explicit) != 3:
             missing = sorted({"tls_ca", "tls_cert", "tls_key"} - set(explicit))

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.config import LearningConfig, preset
+from agent.online import live_learning
 from agent.control import ControlConfig
 from agent.controller import Controller
 from agent.handover import OverlapGraph
@@ -98,7 +99,7 @@ class FloorSim:
     def __init__(self, cameras: list[Camera], robot: tuple[float, float, float], *, frame_s: float = 0.1,
                  seed: int = 1, policy: np.ndarray | None = None, control: ControlConfig | None = None,
                  online: OnlineConfig | None = None, lcfg: LearningConfig | None = None) -> None:
-        self.cfg = lcfg or preset("paper")
+        self.cfg = lcfg or live_learning(preset("paper"))
         self.control = control or ControlConfig()
         self.online = online or OnlineConfig()
         self.frame_s = frame_s

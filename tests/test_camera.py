@@ -74,10 +74,14 @@ def test_mirrored_camera_flips_left_right_and_reverses_turns():
 
 
 def test_bad_camera_config_names_the_key():
+    # bounds are checked where users' values come in (the one loader); cross-field rules on construction
+    from agent.config import config_from_dict
     with pytest.raises(ValueError, match="camera.height_m"):
-        CameraConfig(height_m=-1)
+        config_from_dict({"camera": {"height_m": -1}})
     with pytest.raises(ValueError, match="robot.linear_gain"):
-        RobotConfig(linear_gain=0)
+        config_from_dict({"robot": {"linear_gain": 0}})
+    with pytest.raises(ValueError, match="camera.r_blind_px"):
+        CameraConfig(r_blind_px=300.0)
 
 
 def _euler(x, y, psi, v, w, dt, n=20000):

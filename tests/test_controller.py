@@ -33,7 +33,7 @@ from controller_sim import Camera, FloorSim, floor_point, phase_name  # noqa: E4
 from agent.config import preset  # noqa: E402
 from agent.controller import Controller, Phase  # noqa: E402
 from agent.handover import OverlapGraph  # noqa: E402
-from agent.online import OnlineConfig  # noqa: E402
+from agent.online import OnlineConfig, live_learning  # noqa: E402
 from agent.policy_file import load_policy  # noqa: E402
 from agent.control import ControlConfig  # noqa: E402
 from agent.situation import HOLDING_PHASES, REQUEST_PHASES, Decision, Lease, PolicyRef, Situation  # noqa: E402
@@ -252,7 +252,7 @@ def test_one_controller_at_a_time_and_every_command_under_its_grant(runs):
 
 
 # --- properties over random inputs ------------------------------------------------------------------
-CFG = preset("paper")
+CFG = live_learning(preset("paper"))  # what a live agent with the paper preset learns with
 Q = load_policy("docs/first_agent_best.npz", expected_layout=CFG.layout_id).q
 CONTROL = ControlConfig()
 ONLINE = OnlineConfig()
@@ -510,10 +510,10 @@ def test_the_controller_runs_with_zenoh_and_threading_unavailable():
         "from agent.config import preset\n"
         "from agent.controller import Controller\n"
         "from agent.control import ControlConfig\n"
-        "from agent.online import OnlineConfig\n"
+        "from agent.online import OnlineConfig, live_learning\n"
         "from agent.situation import Situation, Lease\n"
         "from protocol.messages import Detection\n"
-        "c = Controller('va1', 'r1', preset('paper'), ControlConfig(), OnlineConfig())\n"
+        "c = Controller('va1', 'r1', live_learning(preset('paper')), ControlConfig(), OnlineConfig())\n"
         "det = Detection(agent='va1', robot='r1', seq=1, frame_seq=1, t=0.0, seen=True, u=400.0, v=240.0,\n"
         "                heading=0.0, confidence=0.9, radius_px=80.0, zone=2)\n"
         "d = c.step(Situation(now=0.0, detection=det, lease=Lease(False, 0, True)))\n"

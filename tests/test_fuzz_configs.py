@@ -143,8 +143,7 @@ random_file = st.one_of(
 
 
 # --- agent.settings: load_agent_config / agent_config_from_dict ---------------------------------------
-AGENT_SECTIONS = {"agent": [k for k in _fields(agent_settings.AgentConfig) if k not in agent_settings._NESTED_FIELDS]}
-AGENT_SECTIONS.update({s: _fields(c) for s, c in agent_settings._NESTED.items()})
+AGENT_SECTIONS = {s: list(keys) for s, keys in agent_settings.SCHEMA.keys().items()}
 AGENT_BASE = tomllib.loads((WORLDS / "demo_agent.toml").read_text()) | {"agent": {"id": "va1", "robot": "r1"}}
 
 
@@ -169,7 +168,7 @@ def test_load_agent_config_random_bytes(content):
 
 
 # --- agent.config: load_config / config_from_dict / read_toml (the learning preset) ------------------
-LEARN_SECTIONS = {s: _fields(type(getattr(learning_config.preset("paper"), s))) for s in learning_config._SECTIONS}
+LEARN_SECTIONS = {s: _fields(type(getattr(learning_config.preset("paper"), s))) for s in learning_config.SECTIONS}
 
 
 @settings(FUZZ, max_examples=300)

@@ -13,7 +13,8 @@ from agent.config import preset
 from agent.episode import Episode, RimTurn, TurnSense, rim_turn_action
 from agent.image_state import ABANDONED, OCCLUDED, RUNNING, classify_lost, observe_image, step_outcome
 from agent.learner import OnlineLearner
-from agent.online import OnlineConfig
+from agent.online import OnlineConfig, live_learning
+from agent.settings import agent_config_from_dict
 from agent.practice import PracticeChooser
 from worldmodel.camera import CameraConfig
 
@@ -39,27 +40,33 @@ def _random_starts(P, n, seed, missions=(-1, 1, 2)):
 
 
 # --- configuration -------------------------------------------------------------------------------
-@pytest.mark.parametrize("key,value", [
-    ("alpha", 0.0), ("alpha", 1.5), ("epsilon_practice", -0.1), ("epsilon_route", 2.0),
-    ("curriculum", "hardest-first"), ("delta_t", 0), ("cap_factor", 0), ("lost_margin_px", -1.0),
-    ("occlusion_frames", 0), ("practice_tries", 0), ("success_window", 0), ("delta_t", 2.5),
-    ("learn", "yes"), ("rim_turn_band_px", -1.0), ("rim_turn_band_px", math.inf), ("rim_turn_until_deg", 181.0),
-    ("rim_turn_max_steps", 0), ("turn_sense_evidence_rad", 0.0), ("rim_turn_band_px", True),
+@pytest.mark.parametrize("section,key,value", [
+    ("sarsa", "alpha", 0.0), ("sarsa", "alpha", 1.5), ("online", "epsilon_practice", -0.1),
+    ("online", "epsilon_route", 2.0), ("online", "curriculum", "hardest-first"), ("lem", "delta_t", 0),
+    ("lem", "cap_factor", 0), ("online", "lost_margin_px", -1.0), ("online", "occlusion_frames", 0),
+    ("online", "practice_tries", 0), ("online", "success_window", 0), ("lem", "delta_t", 2.5),
+    ("online", "learn", "yes"), ("online", "rim_turn_band_px", -1.0), ("online", "rim_turn_band_px", math.inf),
+    ("online", "rim_turn_until_deg", 181.0), ("online", "rim_turn_max_steps", 0),
+    ("online", "turn_sense_evidence_rad", 0.0), ("online", "rim_turn_band_px", True),
 ])
-def test_config_validation_names_the_key(key, value):
-    with pytest.raises(ValueError, match=rf"online\.{key}:"):
-        OnlineConfig(**{key: value})
+def test_config_validation_names_the_key(section, key, value):
+    with pytest.raises(ValueError, match=rf"a\.toml: {section}\.{key}:"):
+        agent_config_from_dict({section: {key: value}}, source="a.toml")
 
 
-def test_config_defaults_and_from_dict():
+def test_config_defaults_and_the_live_learning_constants():
     c = OnlineConfig()
-    assert (c.learn, c.alpha, c.epsilon_practice, c.epsilon_route, c.curriculum, c.delta_t, c.cap_factor,
+    assert (c.learn, c.epsilon_practice, c.epsilon_route, c.curriculum,
             c.lost_margin_px, c.occlusion_frames, c.practice_tries, c.success_window) == \
-        (True, 0.1, 0.05, 0.0, "distance", 3, 10, 30.0, 5, 200, 50)
-    assert c.cap == 30
-    assert OnlineConfig.from_dict({"alpha": 1, "curriculum": "first"}).alpha == 1.0
+        (True, 0.05, 0.0, "distance", 30.0, 5, 200, 50)
+    # online learning uses the agent's [sarsa] and [lem]: the preset's, with a gentler step and short missions
+    a = agent_config_from_dict({})
+    assert (a.learning.sarsa.alpha, a.learning.lem.delta_t, a.learning.lem.cap_factor) == (0.1, 3, 10)
+    assert a.learning.sarsa.gamma == preset("paper").sarsa.gamma
+    a = agent_config_from_dict({"agent": {"preset": "tuned"}, "sarsa": {"alpha": 1}, "online": {"curriculum": "first"}})
+    assert (a.learning.sarsa.alpha, a.learning.sarsa.lam, a.online.curriculum) == (1.0, preset("tuned").sarsa.lam, "first")
     with pytest.raises(ValueError, match=r"online\.bogus: unknown key"):
-        OnlineConfig.from_dict({"bogus": 1})
+        agent_config_from_dict({"online": {"bogus": 1}})
 
 
 # --- the state from image quantities ----------------------------------------------------------------
@@ -130,7 +137,7 @@ def test_step_outcome_matches_env_step(cfg):
 
 
 def test_step_outcome_edges_and_lost_kinds():
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     st = cfg.state
     far = observe_image(st, 320 + 150, 240, 0.0, 320 + 60, 240)  # heading away from the target
     status, r = step_outcome(cfg, 0, far)  # slowest speed at D60: level 1 vs wanted 3
@@ -149,7 +156,7 @@ def test_step_outcome_edges_and_lost_kinds():
 
 def test_lost_classification_from_last_seen_radius_agrees_with_the_world():
     """How often 'last seen near the rim/tripod' names the kernel's failure correctly (default margin)."""
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     P, st = K.env_params(cfg), cfg.state
     rng, pick = K.new_rng(3), np.random.default_rng(0)
     start = np.empty(5)
@@ -212,7 +219,8 @@ def test_learner_reproduces_sarsa_episode_bit_for_bit(name, zero_start):
     shape = (cfg.state.n_states, cfg.actions.n)
     q0 = np.zeros(shape) if zero_start else np.random.default_rng(1).normal(0.0, 1.0, shape)
     starts = _random_starts(P, 60, seed=7)
-    online = OnlineConfig(alpha=0.3, epsilon_practice=0.2)
+    cfg = replace(cfg, sarsa=replace(cfg.sarsa, alpha=0.3))
+    online = OnlineConfig(epsilon_practice=0.2)
     q_kernel, outcomes = _kernel_run(cfg, q0, starts, 0.2, 0.3, seed=1234)
     learner = OnlineLearner(q0, cfg, online, seed=1234)
     got = []
@@ -248,7 +256,8 @@ def test_image_pipeline_reproduces_sarsa_episode(name):
     shape = (st.n_states, cfg.actions.n)
     q0 = np.random.default_rng(2).normal(0.0, 1.0, shape)
     starts = _random_starts(P, 60, seed=8)
-    online = OnlineConfig(alpha=0.2, epsilon_practice=0.1)
+    cfg = replace(cfg, sarsa=replace(cfg.sarsa, alpha=0.2))
+    online = OnlineConfig(epsilon_practice=0.1)
     q_kernel, outcomes = _kernel_run(cfg, q0, starts, 0.1, 0.2, seed=77)
     learner = OnlineLearner(q0, cfg, online, seed=77)
     got = []
@@ -272,7 +281,7 @@ def test_image_pipeline_reproduces_sarsa_episode(name):
 
 
 def test_learning_off_never_changes_the_table_and_counts():
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     q0 = np.random.default_rng(3).normal(size=(cfg.state.n_states, cfg.actions.n))
     learner = OnlineLearner(q0, cfg, OnlineConfig(learn=False, epsilon_practice=0.5), seed=1)
     P = K.env_params(cfg)
@@ -294,10 +303,10 @@ def test_learning_off_never_changes_the_table_and_counts():
 
 
 def test_abandoned_episode_makes_no_terminal_update_and_drops_traces():
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     st = cfg.state
     q0 = np.zeros((st.n_states, cfg.actions.n))
-    learner = OnlineLearner(q0, cfg, OnlineConfig(alpha=0.5, epsilon_practice=0.0), seed=0)
+    learner = OnlineLearner(q0, replace(cfg, sarsa=replace(cfg.sarsa, alpha=0.5)), OnlineConfig(epsilon_practice=0.0), seed=0)
     s0, s1, s2 = st.per_d + 10, st.per_d + 500, 3 * st.per_d + 7
     a0 = learner.begin(s0)
     a1 = learner.step(1.0, s1)  # delta = 1: Q(s0, a0) = 0.5
@@ -314,7 +323,7 @@ def test_abandoned_episode_makes_no_terminal_update_and_drops_traces():
 
 
 def test_learner_guards_and_success_window():
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     st = cfg.state
     learner = OnlineLearner(np.zeros((st.n_states, 15)), cfg, OnlineConfig(success_window=4), seed=0)
     with pytest.raises(ValueError, match="shape"):
@@ -341,7 +350,7 @@ def _fed(ep, pose):
 def test_episode_occlusion_waits_then_abandons():
     """The occlusion rule (agent.episode): unseen away from the rim and the tripod, the robot is
     held; the episode is abandoned on the occlusion_frames-th such decision in a row."""
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     online = OnlineConfig(occlusion_frames=3)
     learner = OnlineLearner(np.zeros((cfg.state.n_states, 15)), cfg, online, seed=0)
     ep = Episode(learner, "practice", (400.0, 240.0))
@@ -378,7 +387,7 @@ def _robots(n, seed):
 
 
 def test_distance_targets_land_in_the_current_mission():
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     st = cfg.state
     chooser = PracticeChooser(cfg, OnlineConfig(), seed=1)
     q = np.zeros((st.n_states, 15))
@@ -401,7 +410,7 @@ def test_distance_targets_land_in_the_current_mission():
 
 
 def test_first_curriculum_targets_match_zone_and_mission():
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     st = cfg.state
     chooser = PracticeChooser(cfg, OnlineConfig(curriculum="first"), seed=2)
     assert len(chooser.missions) + chooser.skipped == 1120 and chooser.skipped == 312
@@ -431,10 +440,10 @@ def test_first_curriculum_targets_match_zone_and_mission():
 
 
 def test_curriculum_shifts_on_a_plateau_not_before_delta_t():
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     st = cfg.state
-    online = OnlineConfig(delta_t=3, cap_factor=10)
-    chooser = PracticeChooser(cfg, online, seed=0)
+    cfg = replace(cfg, lem=replace(cfg.lem, delta_t=3, cap_factor=10))
+    chooser = PracticeChooser(cfg, OnlineConfig(), seed=0)
     q = np.ones((st.n_states, 15))  # V_k = 960, constant: a plateau
     u, v, hd = 320 + 120.0, 240.0, 0.5
     for t in range(1, 3):
@@ -447,10 +456,10 @@ def test_curriculum_shifts_on_a_plateau_not_before_delta_t():
 
 
 def test_curriculum_cap_on_a_growing_value():
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     st = cfg.state
-    online = OnlineConfig(delta_t=3, cap_factor=4)
-    chooser = PracticeChooser(cfg, online, seed=0)
+    cfg = replace(cfg, lem=replace(cfg.lem, delta_t=3, cap_factor=4))
+    chooser = PracticeChooser(cfg, OnlineConfig(), seed=0)
     q = np.ones((st.n_states, 15))
     m = chooser.missions[0]
     u, v, hd = 320 + 120.0, 240.0, 0.5
@@ -464,9 +473,9 @@ def test_curriculum_cap_on_a_growing_value():
 
 
 def test_zero_table_never_plateaus_by_eq3_and_done_means_free_targets():
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     st = cfg.state
-    chooser = PracticeChooser(cfg, OnlineConfig(delta_t=1, cap_factor=2), seed=4)
+    chooser = PracticeChooser(replace(cfg, lem=replace(cfg.lem, delta_t=1, cap_factor=2)), OnlineConfig(), seed=4)
     q = np.zeros((st.n_states, 15))
     u, v, hd = 320 + 100.0, 240.0 + 30, -1.0
     ends = []
@@ -483,7 +492,7 @@ def test_zero_table_never_plateaus_by_eq3_and_done_means_free_targets():
 
 
 def test_choose_none_outside_ring_and_when_nothing_fits():
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     st = cfg.state
     q = np.zeros((st.n_states, 15))
     chooser = PracticeChooser(cfg, OnlineConfig(), seed=0)
@@ -509,7 +518,7 @@ def test_choose_none_outside_ring_and_when_nothing_fits():
 def test_outer_practice_targets_and_avoided_sides():
     """Free targets: outer_fraction of them in the outermost zone; with known gates, the share
     that obeys ``avoid`` keeps away from the gates' azimuths."""
-    cfg = preset("paper")
+    cfg = live_learning(preset("paper"))
     st = cfg.state
     q = np.zeros((st.n_states, cfg.actions.n))
     online = OnlineConfig(curriculum="none", outer_fraction=1.0, explore_fraction=1.0)
@@ -543,7 +552,7 @@ def test_exploration_settings_validated(key, value):
 
 # --- the rim turn before an episode (a takeover at the rim) ------------------------------------------
 def test_the_rim_turn_applies_only_at_the_rim_heading_out_and_turns_inwards_slowly():
-    cfg, on = preset("paper"), OnlineConfig()  # band 30 px (Z5), until |phi| >= 90 deg
+    cfg, on = live_learning(preset("paper")), OnlineConfig()  # band 30 px (Z5), until |phi| >= 90 deg
     slow_left, slow_right = cfg.actions.pair(4), cfg.actions.pair(0)
     assert slow_left == (0.08, math.radians(60.0)) and slow_right == (0.08, math.radians(-60.0))
     assert rim_turn_action(cfg, on, 235.0, 0.3) == 4  # heading out, left of the radial: turn left (phi grows)
@@ -563,7 +572,7 @@ def test_the_rim_turn_applies_only_at_the_rim_heading_out_and_turns_inwards_slow
 def test_a_rim_turn_makes_the_heading_point_inwards_within_its_step_budget():
     """Driven by the kernel's own unicycle step: from any outward heading at the rim, at most
     rim_turn_max_steps turns bring |phi| to 90 deg or more, and the robot stays in view."""
-    cfg, on = preset("paper"), OnlineConfig()
+    cfg, on = live_learning(preset("paper")), OnlineConfig()
     P = K.env_params(cfg)
     rng = K.new_rng(3)
     for phi0 in np.linspace(-1.5, 1.5, 13):
@@ -593,7 +602,7 @@ def test_the_policy_loses_far_fewer_robots_from_the_rim_with_the_turn_first():
     from agent.policy_file import load_policy
     from bench.rim_turn import episode
 
-    cfg, on = preset("paper"), OnlineConfig()
+    cfg, on = live_learning(preset("paper")), OnlineConfig()
     q = load_policy("docs/first_agent_best.npz", expected_layout=cfg.layout_id).q
     env = gymnasium.make("odvs/VisionAgent-v0", config=cfg).unwrapped
     rng = np.random.default_rng(11)
@@ -640,7 +649,7 @@ def test_turn_sense_follows_the_evidence_from_its_prior():
 
 def test_no_rim_turn_when_the_target_itself_lies_in_the_band():
     """A gate can lie in the outermost zone: heading out towards it is then the way."""
-    cfg, on = preset("paper"), OnlineConfig()
+    cfg, on = live_learning(preset("paper")), OnlineConfig()
     assert rim_turn_action(cfg, on, 235.0, 0.0, 1, r_target=150.0) == 4
     assert rim_turn_action(cfg, on, 235.0, 0.0, 1, r_target=215.0) is None
 
@@ -648,7 +657,7 @@ def test_no_rim_turn_when_the_target_itself_lies_in_the_band():
 def test_the_rim_turn_keeps_its_first_direction_and_its_step_budget():
     """RimTurn, the sequencing the controller and bench.rim_turn share: one direction for the whole
     turn (its first step's), at most rim_turn_max_steps steps, counted turns, and reset."""
-    cfg, on = preset("paper"), OnlineConfig()
+    cfg, on = live_learning(preset("paper")), OnlineConfig()
     turn = RimTurn(cfg, on)
     assert turn.next(235.0, 0.3, 1, 100.0) == 4 and turn.steps == 1 and turn.turns == 1
     assert turn.next(235.0, -0.3, 1, 100.0) == 4  # phi changed sign: still the first direction

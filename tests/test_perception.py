@@ -38,7 +38,8 @@ def test_perception_does_not_import_simworld():
     names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     assert not any(n.split(".")[0] == "simworld" for n in names)
-    assert {n.split(".")[0] for n in names} <= {"__future__", "math", "dataclasses", "cv2", "numpy", "protocol"}
+    assert {n.split(".")[0] for n in names} <= {"__future__", "math", "dataclasses", "typing", "cv2", "numpy", "msgspec",
+                                                "protocol", "runtime"}
 
 
 def test_accuracy_on_rendered_frames(demo, renderers):

@@ -189,9 +189,9 @@ def test_security_config_reads_the_key_and_names_bad_files(tmp_path, auth, other
     cfg = agent_config_from_dict({"security": {"site_public_key": str(pub)}})
     assert cfg.push_verifier().keys and cfg.security.require_signed_push is True
     assert AgentConfig().push_verifier() is None  # the default: no verification
-    with pytest.raises(ValueError, match="unknown key security.nope"):
+    with pytest.raises(ValueError, match="security.nope: unknown key"):
         agent_config_from_dict({"security": {"nope": 1}})
-    with pytest.raises(ValueError, match="require_signed_push must be true or false"):
+    with pytest.raises(ValueError, match="security.require_signed_push: expected true or false"):
         agent_config_from_dict({"security": {"require_signed_push": "yes"}})
     bad = tmp_path / "bad.pub"
     bad.write_bytes(other.ca_cert_pem)

@@ -252,20 +252,20 @@ def test_camera_section_parses_and_validates():
     assert CaptureConfig().ring == "config"
     bad = {
         "camera.source": {"source": "webcam"},
-        "camera.ring:": {"ring": "yes"},
+        "camera.ring: expected one of config, auto": {"ring": "yes"},
         "camera.loop: only a file": {"loop": True},
         "camera.fps: applies to a file": {"fps": 5.0},
-        "camera.fps: must be a number >= 0": {"source": "device:0", "fps": -1.0},
+        "camera.fps: expected a number >= 0": {"source": "device:0", "fps": -1.0},
         "camera.ring_frames": {"ring_frames": 0},
         "camera.reconnect": {"source": "url:rtsp://c/s", "reconnect": -1},
         "camera.ring_timeout_s": {"ring_timeout_s": 0.0},
-        "unknown key camera.nope": {"nope": 1},
-        "camera.loop must be true or false": {"source": "file:x", "loop": 1},
+        "camera.nope: unknown key": {"nope": 1},
+        "camera.loop: expected true or false": {"source": "file:x", "loop": 1},
     }
     for what, values in bad.items():
         with pytest.raises(ValueError, match="^a.toml: " + what.replace(".", r"\.")):
             agent_config_from_dict({"camera": values}, source="a.toml")
-    with pytest.raises(ValueError, match="unknown key agent.capture"):
+    with pytest.raises(ValueError, match="agent.capture: unknown key"):
         agent_config_from_dict({"agent": {"capture": {}}}, source="a.toml")
 
 

@@ -11,38 +11,40 @@ numba-compiled code; ``agent.kernel`` compiles them for the training hot loop.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+from msgspec import Meta
+
+from runtime.config import NonNegative, Positive, between, int_between, section
 
 
-@dataclass(frozen=True)
+@section("camera")
 class CameraConfig:
     """One camera: its mirror, its height, and the image it produces."""
 
-    height_m: float = 1.8  # [paper] first agent 1.8 m, new agents 2.0 m and 2.4 m
-    xi: float = 0.9  # [ours] mirror parameter of the unified model
-    g_px: float = 328.64  # [ours] so that r = 240 px sees 4.5 m of floor at 1.8 m
-    cx: float = 320.0  # [paper] ring centred on the image centre
-    cy: float = 240.0
-    width_px: int = 640  # [paper]
-    height_px: int = 480
-    r_blind_px: float = 10.0  # [paper] the self-reflection disc; the tripod stands under it
-    r_rim_px: float = 240.0  # [paper] outer edge of the visible ring
+    height_m: between(0.1, 100) = 1.8  # [paper] first agent 1.8 m, new agents 2.0 m and 2.4 m
+    xi: Annotated[float, Meta(ge=0, lt=1)] = 0.9  # [ours] mirror parameter of the unified model
+    g_px: Positive = 328.64  # [ours] so that r = 240 px sees 4.5 m of floor at 1.8 m
+    cx: NonNegative = 320.0  # [paper] ring centred on the image centre
+    cy: NonNegative = 240.0
+    width_px: int_between(16, 16384) = 640  # [paper]
+    height_px: int_between(16, 16384) = 480
+    r_blind_px: NonNegative = 10.0  # [paper] the self-reflection disc; the tripod stands under it
+    r_rim_px: Positive = 240.0  # [paper] outer edge of the visible ring
     mirrored: bool = False  # [ours, scenario T6] image flipped left-right
 
     def __post_init__(self) -> None:
-        checks = {
-            "height_m": self.height_m > 0,
-            "xi": 0.0 <= self.xi < 1.0,
-            # the image radius tends to g / xi far away: the mirror must be able to reach the rim
-            "g_px": self.g_px > self.xi * self.r_rim_px,
-            "r_blind_px": 0 <= self.r_blind_px < self.r_rim_px,
-            "r_rim_px": self.r_rim_px <= min(self.cx, self.cy, self.width_px - self.cx, self.height_px - self.cy),
-        }
-        for key, ok in checks.items():
-            if not ok:
-                raise ValueError(f"camera.{key}: invalid value {getattr(self, key)!r}")
+        # the image radius tends to g / xi far away: the mirror must be able to reach the rim
+        if not self.g_px > self.xi * self.r_rim_px:
+            raise ValueError(f"camera.g_px: must be > xi * r_rim_px = {self.xi * self.r_rim_px:g} (the mirror "
+                             f"cannot reach the rim otherwise), got {self.g_px!r}")
+        if not self.r_blind_px < self.r_rim_px:
+            raise ValueError(f"camera.r_blind_px: must be < r_rim_px ({self.r_rim_px:g}), got {self.r_blind_px!r}")
+        room = min(self.cx, self.cy, self.width_px - self.cx, self.height_px - self.cy)
+        if not self.r_rim_px <= room:
+            raise ValueError(f"camera.r_rim_px: the ring must fit in the image (at most {room:g} px from "
+                             f"(cx, cy)), got {self.r_rim_px!r}")
 
     # --- the model, vectorised over numpy arrays -------------------------------------------
     def image_radius(self, rho):

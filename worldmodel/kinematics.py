@@ -8,29 +8,22 @@ whose arc crosses the tripod can be detected even when both of its end points ar
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 from numba import njit
 
+from runtime.config import NonNegative, between, section
 
-@dataclass(frozen=True)
+
+@section("robot")
 class RobotConfig:
     """How the real platform answers a commanded (v, w)."""
 
-    linear_gain: float = 1.0  # [ours, scenario T4: 0.7] real v = gain * commanded v
-    angular_gain: float = 1.0  # [ours, scenario T4: 1.3] real w = gain * commanded w
+    linear_gain: between(0.01, 100) = 1.0  # [ours, scenario T4: 0.7] real v = gain * commanded v
+    angular_gain: between(0.01, 100) = 1.0  # [ours, scenario T4: 1.3] real w = gain * commanded w
     noise: bool = False  # [ours] actuation noise on/off
-    noise_v_rel: float = 0.05  # [ours] v * (1 + N(0, 0.05^2))
-    noise_w_rel: float = 0.05  # [ours] w + N(0, (0.05 |w| + 2 deg/s)^2)
-    noise_w_abs_deg_s: float = 2.0
-
-    def __post_init__(self) -> None:
-        for key in ("linear_gain", "angular_gain"):
-            if not getattr(self, key) > 0:
-                raise ValueError(f"robot.{key}: must be > 0, got {getattr(self, key)!r}")
-        for key in ("noise_v_rel", "noise_w_rel", "noise_w_abs_deg_s"):
-            if not getattr(self, key) >= 0:
-                raise ValueError(f"robot.{key}: must be >= 0, got {getattr(self, key)!r}")
+    noise_v_rel: NonNegative = 0.05  # [ours] v * (1 + N(0, 0.05^2))
+    noise_w_rel: NonNegative = 0.05  # [ours] w + N(0, (0.05 |w| + 2 deg/s)^2)
+    noise_w_abs_deg_s: NonNegative = 2.0
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
