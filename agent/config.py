@@ -25,6 +25,7 @@ from runtime.config import (
     Step,
     between,
     load,
+    positive_up_to,
     read_toml,
     section,
 )
@@ -40,7 +41,7 @@ class ActionConfig:
 
     v_mps: Annotated[tuple[Annotated[float, Meta(gt=0, le=10)], ...], Meta(min_length=1)] = (0.08, 0.20, 0.50)
     w_deg_s: Annotated[tuple[between(-720, 720), ...], Meta(min_length=1)] = (-60.0, -30.0, 0.0, 30.0, 60.0)
-    dt_s: between(1e-3, 60) = 0.5  # [ours] control step
+    dt_s: positive_up_to(60) = 0.5  # [ours] control step
 
     @property
     def n(self) -> int:

@@ -8,7 +8,7 @@ from typing import Annotated
 
 from msgspec import Meta
 
-from runtime.config import Fraction, PositiveInt, between, section
+from runtime.config import Fraction, PositiveInt, positive_up_to, section
 
 
 @section("control")
@@ -17,15 +17,15 @@ class ControlConfig:
     (the world's clock; equal to real seconds with a real camera)."""
 
     min_confidence: Fraction = 0.5  # a sighting below this does not count as seeing the robot
-    fresh_s: between(1e-3, 3600) = 0.3  # a peer's detection older than this is ignored for preference and hand-over
-    claim_retry_s: between(1e-3, 3600) = 0.5  # at most one claim per this interval
+    fresh_s: positive_up_to(3600) = 0.3  # a peer's detection older than this is ignored for preference and hand-over
+    claim_retry_s: positive_up_to(3600) = 0.5  # at most one claim per this interval
     handoff_margin_zones: PositiveInt = 1  # practice hand-off only to a peer that sees the robot this many zones more inner
     handoff_wait_decisions: PositiveInt = 6  # at a gate, wait this many control steps for the next agent to see the robot
-    frame_timeout_s: between(1e-3, 3600) = 0.8  # no frame for this long (8 frames at 10 fps; under the 1 s lease): the camera is gone, let go of control
+    frame_timeout_s: positive_up_to(3600) = 0.8  # no frame for this long (8 frames at 10 fps; under the 1 s lease): the camera is gone, let go of control
     lease_margin: Annotated[float, Meta(gt=0, le=1)] = 0.8  # the holder trusts its lease only for this fraction of lease_s after the last confirmation
     practice: bool = True  # drive practice targets (LEM by target choice) when no goal is given
     explore_budget: PositiveInt = 3  # practice episodes before taking the robot on to a neighbour while some live agent is unreachable
-    gates_period_s: between(1e-3, 3600) = 1.0  # republish the gate report at least this often
-    status_period_wall_s: between(1e-3, 3600) = 1.0  # agent status reports (wall seconds)
+    gates_period_s: positive_up_to(3600) = 1.0  # republish the gate report at least this often
+    status_period_wall_s: positive_up_to(3600) = 1.0  # agent status reports (wall seconds)
     publish_every_episodes: PositiveInt = 20  # new own policy record (disk + network) after this many episodes
-    request_timeout_wall_s: between(1e-3, 60) = 0.2  # lease request round trip bound
+    request_timeout_wall_s: positive_up_to(60) = 0.2  # lease request round trip bound

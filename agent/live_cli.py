@@ -16,63 +16,89 @@ import logging
 import signal
 import sys
 import threading
-from dataclasses import replace
 
-from runtime.session import (SessionConfig, add_tls_options, check_security_files, tls_overrides)
+from runtime.config import Schema, load
+from runtime.options import (
+    add_config_options,
+    add_session_options,
+    layers,
+    print_config,
+)
+from runtime.session import SessionConfig, check_security_files
 
-
-def add_zenoh_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("zenoh")
-    g.add_argument("--mode", choices=("peer", "client"), help="session mode (default peer)")
-    g.add_argument("--listen", action="append", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (repeatable)")
-    g.add_argument("--connect", action="append", metavar="ENDPOINT", help="a peer or router to join (repeatable)")
-    g.add_argument("--multicast", action="store_true", help="multicast scouting on (a camera LAN)")
-    g.add_argument("--lease-ms", type=int, metavar="MS",
-                   help="Zenoh link lease: a hung or cut-off peer is noticed after this long (see docs/reliability.md)")
-    add_tls_options(g)
-
-
-def session_from_args(args, base: SessionConfig | None = None) -> SessionConfig:
-    sc = base or SessionConfig()
-    kw = {}
-    if args.mode:
-        kw["mode"] = args.mode
-    if args.listen:
-        kw["listen"] = tuple(args.listen)
-    if args.connect:
-        kw["connect"] = tuple(args.connect)
-    if args.multicast:
-        kw["multicast"] = True
-    if getattr(args, "lease_ms", None) is not None:
-        kw["lease_ms"] = args.lease_ms
-    kw.update(tls_overrides(args))
-    sc = replace(sc, **kw) if kw else sc
-    check_security_files(sc)
-    return sc
+SESSION_SCHEMA = Schema(SessionConfig, root="zenoh")
 
 
 def client_session(args) -> SessionConfig:
-    """A short-lived tool session: peer mode without listening, joined to the given seed."""
-    sc = session_from_args(args)
+    """A short-lived tool's session (status, policy, goal): the session flags and the environment's
+    ODVS_ZENOH__* over the defaults; peer mode without listening, joined to the given seed."""
+    sc, _ = load(SESSION_SCHEMA, layers(args, sections=("zenoh",)))
+    check_security_files(sc)
     if not sc.connect and not sc.multicast:
         raise ValueError("give --connect ENDPOINT (a running agent, bridge or router) or --multicast")
     return sc
 
 
 # --- run ----------------------------------------------------------------------------------------------
-def capture_from_args(args, base):
-    """The [camera] section with the ``run`` flags applied (--source, --fps, --loop, --ring, --ring-frames);
-    a bad combination is a ValueError naming the key (camera.fps, camera.loop, ...)."""
-    kw = {k: v for k, v in (("source", args.source), ("fps", args.fps), ("ring", args.ring),
-                            ("ring_frames", args.ring_frames)) if v is not None}
-    if args.loop:
-        kw["loop"] = True
-    if not kw:
-        return base
-    try:
-        return replace(base, **kw)
-    except ValueError as exc:
-        raise ValueError(f"odvs-agent run: {exc}") from None
+# The named flags of ``run`` (and ``config``): dest -> (section.key, flag, value transform). Every
+# other key is set with --config or --set.
+RUN_FLAGS: dict[str, tuple[str, str, object]] = {
+    "id": ("agent.id", "--id", None), "robot": ("agent.robot", "--robot", None),
+    "camera": ("agent.camera", "--camera", None), "preset": ("agent.preset", "--preset", None),
+    "policy": ("agent.policy", "--policy", None), "state_dir": ("agent.state_dir", "--state-dir", None),
+    "adopt": ("agent.adopt", "--adopt", None), "time_scale": ("agent.time_scale", "--time-scale", None),
+    "seed": ("agent.seed", "--seed", None), "rerun": ("agent.rerun", "--rerun", None),
+    "rerun_id": ("agent.rerun_id", "--rerun-id", None),
+    "no_learn": ("online.learn", "--no-learn", lambda v: False if v else None),
+    "no_practice": ("control.practice", "--no-practice", lambda v: False if v else None),
+    "site_public_key": ("security.site_public_key", "--site-public-key", None),
+    "source": ("camera.source", "--source", None), "fps": ("camera.fps", "--fps", None),
+    "loop": ("camera.loop", "--loop", lambda v: True if v else None), "ring": ("camera.ring", "--ring", None),
+    "ring_frames": ("camera.ring_frames", "--ring-frames", None),
+}
+
+
+def agent_config_from_args(args):
+    """The agent's configuration from ``--config``, the environment, ``--set`` and the flags, and
+    where each value came from; a bad value is a ``ConfigError`` naming its source and key."""
+    from .settings import SCHEMA, load_agent
+
+    named, flags = {}, {}
+    for dest, (dotted, flag, transform) in RUN_FLAGS.items():
+        value = getattr(args, dest, None)
+        named[dotted] = transform(value) if transform else value
+        flags[dotted] = flag
+    cfg, prov = load_agent(layers(args, named, flags, sections=SCHEMA.keys()))
+    check_security_files(cfg.zenoh)
+    return cfg, prov
+
+
+def _add_run_options(r: argparse.ArgumentParser) -> None:
+    add_config_options(r, "the agent's configuration file (TOML: [agent], [control], [online], [sarsa], [lem], ...)")
+    r.add_argument("--id", help="this agent's id (default va1; also its camera's id)")
+    r.add_argument("--robot", help="the robot it drives (default r1)")
+    r.add_argument("--camera", help="camera id when it differs from the agent id")
+    r.add_argument("--preset", help="learning preset (state layout; default paper)")
+    r.add_argument("--policy", metavar="FILE", help="start from this policy file when the state dir holds none")
+    r.add_argument("--state-dir", metavar="DIR", help="where the agent keeps its table (default ./state)")
+    r.add_argument("--adopt", help="best | rank | none | origin:<id> (default best)")
+    r.add_argument("--time-scale", type=float, help="the world's clock speed (simulation)")
+    r.add_argument("--seed", type=int)
+    r.add_argument("--no-learn", action="store_true", help="drive with the policy, never change it (online.learn)")
+    r.add_argument("--no-practice", action="store_true", help="hold still when there is no goal (control.practice)")
+    r.add_argument("--rerun", metavar="MODE", help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (comma-joined)")
+    r.add_argument("--rerun-id", metavar="ID", help="recording id shared by the processes of one run")
+    r.add_argument("--site-public-key", metavar="PEM", help="accept pushed policies only when signed by this site "
+                   "key (security.site_public_key; default the --tls-dir's policy_signing.pub, 'off': none)")
+    c = r.add_argument_group("camera source ([camera] section)")
+    c.add_argument("--source", metavar="SRC", help="zenoh (default: the simulator or a camera bridge) | device:N | "
+                   "file:PATH | url:rtsp://... or url:http://... (OpenCV VideoCapture)")
+    c.add_argument("--fps", type=float, help="file: play at this rate (default the file's); device: ask for it")
+    c.add_argument("--loop", action="store_true", help="file: start again at its end")
+    c.add_argument("--ring", choices=("config", "auto"),
+                   help="the ring's centre: config (the preset's cx, cy; default) or auto (measured in the first frames)")
+    c.add_argument("--ring-frames", type=int, metavar="N", help="frames the ring is measured in (default 10)")
+    add_session_options(r)
 
 
 def limit_malloc_arenas(n: int) -> str:
@@ -97,24 +123,19 @@ def limit_malloc_arenas(n: int) -> str:
     return f"malloc arenas: at most {n}" if mallopt(M_ARENA_MAX, n) == 1 else "malloc arenas: mallopt refused"
 
 
+def cmd_config(args) -> int:
+    """``odvs-agent config``: the configuration ``run`` would use with the same options."""
+    from .settings import SCHEMA
+
+    cfg, prov = agent_config_from_args(args)
+    print_config(cfg, SCHEMA, prov, args.json, title=f"odvs-agent run: agent {cfg.id}")
+    return 0
+
+
 def cmd_run(args) -> int:
     from .node import VisionAgent
-    from .settings import AgentConfig, load_agent_config
 
-    cfg = load_agent_config(args.config) if args.config else AgentConfig()
-    over = {k: v for k, v in (("id", args.id), ("robot", args.robot), ("camera", args.camera),
-                              ("preset", args.preset), ("policy", args.policy), ("state_dir", args.state_dir),
-                              ("adopt", args.adopt), ("time_scale", args.time_scale), ("seed", args.seed),
-                              ("rerun", args.rerun), ("rerun_id", args.rerun_id))
-            if v is not None}
-    cfg = replace(cfg, **over, zenoh=session_from_args(args, cfg.zenoh))
-    if args.no_learn:
-        cfg = replace(cfg, online=replace(cfg.online, learn=False))
-    if args.no_practice:
-        cfg = replace(cfg, control=replace(cfg.control, practice=False))
-    cfg = replace(cfg, capture=capture_from_args(args, cfg.capture))
-    if args.site_public_key is not None:
-        cfg = replace(cfg, security=replace(cfg.security, site_public_key=args.site_public_key))
+    cfg, _ = agent_config_from_args(args)
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     logging.getLogger("odvs.agent").info("%s: %s", cfg.id, limit_malloc_arenas(cfg.malloc_arena_max))
@@ -134,39 +155,28 @@ def cmd_run(args) -> int:
 
 
 def add_live_commands(sub) -> None:
-    from .site_tools import cmd_goal, cmd_hub, cmd_policy_list, cmd_policy_pull, cmd_policy_push, cmd_status
+    from .site_tools import (
+        cmd_goal,
+        cmd_hub,
+        cmd_policy_list,
+        cmd_policy_pull,
+        cmd_policy_push,
+        cmd_status,
+    )
 
     r = sub.add_parser("run", help="run one Vision Agent process (one per camera machine)")
-    r.add_argument("--id", help="this agent's id (default va1; also its camera's id)")
-    r.add_argument("--config", metavar="TOML", help="agent configuration file")
-    r.add_argument("--robot", help="the robot it drives (default r1)")
-    r.add_argument("--camera", help="camera id when it differs from the agent id")
-    r.add_argument("--preset", help="learning preset (state layout; default paper)")
-    r.add_argument("--policy", metavar="FILE", help="start from this policy file when the state dir holds none")
-    r.add_argument("--state-dir", metavar="DIR", help="where the agent keeps its table (default ./state)")
-    r.add_argument("--adopt", help="best | rank | none | origin:<id> (default best)")
-    r.add_argument("--time-scale", type=float, help="the world's clock speed (simulation)")
-    r.add_argument("--seed", type=int)
-    r.add_argument("--no-learn", action="store_true", help="drive with the policy, never change it")
-    r.add_argument("--no-practice", action="store_true", help="hold still when there is no goal")
-    r.add_argument("--rerun", metavar="MODE", help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (comma-joined)")
-    r.add_argument("--rerun-id", metavar="ID", help="recording id shared by the processes of one run")
+    _add_run_options(r)
     r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
-    r.add_argument("--site-public-key", metavar="PEM", help="accept pushed policies only when signed by this site "
-                   "key (security.site_public_key; default the --tls-dir's policy_signing.pub, 'off': none)")
-    c = r.add_argument_group("camera source ([camera] section)")
-    c.add_argument("--source", metavar="SRC", help="zenoh (default: the simulator or a camera bridge) | device:N | "
-                   "file:PATH | url:rtsp://... or url:http://... (OpenCV VideoCapture)")
-    c.add_argument("--fps", type=float, help="file: play at this rate (default the file's); device: ask for it")
-    c.add_argument("--loop", action="store_true", help="file: start again at its end")
-    c.add_argument("--ring", choices=("config", "auto"),
-                   help="the ring's centre: config (the preset's cx, cy; default) or auto (measured in the first frames)")
-    c.add_argument("--ring-frames", type=int, metavar="N", help="frames the ring is measured in (default 10)")
-    add_zenoh_options(r)
     r.set_defaults(func=cmd_run)
 
+    cf = sub.add_parser("config", help="print the configuration `run` would use with these options, and where "
+                        "each value comes from (default, preset, file, environment, flag)")
+    _add_run_options(cf)
+    cf.add_argument("--json", action="store_true", help="one JSON object: config and sources")
+    cf.set_defaults(func=cmd_config)
+
     s = sub.add_parser("status", help="who is alive, who drives, policies (of a running system)")
-    add_zenoh_options(s)
+    add_session_options(s)
     s.add_argument("--listen-s", type=float, default=1.5, help="how long to listen for reports")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_status)
@@ -180,17 +190,17 @@ def add_live_commands(sub) -> None:
     pp.add_argument("--sign-key", metavar="KEY", help="sign the record with the site's policy-signing key "
                     "(policy_signing.key); agents with the site's public key accept only signed pushes")
     pp.add_argument("--signature", metavar="SIG", help="a signature file made by odvs-site sign-policy")
-    add_zenoh_options(pp)
+    add_session_options(pp)
     pp.add_argument("--json", action="store_true")
     pp.set_defaults(func=cmd_policy_push)
     pl = psub.add_parser("list", help="the records the agents hold")
-    add_zenoh_options(pl)
+    add_session_options(pl)
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_policy_list)
     pu = psub.add_parser("pull", help="fetch one origin's record into a file")
     pu.add_argument("origin")
     pu.add_argument("--out", required=True, metavar="FILE")
-    add_zenoh_options(pu)
+    add_session_options(pu)
     pu.add_argument("--json", action="store_true")
     pu.set_defaults(func=cmd_policy_pull)
 
@@ -201,7 +211,7 @@ def add_live_commands(sub) -> None:
     g.add_argument("--robot", default="r1")
     g.add_argument("--goal-id")
     g.add_argument("--timeout-s", type=float, default=60.0)
-    add_zenoh_options(g)
+    add_session_options(g)
     g.add_argument("--json", action="store_true")
     g.set_defaults(func=cmd_goal)
 

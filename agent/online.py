@@ -11,7 +11,7 @@ import math
 from dataclasses import replace
 from typing import TYPE_CHECKING, Literal
 
-from runtime.config import Fraction, PositiveInt, between, section
+from runtime.config import Fraction, PositiveInt, between, positive_up_to, section
 
 if TYPE_CHECKING:
     from .config import LearningConfig
@@ -71,7 +71,7 @@ class OnlineConfig:
     # (a mirrored image turns the other way): it sums the heading changes it sees between two of its
     # decisions, signed by the w it commanded, and trusts the sum once it is past this many rad
     # (until then, the camera config's ``mirrored`` says). Used by the rim turn.
-    turn_sense_evidence_rad: between(1e-6, 1000) = 1.0
+    turn_sense_evidence_rad: positive_up_to(1000) = 1.0
     # An occluded robot (unseen, last seen away from the rim and the tripod) is held still; on the
     # occlusion_frames-th decision in a row without it the episode is abandoned without a terminal
     # update (its traces are dropped), since nothing is known about what happened. Between episodes,

@@ -21,10 +21,10 @@ from runtime.config import (
     Layer,
     Provenance,
     Schema,
-    between,
     file_layer,
     int_between,
     load,
+    positive_up_to,
     section,
 )
 from runtime.session import SessionConfig
@@ -70,13 +70,13 @@ class AgentConfig:
     policy: str | None = None  # a policy file to start from (used when the state dir holds none)
     state_dir: str = "state"  # the agent's own table lives in <state_dir>/<id>/policy.npz
     adopt: str = "best"  # best (pushed first, then best ranked) | rank | none | origin:<id>
-    adopt_wait_wall_s: between(1e-3, 3600) = 1.0  # at most this long a joining agent asks its peers for records
+    adopt_wait_wall_s: positive_up_to(3600) = 1.0  # at most this long a joining agent asks its peers for records
     # one round of that asking: a query ends as soon as every peer answered, so this bounds only a
     # slow answer (a 0.2-1 MB record over TLS on a loaded machine or a WLAN took more than 50 ms)
-    adopt_query_timeout_wall_s: between(1e-3, 3600) = 0.5
+    adopt_query_timeout_wall_s: positive_up_to(3600) = 0.5
     adopt_until_episodes: Count = 50  # a record arriving later is adopted only before this many own episodes
     accept_pushed: bool = True  # adopt a policy pushed while running (odvs-agent policy push)
-    time_scale: between(1e-3, 1000) = 1.0  # the world's clock speed (simulation); 1 with a real camera
+    time_scale: positive_up_to(1000) = 1.0  # the world's clock speed (simulation); 1 with a real camera
     seed: Count = 0
     # glibc malloc arenas in the agent process (0: the C library's default, 8 per core); 2 keeps the
     # agents' memory flat over long runs (docs/load.md has the soak). MALLOC_ARENA_MAX in the

@@ -31,35 +31,49 @@ def _emit(args, text: str, obj: dict) -> None:
     print(json.dumps(obj) if args.json else text, flush=True)
 
 
-def _session_config(args, zenoh_section: dict | None = None):
-    from runtime.session import TLS_FIELDS, SessionConfig, check_security_files, tls_overrides
+def _session_config(args):
+    """A short-lived tool's session (estop, status): the session flags over the environment's
+    ODVS_ZENOH__* and the defaults."""
+    from runtime.config import Schema, load
+    from runtime.options import layers
+    from runtime.session import SessionConfig, check_security_files
 
-    z = dict(zenoh_section or {})
-    if args.listen:
-        z["listen"] = args.listen
-    if args.connect:
-        z["connect"] = args.connect
-    if getattr(args, "mode", None):
-        z["mode"] = args.mode
-    if getattr(args, "lease_ms", None) is not None:
-        z["lease_ms"] = args.lease_ms
-    z.update(tls_overrides(args))
-    try:
-        sc = SessionConfig(mode=z.get("mode", "peer"), listen=tuple(z.get("listen", ())),
-                           connect=tuple(z.get("connect", ())), multicast=bool(z.get("multicast", False)),
-                           multicast_interface=z.get("multicast_interface", "auto"),
-                           lease_ms=z.get("lease_ms", SessionConfig.lease_ms),
-                           keep_alive=z.get("keep_alive", SessionConfig.keep_alive),
-                           shared_memory=z.get("shared_memory", SessionConfig.shared_memory),
-                           **{k: z[k] for k in TLS_FIELDS if k in z})
-        check_security_files(sc)
-        return sc
-    except ValueError as exc:
-        raise _ConfigError(str(exc)) from None
+    sc, _ = load(Schema(SessionConfig, root="zenoh"), layers(args, sections=("zenoh",)))
+    check_security_files(sc)
+    return sc
 
 
-class _ConfigError(ValueError):
-    pass
+_ConfigError = ValueError  # what _session_config raises (runtime.config.ConfigError, security.SecurityError)
+
+# The named flags of ``run`` (and ``config``): dest -> (section.key, flag). Every other key is set
+# with --config or --set.
+RUN_FLAGS = {
+    "robot": ("bridge.robot", "--robot"), "driver": ("bridge.driver", "--driver"),
+    "time_scale": ("bridge.time_scale", "--time-scale"), "state_dir": ("bridge.state_dir", "--state-dir"),
+    "udp_ttl_ms": ("bridge.udp_ttl_ms", "--udp-ttl-ms"), "rerun": ("bridge.rerun", "--rerun"),
+    "rerun_id": ("bridge.rerun_id", "--rerun-id"),
+    "ros2_connect": ("ros2.connect", "--ros2-connect"), "ros2_tls_dir": ("ros2.tls_dir", "--ros2-tls-dir"),
+    "ros2_mode": ("ros2.mode", "--ros2-mode"), "ros2_namespace": ("ros2.namespace", "--ros2-namespace"),
+    "ros2_domain_id": ("ros2.domain_id", "--ros2-domain-id"), "ros2_message": ("ros2.message", "--ros2-message"),
+}
+
+
+def bridge_settings_from_args(args):
+    """The bridge's configuration (``BridgeSettings``) from ``--config``, the environment, ``--set``
+    and the flags, and where each value came from."""
+    from runtime.options import layers
+    from runtime.session import check_security_files
+
+    from .config import SCHEMA, load_bridge
+
+    named = {dotted: getattr(args, dest, None) for dest, (dotted, _) in RUN_FLAGS.items()}
+    flags = {dotted: flag for dotted, flag in RUN_FLAGS.values()}
+    if getattr(args, "robot_addr", None) is not None:
+        named["bridge.udp_host"], named["bridge.udp_port"] = args.robot_addr
+        flags["bridge.udp_host"] = flags["bridge.udp_port"] = "--robot-addr"
+    settings, prov = load_bridge(layers(args, named, flags, sections=SCHEMA.keys()))
+    check_security_files(settings.zenoh)
+    return settings, prov
 
 
 def _valid_id(robot: str) -> bool:
@@ -74,41 +88,32 @@ def _valid_id(robot: str) -> bool:
 
 
 # --- run ---------------------------------------------------------------------------------------------
-def cmd_run(args) -> int:
-    from viewer.recording import check_mode
+def cmd_config(args) -> int:
+    """``odvs-bridge config``: the configuration ``run`` would use with the same options."""
+    from runtime.options import print_config
 
-    from .config import BridgeConfig, BridgeConfigError, load_bridge_config, load_ros2_section, load_zenoh_section
+    from .config import SCHEMA
+
+    try:
+        settings, prov = bridge_settings_from_args(args)
+    except ValueError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_CONFIG
+    print_config(settings, SCHEMA, prov, args.json, title=f"odvs-bridge run: robot {settings.bridge.robot}")
+    return EXIT_OK
+
+
+def cmd_run(args) -> int:
     from .drivers import make_driver
     from .epochs import EpochStoreError
     from .node import BridgeConflictError, run_bridge
 
-    if args.robot is not None and not _valid_id(args.robot):
-        return EXIT_USAGE
     try:
-        check_mode(args.rerun)
+        settings, _ = bridge_settings_from_args(args)
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    overrides = {"robot": args.robot, "driver": args.driver, "udp_ttl_ms": args.udp_ttl_ms}
-    if args.robot_addr is not None:
-        overrides["udp_host"], overrides["udp_port"] = args.robot_addr
-    try:
-        if args.config:
-            cfg = load_bridge_config(args.config, **overrides)
-            zsec = load_zenoh_section(args.config)
-        else:
-            cfg = BridgeConfig(**{"robot": "r1", **{k: v for k, v in overrides.items() if v is not None}})
-            zsec = {}
-        sc = _session_config(args, zsec)
-        ros2 = None
-        if cfg.driver == "ros2":
-            ros2 = load_ros2_section(args.config, mode=args.ros2_mode, namespace=args.ros2_namespace,
-                                     domain_id=args.ros2_domain_id, message=args.ros2_message,
-                                     connect=tuple(args.ros2_connect) if args.ros2_connect else None,
-                                     tls_dir=args.ros2_tls_dir)
-    except (BridgeConfigError, _ConfigError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_CONFIG
+    cfg, sc, ros2 = settings.bridge, settings.zenoh, settings.ros2 if settings.bridge.driver == "ros2" else None
     if not sc.listen and not sc.connect:
         print(f"{PROG}: error: give --listen (a peer must be reachable) and/or --connect", file=sys.stderr)
         return EXIT_USAGE
@@ -130,9 +135,9 @@ def cmd_run(args) -> int:
                            "time_scale": info.time_scale, "state_file": info.state_file})
 
     try:
-        summary = run_bridge(cfg, sc, time_scale=args.time_scale, state_dir=args.state_dir,
+        summary = run_bridge(cfg, sc, time_scale=cfg.time_scale, state_dir=cfg.state_dir or None,
                              stop_event=stop, on_ready=on_ready,
-                             rerun=args.rerun, rerun_id=args.rerun_id,
+                             rerun=cfg.rerun, rerun_id=cfg.rerun_id,
                              driver_factory=(lambda s, r: make_driver("ros2", s, r, cfg, ros2)) if ros2 else None)
     except (EpochStoreError, BridgeConflictError, RuntimeError) as exc:
         print(f"{PROG} {cfg.robot}: error: {exc}", file=sys.stderr)
@@ -375,31 +380,18 @@ def _int_arg(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from runtime.session import add_tls_options
+def _add_run_options(r: argparse.ArgumentParser) -> None:
+    from runtime.options import add_config_options, add_session_options
 
     from .drivers import DRIVER_KINDS
 
-    p = _Parser(prog=PROG, description="The robot bridge: lease arbiter, watchdog, limits, e-stop, drivers.")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    def zenoh_opts(s, need_connect: bool) -> None:
-        s.add_argument("--robot", required=need_connect, default=None, help="robot id (default r1, or the config's)")
-        s.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                       help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
-        s.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", required=need_connect,
-                       help="Zenoh endpoint to connect to (repeatable)")
-        s.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode (default peer)")
-        s.add_argument("--lease-ms", type=int, default=None, metavar="MS",
-                       help="Zenoh link lease: a hung or cut-off peer is noticed after this long")
-        add_tls_options(s)
-        s.add_argument("--json", action="store_true", help="print JSON objects instead of text lines")
-
-    r = sub.add_parser("run", help="run the bridge of one robot")
-    zenoh_opts(r, need_connect=False)
-    r.add_argument("--config", metavar="FILE", help="bridge TOML ([bridge] and optional [zenoh] tables)")
-    r.add_argument("--time-scale", type=_positive, default=1.0, help="simulated seconds per wall second (default 1)")
-    r.add_argument("--state-dir", metavar="DIR", help="where the epoch store lives (default: in memory only)")
+    add_config_options(r, "the bridge's configuration file (TOML: [bridge], [zenoh], [ros2])")
+    r.add_argument("--robot", default=None, help="robot id (bridge.robot; default r1)")
+    add_session_options(r)
+    r.add_argument("--time-scale", type=_positive, default=None,
+                   help="simulated seconds per wall second (bridge.time_scale; default 1)")
+    r.add_argument("--state-dir", metavar="DIR", help="where the epoch store lives (bridge.state_dir; default: "
+                   "in memory only)")
     r.add_argument("--driver", choices=DRIVER_KINDS, default=None,
                    help="platform driver: sim (default, or the config's), udp (an RBP/1 robot) or ros2 "
                         "(a ROS 2 robot over rmw_zenoh or a plain cmd_vel key; the [ros2] table)")
@@ -417,14 +409,36 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the RBP/1 robot's UDP address (driver udp; bridge.udp_host and udp_port)")
     r.add_argument("--udp-ttl-ms", type=_int_arg, default=None, metavar="MS",
                    help="TTL of each RBP/1 datagram on the robot (default 300; bridge.udp_ttl_ms)")
-    r.add_argument("--rerun", metavar="MODE", default="off",
-                   help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT]")
-    r.add_argument("--rerun-id", metavar="ID", default="odvs", help="recording id shared by the processes of one run")
+    r.add_argument("--rerun", metavar="MODE", default=None,
+                   help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (bridge.rerun)")
+    r.add_argument("--rerun-id", metavar="ID", default=None, help="recording id shared by the processes of one run")
+    r.add_argument("--json", action="store_true", help="print JSON objects instead of text lines")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from runtime.options import add_session_options
+
+    p = _Parser(prog=PROG, description="odvs-bridge: the robot bridge process (lease arbiter, watchdog, limits, "
+                "e-stop, drivers) and its operator tools.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def tool_opts(s) -> None:
+        s.add_argument("--robot", required=True, help="robot id")
+        add_session_options(s, connect_required=True)
+        s.add_argument("--json", action="store_true", help="print JSON objects instead of text lines")
+
+    r = sub.add_parser("run", help="run the bridge of one robot")
+    _add_run_options(r)
     r.add_argument("-v", "--verbose", action="store_true")
     r.set_defaults(func=cmd_run)
 
+    c = sub.add_parser("config", help="print the configuration `run` would use with these options, and where "
+                       "each value comes from (default, file, environment, flag)")
+    _add_run_options(c)
+    c.set_defaults(func=cmd_config)
+
     e = sub.add_parser("estop", help="engage (or --reset) the latched e-stop of a robot and wait for confirmation")
-    zenoh_opts(e, need_connect=True)
+    tool_opts(e)
     e.add_argument("--reset", action="store_true", help="clear the e-stop (the only way)")
     e.add_argument("--reason", default="", help="why (shown in the bridge's log)")
     e.add_argument("--by", default="operator", help="who (default operator)")
@@ -432,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_estop)
 
     s = sub.add_parser("status", help="print the next lease state a robot's bridge publishes")
-    zenoh_opts(s, need_connect=True)
+    tool_opts(s)
     s.add_argument("--timeout", type=_positive, default=3.0, help="wall seconds to wait (default 3)")
     s.set_defaults(func=cmd_status)
 

@@ -26,104 +26,91 @@ TOML layout (every key optional; an unknown table or key is refused by name)::
 """
 from __future__ import annotations
 
-import dataclasses
-import math
 import re
-import tomllib
-from dataclasses import dataclass
+from dataclasses import field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+from msgspec import Meta
 
 from protocol import keys
+from runtime.config import (
+    ConfigError,
+    Layer,
+    Port,
+    Positive,
+    Provenance,
+    Schema,
+    between,
+    file_layer,
+    flag_layer,
+    int_between,
+    load,
+    positive_up_to,
+    section,
+)
+from runtime.session import SessionConfig
 
+from .ros2.driver import Ros2Config
 
 # a host name (RFC 1123 labels) or an IPv4 / IPv6 literal, syntax only (resolved when the driver opens)
 _HOST = re.compile(r"(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}"
                    r"[A-Za-z0-9])?)*\.?|[0-9A-Fa-f:.]*:[0-9A-Fa-f:.]*")
 
 
-class BridgeConfigError(ValueError):
-    """A refused configuration; the message names the file and the key."""
+BridgeConfigError = ConfigError  # a refused configuration; the message names the source and the key
+
+DRIVERS = ("sim", "udp", "ros2")  # robot_bridge.drivers.DRIVER_KINDS (tests check they agree)
+Host = Annotated[str, Meta(pattern=_HOST.pattern.join(("^(?:", ")?$")), max_length=253)]
 
 
-@dataclass(frozen=True)
+@section("bridge")
 class BridgeConfig:
     """The bridge of one robot. Units: m, rad, s (simulated seconds), Hz."""
 
     robot: str = "r1"
     # sim seconds a grant lives without an accepted command; each accepted command renews it
-    lease_s: float = 1.0
+    lease_s: positive_up_to(3600) = 1.0
     # no fresh accepted command for this long -> bring the robot to rest (twist_mux / diff_drive: 0.5 s)
-    watchdog_s: float = 0.5
+    watchdog_s: positive_up_to(3600) = 0.5
     # after the watchdog (or any stop) has brought the robot to rest, send zeros this long, then go quiet
-    stop_burst_s: float = 0.5
+    stop_burst_s: between(0, 3600) = 0.5
     # control loop and re-send rate of the live command (per simulated second)
-    resend_hz: float = 20.0
-    v_max: float = 0.5  # m/s, |v| clamp
-    w_max: float = 2.0  # rad/s, |w| clamp
-    a_max: float = 2.5  # m/s^2, ramp limit of v (Nav2 velocity smoother default)
-    alpha_max: float = 3.2  # rad/s^2, ramp limit of w (Nav2 default)
+    resend_hz: positive_up_to(1000) = 20.0
+    v_max: Positive = 0.5  # m/s, |v| clamp
+    w_max: Positive = 2.0  # rad/s, |w| clamp
+    a_max: Positive = 2.5  # m/s^2, ramp limit of v (Nav2 velocity smoother default)
+    alpha_max: Positive = 3.2  # rad/s^2, ramp limit of w (Nav2 default)
     # a command older than this (bridge receive wall time - its t_wall, scaled to sim seconds) is
     # dropped as stale; 0 disables. Needs synchronized clocks (NTP/PTP) across hosts.
-    max_age_s: float = 0.25
+    max_age_s: between(0, 3600) = 0.25
     # LeaseState is re-published at least this often (sim seconds)
-    heartbeat_s: float = 0.25
+    heartbeat_s: positive_up_to(3600) = 0.25
     # claims and hand-offs only to agents whose liveliness token odvs/alive/va/<id> is present
     require_alive: bool = True
-    # the platform: "sim" (the simulated world, Zenoh) or "udp" (a WLAN robot speaking RBP/1, rbp.py)
-    driver: str = "sim"
+    # the platform: "sim" (the simulated world, Zenoh), "udp" (a WLAN robot speaking RBP/1, rbp.py)
+    # or "ros2" (a ROS 2 robot, the [ros2] section)
+    driver: Literal["sim", "udp", "ros2"] = "sim"
     # the RBP/1 robot (driver "udp", both required then): host name or IP literal, UDP port
-    udp_host: str = ""
-    udp_port: int = 0
+    udp_host: Host = ""
+    udp_port: Port = 0
     # each datagram's time to live on the robot, ms (wall): the robot stops by itself this long after
     # the last datagram, also when the bridge or its host dies. At least two control periods.
-    udp_ttl_ms: int = 300
+    udp_ttl_ms: int_between(1, 65535) = 300
+    # the process: simulated seconds per wall second (1 on a real site), where the epoch store lives
+    # ("": in memory only), live viewing (viewer.recording) and its recording id
+    time_scale: positive_up_to(1000) = 1.0
+    state_dir: str = ""
+    rerun: str = "off"
+    rerun_id: str = "odvs"
 
     def __post_init__(self) -> None:
-        from .drivers import DRIVER_KINDS
-
         try:
             keys.check_id("robot", self.robot)
         except keys.BadIdError as exc:
             raise BridgeConfigError(f"bridge.robot: {exc}") from None
-        positive = ("lease_s", "watchdog_s", "resend_hz", "v_max", "w_max", "a_max", "alpha_max", "heartbeat_s")
-        non_negative = ("stop_burst_s", "max_age_s")
-        strings = ("robot", "driver", "udp_host")
-        integers = {"udp_port": (0, 65535), "udp_ttl_ms": (1, 65535)}
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if f.name in strings:
-                if not isinstance(value, str):
-                    raise BridgeConfigError(f"bridge.{f.name}: expected a string, got {value!r}")
-                continue
-            if f.name == "require_alive":
-                if not isinstance(value, bool):
-                    raise BridgeConfigError(f"bridge.require_alive: expected true or false, got {value!r}")
-                continue
-            if f.name in integers:
-                lo, hi = integers[f.name]
-                if isinstance(value, bool) or not isinstance(value, int):
-                    raise BridgeConfigError(f"bridge.{f.name}: expected an integer, got {value!r}")
-                if not lo <= value <= hi:
-                    raise BridgeConfigError(f"bridge.{f.name}: must be in {lo}..{hi}, got {value!r}")
-                continue
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise BridgeConfigError(f"bridge.{f.name}: expected a number, got {value!r}")
-            if not math.isfinite(value):
-                raise BridgeConfigError(f"bridge.{f.name}: must be finite, got {value!r}")
-            if f.name in positive and not value > 0:
-                raise BridgeConfigError(f"bridge.{f.name}: must be > 0, got {value!r}")
-            if f.name in non_negative and not value >= 0:
-                raise BridgeConfigError(f"bridge.{f.name}: must be >= 0, got {value!r}")
-            object.__setattr__(self, f.name, float(value))
-        if self.lease_s > 3600:
-            raise BridgeConfigError(f"bridge.lease_s: at most 3600 s, got {self.lease_s!r}")
-        if self.resend_hz > 1000:
-            raise BridgeConfigError(f"bridge.resend_hz: at most 1000, got {self.resend_hz!r}")
-        if self.driver not in DRIVER_KINDS:
-            raise BridgeConfigError(f"bridge.driver: {self.driver!r} is not a driver (one of {', '.join(DRIVER_KINDS)})")
-        if self.udp_host and not _HOST.fullmatch(self.udp_host):
-            raise BridgeConfigError(f"bridge.udp_host: not a host name or IP address: {self.udp_host!r}")
+        from viewer.recording import check_mode
+        check_mode(self.rerun, "bridge.rerun")
         if self.driver == "udp":
             for name, value in (("udp_host", self.udp_host), ("udp_port", self.udp_port)):
                 if not value:
@@ -141,69 +128,30 @@ class BridgeConfig:
         return 1.0 / self.resend_hz
 
 
-_BRIDGE_KEYS = {f.name for f in dataclasses.fields(BridgeConfig)}
-_ZENOH_KEYS = {"mode", "listen", "connect", "multicast", "multicast_interface", "lease_ms", "keep_alive",
-               "shared_memory", "tls_dir", "tls_ca", "tls_cert", "tls_key", "acl"}  # the last five: docs/security.md
+@section(None)
+class BridgeSettings:
+    """The bridge process's whole configuration: one TOML file of [bridge], [zenoh] and [ros2]."""
+
+    bridge: BridgeConfig = field(default_factory=BridgeConfig)
+    zenoh: SessionConfig = field(default_factory=SessionConfig)
+    ros2: Ros2Config = field(default_factory=Ros2Config)
 
 
-def _read_toml(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise BridgeConfigError(f"{path}: no such configuration file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise BridgeConfigError(f"{path}: cannot read: {exc}") from None
-    except (ValueError, RecursionError) as exc:  # TOMLDecodeError; int() of > 4300 digits; deep nesting
-        raise BridgeConfigError(f"{path}: not valid TOML: {type(exc).__name__}: {str(exc)[:200]}") from None
-    for top, value in data.items():
-        if top not in ("bridge", "zenoh", "ros2"):
-            raise BridgeConfigError(f"{path}: unknown key {top} (expected the tables [bridge], [zenoh] and [ros2])")
-        if not isinstance(value, dict):
-            raise BridgeConfigError(f"{path}: {top} must be a table")
-    return data
+SCHEMA = Schema(BridgeSettings)
+
+
+def load_bridge(layers: list[Layer]) -> tuple[BridgeSettings, Provenance]:
+    """The bridge's configuration from layers (its file, the environment, --set and flags)."""
+    return load(SCHEMA, layers)
 
 
 def bridge_config_from_dict(data: dict[str, Any], source: str = "<dict>", **overrides: Any) -> BridgeConfig:
-    """A ``BridgeConfig`` from the ``[bridge]`` table's mapping; ``overrides`` win (e.g. --robot)."""
-    for k in data:
-        if k not in _BRIDGE_KEYS:
-            raise BridgeConfigError(f"{source}: unknown key bridge.{k}")
-    values = dict(data)
-    values.update({k: v for k, v in overrides.items() if v is not None})
-    try:
-        return BridgeConfig(**values)
-    except BridgeConfigError as exc:
-        raise BridgeConfigError(f"{source}: {exc}") from None
+    """A ``BridgeConfig`` from the ``[bridge]`` table's mapping; ``overrides`` win (e.g. robot)."""
+    flags = flag_layer({f"bridge.{k}": v for k, v in overrides.items()})
+    return load_bridge([Layer(source, {"bridge": dict(data)}), flags])[0].bridge
 
 
 def load_bridge_config(path: str | Path, **overrides: Any) -> BridgeConfig:
     """Load the ``[bridge]`` table of a TOML file (errors name the file and the key)."""
-    data = _read_toml(path)
-    return bridge_config_from_dict(data.get("bridge", {}), source=str(path), **overrides)
-
-
-def load_ros2_section(path: str | Path | None, **overrides: Any):
-    """The ``[ros2]`` table (driver "ros2": ``robot_bridge.ros2.Ros2Config``), every key checked by
-    name; ``overrides`` (from flags) win. Without a file: the defaults plus the overrides."""
-    from .ros2 import Ros2ConfigError, ros2_config_from_dict
-
-    data = dict(_read_toml(path).get("ros2", {})) if path else {}
-    data.update({k: v for k, v in overrides.items() if v is not None})
-    try:
-        return ros2_config_from_dict(data, source=str(path) if path else "--ros2-* flags")
-    except Ros2ConfigError as exc:
-        raise BridgeConfigError(str(exc)) from None
-
-
-def load_zenoh_section(path: str | Path) -> dict[str, Any]:
-    """The optional ``[zenoh]`` table (keys of ``runtime.session.SessionConfig``), checked by name."""
-    data = _read_toml(path).get("zenoh", {})
-    for k, v in data.items():
-        if k not in _ZENOH_KEYS:
-            raise BridgeConfigError(f"{path}: unknown key zenoh.{k}")
-        if k in ("listen", "connect") and not (isinstance(v, list) and all(isinstance(e, str) for e in v)):
-            raise BridgeConfigError(f"{path}: zenoh.{k}: expected a list of endpoint strings, got {v!r}")
-        if k in ("tls_dir", "tls_ca", "tls_cert", "tls_key", "acl") and not isinstance(v, str):
-            raise BridgeConfigError(f"{path}: zenoh.{k}: expected a path string, got {v!r}")
-    return dict(data)
+    flags = flag_layer({f"bridge.{k}": v for k, v in overrides.items()})
+    return load_bridge([file_layer(path), flags])[0].bridge

@@ -54,6 +54,11 @@ def between(lo: float, hi: float) -> Any:
     return Annotated[float, Meta(ge=lo, le=hi)]
 
 
+def positive_up_to(hi: float) -> Any:
+    """A float in (0, hi]."""
+    return Annotated[float, Meta(gt=0, le=hi)]
+
+
 def int_between(lo: int, hi: int) -> Any:
     """An int in [lo, hi]."""
     return Annotated[int, Meta(ge=lo, le=hi)]
@@ -64,9 +69,11 @@ class ConfigError(ValueError):
     """A refused configuration: ``source`` (a file, "--set", "environment ODVS_X__Y", a flag),
     ``where`` (``section.key`` as in TOML, or ``[section]``) and the problem."""
 
-    def __init__(self, source: str, where: str, problem: str) -> None:
+    def __init__(self, source: str, where: str = "", problem: str | None = None) -> None:
+        if problem is None:  # ConfigError("bridge.lease_s: ...") from a cross-field check: the message as it is
+            source, where, problem = "", "", source
         self.source, self.where, self.problem = source, where, problem
-        super().__init__(f"{source}: {where}: {problem}" if where else f"{source}: {problem}")
+        super().__init__(": ".join(x for x in (source, where, problem) if x))
 
 
 # --- the shape of a schema --------------------------------------------------------------------------
@@ -102,15 +109,14 @@ class Schema:
 
     def keys(self) -> dict[str | None, dict[str, Any]]:
         """{section or None (top level): {key: annotation}} in TOML terms."""
-        out: dict[str | None, dict[str, Any]] = {}
+        sections: dict[str | None, dict[str, Any]] = {}
         top: dict[str, Any] = {}
         for name, tp in _hints(self.type).items():
             if _is_section(tp):
-                out[self.section_of(name)] = dict(_hints(_section_type(tp)))
+                sections[self.section_of(name)] = dict(_hints(_section_type(tp)))
             else:
                 top[name] = tp
-        out[self.root] = top
-        return out
+        return {self.root: top, **sections}
 
 
 def _hints(tp: type) -> dict[str, Any]:
@@ -167,13 +173,21 @@ def check(obj: Any) -> None:
     if _checking.get():
         return
     name = getattr(type(obj), "SECTION", None)
-    plain = msgspec.to_builtins(obj)
+    values = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.init}  # nested objects as they are
     where = f"{name}." if name else ""
-    for key, value in plain.items():
+    for key, value in values.items():
         _check_finite(type(obj).__name__, f"{where}{key}", value)
     token = _checking.set(True)
     try:
-        msgspec.convert(plain, type(obj), strict=True)
+        built = msgspec.convert(values, type(obj), strict=True)
+        for key, value in values.items():  # in code, a nested configuration is an object, not a table
+            made = getattr(built, key)
+            pairs = zip(value, made) if isinstance(made, tuple) and isinstance(value, (tuple, list)) else [(value, made)]
+            for i, (given, want) in enumerate(pairs):
+                if given is not None and dataclasses.is_dataclass(want) and not isinstance(given, type(want)):
+                    at = f"[{i}]" if isinstance(made, tuple) else ""
+                    raise ConfigError(type(obj).__name__, f"{where}{key}{at}",
+                                      f"expected a {type(want).__name__}, got {type(given).__name__}")
     except msgspec.ValidationError as exc:
         schema = Schema(type(obj), root=name)
         raise _explain_error(str(exc), to_toml(obj, schema), schema, {}, [], type(obj).__name__) from None
@@ -239,7 +253,7 @@ def set_layer(assignments: Iterable[str], source: str = "--set") -> Layer:
         if not eq or not key or not all(key.split(".")) or key.count(".") > 1:
             raise ConfigError(source, key or item, f"expected section.key=value, got {item!r}")
         _put(layer.data, key, parse_value(text.strip()))
-        layer.keysources[key] = f"{source} {key}"
+        layer.keysources[key] = source
     return layer
 
 
@@ -366,6 +380,57 @@ def load(schema: Schema, layers: Iterable[Layer], base: Any = None,
     return cfg, Provenance(sources)
 
 
+def convert_table(cls: type, data: dict, source: str, where: str) -> Any:
+    """One table of a file whose layout is not sections of keys (an array of tables: a world's
+    ``[[camera]]``) as ``cls``; values may be objects already built. Errors name ``source`` and
+    ``where.key`` (the key as written: a nested field's last name)."""
+    for key, value in data.items():
+        if isinstance(value, dict):
+            for k, v in value.items():
+                _check_finite(source, f"{where}.{k}", v)
+        else:
+            _check_finite(source, f"{where}.{key}", value)
+    token = _checking.set(True)
+    try:
+        return msgspec.convert(data, cls, strict=True)
+    except msgspec.ValidationError as exc:
+        raise _table_error(str(exc), data, source, where) from None
+    finally:
+        _checking.reset(token)
+
+
+def _table_error(text: str, data: dict, source: str, where: str) -> ConfigError:
+    problem, _, path = text.rpartition(" - at `")
+    if not problem:
+        problem, path = text, "$`"
+    parts = [p for p in path.rstrip("`").lstrip("$").split(".") if p]
+    if not parts:  # the class's own check: its message names the key when it starts with section.key
+        named = re.match(r"^(\w+)\.[\w\[\].]+: ", problem)
+        if named:  # "camera.id: ..." of the camera table at camera[2] -> "camera[2].id: ..."
+            return ConfigError(source, "", where + problem[len(named.group(1)):])
+        return ConfigError(source, where, _wording(problem))
+    index = ""
+    if "[" in parts[-1]:
+        parts[-1], _, rest = parts[-1].partition("[")
+        index = "[" + rest
+    value: Any = data
+    for part in parts:
+        value = value.get(part) if isinstance(value, dict) else None
+    if len(parts) > 1 and not isinstance(value, (dict, type(None))) or len(parts) == 1:
+        got = "" if value is None else f", got {value!r}"
+        return ConfigError(source, f"{where}.{parts[-1]}{index}", _wording(problem) + got)
+    return ConfigError(source, where, _wording(problem))
+
+
+def _wording(problem: str) -> str:
+    problem = re.sub(r", got (`[^`]*`|\d+)$", "", problem)
+    for a, b in _WORDS:
+        problem = problem.replace(a, b)
+    if problem.startswith("expected"):
+        problem = re.sub(r"(\d)\.0\b", r"\1", problem)
+    return problem.replace("`", "")
+
+
 def _check_finite(source: str, where: str, value: Any) -> None:
     if isinstance(value, float) and not math.isfinite(value):
         raise ConfigError(source, where, f"must be a finite number, got {value!r}")
@@ -412,6 +477,9 @@ def _explain_error(text: str, merged: dict, schema: Schema, sources: Mapping[str
         problem = re.sub(r"(\d)\.0\b", r"\1", problem)
     problem = problem.replace("`", "")
     hints = _hints(schema.type)
+    named = re.match(r"^(\w+\.\w+)\b", problem)  # a check's message starts with the key it is about
+    if named and named.group(1) in sources and (not parts or len(parts) == 1):
+        return ConfigError(sources[named.group(1)], "", problem)
     if not parts:  # a cross-section check of the root (__post_init__): its message names the keys
         return ConfigError(_latest(touched, default), "", problem)
     head = parts[0]

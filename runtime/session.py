@@ -107,34 +107,6 @@ class SessionConfig:
         return None
 
 
-TLS_FIELDS = ("tls_dir", "tls_ca", "tls_cert", "tls_key", "acl")
-
-
-def add_tls_options(g) -> None:
-    """The mutual TLS and access control flags (docs/security.md) and ``--shared-memory``, the same
-    on every odvs command; ``g`` is an argparse parser or argument group. ``tls_overrides(args)``
-    reads them back."""
-    g.add_argument("--tls-dir", metavar="DIR", default=None,
-                   help="this node's directory from odvs-site (ca.pem, cert.pem, key.pem, acl.json5): mutual TLS "
-                        "on tls/ endpoints, the site ACL enforced")
-    g.add_argument("--tls-ca", metavar="PEM", default=None, help="the site CA certificate (default <tls-dir>/ca.pem)")
-    g.add_argument("--tls-cert", metavar="PEM", default=None, help="this node's certificate (default <tls-dir>/cert.pem)")
-    g.add_argument("--tls-key", metavar="PEM", default=None, help="this node's private key (default <tls-dir>/key.pem)")
-    g.add_argument("--acl", metavar="JSON5", default=None, help="the site ACL (default <tls-dir>/acl.json5; 'off': none)")
-    g.add_argument("--shared-memory", choices=("on", "off"), default=None, type=str.lower,
-                   help="Zenoh shared memory between processes of one host (default off: docs/load.md, "
-                        "'Shared memory')")
-
-
-def tls_overrides(args) -> dict:
-    """The ``SessionConfig`` fields that the TLS flags and ``--shared-memory`` in ``args`` set (only
-    those given)."""
-    out = {name: getattr(args, name) for name in TLS_FIELDS if getattr(args, name, None) is not None}
-    if getattr(args, "shared_memory", None) is not None:
-        out["shared_memory"] = args.shared_memory == "on"
-    return out
-
-
 def check_security_files(sc: SessionConfig) -> None:
     """Raise ``security.SecurityError`` (a ValueError naming the file) when a TLS file is
     missing or the ACL does not load or would enforce nothing; nothing without TLS. The CLIs call it

@@ -32,32 +32,77 @@ def cmd_camera(args) -> int:
     return 0
 
 
+# The named flags of ``run`` (and ``config``): dest -> (section.key, flag). Every other key is set
+# with --config or --set.
+RUN_FLAGS = {"world": ("sim.world", "--world"), "time_scale": ("sim.time_scale", "--time-scale"),
+             "encoding": ("sim.encoding", "--encoding"), "duration": ("sim.duration_s", "--duration"),
+             "rescue_after_s": ("sim.rescue_after_s", "--rescue-after-s"), "rerun": ("sim.rerun", "--rerun"),
+             "rerun_id": ("sim.rerun_id", "--rerun-id")}
+
+
+def sim_config_from_args(args):
+    """The world process's configuration from ``--config``, the environment, ``--set`` and the
+    flags, and where each value came from."""
+    from runtime.config import load
+    from runtime.options import layers
+    from runtime.session import check_security_files
+
+    from .node import SCHEMA
+
+    named = {dotted: getattr(args, dest, None) for dest, (dotted, _) in RUN_FLAGS.items()}
+    if getattr(args, "no_rerun_blueprint", False):
+        named["sim.rerun_blueprint"] = False
+    flags = {dotted: flag for dotted, flag in RUN_FLAGS.values()} | {"sim.rerun_blueprint": "--no-rerun-blueprint"}
+    cfg, prov = load(SCHEMA, layers(args, named, flags, sections=SCHEMA.keys()))
+    check_security_files(cfg.zenoh)
+    return cfg, prov
+
+
+def _add_run_options(r) -> None:
+    from runtime.options import add_config_options, add_session_options
+
+    add_config_options(r, "the world process's configuration file (TOML: [sim], [zenoh])")
+    r.add_argument("--world", metavar="FILE", help="world file (TOML: [world], [[camera]], [[robot]]; "
+                   "sim.world; default the demo world)")
+    r.add_argument("--time-scale", type=float, help="simulated seconds per wall second (sim.time_scale; default 1)")
+    r.add_argument("--encoding", choices=("bgr8", "jpeg"), help="frame encoding (sim.encoding; default bgr8)")
+    r.add_argument("--duration", type=float, help="stop after this many simulated seconds (sim.duration_s)")
+    r.add_argument("--rescue-after-s", type=float, metavar="S",
+                   help="simulated s a robot no camera sees whole waits before the operator puts it back "
+                        "(sim.rescue_after_s; default 2)")
+    r.add_argument("--rerun", metavar="MODE",
+                   help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (comma-joined)")
+    r.add_argument("--rerun-id", metavar="ID", help="recording id shared by the processes of one run")
+    r.add_argument("--no-rerun-blueprint", action="store_true", help="do not send the default viewer layout")
+    add_session_options(r)
+
+
+def cmd_config(args) -> int:
+    """``odvs-sim config``: the configuration ``run`` would use with the same options."""
+    from runtime.options import print_config
+
+    from .node import SCHEMA
+
+    cfg, prov = sim_config_from_args(args)
+    print_config(cfg, SCHEMA, prov, args.json, title="odvs-sim run")
+    return 0
+
+
 def cmd_run(args) -> int:
     import logging
     import signal
     import threading
 
-    from runtime.session import SessionConfig, check_security_files, tls_overrides
-
-    from .node import SimRunConfig, run_world
-    from .world import load_world
+    from .node import run_world
+    from .world import DEMO_WORLD, load_world
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    world = load_world(args.world)
-    try:
-        run = SimRunConfig(time_scale=args.time_scale, encoding=args.encoding, rerun=args.rerun,
-                           rerun_id=args.rerun_id, rerun_blueprint=not args.no_rerun_blueprint,
-                           **({} if args.rescue_after_s is None else {"rescue_after_s": args.rescue_after_s}))
-        sc = SessionConfig(listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
-                           **({} if args.lease_ms is None else {"lease_ms": args.lease_ms}), **tls_overrides(args))
-        check_security_files(sc)
-    except ValueError as exc:
-        print(f"odvs-sim run: {exc}", file=sys.stderr)
-        return 2
+    run, _ = sim_config_from_args(args)
+    world = load_world(run.world or DEMO_WORLD)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    return run_world(world, run, sc, stop, duration_s=args.duration)
+    return run_world(world, run, run.zenoh, stop, duration_s=run.duration_s or None)
 
 
 def cmd_demo(args) -> int:
@@ -114,7 +159,6 @@ def cmd_record_video(args) -> int:
 
 
 def main(argv=None) -> int:
-    from runtime.session import add_tls_options
 
     p = argparse.ArgumentParser(prog="odvs-sim", description="The simulated world.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -126,22 +170,13 @@ def main(argv=None) -> int:
     c.set_defaults(func=cmd_camera)
     from .demo import DEFAULT_WORLD
     r = sub.add_parser("run", help="the world process: cameras and robot platform over Zenoh")
-    r.add_argument("--world", default=str(DEFAULT_WORLD), help="world file (TOML; default the demo world)")
-    r.add_argument("--time-scale", type=float, default=1.0, help="simulated seconds per wall second")
-    r.add_argument("--encoding", choices=("bgr8", "jpeg"), default="bgr8", help="frame encoding")
-    r.add_argument("--duration", type=float, help="stop after this many simulated seconds")
-    r.add_argument("--listen", action="append", metavar="ENDPOINT")
-    r.add_argument("--connect", action="append", metavar="ENDPOINT")
-    r.add_argument("--lease-ms", type=int, metavar="MS", help="Zenoh link lease (hang detection time)")
-    r.add_argument("--rescue-after-s", type=float, metavar="S",
-                   help="simulated s a robot no camera sees whole waits before the operator puts it back "
-                        "(default 2)")
-    add_tls_options(r)
-    r.add_argument("--rerun", default="off", metavar="MODE",
-                   help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (comma-joined)")
-    r.add_argument("--rerun-id", default="odvs", metavar="ID", help="recording id shared by the processes of one run")
-    r.add_argument("--no-rerun-blueprint", action="store_true", help="do not send the default viewer layout")
+    _add_run_options(r)
     r.set_defaults(func=cmd_run)
+    cf = sub.add_parser("config", help="print the configuration `run` would use with these options, and where "
+                        "each value comes from (default, file, environment, flag)")
+    _add_run_options(cf)
+    cf.add_argument("--json", action="store_true", help="one JSON object: config and sources")
+    cf.set_defaults(func=cmd_config)
     d = sub.add_parser("demo", help="world, bridge and three agents as processes; goals across all views")
     d.add_argument("--goals", type=int, default=6, help="goals to reach (default 6)")
     d.add_argument("--time-scale", type=float, default=4.0, help="simulated seconds per wall second (default 4)")

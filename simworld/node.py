@@ -22,15 +22,18 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import field
+from typing import Annotated, Literal
 
 import numpy as np
+from msgspec import Meta
 
 from protocol import keys
 from protocol import messages as m
 from viewer import recording as rv
 from runtime.ratelimit import LogLimits, RateLimitedLog
 from runtime.clock import ScaledClock
+from runtime.config import NonNegative, Positive, PositiveInt, Schema, positive_up_to, section
 from runtime.session import SessionConfig, open_session
 
 from worldmodel.camera import wrap_angle
@@ -42,51 +45,41 @@ from .world import WorldConfig, camera_view, tripods
 log = logging.getLogger("odvs.sim")
 
 
-@dataclass(frozen=True)
+@section("sim")
 class SimRunConfig:
-    """Process settings of the world [ours]; the world itself is the WorldConfig (TOML)."""
+    """The world process's configuration [ours] ([sim] and [zenoh] of its file); the world itself
+    (cameras, robots) is the world file's ``WorldConfig``."""
 
-    time_scale: float = 1.0
-    encoding: str = "bgr8"  # bgr8 on one machine (shared memory); jpeg across a network
-    platform_ttl_s: float = 0.3  # the platform stops when its last command is older than this
-    rescue_after_s: float = 2.0  # a robot no camera sees whole for this long is put back by the operator
-    rescue_band_px: float = 8.0  # "whole": its centre this far inside some camera's rim (the body's image radius)
+    world: str = ""  # the world file (TOML); "": the demo world (simworld/worlds/demo.toml)
+    duration_s: NonNegative = 0.0  # stop after this many simulated seconds (0: run until stopped)
+    time_scale: positive_up_to(1000) = 1.0
+    encoding: Literal["bgr8", "jpeg"] = "bgr8"  # bgr8 on one machine (shared memory); jpeg across a network
+    platform_ttl_s: positive_up_to(3600) = 0.3  # the platform stops when its last command is older than this
+    rescue_after_s: positive_up_to(1e6) = 2.0  # a robot no camera sees whole for this long is put back by the operator
+    rescue_band_px: NonNegative = 8.0  # "whole": its centre this far inside some camera's rim (the body's image radius)
     # ... and this far outside the blind disc: next to the camera's foot the robot is large in the
     # image and the self-reflection disc hides part of it, so it is seen only with low confidence.
-    rescue_blind_band_px: float = 15.0
-    truth_hz: float = 20.0
+    rescue_blind_band_px: NonNegative = 15.0
+    truth_hz: positive_up_to(1000) = 20.0
     # A wheel command whose t_wall is further than this from the world's wall clock (scaled to
     # simulated seconds, either way) is refused as stale: a replayed old command (0: no check).
     # Generous on purpose: it catches replays, not slow links (the bridge bounds command age).
-    cmd_max_age_s: float = 1.0
-    log_burst: int = 3  # the first refusals of each kind are each logged ...
-    log_interval_s: float = 5.0  # ... then at most one line per kind per this many wall seconds
+    cmd_max_age_s: NonNegative = 1.0
+    log_burst: PositiveInt = 3  # the first refusals of each kind are each logged ...
+    log_interval_s: Positive = 5.0  # ... then at most one line per kind per this many wall seconds
     rerun: str = "off"  # live viewing (viewer.recording): off | save:PATH | connect[:URL] | serve[:PORT]
     rerun_id: str = "odvs"  # the recording id shared by every process of one run
-    rerun_hz: float = 5.0  # top-down map updates per simulated second
-    rerun_path_points: int = 600  # poses kept in each robot's drawn path
-    rerun_path_every: int = 5  # the path is redrawn every n-th map update (1 Hz at rerun_hz 5)
+    rerun_hz: positive_up_to(1000) = 5.0  # top-down map updates per simulated second
+    rerun_path_points: Annotated[int, Meta(ge=2)] = 600  # poses kept in each robot's drawn path
+    rerun_path_every: PositiveInt = 5  # the path is redrawn every n-th map update (1 Hz at rerun_hz 5)
     rerun_blueprint: bool = True  # the world sends the default layout (it knows every camera)
+    zenoh: SessionConfig = field(default_factory=SessionConfig)
 
     def __post_init__(self) -> None:
-        if not self.time_scale > 0:
-            raise ValueError(f"sim.time_scale: must be > 0, got {self.time_scale!r}")
-        if self.encoding not in ("bgr8", "jpeg"):
-            raise ValueError(f"sim.encoding: bgr8 or jpeg, got {self.encoding!r}")
         rv.check_mode(self.rerun, "sim.rerun")
-        if not (self.rerun_hz > 0 and self.rerun_path_points >= 2 and self.rerun_path_every >= 1):
-            raise ValueError(f"sim.rerun_hz must be > 0, sim.rerun_path_points >= 2 and sim.rerun_path_every >= 1, "
-                             f"got {self.rerun_hz!r}, {self.rerun_path_points!r}, {self.rerun_path_every!r}")
-        try:
-            LogLimits(self.log_burst, self.log_interval_s)
-        except ValueError as exc:
-            raise ValueError(f"sim.log_burst, sim.log_interval_s: {exc}") from None
-        for key in ("rescue_band_px", "rescue_blind_band_px", "cmd_max_age_s"):
-            if not getattr(self, key) >= 0:
-                raise ValueError(f"sim.{key}: must be >= 0, got {getattr(self, key)!r}")
-        for key in ("platform_ttl_s", "rescue_after_s", "truth_hz"):
-            if not getattr(self, key) > 0:
-                raise ValueError(f"sim.{key}: must be > 0, got {getattr(self, key)!r}")
+
+
+SCHEMA = Schema(SimRunConfig, root="sim")
 
 
 class RobotBody:

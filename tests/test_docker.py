@@ -333,14 +333,15 @@ def test_compose_host_override_uses_host_networking_on_distinct_ports():
 
 def test_config_examples_load_with_the_processes_own_loaders():
     from agent.settings import load_agent_config
-    from robot_bridge.config import load_bridge_config, load_zenoh_section
+    from robot_bridge.config import load_bridge
+    from runtime.config import file_layer
 
     agent = load_agent_config(DOCKER / "config" / "agent.toml")
     assert agent.robot == "r1" and agent.zenoh.mode == "peer" and not agent.zenoh.multicast
     assert agent.zenoh.shared_memory is False
-    bridge = load_bridge_config(DOCKER / "config" / "bridge.toml")
-    assert bridge.robot == "r1" and bridge.watchdog_s == 0.5
-    assert load_zenoh_section(DOCKER / "config" / "bridge.toml")["shared_memory"] is False
+    settings, _ = load_bridge([file_layer(DOCKER / "config" / "bridge.toml")])
+    assert settings.bridge.robot == "r1" and settings.bridge.watchdog_s == 0.5
+    assert settings.zenoh.shared_memory is False
     router = (DOCKER / "config" / "router.json5").read_text()
     assert re.search(r'mode:\s*"router"', router) and "tcp/0.0.0.0:7447" in router
     zenoh = pytest.importorskip("zenoh")

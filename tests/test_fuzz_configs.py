@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from agent import config as learning_config
 from agent import settings as agent_settings
 from robot_bridge import config as bridge_config
-from robot_bridge.ros2.driver import ROS2_KEYS
+from runtime.config import file_layer
 from simworld import world
 
 FUZZ = settings(database=None, derandomize=True, deadline=None,
@@ -211,8 +211,7 @@ def test_learning_config_bad_list_items_name_the_key(section, key, value):
 
 
 # --- robot_bridge.config ------------------------------------------------------------------------------
-BRIDGE_SECTIONS = {"bridge": _fields(bridge_config.BridgeConfig), "zenoh": list(bridge_config._ZENOH_KEYS),
-                   "ros2": list(ROS2_KEYS)}
+BRIDGE_SECTIONS = {s: list(keys) for s, keys in bridge_config.SCHEMA.keys().items() if s is not None}
 BRIDGE_BASE = tomllib.loads((WORLDS / "sim_robot_bridge.toml").read_text())
 
 
@@ -226,29 +225,22 @@ def test_bridge_config_from_dict(data):
                              "bridge.toml")
 
 
+def _load_bridge_file(path):
+    return bridge_config.load_bridge([file_layer(path)])
+
+
 @settings(FUZZ, max_examples=120)
 @given(data=merged(BRIDGE_BASE, BRIDGE_SECTIONS))
 def test_bridge_toml_sections(data):
     path = _write("bridge.toml", document(data))
-    for load in (bridge_config.load_bridge_config, bridge_config.load_zenoh_section,
-                 bridge_config.load_ros2_section):
-        try:
-            load(path)
-        except bridge_config.BridgeConfigError as exc:
-            assert not isinstance(exc, FORBIDDEN)
-            assert str(path) in str(exc), f"{load.__name__}: error does not name the file: {exc}"
+    expect_ok_or_value_error(lambda: _load_bridge_file(path), str(path))
 
 
 @settings(FUZZ, max_examples=60)
 @given(content=random_file)
 def test_bridge_toml_random_bytes(content):
     path = _write("bridge_raw.toml", content)
-    for load in (bridge_config.load_bridge_config, bridge_config.load_zenoh_section,
-                 bridge_config.load_ros2_section):
-        try:
-            load(path)
-        except bridge_config.BridgeConfigError as exc:
-            assert str(path) in str(exc), exc
+    expect_ok_or_value_error(lambda: _load_bridge_file(path), str(path))
 
 
 # --- simworld.world ------------------------------------------------------------------------------------

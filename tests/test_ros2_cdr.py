@@ -369,7 +369,7 @@ def test_ros2_config_errors_name_the_key(values, key):
 
 
 def test_ros2_config_from_dict_refuses_unknown_keys():
-    with pytest.raises(Ros2ConfigError, match=r"robot\.toml: unknown key ros2\.domain"):
+    with pytest.raises(Ros2ConfigError, match=r"robot\.toml: ros2\.domain: unknown key"):
         ros2_config_from_dict({"domain": 0}, source="robot.toml")
     with pytest.raises(Ros2ConfigError, match=r"robot\.toml: ros2\.mode"):
         ros2_config_from_dict({"mode": "x"}, source="robot.toml")
@@ -380,12 +380,13 @@ def test_the_bridge_reads_its_ros2_table_and_refuses_a_bad_key_by_name(tmp_path)
     import sys
     from pathlib import Path
 
-    from robot_bridge.config import load_ros2_section
+    from robot_bridge.config import load_bridge
+    from runtime.config import file_layer, flag_layer
 
     good = tmp_path / "robot.toml"
     good.write_text('[bridge]\nrobot = "r1"\ndriver = "ros2"\n\n[ros2]\nconnect = ["tcp/192.168.1.20:7447"]\n'
                     'namespace = "robot1"\nmessage = "twist_stamped"\n')
-    cfg = load_ros2_section(good, domain_id=3)  # a flag overrides the table
+    cfg = load_bridge([file_layer(good), flag_layer({"ros2.domain_id": 3})])[0].ros2  # a flag overrides the table
     assert cfg.connect == ("tcp/192.168.1.20:7447",) and cfg.cmd_topic == "/robot1/cmd_vel"
     assert cfg.message == "twist_stamped" and cfg.domain_id == 3
     bad = tmp_path / "bad.toml"

@@ -59,16 +59,49 @@ def test_zenoh_config_is_never_bare():
     assert on.get_json("transport/shared_memory/enabled") == "true"
 
 
-def test_shared_memory_flag_on_every_cli():
-    """``--shared-memory on|off`` comes with the TLS flags on every command; absent, nothing is overridden."""
+def _subparsers(parser):
     import argparse
-    p = argparse.ArgumentParser()
-    session.add_tls_options(p)
-    assert "shared_memory" not in session.tls_overrides(p.parse_args([]))
-    assert session.tls_overrides(p.parse_args(["--shared-memory", "on"]))["shared_memory"] is True
-    assert session.tls_overrides(p.parse_args(["--shared-memory", "OFF"]))["shared_memory"] is False
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices
+    return {}
+
+
+def test_every_command_that_opens_a_session_takes_the_same_session_options():
+    """One function (runtime.options.add_session_options) adds them everywhere: every flag of
+    SESSION_FLAGS parses on every process and tool, and sets its zenoh.* key."""
+    from agent.cli import build_parser as agent_parser
+    from robot_bridge.cli import build_parser as bridge_parser
+    from runtime.options import SESSION_FLAGS, session_values
+    from simworld.cli import main as sim_main  # noqa: F401 - its parser is built inside main
+
+    argv = ["--mode", "client", "--listen", "tcp/127.0.0.1:1", "--connect", "tcp/127.0.0.1:2", "--multicast",
+            "--lease-ms", "900", "--tls-dir", "d", "--tls-ca", "a", "--tls-cert", "c", "--tls-key", "k",
+            "--acl", "off", "--shared-memory", "ON"]
+    assert {f for _, f in SESSION_FLAGS.values()} == {a for a in argv if a.startswith("--")}
+    want = {"zenoh.mode": "client", "zenoh.listen": ["tcp/127.0.0.1:1"], "zenoh.connect": ["tcp/127.0.0.1:2"],
+            "zenoh.multicast": True, "zenoh.lease_ms": 900, "zenoh.tls_dir": "d", "zenoh.tls_ca": "a",
+            "zenoh.tls_cert": "c", "zenoh.tls_key": "k", "zenoh.acl": "off", "zenoh.shared_memory": True}
+    agent, bridge = agent_parser(), bridge_parser()
+    commands = [(agent, ["run"]), (agent, ["config"]), (agent, ["status"]), (agent, ["policy", "list"]),
+                (agent, ["policy", "push", "f.npz"]), (agent, ["policy", "pull", "va1", "--out", "x"]),
+                (agent, ["goal", "--agent", "va1", "1", "2"]), (bridge, ["run"]), (bridge, ["config"]),
+                (bridge, ["estop", "--robot", "r1"]), (bridge, ["status", "--robot", "r1"])]
+    for parser, head in commands:
+        assert session_values(parser.parse_args([*head, *argv])) == want, head
+    assert session_values(agent.parse_args(["status"])) == {}  # absent: nothing overridden
     with pytest.raises(SystemExit):
-        p.parse_args(["--shared-memory", "yes"])
+        agent.parse_args(["status", "--shared-memory", "yes"])
+    import subprocess
+    import sys
+    plain = ["--mode", "client", "--connect", "tcp/127.0.0.1:2", "--multicast", "--lease-ms", "900",
+             "--shared-memory", "on", "--listen", "tcp/127.0.0.1:1"]
+    out = subprocess.run([sys.executable, "-m", "simworld.cli", "config", "--json", *plain], capture_output=True,
+                         text=True, timeout=60)
+    import json
+    got = json.loads(out.stdout)["sources"]
+    assert {k: v for k, v in got.items() if k.startswith("zenoh.") and v != "default"} == \
+        {d: f for d, f in SESSION_FLAGS.values() if f in plain}
 
 
 class _FakeTime:

@@ -221,12 +221,9 @@ def test_an_acl_that_would_enforce_nothing_is_refused(tmp_path, site_dir):
 def test_every_process_kind_takes_the_tls_files_and_the_acl_from_its_config(site_dir, tmp_path):
     """The agent's [zenoh]/[security] sections, the bridge's [zenoh] table and the CLI flags all reach
     SessionConfig; a missing file is a configuration error naming it."""
-    import argparse
-
-    from agent.live_cli import session_from_args
+    from agent.live_cli import client_session
     from agent.settings import load_agent_config
-    from robot_bridge.cli import _ConfigError, _session_config
-    from robot_bridge.config import load_zenoh_section
+    from robot_bridge.cli import build_parser, bridge_settings_from_args
     nd = node_dir(site_dir, "va1")
     agent_toml = tmp_path / "agent.toml"
     agent_toml.write_text(f'[zenoh]\nlisten = ["tls/127.0.0.1:7447"]\ntls_dir = "{nd}"\n'
@@ -236,16 +233,18 @@ def test_every_process_kind_takes_the_tls_files_and_the_acl_from_its_config(site
     bridge_toml = tmp_path / "bridge.toml"
     bnd = node_dir(site_dir, "bridge-r1")
     bridge_toml.write_text(f'[zenoh]\nlisten = ["tls/127.0.0.1:7447"]\ntls_dir = "{bnd}"\nacl = "off"\n')
-    none = argparse.Namespace(listen=[], connect=[], mode=None, lease_ms=None, tls_dir=None, tls_ca=None,
-                              tls_cert=None, tls_key=None, acl=None, multicast=False)
-    sc = _session_config(none, load_zenoh_section(bridge_toml))
+
+    def bridge(*argv):
+        return bridge_settings_from_args(build_parser().parse_args(["run", "--config", str(bridge_toml), *argv]))[0]
+    sc = bridge().zenoh
     assert sc.tls_files() == S.TlsFiles.in_dir(bnd) and sc.acl_path() is None
-    with pytest.raises(_ConfigError, match="no such file"):
-        _session_config(argparse.Namespace(**{**vars(none), "tls_dir": str(tmp_path)}), load_zenoh_section(bridge_toml))
-    flags = argparse.Namespace(**{**vars(none), "connect": ["tls/127.0.0.1:7447"], "tls_dir": nd})
-    assert session_from_args(flags).acl_path() == str(Path(nd) / S.NODE_ACL)
+    with pytest.raises(ValueError, match="no such file"):
+        bridge("--tls-dir", str(tmp_path))
+    from agent.cli import build_parser as agent_parser
+    flags = ["status", "--connect", "tls/127.0.0.1:7447", "--tls-dir", nd]
+    assert client_session(agent_parser().parse_args(flags)).acl_path() == str(Path(nd) / S.NODE_ACL)
     with pytest.raises(S.SecurityError, match="no such file"):
-        session_from_args(argparse.Namespace(**{**vars(flags), "tls_key": str(tmp_path / "nokey.pem")}))
+        client_session(agent_parser().parse_args([*flags, "--tls-key", str(tmp_path / "nokey.pem")]))
 
 
 # --------------------------------------------------------------------------- who may connect

@@ -357,12 +357,12 @@ def test_udp_config_is_validated_by_key(tmp_path):
     for kwargs, words in [
         (dict(driver="udp"), "bridge.udp_host: required"),
         (dict(driver="udp", udp_host="robot.local"), "bridge.udp_port: required"),
-        (dict(driver="can"), "bridge.driver: 'can' is not a driver (one of sim, udp, ros2)"),
+        (dict(driver="can"), "bridge.driver: expected one of sim, udp, ros2, got 'can'"),
         (dict(udp_port=9000.0), "bridge.udp_port: expected an integer"),
-        (dict(udp_port=70000), "bridge.udp_port: must be in 0..65535"),
-        (dict(udp_ttl_ms=0), "bridge.udp_ttl_ms: must be in 1..65535"),
+        (dict(udp_port=70000), "bridge.udp_port: expected an integer <= 65535"),
+        (dict(udp_ttl_ms=0), "bridge.udp_ttl_ms: expected an integer >= 1"),
         (dict(udp_ttl_ms=80), "bridge.udp_ttl_ms: at least two control periods (100 ms at resend_hz 20)"),
-        (dict(udp_host="bad host!"), "bridge.udp_host: not a host name"),
+        (dict(udp_host="bad host!"), "bridge.udp_host: expected a string matching regex"),
         (dict(udp_host=5), "bridge.udp_host: expected a string"),
     ]:
         with pytest.raises(BridgeConfigError, match=words.replace("(", r"\(").replace(")", r"\)")):

@@ -63,8 +63,8 @@ def test_views_overlap_detects_separation():
 @pytest.mark.parametrize("mutate,needle", [
     (lambda d: d["camera"][1].update(height_m="x"), "demo.toml: camera[1].height_m: expected a number, got 'x'"),
     (lambda d: d["camera"][0].update(heigth_m=2.0), "demo.toml: camera[0].heigth_m: unknown key"),
-    (lambda d: d["camera"][1].update(fps=0), "demo.toml: camera[1].fps: must be > 0"),
-    (lambda d: d["camera"][1].update(mirrored=1), "demo.toml: camera[1].mirrored: expected a boolean"),
+    (lambda d: d["camera"][1].update(fps=0), "demo.toml: camera[1].fps: expected a number > 0"),
+    (lambda d: d["camera"][1].update(mirrored=1), "demo.toml: camera[1].mirrored: expected true or false"),
     (lambda d: d["camera"][0].update(height_m=-1.0), "demo.toml: camera[0].height_m"),
     (lambda d: d["camera"][1].update(id="va1"), "demo.toml: camera[1].id: 'va1' already used by camera[0]"),
     (lambda d: d["camera"][1].update(id="bad id"), "demo.toml: camera[1].id"),
@@ -72,7 +72,7 @@ def test_views_overlap_detects_separation():
     (lambda d: d["robot"][0].update(radius_m=True), "demo.toml: robot[0].radius_m: expected a number"),
     (lambda d: d["robot"][0].update(linear_gain=0.0), "demo.toml: robot[0].linear_gain"),
     (lambda d: d["robot"][0].update(speed=1.0), "demo.toml: robot[0].speed: unknown key"),
-    (lambda d: d["world"].update(physics_hz=-5.0), "demo.toml: world.physics_hz: must be > 0"),
+    (lambda d: d["world"].update(physics_hz=-5.0), "demo.toml: world.physics_hz: expected a number > 0"),
     (lambda d: d["world"].update(seed=1.5), "demo.toml: world.seed: expected an integer"),
     (lambda d: d.update(cameras=[]), "demo.toml: cameras: unknown table"),
     (lambda d: d.pop("camera"), "demo.toml: camera: need at least one [[camera]]"),
@@ -95,7 +95,7 @@ def test_load_world_file_errors(tmp_path):
     bad.write_text("[[camera]\n")
     with pytest.raises(ValueError, match=r"w\.toml: not valid TOML"):
         load_world(bad)
-    with pytest.raises(ValueError, match="cannot read"):
+    with pytest.raises(ValueError, match="no such configuration file"):
         load_world(tmp_path / "missing.toml")
     ok = tmp_path / "ok.toml"
     ok.write_text('[[camera]]\nid = "c"\n[[robot]]\n')  # every other key defaults
@@ -110,7 +110,7 @@ def test_dataclass_validation_names_key():
         WorldConfig(cameras=())
     with pytest.raises(ValueError, match=r"world\.robots\[0\]: expected a RobotSpec"):
         WorldConfig(cameras=(CameraPose("a"),), robots=({"id": "r1"},))
-    with pytest.raises(ValueError, match=r"camera\.fps: must be > 0"):
+    with pytest.raises(ValueError, match=r"camera\.fps: expected a number > 0"):
         CameraPose("a", fps=0.0)
     with pytest.raises(ValueError, match=r"camera\.noise_sigma"):
         CameraPose("a", noise_sigma=-1.0)

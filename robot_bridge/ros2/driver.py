@@ -35,13 +35,24 @@ import os
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any, Literal
+
+from msgspec import Meta
+
+from runtime.config import (
+    ConfigError,
+    Layer,
+    Schema,
+    between,
+    int_between,
+    load,
+    section,
+)
+from runtime.ratelimit import LogLimits, RateLimitedLog
+from runtime.session import Endpoint
 
 from . import cdr
 from . import rmw_zenoh as rz
-
-from runtime.ratelimit import LogLimits, RateLimitedLog
 
 log = logging.getLogger("odvs.bridge.ros2")
 
@@ -53,44 +64,34 @@ COUNTERS = ("sent", "publish_failed", "bad_input", "after_close", "odom_received
 _NODE_ID = 0
 
 
-class Ros2ConfigError(ValueError):
-    """A refused ROS 2 driver configuration; the message names the key (``ros2.<field>``)."""
+Ros2ConfigError = ConfigError  # a refused ROS 2 driver configuration; the message names ``ros2.<key>``
 
 
-@dataclass(frozen=True)
+@section("ros2")
 class Ros2Config:
     """How the bridge reaches one ROS 2 robot (the ``[ros2]`` TOML table; every key optional)."""
 
-    mode: str = "rmw_zenoh"  # "rmw_zenoh" | "plain" (zenoh-bridge-ros2dds, zenoh-pico)
-    domain_id: int = 0  # ROS_DOMAIN_ID of the robot
+    mode: Literal["rmw_zenoh", "plain"] = "rmw_zenoh"  # "plain": zenoh-bridge-ros2dds, zenoh-pico
+    domain_id: int_between(0, 232) = 0  # ROS_DOMAIN_ID of the robot
     namespace: str = ""  # the bridge node's namespace, and the one relative topics resolve in
     topic: str = "cmd_vel"  # relative (in namespace) or absolute ("/robot1/cmd_vel")
-    message: str = "auto"  # "auto" (detect from the robot's MS token) | "twist" | "twist_stamped"
-    fallback_message: str = "twist"  # auto, and no cmd_vel subscriber visible (or plain mode)
+    message: Literal["auto", "twist", "twist_stamped"] = "auto"  # auto: detect from the robot's MS token
+    fallback_message: Literal["twist", "twist_stamped"] = "twist"  # auto, and no cmd_vel subscriber visible (or plain mode)
     humble: bool = False  # Humble: the type hash is the literal TypeHashNotSupported
-    frame_id: str = "base_link"  # TwistStamped header.frame_id
+    frame_id: Annotated[str, Meta(pattern="^[^\\x00]*$")] = "base_link"  # TwistStamped header.frame_id
     odom_topic: str = "odom"  # nav_msgs/Odometry feedback; "" for none
     node_name: str = "odvs_bridge"  # as ros2 node list shows it
-    connect: tuple[str, ...] = ()  # the robot's router, e.g. ("tcp/192.168.1.20:7447",): own client session
+    connect: tuple[Endpoint, ...] = ()  # the robot's router, e.g. ("tcp/192.168.1.20:7447",): own client session
     # mutual TLS to the robot's router (its endpoints then tls/...): a node directory of odvs-site
     # (ca.pem, cert.pem, key.pem), e.g. the bridge's own; the odvs ACL is never applied to this link
     tls_dir: str = ""
-    detect_timeout_s: float = 1.0  # the liveliness get at start (auto detection)
+    detect_timeout_s: between(0, 60) = 1.0  # the liveliness get at start (auto detection)
 
     def __post_init__(self) -> None:
         def bad(field: str, msg: str) -> Ros2ConfigError:
             return Ros2ConfigError(f"ros2.{field}: {msg}")
 
-        if not isinstance(self.mode, str) or self.mode not in MODES:
-            raise bad("mode", f"expected one of {', '.join(MODES)}, got {self.mode!r}")
-        if isinstance(self.domain_id, bool) or not isinstance(self.domain_id, int) or not 0 <= self.domain_id <= 232:
-            raise bad("domain_id", f"expected an integer 0..232 (ROS_DOMAIN_ID), got {self.domain_id!r}")
-        if not isinstance(self.message, str) or self.message not in MESSAGES:
-            raise bad("message", f"expected one of {', '.join(MESSAGES)}, got {self.message!r}")
-        if not isinstance(self.fallback_message, str) or self.fallback_message not in _MESSAGE_TYPES:
-            raise bad("fallback_message", f"expected twist or twist_stamped, got {self.fallback_message!r}")
-        if not isinstance(self.humble, bool):
-            raise bad("humble", f"expected true or false, got {self.humble!r}")
+        object.__setattr__(self, "connect", tuple(self.connect))
         try:
             object.__setattr__(self, "namespace", rz.normalize_namespace(self.namespace))
         except ValueError as exc:
@@ -99,14 +100,9 @@ class Ros2Config:
             rz.resolve_topic(self.namespace, self.topic)
         except ValueError as exc:
             raise bad("topic", str(exc)) from None
-        if not isinstance(self.tls_dir, str):
-            raise bad("tls_dir", f"expected a directory path string, got {self.tls_dir!r}")
-        if self.tls_dir and isinstance(self.connect, (tuple, list)) and \
-                any(not (isinstance(e, str) and e.startswith("tls/")) for e in self.connect):
+        if self.tls_dir and any(not e.startswith("tls/") for e in self.connect):
             raise bad("tls_dir", "with mutual TLS every ros2.connect endpoint must be tls/..., got "
                                  f"{list(self.connect)!r}")
-        if not isinstance(self.odom_topic, str):
-            raise bad("odom_topic", f"expected a topic name or \"\", got {self.odom_topic!r}")
         if self.odom_topic:
             try:
                 rz.resolve_topic(self.namespace, self.odom_topic)
@@ -116,16 +112,6 @@ class Ros2Config:
             rz.check_name("node_name", self.node_name)
         except ValueError as exc:
             raise bad("node_name", str(exc)) from None
-        if not isinstance(self.frame_id, str) or "\x00" in self.frame_id:
-            raise bad("frame_id", f"expected a string without NUL, got {self.frame_id!r}")
-        connect = self.connect
-        if isinstance(connect, str) or not all(isinstance(e, str) and "/" in e for e in connect):
-            raise bad("connect", f"expected a list of endpoints like 'tcp/192.168.1.20:7447', got {connect!r}")
-        object.__setattr__(self, "connect", tuple(connect))
-        t = self.detect_timeout_s
-        if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) or not 0 <= t <= 60:
-            raise bad("detect_timeout_s", f"expected seconds in 0..60, got {t!r}")
-        object.__setattr__(self, "detect_timeout_s", float(t))
 
     @property
     def cmd_topic(self) -> str:
@@ -147,16 +133,7 @@ ROS2_KEYS = tuple(f.name for f in dataclasses.fields(Ros2Config))
 
 def ros2_config_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Ros2Config:
     """A ``Ros2Config`` from the ``[ros2]`` table (errors name the source and ``ros2.<key>``)."""
-    for k in data:
-        if k not in ROS2_KEYS:
-            raise Ros2ConfigError(f"{source}: unknown key ros2.{k} (known: {', '.join(ROS2_KEYS)})")
-    values = dict(data)
-    if isinstance(values.get("connect"), list):
-        values["connect"] = tuple(values["connect"])
-    try:
-        return Ros2Config(**values)
-    except Ros2ConfigError as exc:
-        raise Ros2ConfigError(f"{source}: {exc}") from None
+    return load(Schema(Ros2Config, root="ros2"), [Layer(source, {"ros2": dict(data)})])[0]
 
 
 class Ros2Driver:
