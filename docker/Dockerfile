@@ -5,8 +5,8 @@
 # docs/deployment.md). Build from the repository root:
 #
 #   docker build -f docker/Dockerfile -t odvs:0.1.0 .
-#   docker run --rm odvs:0.1.0 help                  # the roles and every ODVS_* variable
-#   docker run --rm -e ODVS_ID=va1 odvs:0.1.0 print agent   # the command line it would run
+#   docker run --rm odvs:0.1.0 help                  # the roles and the ODVS_* variables
+#   docker run --rm -e ODVS_AGENT__ID=va1 odvs:0.1.0 print agent   # the command line it would run
 #
 # Two stages: "build" makes a virtual environment with the project and its pinned dependencies
 # (pyproject.toml pins the direct ones; docker/requirements.lock, made by docker/lock.py with
@@ -58,7 +58,8 @@ COPY --chmod=0755 docker/entrypoint.py /usr/local/bin/odvs-entrypoint
 ENV PATH=/opt/venv/bin:${PATH} \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
-    ODVS_STATE_DIR=/var/lib/odvs \
+    ODVS_AGENT__STATE_DIR=/var/lib/odvs \
+    ODVS_BRIDGE__STATE_DIR=/var/lib/odvs \
     ODVS_RUN_DIR=/tmp/odvs \
     NUMBA_CACHE_DIR=/var/lib/odvs/.cache/numba \
     MPLCONFIGDIR=/tmp/matplotlib

@@ -8,7 +8,7 @@
 # Set per machine, in docker/.env (compose reads it) or the shell:
 #   ODVS_HOST_IP    this machine's LAN address (default 127.0.0.1: every service on this one host)
 #   ODVS_CONNECT    the seeds: any running process or router, e.g. tcp/192.168.10.11:7447
-#   ODVS_MULTICAST  1: the agents also scout by multicast (name the interface in agent.toml)
+#   ODVS_MULTICAST  true: the agents also scout by multicast (name the interface in agent.toml)
 # Each service keeps the port of README's "one process per machine" example (world 7447, bridge
 # 7448, va1-va3 7449-7451), so several of them may share a host. The hub and the router keep
 # their bridge network and published ports. docs/deployment.md, "The Docker way".
@@ -17,31 +17,31 @@ services:
   world:
     network_mode: host
     environment:
-      ODVS_LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7447
+      ODVS_ZENOH__LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7447
 
   bridge:
     network_mode: host
     environment:
-      ODVS_LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7448
-      ODVS_CONNECT: ${ODVS_CONNECT:-tcp/127.0.0.1:7447}
+      ODVS_ZENOH__LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7448
+      ODVS_ZENOH__CONNECT: ${ODVS_CONNECT:-tcp/127.0.0.1:7447}
 
   va1:
     network_mode: host
     environment:
-      ODVS_LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7449
-      ODVS_CONNECT: ${ODVS_CONNECT:-tcp/127.0.0.1:7447}
-      ODVS_MULTICAST: ${ODVS_MULTICAST:-0}
+      ODVS_ZENOH__LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7449
+      ODVS_ZENOH__CONNECT: ${ODVS_CONNECT:-tcp/127.0.0.1:7447}
+      ODVS_ZENOH__MULTICAST: ${ODVS_MULTICAST:-false}
 
   va2:
     network_mode: host
     environment:
-      ODVS_LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7450
-      ODVS_CONNECT: ${ODVS_CONNECT:-tcp/127.0.0.1:7447}
-      ODVS_MULTICAST: ${ODVS_MULTICAST:-0}
+      ODVS_ZENOH__LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7450
+      ODVS_ZENOH__CONNECT: ${ODVS_CONNECT:-tcp/127.0.0.1:7447}
+      ODVS_ZENOH__MULTICAST: ${ODVS_MULTICAST:-false}
 
   va3:
     network_mode: host
     environment:
-      ODVS_LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7451
-      ODVS_CONNECT: ${ODVS_CONNECT:-tcp/127.0.0.1:7447}
-      ODVS_MULTICAST: ${ODVS_MULTICAST:-0}
+      ODVS_ZENOH__LISTEN: tcp/${ODVS_HOST_IP:-127.0.0.1}:7451
+      ODVS_ZENOH__CONNECT: ${ODVS_CONNECT:-tcp/127.0.0.1:7447}
+      ODVS_ZENOH__MULTICAST: ${ODVS_MULTICAST:-false}

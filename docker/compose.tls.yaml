@@ -18,15 +18,15 @@
 # and ACL before it can join (docs/security.md, "What docker/ has and still needs").
 
 x-tls: &tls
-  ODVS_LISTEN: tls/0.0.0.0:7447
-  ODVS_CONNECT: ${ODVS_CONNECT:-tls/172.28.0.10:7447}
-  ODVS_TLS_DIR: /etc/odvs/tls
+  ODVS_ZENOH__LISTEN: tls/0.0.0.0:7447
+  ODVS_ZENOH__CONNECT: ${ODVS_CONNECT:-tls/172.28.0.10:7447}
+  ODVS_ZENOH__TLS_DIR: /etc/odvs/tls
 
 services:
   world:
     environment:
-      ODVS_LISTEN: tls/0.0.0.0:7447
-      ODVS_TLS_DIR: /etc/odvs/tls
+      ODVS_ZENOH__LISTEN: tls/0.0.0.0:7447
+      ODVS_ZENOH__TLS_DIR: /etc/odvs/tls
     volumes:
       - ./site/nodes/world:/etc/odvs/tls:ro
     networks:

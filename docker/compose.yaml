@@ -33,21 +33,31 @@ x-odvs: &odvs
       max-size: 10m
       max-file: "3"
 
-# Shared by every odvs service; a service adds its role and identity.
-x-site-env: &site-env
-  ODVS_TIME_SCALE: ${ODVS_TIME_SCALE:-1}
-  ODVS_RERUN: ${ODVS_RERUN:-off}     # with the hub: connect:rerun+http://hub:9876/proxy
-  ODVS_RERUN_ID: ${ODVS_RERUN_ID:-odvs}
+# The site's clock and viewer, one block per process kind (each reads its own section's keys:
+# ODVS_<SECTION>__<KEY> is section.key of its configuration, docs/configuration.md); a service adds
+# its role and identity. ODVS_TIME_SCALE, ODVS_RERUN and ODVS_RERUN_ID are compose's own variables.
+x-agent-env: &agent-env
+  ODVS_AGENT__TIME_SCALE: ${ODVS_TIME_SCALE:-1}
+  ODVS_AGENT__RERUN: ${ODVS_RERUN:-off}     # with the hub: connect:rerun+http://hub:9876/proxy
+  ODVS_AGENT__RERUN_ID: ${ODVS_RERUN_ID:-odvs}
+x-bridge-env: &bridge-env
+  ODVS_BRIDGE__TIME_SCALE: ${ODVS_TIME_SCALE:-1}
+  ODVS_BRIDGE__RERUN: ${ODVS_RERUN:-off}
+  ODVS_BRIDGE__RERUN_ID: ${ODVS_RERUN_ID:-odvs}
+x-world-env: &world-env
+  ODVS_SIM__TIME_SCALE: ${ODVS_TIME_SCALE:-1}
+  ODVS_SIM__RERUN: ${ODVS_RERUN:-off}
+  ODVS_SIM__RERUN_ID: ${ODVS_RERUN_ID:-odvs}
 
 services:
   # The simulated world: plays the three cameras and the robot's platform. A real site has none.
   world:
     <<: *odvs
     environment:
-      <<: *site-env
+      <<: *world-env
       ODVS_ROLE: world
-      ODVS_LISTEN: tcp/0.0.0.0:7447
-      # ODVS_CONFIG: /etc/odvs/world.toml   # a world file of your own; default: the demo world
+      ODVS_ZENOH__LISTEN: tcp/0.0.0.0:7447
+      # ODVS_SIM__WORLD: /etc/odvs/world.toml   # a world file of your own; default: the demo world
     volumes:
       - ./config:/etc/odvs:ro
 
@@ -55,12 +65,12 @@ services:
   bridge:
     <<: *odvs
     environment:
-      <<: *site-env
+      <<: *bridge-env
       ODVS_ROLE: bridge
-      ODVS_ROBOT: r1
+      ODVS_BRIDGE__ROBOT: r1
       ODVS_CONFIG: /etc/odvs/bridge.toml
-      ODVS_LISTEN: tcp/0.0.0.0:7447
-      ODVS_CONNECT: ${ODVS_CONNECT:-tcp/world:7447}
+      ODVS_ZENOH__LISTEN: tcp/0.0.0.0:7447
+      ODVS_ZENOH__CONNECT: ${ODVS_CONNECT:-tcp/world:7447}
     volumes:
       - ./config:/etc/odvs:ro
       - bridge-state:/var/lib/odvs   # r1.epoch.json: epochs never go back, across restarts
@@ -69,13 +79,13 @@ services:
   va1:
     <<: *odvs
     environment:
-      <<: *site-env
+      <<: *agent-env
       ODVS_ROLE: agent
-      ODVS_ID: va1
+      ODVS_AGENT__ID: va1
       ODVS_CONFIG: /etc/odvs/agent.toml
-      ODVS_POLICY: /opt/odvs/share/first_agent_best.npz
-      ODVS_LISTEN: tcp/0.0.0.0:7447
-      ODVS_CONNECT: ${ODVS_CONNECT:-tcp/world:7447}
+      ODVS_AGENT__POLICY: /opt/odvs/share/first_agent_best.npz
+      ODVS_ZENOH__LISTEN: tcp/0.0.0.0:7447
+      ODVS_ZENOH__CONNECT: ${ODVS_CONNECT:-tcp/world:7447}
     volumes:
       - ./config:/etc/odvs:ro
       - va1-state:/var/lib/odvs     # va1/policy.npz: the agent's own table, restored on restart
@@ -83,12 +93,12 @@ services:
   va2:
     <<: *odvs
     environment:
-      <<: *site-env
+      <<: *agent-env
       ODVS_ROLE: agent
-      ODVS_ID: va2
+      ODVS_AGENT__ID: va2
       ODVS_CONFIG: /etc/odvs/agent.toml
-      ODVS_LISTEN: tcp/0.0.0.0:7447
-      ODVS_CONNECT: ${ODVS_CONNECT:-tcp/world:7447}
+      ODVS_ZENOH__LISTEN: tcp/0.0.0.0:7447
+      ODVS_ZENOH__CONNECT: ${ODVS_CONNECT:-tcp/world:7447}
     volumes:
       - ./config:/etc/odvs:ro
       - va2-state:/var/lib/odvs
@@ -96,27 +106,27 @@ services:
   va3:
     <<: *odvs
     environment:
-      <<: *site-env
+      <<: *agent-env
       ODVS_ROLE: agent
-      ODVS_ID: va3
+      ODVS_AGENT__ID: va3
       ODVS_CONFIG: /etc/odvs/agent.toml
-      ODVS_LISTEN: tcp/0.0.0.0:7447
-      ODVS_CONNECT: ${ODVS_CONNECT:-tcp/world:7447}
+      ODVS_ZENOH__LISTEN: tcp/0.0.0.0:7447
+      ODVS_ZENOH__CONNECT: ${ODVS_CONNECT:-tcp/world:7447}
     volumes:
       - ./config:/etc/odvs:ro
       - va3-state:/var/lib/odvs
 
-  # A Rerun hub for watching: processes send to it (ODVS_RERUN=connect:rerun+http://hub:9876/proxy),
+  # A Rerun hub for watching: processes send to it (ODVS_RERUN=connect:rerun+http://hub:9876/proxy in .env),
   # viewers open http://<this host>:9090 or `rerun --connect rerun+http://<this host>:9876/proxy`.
   hub:
     <<: *odvs
     profiles: [hub]
     environment:
       ODVS_ROLE: hub
-      ODVS_HUB_BIND: 0.0.0.0
-      ODVS_HUB_HOST: ${ODVS_HUB_HOST:-localhost}   # the name viewers use for this host
-      ODVS_RERUN_ID: ${ODVS_RERUN_ID:-odvs}
-      # On a real site (no world sends the layout): ODVS_HUB_AGENTS: va1,va2,va3
+      ODVS_HUB__BIND: 0.0.0.0
+      ODVS_HUB__HOST: ${ODVS_HUB_HOST:-localhost}   # the name viewers use for this host
+      ODVS_HUB__RERUN_ID: ${ODVS_RERUN_ID:-odvs}
+      # On a real site (no world sends the layout): ODVS_HUB__AGENTS: va1,va2,va3
     ports:
       - "9876:9876"
       - "9090:9090"

@@ -7,12 +7,17 @@
     odvs-entrypoint health                  the HEALTHCHECK: exit 0 when the process is alive and serving
     odvs-entrypoint COMMAND [ARGS...]       anything else runs as it is (odvs-agent status ..., bash)
 
-The command line is built from ``ODVS_*`` environment variables (the table ``VARS`` below, also in
-docs/deployment.md); arguments after the role and ``$ODVS_ARGS`` are appended, so they win over a
-variable where the process takes the last value. A mounted TOML file (``ODVS_CONFIG``) carries
-everything else; flags override the file, as they do on the command line. An ``ODVS_*`` variable
-that this table does not know is refused (a typo must not be silently ignored); a known one that
-the role does not use is named in a warning.
+Configuration comes from the environment by one rule, with no table of variables: every
+``ODVS_<SECTION>__<KEY>`` variable sets ``section.key`` of the process's configuration
+(docs/configuration.md), e.g. ``ODVS_AGENT__ID=va2``, ``ODVS_ZENOH__LISTEN=tcp/0.0.0.0:7447``,
+``ODVS_CONTROL__FRESH_S=0.5``. The process reads them itself (so ``odvs-agent config`` shows them
+as "environment"); the entrypoint only checks that the role has that section. For the hub, which
+has flags and no configuration file, ``ODVS_HUB__<NAME>`` is the flag ``--<name>`` (``ODVS_HUB__WEB_PORT=9090``
+is ``--web-port 9090``). The entrypoint's own variables are ``OWN_VARS``; ``ODVS_CONFIG`` is the
+mounted TOML file (``--config``). Arguments after the role and ``$ODVS_ARGS`` are appended; flags
+and ``--set`` win over the environment, which wins over the file. An ``ODVS_*`` variable that is
+neither is refused (a typo must not be silently ignored); a section the role does not have is
+named in a warning.
 
 Before it replaces itself (``exec``, same PID) by the process, the entrypoint writes what the health
 check needs to ``$ODVS_RUN_DIR/entrypoint.json``: the PID, the role and the TCP addresses to probe.
@@ -39,92 +44,29 @@ ROLES = ("agent", "bridge", "world", "hub")
 RUN_DIR_DEFAULT = "/tmp/odvs"
 STATE_FILE = "entrypoint.json"
 
-# name -> (roles that use it, meaning). Values are strings; lists are comma- or space-separated;
-# booleans are 1/0, true/false, yes/no, on/off (empty = unset).
-VARS: dict[str, tuple[tuple[str, ...], str]] = {
-    "ODVS_ROLE": (ROLES, "agent | bridge | world | hub, when no role is given as the first argument"),
-    "ODVS_ARGS": (ROLES, "further arguments, split like a shell (shlex), appended last"),
-    "ODVS_RUN_DIR": (ROLES, f"where entrypoint.json is written for the health check (default {RUN_DIR_DEFAULT})"),
-    "ODVS_DRY_RUN": (ROLES, "1: print the command line as JSON instead of running it (same as `print`)"),
-    "ODVS_CONFIG": (("agent", "bridge", "world"),
-                    "agent --config / bridge --config / world --world: a mounted TOML file"),
-    "ODVS_LISTEN": (("agent", "bridge", "world"), "Zenoh endpoints to listen on, e.g. tcp/0.0.0.0:7447 (--listen)"),
-    "ODVS_CONNECT": (("agent", "bridge", "world"), "Zenoh endpoints to join: peers or routers (--connect)"),
-    "ODVS_MODE": (("agent", "bridge"), "peer (default) | client (--mode; client: to a router)"),
-    "ODVS_TLS_DIR": (("agent", "bridge", "world"),
-                     "mutual TLS + ACL: the node's directory from `odvs-site init` (--tls-dir; endpoints then tls/...)"),
-    "ODVS_LEASE_MS": (("agent", "bridge", "world"), "Zenoh link lease: a hung or cut-off peer is noticed after this long (--lease-ms)"),
-    "ODVS_MULTICAST": (("agent",), "1: multicast scouting (--multicast); the bridge: [zenoh] multicast in its file"),
-    "ODVS_TIME_SCALE": (("agent", "bridge", "world"), "simulated seconds per wall second (--time-scale; 1 on a real site)"),
-    "ODVS_STATE_DIR": (("agent", "bridge"), "agent's table <dir>/<id>/policy.npz, bridge's <dir>/<robot>.epoch.json (--state-dir)"),
-    "ODVS_RERUN": (("agent", "bridge", "world"), "off | save:PATH | connect[:URL] | serve[:PORT], comma-joined (--rerun)"),
-    "ODVS_RERUN_ID": (ROLES, "the recording id shared by one site's processes (--rerun-id)"),
-    "ODVS_ID": (("agent",), "the agent's id, also its camera's unless ODVS_CAMERA (--id)"),
-    "ODVS_ROBOT": (("agent", "bridge"), "the robot it drives / the bridge's robot (--robot)"),
-    "ODVS_CAMERA": (("agent",), "camera id when it differs from the agent id (--camera)"),
-    "ODVS_PRESET": (("agent",), "learning preset (--preset)"),
-    "ODVS_POLICY": (("agent",), "policy file to start from when the state dir holds none (--policy)"),
-    "ODVS_ADOPT": (("agent",), "best | rank | none | origin:<id> (--adopt)"),
-    "ODVS_SEED": (("agent",), "random seed (--seed)"),
-    "ODVS_NO_LEARN": (("agent",), "1: drive with the policy, never change it (--no-learn)"),
-    "ODVS_NO_PRACTICE": (("agent",), "1: hold still when there is no goal (--no-practice)"),
-    "ODVS_LOG_LEVEL": (("agent", "bridge"), "debug | info | warning | error (agent --log-level; bridge: debug = -v)"),
-    "ODVS_DRIVER": (("bridge",), "platform driver (--driver; sim today, ROS 2 and UDP drivers to come)"),
-    "ODVS_ENCODING": (("world",), "bgr8 | jpeg: how the simulated cameras send frames (--encoding)"),
-    "ODVS_DURATION": (("world",), "stop after this many simulated seconds (--duration)"),
-    "ODVS_HUB_PORT": (("hub",), "gRPC port the processes send to (--port, default 9876)"),
-    "ODVS_HUB_WEB_PORT": (("hub",), "the web viewer's port (--web-port, default 9090)"),
-    "ODVS_HUB_BIND": (("hub",), "address to listen on (--bind, default 0.0.0.0)"),
-    "ODVS_HUB_HOST": (("hub",), "this machine's name as viewers reach it, for the printed URLs and CORS (--host)"),
-    "ODVS_HUB_CORS": (("hub",), "further web-page origins (--cors, one per item)"),
-    "ODVS_HUB_MEMORY_LIMIT": (("hub",), "what the hub buffers for late viewers (--memory-limit, default 1GiB)"),
-    "ODVS_HUB_AGENTS": (("hub",), "send the default layout for these agents (--agents va1,va2,...)"),
-    "ODVS_HUB_ROBOTS": (("hub",), "... and these robots (--robots, default r1)"),
-    "ODVS_HUB_WORLD": (("hub",), "1: ... with the simulated world's map (--world)"),
+# the entrypoint's own variables: name -> meaning
+OWN_VARS: dict[str, str] = {
+    "ODVS_ROLE": "agent | bridge | world | hub, when no role is given as the first argument",
+    "ODVS_ARGS": "further arguments, split like a shell (shlex), appended last",
+    "ODVS_RUN_DIR": f"where entrypoint.json is written for the health check (default {RUN_DIR_DEFAULT})",
+    "ODVS_DRY_RUN": "1: print the command line as JSON instead of running it (same as `print`)",
+    "ODVS_CONFIG": "the process's configuration file, a mounted TOML (--config)",
 }
 
 COMMANDS = {"agent": ["odvs-agent", "run"], "bridge": ["odvs-bridge", "run"], "world": ["odvs-sim", "run"],
             "hub": ["odvs-agent", "hub"]}
 
-# env var -> flag, per role, for plain "one value" options (order = order on the command line)
-_VALUE_FLAGS = {
-    "agent": [("ODVS_ID", "--id"), ("ODVS_CONFIG", "--config"), ("ODVS_ROBOT", "--robot"),
-              ("ODVS_CAMERA", "--camera"), ("ODVS_PRESET", "--preset"), ("ODVS_POLICY", "--policy"),
-              ("ODVS_STATE_DIR", "--state-dir"), ("ODVS_ADOPT", "--adopt"), ("ODVS_TIME_SCALE", "--time-scale"),
-              ("ODVS_SEED", "--seed"), ("ODVS_RERUN", "--rerun"), ("ODVS_RERUN_ID", "--rerun-id"),
-              ("ODVS_LOG_LEVEL", "--log-level"), ("ODVS_MODE", "--mode"), ("ODVS_TLS_DIR", "--tls-dir"),
-              ("ODVS_LEASE_MS", "--lease-ms")],
-    "bridge": [("ODVS_ROBOT", "--robot"), ("ODVS_CONFIG", "--config"), ("ODVS_TIME_SCALE", "--time-scale"),
-               ("ODVS_STATE_DIR", "--state-dir"), ("ODVS_DRIVER", "--driver"), ("ODVS_RERUN", "--rerun"),
-               ("ODVS_RERUN_ID", "--rerun-id"), ("ODVS_MODE", "--mode"), ("ODVS_TLS_DIR", "--tls-dir"),
-               ("ODVS_LEASE_MS", "--lease-ms")],
-    "world": [("ODVS_CONFIG", "--world"), ("ODVS_TIME_SCALE", "--time-scale"), ("ODVS_ENCODING", "--encoding"),
-              ("ODVS_DURATION", "--duration"), ("ODVS_RERUN", "--rerun"), ("ODVS_RERUN_ID", "--rerun-id"),
-              ("ODVS_TLS_DIR", "--tls-dir"), ("ODVS_LEASE_MS", "--lease-ms")],
-    "hub": [("ODVS_HUB_PORT", "--port"), ("ODVS_HUB_WEB_PORT", "--web-port"), ("ODVS_HUB_BIND", "--bind"),
-            ("ODVS_HUB_HOST", "--host"), ("ODVS_HUB_MEMORY_LIMIT", "--memory-limit"),
-            ("ODVS_HUB_AGENTS", "--agents"), ("ODVS_HUB_ROBOTS", "--robots"), ("ODVS_RERUN_ID", "--rerun-id")],
+# the sections of each role's configuration (tests/test_docker.py checks them against the schemas)
+ROLE_SECTIONS: dict[str, frozenset[str]] = {
+    "agent": frozenset({"agent", "control", "online", "detector", "zenoh", "security", "view", "camera", "sarsa",
+                        "lem"}),
+    "bridge": frozenset({"bridge", "zenoh", "ros2"}),
+    "world": frozenset({"sim", "zenoh"}),
+    "hub": frozenset({"hub"}),
 }
-_LIST_FLAGS = {"agent": [("ODVS_LISTEN", "--listen"), ("ODVS_CONNECT", "--connect")],
-               "bridge": [("ODVS_LISTEN", "--listen"), ("ODVS_CONNECT", "--connect")],
-               "world": [("ODVS_LISTEN", "--listen"), ("ODVS_CONNECT", "--connect")],
-               "hub": [("ODVS_HUB_CORS", "--cors")]}
-_BOOL_FLAGS = {"agent": [("ODVS_MULTICAST", "--multicast"), ("ODVS_NO_LEARN", "--no-learn"),
-                         ("ODVS_NO_PRACTICE", "--no-practice")],
-               "bridge": [], "world": [], "hub": [("ODVS_HUB_WORLD", "--world")]}
-
+SECTIONS = frozenset().union(*ROLE_SECTIONS.values())
 # set by the image for every role (Dockerfile ENV): never worth a warning
-_IMAGE_WIDE = {"ODVS_STATE_DIR", "ODVS_RUN_DIR"}
-
-# what a role cannot do from a variable, and what to do instead
-_REFUSED = {
-    ("bridge", "ODVS_MULTICAST"): "odvs-bridge run has no --multicast flag: set multicast = true (and "
-                                  "multicast_interface) in the [zenoh] table of its ODVS_CONFIG file",
-    ("world", "ODVS_MULTICAST"): "odvs-sim run has no multicast scouting: give it ODVS_LISTEN and let the "
-                                 "others connect to it",
-    ("world", "ODVS_MODE"): "odvs-sim run is always a Zenoh peer: unset ODVS_MODE (give ODVS_CONNECT a router "
-                            "endpoint to reach one)",
-}
+_IMAGE_WIDE = {"ODVS_AGENT__STATE_DIR", "ODVS_BRIDGE__STATE_DIR"}
 
 
 class EntrypointError(ValueError):
@@ -144,42 +86,55 @@ def _bool(name: str, value: str) -> bool:
     raise EntrypointError(f"{name}={value!r}: expected 1/0, true/false, yes/no or on/off")
 
 
+def _config_var(name: str) -> tuple[str, str] | None:
+    """``ODVS_<SECTION>__<KEY>`` -> (section, key) in lower case, or None."""
+    rest = name[len("ODVS_"):]
+    section, sep, key = rest.partition("__")
+    if not sep or not section or not key or "__" in key:
+        return None
+    return section.lower(), key.lower()
+
+
 def check_env(role: str, env: dict[str, str]) -> list[str]:
-    """Refuse unknown ODVS_* variables; return warnings for known ones this role ignores."""
+    """Refuse unknown ODVS_* variables; return warnings for ones this role has no section for."""
     warnings = []
     for name in sorted(env):
-        if not name.startswith("ODVS_") or env[name] == "":
+        if not name.startswith("ODVS_") or env[name] == "" or name in OWN_VARS:
             continue
-        if name not in VARS:
-            known = ", ".join(sorted(VARS))
-            raise EntrypointError(f"unknown variable {name} (known: {known})")
-        if (role, name) in _REFUSED:
-            raise EntrypointError(f"{name}: {_REFUSED[(role, name)]}")
-        if role not in VARS[name][0] and name not in _IMAGE_WIDE:
-            warnings.append(f"{name} is not used by the {role} role")
+        parsed = _config_var(name)
+        if parsed is None:
+            raise EntrypointError(f"unknown variable {name}: the entrypoint's own are {', '.join(OWN_VARS)}; "
+                                  f"configuration is ODVS_<SECTION>__<KEY> (docs/configuration.md)")
+        if parsed[0] not in SECTIONS:
+            raise EntrypointError(f"{name}: no role has a section [{parsed[0]}] (known: {', '.join(sorted(SECTIONS))})")
+        if parsed[0] not in ROLE_SECTIONS[role] and name not in _IMAGE_WIDE:
+            warnings.append(f"{name} is not used by the {role} role (it has no [{parsed[0]}] section)")
     return warnings
 
 
 def build_command(role: str, env: dict[str, str], extra: list[str] | tuple[str, ...] = ()) -> list[str]:
-    """The command line of ``role`` from the ``ODVS_*`` variables in ``env`` (pure; no I/O)."""
+    """The command line of ``role`` from ``env`` (pure; no I/O). The configuration variables stay in
+    the environment, where the process reads them; only the hub's become flags."""
     if role not in ROLES:
         raise EntrypointError(f"unknown role {role!r}: expected one of {', '.join(ROLES)}")
     check_env(role, env)
     cmd = list(COMMANDS[role])
-    for name, flag in _VALUE_FLAGS[role]:
-        value = env.get(name, "").strip()
-        if value:
-            if name == "ODVS_LOG_LEVEL" and role == "bridge":
+    if role != "hub" and env.get("ODVS_CONFIG", "").strip():
+        cmd += ["--config", env["ODVS_CONFIG"].strip()]
+    if role == "hub":
+        for name in sorted(env):
+            parsed = _config_var(name) if name.startswith("ODVS_") else None
+            value = env[name].strip()
+            if parsed is None or parsed[0] != "hub" or not value:
                 continue
-            cmd += [flag, value]
-    for name, flag in _LIST_FLAGS[role]:
-        for item in _list(env.get(name, "")):
-            cmd += [flag, item]
-    for name, flag in _BOOL_FLAGS[role]:
-        if _bool(name, env.get(name, "")):
-            cmd.append(flag)
-    if role == "bridge" and env.get("ODVS_LOG_LEVEL", "").strip().lower() == "debug":
-        cmd.append("--verbose")
+            flag = "--" + parsed[1].replace("_", "-")
+            if value.lower() in ("1", "true", "yes", "on"):
+                cmd.append(flag)  # a switch (--world)
+            elif value.lower() in ("0", "false", "no", "off"):
+                continue
+            else:
+                for item in (value.replace(",", " ").split() if parsed[1] == "cors" else [value]):
+                    cmd += [flag, item]
     try:
         cmd += shlex.split(env.get("ODVS_ARGS", ""))
     except ValueError as exc:
@@ -231,7 +186,21 @@ def tcp_address(endpoint: str) -> tuple[str, int] | None:
     return host, int(port)
 
 
-def health_plan(role: str, argv: list[str]) -> dict:
+def _text_list(text: str) -> list[str]:
+    """A list given as text, as the processes read it: a TOML list, or comma/space-separated items."""
+    text = text.strip()
+    if not text:
+        return []
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except (tomllib.TOMLDecodeError, ValueError, RecursionError):
+        value = text
+    if isinstance(value, str):
+        return [v for v in value.replace(",", " ").split() if v]
+    return [v for v in value if isinstance(v, str)] if isinstance(value, list) else []
+
+
+def health_plan(role: str, argv: list[str], env: dict[str, str] | None = None) -> dict:
     """What ``health`` checks for the command line ``argv`` of ``role``: ``probe`` (addresses that
     must accept a TCP connection) and ``links`` (routers one of which must hold an established
     link, for a client that does not listen)."""
@@ -244,8 +213,15 @@ def health_plan(role: str, argv: list[str]) -> dict:
         web_port = int(web[-1]) if web else (9090 if port == 9876 else port + 1)
         return {"probe": [[host, port], [host, web_port]], "links": []}
     zsec = _zenoh_section(argv, role)
-    listen = _flag_values(argv, "--listen") or [e for e in zsec.get("listen", []) if isinstance(e, str)]
-    connect = _flag_values(argv, "--connect") or [e for e in zsec.get("connect", []) if isinstance(e, str)]
+    env = os.environ if env is None else env
+
+    def endpoints(key: str) -> list[str]:  # the process's own order: flags, --set, environment, file
+        sets = [v.split("=", 1)[1] for v in _flag_values(argv, "--set") if v.startswith(f"zenoh.{key}=")]
+        text = sets[-1] if sets else env.get(f"ODVS_ZENOH__{key.upper()}", "")
+        from_text = _text_list(text)
+        return (_flag_values(argv, f"--{key}") or from_text
+                or [e for e in zsec.get(key, []) if isinstance(e, str)])
+    listen, connect = endpoints("listen"), endpoints("connect")
     probe = [list(a) for a in map(tcp_address, listen) if a is not None]
     links = [list(a) for a in map(tcp_address, connect) if a is not None] if not probe else []
     return {"probe": probe, "links": links}
@@ -324,14 +300,15 @@ def health(run_dir: str) -> tuple[bool, str]:
 
 # --- main ---------------------------------------------------------------------------------------------
 def _usage() -> str:
-    rows = "\n".join(f"  {name:<22} {meaning}" for name, (_, meaning) in VARS.items())
-    return (__doc__.split("\n\n")[1] + "\n\nvariables:\n" + rows + "\n")
+    rows = "\n".join(f"  {name:<22} {meaning}" for name, meaning in OWN_VARS.items())
+    return (__doc__.split("\n\n")[1] + "\n\nthe entrypoint's variables:\n" + rows +
+            "\n  ODVS_<SECTION>__<KEY>  a key of the process's configuration (docs/configuration.md)\n")
 
 
-def _write_state(run_dir: str, role: str, argv: list[str]) -> None:
+def _write_state(run_dir: str, role: str, argv: list[str], env: dict[str, str] | None = None) -> None:
     d = Path(run_dir)
     d.mkdir(parents=True, exist_ok=True)
-    state = {"pid": os.getpid(), "role": role, "argv": argv, "started": time.time(), **health_plan(role, argv)}
+    state = {"pid": os.getpid(), "role": role, "argv": argv, "started": time.time(), **health_plan(role, argv, env)}
     tmp = d / (STATE_FILE + ".tmp")
     tmp.write_text(json.dumps(state))
     tmp.replace(d / STATE_FILE)
@@ -374,10 +351,10 @@ def main(argv: list[str] | None = None, env: dict[str, str] | None = None) -> in
         print(f"odvs-entrypoint: error: {exc}", file=sys.stderr)
         return 2
     if dry:
-        print(json.dumps({"role": role, "argv": cmd, **health_plan(role, cmd)}))
+        print(json.dumps({"role": role, "argv": cmd, **health_plan(role, cmd, env)}))
         return 0
     print("odvs-entrypoint: " + shlex.join(cmd), file=sys.stderr, flush=True)
-    _write_state(run_dir, role, cmd)
+    _write_state(run_dir, role, cmd, env)
     return _exec(cmd)
 
 

@@ -203,6 +203,9 @@ class Layer:
     source: str
     data: dict
     keysources: dict[str, str] = dataclasses.field(default_factory=dict)  # "section.key" -> finer source
+    # values written as text (--set, the environment): a string given to a list key is a list of
+    # its comma- or space-separated items (ODVS_ZENOH__CONNECT=tcp/a:7447,tcp/b:7447)
+    textual: bool = False
 
 
 def read_toml(path: str | Path) -> dict:
@@ -246,7 +249,7 @@ def _put(data: dict, dotted: str, value: Any) -> None:
 
 def set_layer(assignments: Iterable[str], source: str = "--set") -> Layer:
     """``section.key=value`` assignments (the ``--set`` flag, repeatable)."""
-    layer = Layer(source, {})
+    layer = Layer(source, {}, textual=True)
     for item in assignments:
         key, eq, text = item.partition("=")
         key = key.strip()
@@ -265,7 +268,7 @@ def env_layer(environ: Mapping[str, str] | None = None) -> Layer:
     key) as ``section.key``; other ``ODVS_*`` variables (the image's own, e.g. ODVS_ROLE) are not
     configuration and are left alone."""
     environ = os.environ if environ is None else environ
-    layer = Layer("environment", {})
+    layer = Layer("environment", {}, textual=True)
     for name in sorted(environ):
         if not name.startswith(ENV_PREFIX) or "__" not in name:
             continue
@@ -352,12 +355,16 @@ def load(schema: Schema, layers: Iterable[Layer], base: Any = None,
                     src = layer.keysources.get(dotted, layer.source)
                     if key not in known[top]:
                         raise ConfigError(src, dotted, f"unknown key; known: {', '.join(sorted(known[top]))}")
+                    if layer.textual and isinstance(v, str) and _is_list(known[top][key]):
+                        v = [x for x in re.split(r"[,\s]+", v) if x]
                     _check_finite(src, dotted, v)
                     merged.setdefault(top, {})[key] = v
                     sources[dotted] = src
                     touched.append((dotted, src))
             elif schema.root is None and top in known[None]:
                 src = layer.keysources.get(top, layer.source)
+                if layer.textual and isinstance(value, str) and _is_list(known[None][top]):
+                    value = [x for x in re.split(r"[,\s]+", value) if x]
                 _check_finite(src, top, value)
                 merged[top] = value
                 sources[top] = src
@@ -431,6 +438,10 @@ def _wording(problem: str) -> str:
     return problem.replace("`", "")
 
 
+def _is_list(annotation: Any) -> bool:
+    return typing.get_origin(_section_type(annotation)) is tuple
+
+
 def _check_finite(source: str, where: str, value: Any) -> None:
     if isinstance(value, float) and not math.isfinite(value):
         raise ConfigError(source, where, f"must be a finite number, got {value!r}")
@@ -478,8 +489,9 @@ def _explain_error(text: str, merged: dict, schema: Schema, sources: Mapping[str
     problem = problem.replace("`", "")
     hints = _hints(schema.type)
     named = re.match(r"^(\w+\.\w+)\b", problem)  # a check's message starts with the key it is about
-    if named and named.group(1) in sources and (not parts or len(parts) == 1):
-        return ConfigError(sources[named.group(1)], "", problem)
+    if named and (not parts or len(parts) == 1):
+        mine = [src for key, src in touched if key == named.group(1)]  # that key's own layer, else the last one
+        return ConfigError(mine[-1] if mine else _latest(touched, default), "", problem)
     if not parts:  # a cross-section check of the root (__post_init__): its message names the keys
         return ConfigError(_latest(touched, default), "", problem)
     head = parts[0]

@@ -110,7 +110,7 @@ def layers(args: argparse.Namespace, named: Mapping[str, Any] | None = None,
                 var = next(v for k, v in env.keysources.items() if k.split(".")[0] == name)
                 raise ConfigError(var, f"[{name}]", f"no odvs process has this section; known: {', '.join(sorted(ALL_SECTIONS))}")
         env = Layer(env.source, {s: t for s, t in env.data.items() if s in keep},
-                    {k: v for k, v in env.keysources.items() if k.split(".")[0] in keep})
+                    {k: v for k, v in env.keysources.items() if k.split(".")[0] in keep}, textual=True)
     out.append(env)
     if getattr(args, "set", None):
         out.append(set_layer(args.set))

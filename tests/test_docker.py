@@ -292,16 +292,16 @@ def test_compose_one_image_router_volumes_restart_and_known_variables():
         cmd = EP.build_command(role, env)  # refuses unknown variables, bad booleans, refused combinations
         assert EP.check_env(role, env) == [], f"{s}: variables the role does not use: {EP.check_env(role, env)}"
         if role == "agent":
-            ids.append(env["ODVS_ID"])
-            assert env["ODVS_ID"] == s
+            ids.append(env["ODVS_AGENT__ID"])
+            assert env["ODVS_AGENT__ID"] == s
         if role != "hub":
-            assert EP.health_plan(role, cmd)["probe"], f"{s} does not listen: nothing for the health check to probe"
+            assert EP.health_plan(role, cmd, env)["probe"], f"{s} does not listen: nothing for the health check to probe"
         for key in ("ODVS_CONFIG",):
             if key in env:
                 assert env[key].startswith("/etc/odvs/") and (DOCKER / "config" / env[key][len("/etc/odvs/"):]).is_file()
-        if "ODVS_POLICY" in env:
-            copied = [a for _, w, a in _instructions() if w == "COPY" and a.endswith(" " + env["ODVS_POLICY"])]
-            assert copied, f"{s}: ODVS_POLICY {env['ODVS_POLICY']} is not put into the image"
+        if "ODVS_AGENT__POLICY" in env:
+            copied = [a for _, w, a in _instructions() if w == "COPY" and a.endswith(" " + env["ODVS_AGENT__POLICY"])]
+            assert copied, f"{s}: ODVS_AGENT__POLICY {env['ODVS_AGENT__POLICY']} is not put into the image"
         for vol in services[s].get("volumes", []):
             src = vol.split(":")[0]
             if src.startswith("."):
@@ -320,15 +320,15 @@ def test_compose_host_override_uses_host_networking_on_distinct_ports():
         assert "networks" not in base[name] and "ports" not in base[name], \
             f"{name}: networks/ports in compose.yaml clash with host networking"
         merged = {**_interpolate(base[name]["environment"]), **_interpolate(svc["environment"])}
-        cmd = EP.build_command(merged["ODVS_ROLE"], merged)
-        listen = EP._flag_values(cmd, "--listen")
+        EP.build_command(merged["ODVS_ROLE"], merged)  # refuses unknown variables
+        listen = EP._text_list(merged["ODVS_ZENOH__LISTEN"])
         assert len(listen) == 1 and listen[0].startswith("tcp/127.0.0.1:"), (name, listen)
         ports.append(listen[0].rsplit(":", 1)[1])
         if name != "world":
-            assert EP._flag_values(cmd, "--connect") == ["tcp/127.0.0.1:7447"], name
+            assert EP._text_list(merged["ODVS_ZENOH__CONNECT"]) == ["tcp/127.0.0.1:7447"], name
     assert len(ports) == len(set(ports)), f"two services on one host would share a port: {ports}"
     lan = _interpolate(over["va2"]["environment"], {"ODVS_HOST_IP": "192.168.10.12", "ODVS_CONNECT": "tcp/192.168.10.11:7447"})
-    assert lan["ODVS_LISTEN"] == "tcp/192.168.10.12:7450" and lan["ODVS_CONNECT"] == "tcp/192.168.10.11:7447"
+    assert lan["ODVS_ZENOH__LISTEN"] == "tcp/192.168.10.12:7450" and lan["ODVS_ZENOH__CONNECT"] == "tcp/192.168.10.11:7447"
 
 
 def test_config_examples_load_with_the_processes_own_loaders():
@@ -364,24 +364,19 @@ def _run_entrypoint(*args: str, timeout: float = 30, **odvs: str) -> subprocess.
 
 def test_entrypoint_prints_each_roles_command_line_from_the_environment():
     cases = {
-        "agent": ({"ODVS_ID": "va2", "ODVS_CONFIG": "/etc/odvs/agent.toml", "ODVS_LISTEN": "tcp/0.0.0.0:7447",
-                   "ODVS_CONNECT": "tcp/world:7447, tcp/router:7447", "ODVS_MULTICAST": "true",
-                   "ODVS_STATE_DIR": "/var/lib/odvs", "ODVS_NO_PRACTICE": "0", "ODVS_RERUN": "connect:rerun+http://hub:9876/proxy",
+        "agent": ({"ODVS_AGENT__ID": "va2", "ODVS_CONFIG": "/etc/odvs/agent.toml", "ODVS_ZENOH__LISTEN": "tcp/0.0.0.0:7447",
+                   "ODVS_ZENOH__CONNECT": "tcp/world:7447, tcp/router:7447", "ODVS_ZENOH__MULTICAST": "true",
+                   "ODVS_AGENT__STATE_DIR": "/var/lib/odvs", "ODVS_AGENT__RERUN": "connect:rerun+http://hub:9876/proxy",
                    "ODVS_ARGS": "--adopt 'origin:va1'"},
-                  ["odvs-agent", "run", "--id", "va2", "--config", "/etc/odvs/agent.toml", "--state-dir", "/var/lib/odvs",
-                   "--rerun", "connect:rerun+http://hub:9876/proxy", "--listen", "tcp/0.0.0.0:7447",
-                   "--connect", "tcp/world:7447", "--connect", "tcp/router:7447", "--multicast",
-                   "--adopt", "origin:va1", "--no-learn"]),
-        "bridge": ({"ODVS_ROBOT": "r1", "ODVS_MODE": "client", "ODVS_CONNECT": "tcp/router:7447", "ODVS_LOG_LEVEL": "debug",
-                    "ODVS_STATE_DIR": "/var/lib/odvs"},
-                   ["odvs-bridge", "run", "--robot", "r1", "--state-dir", "/var/lib/odvs", "--mode", "client",
-                    "--connect", "tcp/router:7447", "--verbose"]),
-        "world": ({"ODVS_LISTEN": "tcp/0.0.0.0:7447", "ODVS_TIME_SCALE": "2", "ODVS_STATE_DIR": "/var/lib/odvs"},
-                  ["odvs-sim", "run", "--time-scale", "2", "--listen", "tcp/0.0.0.0:7447"]),
-        "hub": ({"ODVS_HUB_BIND": "0.0.0.0", "ODVS_HUB_HOST": "hub.lab", "ODVS_HUB_AGENTS": "va1,va2,va3",
-                 "ODVS_HUB_CORS": "http://a:9090 http://b:9090", "ODVS_HUB_WORLD": "1"},
-                ["odvs-agent", "hub", "--bind", "0.0.0.0", "--host", "hub.lab", "--agents", "va1,va2,va3",
-                 "--cors", "http://a:9090", "--cors", "http://b:9090", "--world"]),
+                  ["odvs-agent", "run", "--config", "/etc/odvs/agent.toml", "--adopt", "origin:va1", "--no-learn"]),
+        "bridge": ({"ODVS_BRIDGE__ROBOT": "r1", "ODVS_ZENOH__MODE": "client", "ODVS_ZENOH__CONNECT": "tcp/router:7447",
+                    "ODVS_BRIDGE__STATE_DIR": "/var/lib/odvs", "ODVS_ARGS": "--verbose"},
+                   ["odvs-bridge", "run", "--verbose"]),
+        "world": ({"ODVS_ZENOH__LISTEN": "tcp/0.0.0.0:7447", "ODVS_SIM__TIME_SCALE": "2"}, ["odvs-sim", "run"]),
+        "hub": ({"ODVS_HUB__BIND": "0.0.0.0", "ODVS_HUB__HOST": "hub.lab", "ODVS_HUB__AGENTS": "va1,va2,va3",
+                 "ODVS_HUB__CORS": "http://a:9090 http://b:9090", "ODVS_HUB__WORLD": "1"},
+                ["odvs-agent", "hub", "--agents", "va1,va2,va3", "--bind", "0.0.0.0", "--cors", "http://a:9090",
+                 "--cors", "http://b:9090", "--host", "hub.lab", "--world"]),
     }
     for role, (env, expected) in cases.items():
         extra = ["--no-learn"] if role == "agent" else []
@@ -401,14 +396,32 @@ def test_entrypoint_prints_each_roles_command_line_from_the_environment():
     bridge_parser().parse_args(cases["bridge"][1][1:])
     plan = json.loads(_run_entrypoint("print", "bridge", **cases["bridge"][0]).stdout)
     assert plan["probe"] == [] and plan["links"] == [["router", 7447]]  # a client: checked by its link
+    # the processes read the configuration variables themselves, by the one rule
+    env = {**cases["agent"][0], "ODVS_CONFIG": str(DOCKER / "config" / "agent.toml")}
+    env.pop("ODVS_ARGS")
+    out = subprocess.run([str(BIN / "odvs-agent"), "config", "--json", "--config", env.pop("ODVS_CONFIG")],
+                         env=_env(**env), capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)
+    cfg, sources = got["config"], got["sources"]
+    assert cfg["agent"]["id"] == "va2" and cfg["zenoh"]["connect"] == ["tcp/world:7447", "tcp/router:7447"]
+    assert cfg["zenoh"]["multicast"] is True and cfg["agent"]["state_dir"] == "/var/lib/odvs"
+    assert sources["agent.id"] == "environment ODVS_AGENT__ID"
+
+
+def test_the_entrypoint_knows_each_roles_sections():
+    from agent.settings import SCHEMA as AGENT
+    from robot_bridge.config import SCHEMA as BRIDGE
+    from simworld.node import SCHEMA as SIM
+
+    for role, schema in (("agent", AGENT), ("bridge", BRIDGE), ("world", SIM)):
+        assert EP.ROLE_SECTIONS[role] == {s for s in schema.keys() if s is not None}, role
 
 
 @pytest.mark.parametrize("args,env,needle", [
     (("print", "world"), {"ODVS_CONECT": "tcp/x:1"}, "unknown variable ODVS_CONECT"),
-    (("print", "agent"), {"ODVS_NO_LEARN": "maybe"}, "ODVS_NO_LEARN='maybe'"),
-    (("print", "world"), {"ODVS_MULTICAST": "1"}, "odvs-sim run has no multicast"),
-    (("print", "bridge"), {"ODVS_MULTICAST": "1"}, "[zenoh] table"),
-    (("print", "world"), {"ODVS_MODE": "client"}, "always a Zenoh peer"),
+    (("print", "world"), {"ODVS_LISTEN": "tcp/x:1"}, "configuration is ODVS_<SECTION>__<KEY>"),
+    (("print", "agent"), {"ODVS_CONTRL__FRESH_S": "1"}, "no role has a section [contrl]"),
     (("print", "agent"), {"ODVS_ARGS": "--id 'va1"}, "ODVS_ARGS"),
     ((), {}, "give a role"),
     (("print",), {"ODVS_ROLE": "camera"}, "unknown role 'camera'"),
@@ -419,26 +432,32 @@ def test_entrypoint_refuses_what_it_cannot_run(args, env, needle):
 
 
 def test_entrypoint_warns_about_a_variable_its_role_ignores_and_runs_other_commands_as_given(tmp_path):
-    out = _run_entrypoint("print", "bridge", ODVS_ID="va1")
-    assert out.returncode == 0 and "ODVS_ID is not used by the bridge role" in out.stderr
+    out = _run_entrypoint("print", "bridge", ODVS_AGENT__ID="va1")
+    assert out.returncode == 0 and "ODVS_AGENT__ID is not used by the bridge role" in out.stderr
+    out = _run_entrypoint("print", "bridge", ODVS_AGENT__STATE_DIR="/var/lib/odvs")  # the image sets it for all
+    assert out.returncode == 0 and "warning" not in out.stderr
     out = _run_entrypoint(sys.executable, "-c", "print('tool ran')", ODVS_RUN_DIR=str(tmp_path))
     assert out.returncode == 0 and out.stdout == "tool ran\n", out.stderr
     assert json.loads((tmp_path / "entrypoint.json").read_text())["role"] == "command"
-    assert _run_entrypoint("help").stdout.count("ODVS_") >= len(EP.VARS)
+    assert _run_entrypoint("help").stdout.count("ODVS_") >= len(EP.OWN_VARS)
 
 
-def test_health_plan_reads_endpoints_from_flags_or_the_config_file(tmp_path):
+def test_health_plan_reads_endpoints_from_flags_the_environment_or_the_config_file(tmp_path):
     assert EP.tcp_address("tcp/0.0.0.0:7447") == ("127.0.0.1", 7447)
     assert EP.tcp_address("tcp/[::]:7447?prio=1-1") == ("::1", 7447)
     assert EP.tcp_address("tcp/192.168.1.5:7450#iface=eth0") == ("192.168.1.5", 7450)
     assert EP.tcp_address("udp/224.0.0.224:7446") is None and EP.tcp_address("nonsense") is None
     cfg = tmp_path / "agent.toml"
     cfg.write_text('[zenoh]\nlisten = ["tcp/0.0.0.0:7500"]\nconnect = ["tcp/seed:7447"]\n')
-    assert EP.health_plan("agent", ["odvs-agent", "run", "--config", str(cfg)]) == {"probe": [["127.0.0.1", 7500]],
-                                                                                  "links": []}
-    assert EP.health_plan("agent", ["odvs-agent", "run", "--config", str(cfg), "--listen", "tcp/127.0.0.1:7600"]) \
+    run = ["odvs-agent", "run", "--config", str(cfg)]
+    assert EP.health_plan("agent", run, {}) == {"probe": [["127.0.0.1", 7500]], "links": []}
+    assert EP.health_plan("agent", [*run, "--listen", "tcp/127.0.0.1:7600"], {}) \
         == {"probe": [["127.0.0.1", 7600]], "links": []}
-    assert EP.health_plan("hub", ["odvs-agent", "hub", "--port", "9900"]) == {
+    env = {"ODVS_ZENOH__LISTEN": '["tcp/0.0.0.0:7700"]'}
+    assert EP.health_plan("agent", run, env) == {"probe": [["127.0.0.1", 7700]], "links": []}
+    assert EP.health_plan("agent", [*run, "--set", "zenoh.listen=tcp/0.0.0.0:7800"], env) == {
+        "probe": [["127.0.0.1", 7800]], "links": []}
+    assert EP.health_plan("hub", ["odvs-agent", "hub", "--port", "9900"], {}) == {
         "probe": [["127.0.0.1", 9900], ["127.0.0.1", 9901]], "links": []}
 
 
@@ -523,14 +542,14 @@ def test_every_role_starts_through_the_entrypoint_is_healthy_and_stops_cleanly(t
     wp, bp, ap, hp, hw = (free_port() for _ in range(5))
     seed = f"tcp/127.0.0.1:{wp}"
     state = {s: tmp_path / f"{s}-state" for s in ("bridge", "va1")}  # one volume per service, as in compose
-    procs.append(Proc("world", tmp_path, "world", ODVS_LISTEN=seed, ODVS_STATE_DIR=str(tmp_path / "unused")))
-    procs.append(Proc("bridge", tmp_path, "bridge", ODVS_ROBOT="r1", ODVS_CONFIG=str(DOCKER / "config" / "bridge.toml"),
-                      ODVS_LISTEN=f"tcp/127.0.0.1:{bp}", ODVS_CONNECT=seed, ODVS_STATE_DIR=str(state["bridge"])))
-    procs.append(Proc("va1", tmp_path, ODVS_ROLE="agent", ODVS_ID="va1", ODVS_CONFIG=str(DOCKER / "config" / "agent.toml"),
-                      ODVS_POLICY=str(REPO / "docs" / "first_agent_best.npz"), ODVS_LISTEN=f"tcp/127.0.0.1:{ap}",
-                      ODVS_CONNECT=seed, ODVS_STATE_DIR=str(state["va1"])))
-    procs.append(Proc("hub", tmp_path, "hub", ODVS_HUB_BIND="127.0.0.1", ODVS_HUB_PORT=str(hp),
-                      ODVS_HUB_WEB_PORT=str(hw), ODVS_HUB_AGENTS="va1"))
+    procs.append(Proc("world", tmp_path, "world", ODVS_ZENOH__LISTEN=seed, ODVS_AGENT__STATE_DIR=str(tmp_path / "unused")))
+    procs.append(Proc("bridge", tmp_path, "bridge", ODVS_BRIDGE__ROBOT="r1", ODVS_CONFIG=str(DOCKER / "config" / "bridge.toml"),
+                      ODVS_ZENOH__LISTEN=f"tcp/127.0.0.1:{bp}", ODVS_ZENOH__CONNECT=seed, ODVS_BRIDGE__STATE_DIR=str(state["bridge"])))
+    procs.append(Proc("va1", tmp_path, ODVS_ROLE="agent", ODVS_AGENT__ID="va1", ODVS_CONFIG=str(DOCKER / "config" / "agent.toml"),
+                      ODVS_AGENT__POLICY=str(REPO / "docs" / "first_agent_best.npz"), ODVS_ZENOH__LISTEN=f"tcp/127.0.0.1:{ap}",
+                      ODVS_ZENOH__CONNECT=seed, ODVS_AGENT__STATE_DIR=str(state["va1"])))
+    procs.append(Proc("hub", tmp_path, "hub", ODVS_HUB__BIND="127.0.0.1", ODVS_HUB__PORT=str(hp),
+                      ODVS_HUB__WEB_PORT=str(hw), ODVS_HUB__AGENTS="va1"))
     world, bridge, agent, hub = procs
     assert world.wait_line("odvs-sim: ready", 60).endswith("time x1)")
     assert f"listening tcp/127.0.0.1:{bp}" in bridge.wait_line("odvs-bridge r1: ready", 60)
@@ -564,8 +583,8 @@ def test_health_of_a_client_that_does_not_listen_follows_its_router_link(tmp_pat
     port = free_port()
     router = open_session(SessionConfig(mode="router", listen=(f"tcp/127.0.0.1:{port}",)))
     try:
-        bridge = Proc("bridge-client", tmp_path, "bridge", ODVS_MODE="client", ODVS_CONNECT=f"tcp/127.0.0.1:{port}",
-                      ODVS_ROBOT="r9")
+        bridge = Proc("bridge-client", tmp_path, "bridge", ODVS_ZENOH__MODE="client", ODVS_ZENOH__CONNECT=f"tcp/127.0.0.1:{port}",
+                      ODVS_BRIDGE__ROBOT="r9")
         procs.append(bridge)
         bridge.wait_line("odvs-bridge r9: ready", 60)
         h = bridge.health()
@@ -657,7 +676,7 @@ def _container_env(service: dict, tmp: Path, name: str) -> dict[str, str]:
             env[key] = str(DOCKER / "config" / value[len("/etc/odvs/"):])
         elif value == "/opt/odvs/share/first_agent_best.npz":
             env[key] = str(REPO / "docs" / "first_agent_best.npz")
-    env["ODVS_STATE_DIR"] = str(tmp / f"{name}-volume")
+    env["ODVS_AGENT__STATE_DIR"] = env["ODVS_BRIDGE__STATE_DIR"] = str(tmp / f"{name}-volume")
     return env
 
 
@@ -721,15 +740,15 @@ def test_fresh_venv_install_as_the_dockerfile_does(tmp_path, procs):
     for script in ("odvs-agent", "odvs-bridge", "odvs-sim"):
         run(bin_ / script, "--help", env=env, cwd=tmp_path)
     run(py, "-c", "import zenoh, cv2, numba, rerun, gymnasium, matplotlib", env=env, cwd=tmp_path)
-    out = run(py, ENTRYPOINT, "print", "agent", env={**env, "ODVS_ID": "va1"}, cwd=tmp_path)
+    out = run(py, ENTRYPOINT, "print", "agent", env={**env, "ODVS_AGENT__ID": "va1"}, cwd=tmp_path)
     assert json.loads(out.stdout)["argv"][:4] == ["odvs-agent", "run", "--id", "va1"]
     # the installed (not the repository's) world and agent, started as the image starts them
     seed = f"tcp/127.0.0.1:{free_port()}"
     fresh = {"python": py, "bin_dir": bin_, "cwd": tmp_path, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
-    procs.append(Proc("fresh-world", tmp_path, "world", ODVS_LISTEN=seed, **fresh))
-    procs.append(Proc("fresh-va1", tmp_path, "agent", ODVS_ID="va1", ODVS_LISTEN=f"tcp/127.0.0.1:{free_port()}",
-                      ODVS_CONNECT=seed, ODVS_POLICY=str(REPO / "docs" / "first_agent_best.npz"),
-                      ODVS_STATE_DIR=str(tmp_path / "va1-state"), **fresh))
+    procs.append(Proc("fresh-world", tmp_path, "world", ODVS_ZENOH__LISTEN=seed, **fresh))
+    procs.append(Proc("fresh-va1", tmp_path, "agent", ODVS_AGENT__ID="va1", ODVS_ZENOH__LISTEN=f"tcp/127.0.0.1:{free_port()}",
+                      ODVS_ZENOH__CONNECT=seed, ODVS_AGENT__POLICY=str(REPO / "docs" / "first_agent_best.npz"),
+                      ODVS_AGENT__STATE_DIR=str(tmp_path / "va1-state"), **fresh))
     procs[0].wait_line("odvs-sim: ready", 120)
     procs[1].wait_line("odvs-agent va1: ready", 300)  # compiles the numba kernels into an empty cache
     for p in procs:
@@ -739,8 +758,9 @@ def test_fresh_venv_install_as_the_dockerfile_does(tmp_path, procs):
 
 def test_deployment_guide_documents_every_variable_and_file():
     guide = (REPO / "docs" / "deployment.md").read_text()
-    missing = [name for name in EP.VARS if f"`{name}`" not in guide]
+    missing = [name for name in EP.OWN_VARS if f"`{name}`" not in guide]
     assert not missing, f"docs/deployment.md does not document {missing}"
+    assert "ODVS_<SECTION>__<KEY>" in guide, "docs/deployment.md does not give the rule for configuration variables"
     for path in ("docker/compose.yaml", "docker/compose.host.yaml", "docker/config/router.json5", "docker/Dockerfile"):
         assert path in guide and (REPO / path).exists(), path
 
@@ -756,17 +776,18 @@ def test_compose_tls_override_puts_every_zenoh_link_on_mutual_tls_with_addresses
     for name in zenoh_services:
         svc = over["services"][name]
         merged = {**_interpolate(base[name]["environment"]), **_interpolate(svc["environment"])}
-        cmd = EP.build_command(merged["ODVS_ROLE"], merged)
-        assert all(e.startswith("tls/") for e in EP._flag_values(cmd, "--listen") + EP._flag_values(cmd, "--connect")), name
-        assert EP._flag_values(cmd, "--tls-dir") == ["/etc/odvs/tls"], name
-        node = {"world": "world", "bridge": "bridge-" + merged.get("ODVS_ROBOT", "r1")}.get(name, merged.get("ODVS_ID"))
+        EP.build_command(merged["ODVS_ROLE"], merged)  # refuses unknown variables
+        endpoints = EP._text_list(merged["ODVS_ZENOH__LISTEN"]) + EP._text_list(merged.get("ODVS_ZENOH__CONNECT", ""))
+        assert endpoints and all(e.startswith("tls/") for e in endpoints), name
+        assert merged["ODVS_ZENOH__TLS_DIR"] == "/etc/odvs/tls", name
+        node = {"world": "world", "bridge": "bridge-" + merged.get("ODVS_BRIDGE__ROBOT", "r1")}.get(name, merged.get("ODVS_AGENT__ID"))
         assert f"./site/nodes/{node}:/etc/odvs/tls:ro" in svc["volumes"], name
         assert list(svc["networks"]) == ["site"], f"{name}: one network, so it gossips one address"
         addresses.append(svc["networks"]["site"]["ipv4_address"])
-        assert "--agents" in init and (merged.get("ODVS_ID") is None or merged["ODVS_ID"] in init), name
+        assert "--agents" in init and (merged.get("ODVS_AGENT__ID") is None or merged["ODVS_AGENT__ID"] in init), name
     assert set(addresses) == cert_ips, "every service's address must be in the certificates (and only those)"
     assert len(addresses) == len(set(addresses))
-    seed = _interpolate(over["services"]["bridge"]["environment"])["ODVS_CONNECT"]
+    seed = _interpolate(over["services"]["bridge"]["environment"])["ODVS_ZENOH__CONNECT"]
     assert seed == f"tls/{over['services']['world']['networks']['site']['ipv4_address']}:7447"
 
 
@@ -790,7 +811,7 @@ def test_compose_tls_services_form_one_site_on_mutual_tls(tmp_path, procs):
             env = _container_env({"environment": {**base[name]["environment"], **over[name]["environment"]}},
                                  tmp_path, name)
             node = {"world": "world", "bridge": "bridge-r1"}.get(name, name)
-            env["ODVS_TLS_DIR"] = str(site / "nodes" / node)
+            env["ODVS_ZENOH__TLS_DIR"] = str(site / "nodes" / node)
             procs.append(Proc(name, tmp_path, prefix=tuple(net.exec_prefix(name)), **env))
         world, bridge, va1, va2 = procs
         world.wait_line("odvs-sim: ready", 60)
