@@ -48,7 +48,7 @@ bench: venv
 	$(PY) -m bench.learning_throughput
 
 # Every fault, crash and hostile-input scenario of docs/reliability.md, with their measured figures
-# printed (-s; 341 tests, 5m21s on 2026-12-13). They also run in `make test`. The network-fault tests need root.
+# printed (-s). They also run in `make test`. The network-fault tests need root.
 # The long runs behind some rows are scripts, listed in docs/reliability.md (bench.netfault, bench.load,
 # bench.soak).
 reliability: venv sysdeps
