@@ -9,7 +9,7 @@
 #   ODVS_HOST_IP    this machine's LAN address (default 127.0.0.1: every service on this one host)
 #   ODVS_CONNECT    the seeds: any running process or router, e.g. tcp/192.168.10.11:7447
 #   ODVS_MULTICAST  1: the agents also scout by multicast (name the interface in agent.toml)
-# Each service keeps the port of README's "one process per machine" example (world 7447, bridge
+# Each service keeps the port of docs/commands.md's "one process per machine" example (world 7447, bridge
 # 7448, va1-va3 7449-7451), so several of them may share a host. The hub and the router keep
 # their bridge network and published ports. docs/deployment.md, "The Docker way".
 
