@@ -350,7 +350,7 @@ def experiments_blueprint(runs: Sequence[str], path_groups: Sequence[str]):
         tabs.append(rrb.Grid(*paths, name="sample paths"))
     tabs.append(rrb.TextLogView(origin="/train", name="rows"))
     return rrb.Blueprint(rrb.Tabs(*tabs), rrb.BlueprintPanel(state="collapsed"),
-                         rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(state="expanded", play_state="paused"))
+                         rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(state="expanded"))
 
 
 def training_blueprint(run: str):

@@ -28,67 +28,67 @@ Pictures (``--out``, default ``docs/img``; ``--only overview,camera`` makes a su
 * ``offline_curves.png``  (with ``--offline``) first-agent and transfer success curves (``episode`` timeline)
 * ``offline_paths.png``   (with ``--offline``) one group of sample paths (first agent's if there is one)
 
-How: every picture is one run of the native viewer under Xvfb::
+How: every picture is one run of the viewer without a window (``rerun --headless``, new in rerun 0.47),
+driven through its control API (``rerun.Viewer``)::
 
-    xvfb-run -a -n N -s "-screen 0 (4W+64)x(2H+64)x24" rerun --persist-state --bind 127.0.0.1 --port P \\
-        --hide-welcome-screen --screenshot-to RAW.png --window-size WxH LAYOUT.rbl DATA.rrd
+    rerun --headless --bind 127.0.0.1 --port P --hide-welcome-screen --window-size WxH
+    viewer = rerun.Viewer.connect("rerun+http://127.0.0.1:P/proxy")
+    viewer.set_settings(VIEWER_SETTINGS); viewer.open([LAYOUT.rbl, DATA.rrd])
+    ... wait until the layout's views are shown and nothing is loading ...
+    viewer.set_time(TIMELINE, play_state="following"); ... wait until the cursor is at the end ...
+    PNG = viewer.take_screenshot()
 
 LAYOUT.rbl is the picture's blueprint, written by this script
 (``rerun.blueprint.Blueprint(...).save("odvs", path)``); ``--layouts DIR`` keeps them
 (``rerun DIR/camera.rbl out/demo/rerun/*.rrd`` opens the same view by hand, unless world.rrd's own
-blueprint wins the race described below). DATA.rrd is a copy of the recordings made first
-(``recordings_only``: ``rerun.chunk``, then ``rerun rrd optimize``; about a second for a demo's 50 MB)
-holding one recording (per recording id), no blueprint, only the entities the picture shows, in
-few large chunks. The viewer saves
-the screenshot at 2 pixels per point; it is scaled to ``--scale`` (default 1: the PNG is W x H points)
-with Lanczos. A run takes 3-9 s on an idle 2-core machine (3x that when the machine is busy);
-``--jobs`` (default 2) run side by side, each bounded by ``--timeout`` (default 90 s); a run that has
-to be stopped is stopped as its own process group (xvfb-run, Xvfb, rerun), by its id.
+blueprint wins: with 0.41 the viewer showed whichever finished loading last). DATA.rrd is a copy of the
+recordings made first (``recordings_only``: ``rerun.chunk``, then ``rerun rrd optimize``; 1.7 s for a
+one-goal demo's 36 MB, 5320 chunks -> 103) holding one recording (per recording id), no blueprint, only
+the entities the picture shows, in few large chunks. The viewer renders at one pixel per point: the PNG
+is W x H, scaled to ``--scale`` (default 1) with Lanczos. A run took 2-10 s on a busy 2-core machine
+(load 7; the overview is the slowest), all eight pictures 28 s (``odvs-sim demo --goals 1``, then
+``odvs-agent experiment --size smoke --rerun save:RRD``, then this script with ``--offline RRD``);
+``--jobs`` (default 2) run side by side, each bounded by ``--timeout`` (default 90 s); each viewer is
+stopped by its process id (SIGINT, then SIGKILL for its process group).
+
+The headless viewer needs a graphics adapter: on a machine without a GPU, Mesa's software Vulkan driver
+(Debian: ``apt-get install mesa-vulkan-drivers``). Without one it exits at once ("No graphics adapter
+was found"; with only OpenGL's llvmpipe: "Failed to get render context"), and the script says what to
+install (exit status 2).
 
 Problems met, and what is done about them:
 
-* Time cursor: a loaded recording starts with the cursor at the START, so 2D views show nothing yet.
-  Every layout has ``TimePanel(play_state="following")``: the cursor goes to the newest data, so the
-  pictures show the END of the run (``timeline="wall"`` for the live recordings, ``"episode"`` offline;
-  the camera picture ends where that agent's own data ends, the overview where the world's does).
-* Which blueprint wins: world.rrd and the offline recording carry their own blueprint, and with
-  ``FILES... LAYOUT.rbl`` the viewer showed whichever finished loading last (the files' order and the
-  machine's load decided: sorted files put world.rrd last and its layout won every time). The copies
-  have no blueprint (``recordings_only``), so the .rbl is the only one.
-* Screenshot before the layout: ``--screenshot-to`` does not wait for everything to load; on a busy
-  machine it sometimes shot the viewer's automatic layout before the .rbl had been read. The .rbl is
-  given FIRST (never failed again in 11 runs at 3-4 viewers side by side on 2 cores).
-* Still loading: ``--screenshot-to`` shot a demo's overview with the views' loading dots showing, two of
-  three camera images and the world's path missing: the demo's files hold ~4500 small chunks (one per
-  JPEG frame, ...), fetched one by one. Compacted (``rerun rrd optimize``: ~110 chunks) they load in time.
-* Images missing at the end: the viewer opens files through its "viewer catalog" and fetches chunks
-  lazily, near the time cursor; a camera whose last frame is older than the time shown (an agent that
-  stopped logging before the world) had no image when the screenshot was taken. Prefetching
-  everything (app option ``max_fetch_stage: Everything``) fixes it. Turning the catalog off
-  (``use_viewer_catalog: false``) loads each file whole before showing it: 3-4x slower, and the
-  screenshot came while data was still arriving; it is used only for events.png, whose data is a few
-  small chunks, because only then the text log's columns fit their text (with the catalog, the time
-  and entity columns stay as narrow as their headers: "11...", "/age...").
-* Hover: the X pointer sits at the centre of the Xvfb screen and the window at its top-left. The
-  viewer draws at 2 pixels per point under ``--screenshot-to`` (a 1600x1000 window is 3200x2000
-  pixels), so a 3840x2400 screen still put the pointer inside wide windows: a highlighted help
-  button, a highlighted plot line (its legend entry hovered). Each run's screen is
-  ``(4 W + 64) x (2 H + 64)`` pixels (``xvfb_screen``), so that its centre is right of the window.
-* Toasts ("running inside a Docker container", "Software rasterizer detected", "wgpu adapter ..."),
-  top right, over the layout: every run gets a fresh HOME (temporary) with the viewer's persisted
-  settings written beforehand, ``~/.local/share/rerun/app.ron`` holding the app option
-  ``show_notification_toasts: false`` (the viewer's own setting; ``--persist-state`` makes it read the
-  file), plus ``check_for_updates_on_startup: false``; and ``~/.config/rerun/analytics.json`` with
-  analytics off (what ``rerun analytics disable`` writes). No toast is drawn; the bell icon in the top
-  bar of the overview keeps its dot (the notifications exist, unshown). A fresh HOME also keeps the
-  user's own viewer state and remembered blueprints out of the pictures.
+* Time cursor: a loaded recording starts playing from its START, so 2D views show little or nothing.
+  Rerun 0.41 let a blueprint say ``TimePanel(play_state="following")``; 0.47 removed that field (the
+  play state belongs to the viewer now), so every picture asks the viewer itself, once the data is in,
+  to follow the newest data on its timeline (``wall`` for the live recordings, ``episode`` offline) and
+  waits until the cursor is at the timeline's end: the pictures show the END of the run (the camera
+  picture ends where that agent's own data ends, the overview where the world's does).
+* Which blueprint wins: world.rrd and the offline recording carry their own blueprint; the copies have
+  none (``recordings_only``), so the .rbl is the only one. The script checks that the views the viewer
+  reports are the layout's before it takes the picture.
+* Still loading: through its "viewer catalog" the viewer fetches chunks lazily, near the time cursor,
+  and a picture showed the views' loading dots, the camera image and the robot's path missing. Every
+  run turns the catalog off (``use_viewer_catalog: false``: each file is loaded whole) and waits until
+  the viewer reports nothing loading; the copies are compacted (``rerun rrd optimize``), so they load
+  in about a second. With the catalog off, the text log's columns also fit their text.
+* Following takes frames: right after the cursor moved, a text log still showed its first rows (it
+  scrolls to the cursor's row over the next frames). Screenshots are taken until two in a row are the
+  same (``SETTLE_SHOTS`` at most).
+* Settings: the viewer's settings (toasts off, no update check, no window decorations, no welcome
+  screen, catalog off) are set through the API before anything is opened (``VIEWER_SETTINGS``; the
+  0.47 headless viewer did not apply the ``app.ron`` file the 0.41 runs wrote). Every run gets a fresh HOME (temporary)
+  with ``~/.config/rerun/analytics.json`` turning analytics off (what ``rerun analytics disable``
+  writes); it also keeps the user's own viewer state and remembered blueprints out of the pictures.
 * The menu bar: hidden (``TopPanel(state="hidden")``) in the single-view pictures, kept in the
-  overview, which shows the viewer as a user sees it (with the time panel collapsed to its bar).
+  overview, which shows the viewer as a user sees it (with the time panel collapsed to its bar). On a
+  software rasterizer the menu bar carries the viewer's own "Software rasterizer" warning (and
+  "Docker" in a container).
 * Ports: each viewer listens on a free port of 127.0.0.1 picked here (with the default, 9876, a
-  viewer the user already has open would be handed the files instead of a new one starting).
+  viewer or hub the user already runs would be asked instead).
 
 Exit status 0 when every picture asked for was made; 2 when an input or a tool is missing (the message
-says what to do: ``make demo``, ``apt-get install xvfb xauth``, ...); 1 when a viewer run failed.
+says what to do: ``make demo``, ``apt-get install mesa-vulkan-drivers``, ...); 1 when a viewer run failed.
 """
 from __future__ import annotations
 
@@ -96,7 +96,6 @@ import argparse
 import json
 import os
 import re
-import shutil
 import signal
 import socket
 import subprocess
@@ -107,7 +106,7 @@ import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
@@ -118,19 +117,25 @@ from viewer import recording as rv  # noqa: E402
 DEFAULT_RECORDINGS = "out/demo/rerun"
 DEFAULT_OUT = "docs/img"
 SHOT_TIMEOUT_S = 90.0
+SETTLE_SHOTS = 8  # screenshots at most until two in a row are the same (the views have followed the cursor)
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
-VIEWER_PPP = 2  # the viewer's pixels per point under --screenshot-to (the PNG is 2W x 2H, so is the window)
 CAMERA_PX = (640, 480)
 NAMES = ("overview", "camera", "world", "drives", "learning", "events", "offline_curves", "offline_paths")
 
-# The viewer's persisted settings for every run (a RON map of RON strings, as the viewer writes it;
-# fields left out keep their defaults).
-APP_OPTIONS = ("show_notification_toasts:false,check_for_updates_on_startup:false,"
-               "max_fetch_stage:Everything")
+# The viewer's settings for every run, set through its API before anything is opened (the keys of
+# rerun.Viewer.get_settings(); those left out keep their defaults).
+VIEWER_SETTINGS = {"show_notification_toasts": False, "check_for_updates_on_startup": False,
+                   "custom_window_decorations": False, "enable_welcome_screen": False,
+                   "use_viewer_catalog": False, "max_fetch_stage": "Everything"}
+NO_GRAPHICS = ("No graphics adapter was found", "Failed to get render context", "Failed to create render state")
 
 
 class Missing(RuntimeError):
     """An input or a tool is missing; the message says what to do."""
+
+
+class ShotFailed(RuntimeError):
+    """A viewer run did not give its picture; the message has the viewer's last words."""
 
 
 # --- what the recordings hold ---------------------------------------------------------------------------
@@ -236,7 +241,7 @@ def _panels(timeline: str, *, top: bool = False, time: str = "collapsed") -> lis
 
     return [rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
             rrb.TopPanel(state="expanded" if top else "hidden"),
-            rrb.TimePanel(state=time, timeline=timeline, play_state="following")]
+            rrb.TimePanel(state=time, timeline=timeline)]
 
 
 def _camera_view(agent: str):
@@ -352,7 +357,7 @@ class Shot:
     size: tuple[int, int]  # window, logical points
     what: str
     content: tuple[str, ...] | None = None  # entity path filters of the data it needs (None: all)
-    catalog: bool = True  # open the files through the viewer catalog (lazy chunks, see the docstring)
+    timeline: str = rv.WALL_TIMELINE  # the timeline whose end the picture shows
 
 
 def event_entities(inp: Inputs) -> list[str]:
@@ -393,22 +398,21 @@ def plan(inp: Inputs | None, offline: Offline | None = None, agent: str | None =
             notes.append(f"learning: {va} logged no learning curves")
         logs = event_entities(inp)
         if logs:
-            # a few small chunks: loaded whole (no catalog), the table's columns fit their text
-            shots.append(Shot("events", events_blueprint(), files, (1400, 560), "all events",
-                              content=tuple(logs), catalog=False))
+            shots.append(Shot("events", events_blueprint(), files, (1400, 560), "all events", content=tuple(logs)))
         else:
             notes.append("events: no text log (/.../events) in the recordings")
     if offline is not None:
         if offline.runs:
             shots.append(Shot("offline_curves", offline_curves_blueprint(offline.runs, offline.last_episode),
                               [offline.file], (1500, 640), "first-agent and transfer success curves",
-                              content=("/train/first-agent/**", "/train/transfer/**")))
+                              content=("/train/first-agent/**", "/train/transfer/**"), timeline=rv.EPISODE_TIMELINE))
         else:
             notes.append(f"offline_curves: no /train/.../success_rate in {offline.file}")
         g = paths_group(offline.path_groups)
         if g:
             shots.append(Shot("offline_paths", offline_paths_blueprint(g), [offline.file], (800, 640),
-                              f"sample paths {g.removeprefix('/train/')}", content=(g + "/**",)))
+                              f"sample paths {g.removeprefix('/train/')}", content=(g + "/**",),
+                              timeline=rv.EPISODE_TIMELINE))
         else:
             notes.append(f"offline_paths: no path group in {offline.file}")
     return shots, notes
@@ -469,17 +473,16 @@ def rerun_binary() -> str:
     return exe
 
 
-def xvfb_run() -> str:
-    exe = shutil.which("xvfb-run")
-    if exe is None:
-        raise Missing("xvfb-run is not installed (the viewer needs an X server): apt-get install xvfb xauth")
-    return exe
-
-
-def xvfb_screen(w: int, h: int) -> str:
-    """An Xvfb screen for a window of w x h points at the top-left: twice as wide as the window (in
-    pixels) plus a margin, so that the X pointer, which starts at the screen's centre, is outside it."""
-    return f"{2 * VIEWER_PPP * w + 64}x{VIEWER_PPP * h + 64}x24"
+def vulkan_drivers() -> list[str]:
+    """The Vulkan driver manifests the loader would find (``VK_DRIVER_FILES`` / ``VK_ICD_FILENAMES``,
+    else the ``vulkan/icd.d`` folders); empty: the headless viewer will find no adapter (on a machine
+    without a GPU, ``apt-get install mesa-vulkan-drivers`` brings the software one)."""
+    given = os.environ.get("VK_DRIVER_FILES") or os.environ.get("VK_ICD_FILENAMES")
+    if given:
+        return [f for f in given.split(os.pathsep) if os.path.isfile(f)]
+    dirs = [os.environ.get("XDG_CONFIG_HOME", ""), "/etc/xdg", "/etc", *os.environ.get(
+        "XDG_DATA_DIRS", "/usr/local/share:/usr/share").split(os.pathsep), "/usr/local/share", "/usr/share"]
+    return sorted({str(f) for d in dirs if d for f in Path(d, "vulkan", "icd.d").glob("*.json")})
 
 
 def free_port() -> int:
@@ -488,17 +491,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def viewer_home(where: Path, catalog: bool = True) -> dict[str, str]:
-    """A fresh HOME with the viewer's settings (no toasts, no update check, prefetch all, no analytics);
-    returns the environment for the viewer."""
+def _port_open(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+def viewer_home(where: Path) -> dict[str, str]:
+    """A fresh HOME (analytics off, none of the user's viewer state); returns the environment for the viewer."""
     home = where / "home"
     data, config, cache, run = (home / ".local/share", home / ".config", home / ".cache", where / "run")
     (data / "rerun").mkdir(parents=True, exist_ok=True)
     (config / "rerun").mkdir(parents=True, exist_ok=True)
     cache.mkdir(parents=True, exist_ok=True)
     run.mkdir(mode=0o700, parents=True, exist_ok=True)
-    options = APP_OPTIONS + ("" if catalog else ",use_viewer_catalog:false")
-    (data / "rerun" / "app.ron").write_text('{\n    "app": "(app_options:(%s))",\n}\n' % options)
     (config / "rerun" / "analytics.json").write_text(json.dumps({
         "analytics_enabled": False, "analytics_id": uuid.uuid4().hex, "metadata": {},
         "config_file_path": str(config / "rerun" / "analytics.json"),
@@ -510,61 +518,168 @@ def viewer_home(where: Path, catalog: bool = True) -> dict[str, str]:
     return env
 
 
-def _stop_group(proc: subprocess.Popen) -> None:
-    """Stop the process group this script started for one picture (xvfb-run, Xvfb, rerun), by its id."""
-    for sig, wait in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+def _stop(proc: subprocess.Popen) -> int | None:
+    """Stop one viewer this script started, by its id: SIGINT (it exits cleanly), then SIGKILL to its
+    process group (it is the leader of its own), each after a bounded wait. Its exit code."""
+    for sig in (signal.SIGINT, signal.SIGKILL):
+        if proc.poll() is not None:
+            break
         try:
-            os.killpg(proc.pid, sig)
+            if sig == signal.SIGKILL:
+                os.killpg(proc.pid, sig)
+            else:
+                proc.send_signal(sig)
         except ProcessLookupError:
-            return
+            break
         try:
-            proc.wait(wait)
-            return
+            proc.wait(5.0)
         except subprocess.TimeoutExpired:
             continue
+    return proc.poll()
 
 
-def take(shot: Shot, out: Path, work: Path, *, rerun: str, xvfb: str, server: int, scale: float = 1.0,
-         timeout: float = SHOT_TIMEOUT_S, layouts: Path | None = None) -> float:
-    """One picture: write the layout, run the viewer under Xvfb, scale the PNG to ``out/<name>.png``.
-    Returns the seconds it took; raises RuntimeError with the viewer's last words if it failed."""
+def layout_views(bp) -> list[tuple[str, str]]:
+    """(view class, origin) of every view of a blueprint, depth first (as the viewer reports them)."""
+    def walk(part):
+        if hasattr(part, "class_identifier"):
+            yield str(part.class_identifier), str(part.origin)
+        else:
+            for child in getattr(part, "contents", ()) or ():
+                yield from walk(child)
+
+    return list(walk(getattr(bp, "root_container", bp)))
+
+
+class Taken(NamedTuple):
+    seconds: float
+    timeline: str
+    cursor: int | None  # where the time cursor was when the picture was taken (None: static data only)
+    end: int | None  # the end of the timeline in the picture's data
+    views: list  # (view class, origin) of the views the viewer showed
+
+
+def _active(state):
+    for rec in state.recordings:
+        if rec.store_id == state.active_recording:
+            return rec
+    return None
+
+
+def _failed(proc: subprocess.Popen, died, step: str, name: str, exc: Exception) -> Exception:
+    """The error for a viewer API call that failed: the viewer's own end if it died (give it a moment),
+    else the call's error."""
+    try:
+        proc.wait(2.0)
+    except subprocess.TimeoutExpired:
+        return ShotFailed(f"{name}: the viewer failed at {step}: {exc}")
+    return died(step)
+
+
+def take(shot: Shot, out: Path, work: Path, *, rerun: str, scale: float = 1.0, timeout: float = SHOT_TIMEOUT_S,
+         layouts: Path | None = None) -> Taken:
+    """One picture: write the layout, start a headless viewer, open the layout and the data through its
+    API, put the time cursor at the end, take the screenshot, stop the viewer, and scale the PNG to
+    ``out/<name>.png``. Raises Missing when the viewer has no graphics adapter, ShotFailed with the
+    viewer's last words when it failed otherwise."""
+    import io
+
+    import rerun as rr
     from PIL import Image
 
     t0 = time.monotonic()
+    deadline = t0 + timeout
     where = work / shot.name
     where.mkdir(parents=True, exist_ok=True)
     rbl = (layouts or where) / f"{shot.name}.rbl"
     rbl.parent.mkdir(parents=True, exist_ok=True)
     shot.blueprint.save(rv.APP_ID, str(rbl))
-    raw = where / "raw.png"
     w, h = shot.size
-    cmd = [xvfb, "-a", "-n", str(server), "-s", f"-screen 0 {xvfb_screen(w, h)}",
-           rerun, "--persist-state", "--bind", "127.0.0.1", "--port", str(free_port()), "--hide-welcome-screen",
-           "--screenshot-to", str(raw), "--window-size", f"{w}x{h}", str(rbl), *map(str, shot.files)]
+    port = free_port()
+    cmd = [rerun, "--headless", "--bind", "127.0.0.1", "--port", str(port), "--hide-welcome-screen",
+           "--window-size", f"{w}x{h}"]
     log = where / "viewer.log"
+    expected = layout_views(shot.blueprint)
 
     def last_words() -> str:
-        lines = ANSI.sub("", log.read_text(errors="replace")).strip().splitlines()[-5:]
-        return "".join("\n    " + line for line in lines)
+        lines = ANSI.sub("", log.read_text(errors="replace")).strip().splitlines() if log.exists() else []
+        return "".join("\n    " + line for line in lines[-5:])
 
     with open(log, "w") as fh:
-        proc = subprocess.Popen(cmd, env=viewer_home(where, shot.catalog), stdin=subprocess.DEVNULL, stdout=fh,
+        proc = subprocess.Popen(cmd, env=viewer_home(where), stdin=subprocess.DEVNULL, stdout=fh,
                                 stderr=subprocess.STDOUT, start_new_session=True)
-        try:
-            rc = proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            _stop_group(proc)
-            raise RuntimeError(f"{shot.name}: the viewer took more than {timeout:.0f} s, stopped:{last_words()}") \
-                from None
-    if rc != 0 or not raw.exists():
-        raise RuntimeError(f"{shot.name}: the viewer exited with {rc} and no screenshot:{last_words()}")
-    img = Image.open(raw).convert("RGB")
+
+    def died(what: str) -> Exception:
+        text = log.read_text(errors="replace")
+        if any(s in text for s in NO_GRAPHICS):
+            return Missing(f"{shot.name}: the headless viewer found no graphics adapter; without a GPU install "
+                           f"Mesa's software Vulkan driver: apt-get install mesa-vulkan-drivers")
+        return ShotFailed(f"{shot.name}: the viewer exited with {proc.returncode} before {what}:{last_words()}")
+
+    def until(what: str, check):
+        """check()'s first true answer, polled until the deadline; the viewer must stay up."""
+        while True:
+            if proc.poll() is not None:
+                raise died(what)
+            got = check()
+            if got:
+                return got
+            if time.monotonic() > deadline:
+                raise ShotFailed(f"{shot.name}: no {what} within {timeout:.0f} s:{last_words()}")
+            time.sleep(0.1)
+
+    step = "its port open"
+    try:
+        until(step, lambda: _port_open(port))
+        step = "its settings set"
+        viewer = rr.Viewer.connect(f"rerun+http://127.0.0.1:{port}/proxy")
+        viewer.set_settings(VIEWER_SETTINGS)
+        step = "the files opened"
+        opened = viewer.open([str(rbl), *map(str, shot.files)])
+
+        def shown():  # the data's recording active, nothing loading, the layout's views on screen
+            state = viewer.get_state()
+            rec = _active(state)
+            views = [(v.view_class, v.origin) for v in state.views]
+            if rec is None or rec.store_id not in opened.store_ids or state.loading or \
+                    sorted(views) != sorted(expected):
+                return None
+            return rec, views
+
+        step = "the layout and the data shown"
+        rec, views = until(step, shown)
+        end = {t.name: t.end for t in rec.timelines}.get(shot.timeline)
+        viewer.set_time(shot.timeline, play_state="following")
+        cursor = None
+        if end is not None:  # else static data only: no time to put the cursor at
+
+            def at_end():
+                r = _active(viewer.get_state())
+                return r is not None and r.current_timeline == shot.timeline and r.current_time == end
+
+            step = "the time cursor at the end"
+            until(step, at_end)
+            cursor = end
+        # the views follow the cursor over the next frames (a text log scrolls to its row): take
+        # pictures until two in a row are the same
+        step = "the screenshot"
+        png, last = viewer.take_screenshot(), None
+        for _ in range(SETTLE_SHOTS):
+            if png == last or time.monotonic() > deadline:
+                break
+            last, png = png, viewer.take_screenshot()
+    except (Missing, ShotFailed):
+        raise
+    except Exception as exc:  # noqa: BLE001 - the viewer API's errors (a transport error when it died)
+        raise _failed(proc, died, step, shot.name, exc) from None
+    finally:
+        _stop(proc)
+    img = Image.open(io.BytesIO(png)).convert("RGB")
     size = (round(w * scale), round(h * scale))
     if img.size != size:
         img = img.resize(size, Image.LANCZOS)
     out.mkdir(parents=True, exist_ok=True)
     img.save(out / f"{shot.name}.png", optimize=True)
-    return time.monotonic() - t0
+    return Taken(time.monotonic() - t0, shot.timeline, cursor, end, views)
 
 
 # --- command line -------------------------------------------------------------------------------------------
@@ -620,7 +735,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             shots = [s for s in shots if s.name in only]
         if not shots:
             raise Missing("nothing to take (see the notes above)" if notes else "nothing to take")
-        rerun, xvfb = rerun_binary(), xvfb_run()
+        rerun = rerun_binary()
     except Missing as exc:
         for n in notes:
             print(f"screenshots: {n}", file=sys.stderr)
@@ -637,7 +752,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for n in notes:
         print(f"note: {n}")
     layouts = Path(args.layouts) if args.layouts else None
-    failures = 0
+    failures = missing = 0
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="odvs-shots-") as tmp:
         clean: dict[tuple, list[Path]] = {}
@@ -652,24 +767,28 @@ def main(argv: Sequence[str] | None = None) -> int:
             k, shot = k_shot
             if k and k < args.jobs:
                 time.sleep(0.5 * k)  # stagger the first starts a little
-            kw = dict(rerun=rerun, xvfb=xvfb, scale=args.scale, timeout=args.timeout, layouts=layouts)
+            kw = dict(rerun=rerun, scale=args.scale, timeout=args.timeout, layouts=layouts)
             try:
-                return shot, take(shot, out, Path(tmp) / "try1", server=100 + 10 * k, **kw)
-            except RuntimeError as exc:  # once more (e.g. an X display taken meanwhile), then give up
+                return shot, take(shot, out, Path(tmp) / "try1", **kw)
+            except Missing:
+                raise
+            except RuntimeError as exc:  # once more (e.g. its free port taken meanwhile), then give up
                 print(f"screenshots: {exc}\n    trying {shot.name} once more", file=sys.stderr)
-                return shot, take(shot, out, Path(tmp) / "try2", server=105 + 10 * k, **kw)
+                return shot, take(shot, out, Path(tmp) / "try2", **kw)
 
         with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
             futures = [pool.submit(one, ks) for ks in enumerate(shots)]
             for fut, shot in zip(futures, shots):
                 try:
-                    _, dt = fut.result()
-                    print(f"{out / (shot.name + '.png')}: {shot.what} ({dt:.1f} s)")
+                    _, got = fut.result()
+                    at = "static data" if got.cursor is None else f"cursor at the end of {got.timeline}"
+                    print(f"{out / (shot.name + '.png')}: {shot.what} ({at}; {got.seconds:.1f} s)")
                 except Exception as exc:  # noqa: BLE001 - report each failed picture, go on with the others
                     failures += 1
+                    missing += isinstance(exc, Missing)
                     print(f"screenshots: {exc}", file=sys.stderr)
     print(f"{len(shots) - failures} of {len(shots)} pictures in {time.monotonic() - t0:.0f} s")
-    return 1 if failures else 0
+    return 2 if missing else 1 if failures else 0
 
 
 if __name__ == "__main__":

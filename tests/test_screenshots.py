@@ -1,12 +1,12 @@
 """docs/screenshots.py: the layouts it writes show the right views of the right entities, it finds
 agents, robots, world and bridge from a run's files, the copies it opens have no blueprint of their
-own, and a missing input or tool is refused with a message saying what to do. Only the last test
-runs the viewer (it needs xvfb-run)."""
+own, and a missing input or tool is refused with a message saying what to do. The last tests run the
+headless viewer: one without a graphics adapter (it must say what to install), and one that takes
+pictures (it needs a Vulkan driver, e.g. Mesa's software one)."""
 from __future__ import annotations
 
 import importlib.util
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -48,9 +48,12 @@ def run(*args, env=None) -> subprocess.CompletedProcess:
 
 
 # --- synthetic recordings: the layout of viewer.recording, a few rows each ------------------------------
+T0 = 1_800_000_000.0  # the first wall time of the synthetic runs (Unix seconds)
+
+
 def write_run(where: Path, agents=("va1", "va2"), bridge=True, rid="t-shots") -> Path:
     where.mkdir(parents=True, exist_ok=True)
-    t0 = 1_800_000_000.0
+    t0 = T0
     world = rv.Viewer(f"save:{where / 'world.rrd'}", recording_id=rid, process="world")
     world.blueprint(list(agents), ["r1"])  # world.rrd carries the default layout, as in a demo
     world.points(rv.world("cameras"), [[0, 0], [2, 0]], labels=list(agents), static=True)
@@ -110,14 +113,17 @@ def test_the_layouts_show_the_right_views(demo):
     assert kinds(by["learning"].blueprint) == [("TimeSeriesView", rv.learning("va2", s))
                                                for s in ("return", "epsilon")]  # the series it logged
     assert kinds(by["events"].blueprint) == [("TextLogView", "/")]
-    for s in shots:  # every picture: the end of the run, panels out of the way
+    for s in shots:  # every picture: the end of the wall timeline, panels out of the way
         bp = s.blueprint
-        assert bp.time_panel.play_state == "following", s.name
+        assert s.timeline == rv.WALL_TIMELINE, s.name
         assert bp.time_panel.timeline == rv.WALL_TIMELINE, s.name
         assert bp.blueprint_panel.state == "collapsed" and bp.selection_panel.state == "collapsed"
         assert bp.top_panel.state == ("expanded" if s.name == "overview" else "hidden"), s.name
     assert by["camera"].content == (rv.camera("va2") + "/**",) and by["overview"].content is None
-    assert not by["events"].catalog and by["camera"].catalog
+    # what the viewer must report before a picture is taken: the layout's views, in any order
+    assert S.layout_views(by["drives"].blueprint) == [("StateTimeline", "/robots"), ("TimeSeries", "/robots")]
+    assert sorted(S.layout_views(by["overview"].blueprint)) == sorted(
+        (v.class_identifier, str(v.origin)) for v in views(by["overview"].blueprint))
 
 
 def test_without_bridge_or_world_those_pictures_are_left_out(tmp_path):
@@ -176,12 +182,7 @@ def test_offline_layouts(tmp_path):
     assert all(type(c).__name__ == "TimeSeriesView" for c in curves)
     assert kinds(shots[1].blueprint) == [("Spatial2DView", "/train/first-agent/first/paper/paths")]
     assert shots[0].blueprint.time_panel.timeline == rv.EPISODE_TIMELINE
-
-
-def test_the_xvfb_screen_puts_the_pointer_outside_the_window():
-    for w, h in ((1600, 1000), (800, 600)):
-        sw, sh, _ = map(int, S.xvfb_screen(w, h).split("x"))
-        assert sw // 2 > S.VIEWER_PPP * w and sh >= S.VIEWER_PPP * h  # centre right of the window
+    assert shots[0].timeline == shots[1].timeline == rv.EPISODE_TIMELINE
 
 
 # --- what is missing is said ---------------------------------------------------------------------------------
@@ -200,25 +201,38 @@ def test_a_missing_offline_file_or_unknown_picture_is_refused(demo, tmp_path):
     assert r.returncode == 2 and "selfie" in r.stderr
 
 
-def test_no_xvfb_run_says_what_to_install(demo, tmp_path):
-    bare = tmp_path / "bin"
-    bare.mkdir()
-    r = run("--recordings", str(demo), "--out", str(tmp_path / "img"), env=dict(os.environ, PATH=str(bare)))
-    assert r.returncode == 2, r.stderr
-    assert "xvfb-run" in r.stderr and "apt-get install xvfb xauth" in r.stderr
+def test_no_graphics_adapter_says_what_to_install(demo, tmp_path):
+    """Vulkan only, and no Vulkan driver: the headless viewer exits at once; the script says what to install."""
+    env = dict(os.environ, WGPU_BACKEND="vulkan", VK_ICD_FILENAMES=str(tmp_path / "none.json"),
+               VK_DRIVER_FILES=str(tmp_path / "none.json"))
+    r = run("--recordings", str(demo), "--out", str(tmp_path / "img"), "--only", "world", "--timeout", "60", env=env)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "no graphics adapter" in r.stderr and "apt-get install mesa-vulkan-drivers" in r.stderr
+    assert "trying world once more" not in r.stderr  # a missing tool is not retried
+    assert not (tmp_path / "img" / "world.png").exists()
 
 
 # --- the viewer itself -------------------------------------------------------------------------------------------
-@pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="needs xvfb-run (apt-get install xvfb xauth)")
-def test_pictures_are_taken(demo, tmp_path):
+@pytest.mark.skipif(not S.vulkan_drivers(), reason="needs a Vulkan driver (apt-get install mesa-vulkan-drivers)")
+def test_pictures_are_taken_at_the_end_of_the_run(demo, tmp_path):
     from PIL import Image
 
     out = tmp_path / "img"
-    shots = {s.name: s.size for s in S.plan(S.scan(S.find_recordings(demo)))[0]}
+    shots = {s.name: s for s in S.plan(S.scan(S.find_recordings(demo)))[0]}
     r = run("--recordings", str(demo), "--out", str(out), "--only", "world,events", "--timeout", "90")
+    if r.returncode == 2 and "no graphics adapter" in r.stderr:
+        pytest.skip("the Vulkan driver found gives no graphics adapter here")
     assert r.returncode == 0, r.stdout + r.stderr
-    for name, size in (("world", shots["world"]), ("events", shots["events"])):
+    for name in ("world", "events"):
+        assert f"{name}.png: {shots[name].what} (cursor at the end of wall;" in r.stdout
         img = Image.open(out / f"{name}.png").convert("L")
-        assert img.size == size
+        assert img.size == shots[name].size
         lo, hi = img.getextrema()
         assert hi - lo > 100, name  # something is drawn, not a blank window
+    # in-process: the layout the viewer showed is the picture's, and the cursor is at the world's last time
+    shot = shots["world"]
+    shot.files = S.recordings_only(shot.files, tmp_path / "data", "w", shot.content, rerun=S.rerun_binary())
+    got = S.take(shot, tmp_path / "again", tmp_path / "work", rerun=S.rerun_binary(), timeout=90)
+    assert got.views == [("2D", rv.WORLD)]
+    assert got.cursor == got.end and abs(got.end - (T0 + 4) * 1e9) < 1e3  # the last of the 5 world points (ns)
+    assert (tmp_path / "again" / "world.png").is_file()

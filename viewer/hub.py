@@ -83,7 +83,7 @@ class Hub:
         return out
 
     def command(self) -> list[str]:
-        cmd = [rerun_binary(), "--serve-web" if self.web else "--serve-grpc", "--bind", self.bind,
+        cmd = [rerun_binary(), "--serve-web" if self.web else "--serve-relay", "--bind", self.bind,
                "--port", str(self.port), "--server-memory-limit", self.memory_limit]
         if self.web:
             cmd += ["--web-viewer-port", str(self.web_port)]
