@@ -5,7 +5,8 @@ Modes (``--rerun MODE`` on every process; several joined by commas, e.g.
 
 * ``off`` (default): every call returns at once (one cached-bool test; rerun is never imported).
 * ``save:PATH``: log into the file PATH (``.rrd``).
-* ``connect[:URL]``: send to a running hub (default ``rerun+http://127.0.0.1:9876/proxy``).
+* ``connect[:URL]``: send to a running hub (default ``rerun+http://127.0.0.1:9876/proxy``; rerun 0.47
+  names the path ``/relay`` and takes both).
 * ``serve[:PORT]``: start a hub on this machine (``viewer.hub``; gRPC on PORT, default 9876,
   web viewer on 9090, or on PORT + 1 for another PORT) and send to it; the process logs the URL to open. The hub
   lives as long as the process.
@@ -167,8 +168,9 @@ def parse_mode(mode: str) -> list[tuple[str, str]]:
             sinks.append(("save", arg))
         elif kind == "connect":
             url = arg if sep else default_url()
-            if not (url.startswith(("rerun://", "rerun+http://", "rerun+https://")) and url.endswith("/proxy")):
-                raise ViewerModeError(f"rerun mode {part!r}: a hub URL looks like rerun+http://HOST:9876/proxy")
+            if not (url.startswith(("rerun://", "rerun+http://", "rerun+https://")) and url.endswith(("/proxy", "/relay"))):
+                raise ViewerModeError(f"rerun mode {part!r}: a hub URL looks like rerun+http://HOST:9876/proxy "
+                                      f"(or /relay)")
             sinks.append(("connect", url))
         elif kind == "serve":
             port = arg if sep else str(DEFAULT_PORT)
