@@ -539,10 +539,11 @@ def _stop(proc: subprocess.Popen) -> int | None:
 
 
 def layout_views(bp) -> list[tuple[str, str]]:
-    """(view class, origin) of every view of a blueprint, depth first (as the viewer reports them)."""
+    """(view class, origin) of every view of a blueprint, depth first, as the viewer reports them (it
+    reports ``/train/x/`` as ``/train/x``)."""
     def walk(part):
         if hasattr(part, "class_identifier"):
-            yield str(part.class_identifier), str(part.origin)
+            yield str(part.class_identifier), "/" + str(part.origin).strip("/")
         else:
             for child in getattr(part, "contents", ()) or ():
                 yield from walk(child)

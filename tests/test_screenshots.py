@@ -124,6 +124,11 @@ def test_the_layouts_show_the_right_views(demo):
     assert S.layout_views(by["drives"].blueprint) == [("StateTimeline", "/robots"), ("TimeSeries", "/robots")]
     assert sorted(S.layout_views(by["overview"].blueprint)) == sorted(
         (v.class_identifier, str(v.origin)) for v in views(by["overview"].blueprint))
+    import rerun.blueprint as rrb  # origins as the viewer reports them: no trailing slash
+
+    assert S.layout_views(rrb.Blueprint(rrb.Horizontal(rrb.TimeSeriesView(origin="/train/first-agent/"),
+                                                       rrb.TextLogView(origin="/")))) == [
+        ("TimeSeries", "/train/first-agent"), ("TextLog", "/")]
 
 
 def test_without_bridge_or_world_those_pictures_are_left_out(tmp_path):
