@@ -200,6 +200,70 @@ def test_limits_full_size_messages_still_decode():
         EStop(robot="r", engage=True, by="x", reason="\u00e9" * 257)
 
 
+# --- golden wire bytes: what the protocol's first encoder wrote, still decoded to the same values ---
+WIRE_DIR = Path(__file__).resolve().parent / "data" / "wire"
+# One message of every type (every field away from its default, nested lists full) and the types
+# with optional ids once more with nil. The bytes in tests/data/wire/ were written by the encoder
+# these messages had before the msgspec codec (see tests/data/wire/README.md) and are never rewritten:
+# a decoder that stops reading them has changed the wire format.
+GOLDEN: dict[str, object] = {
+    "frame": Frame(camera="cam-east_1", seq=2**40 + 3, t=4321.0625, width=3, height=2, encoding="bgr8",
+                   data=bytes(range(250, 256)) + bytes(range(12))),
+    "detection": Detection(agent="va-1", robot="r1", seq=1234567, frame_seq=2**33, t=98.765, seen=True,
+                           u=-12.5, v=99999.0, heading=-math.pi, confidence=1.0, radius_px=0.03125, zone=63),
+    "gates": GateReport(agent="va-9", t=1e12, gates=(
+        Gate(peer="va-2", u=600.25, v=240.5, peer_u=-1e5, peer_v=250.125, zone=0, peer_zone=63, samples=2**31),
+        Gate(peer="va_3", u=0.1, v=1 / 3, peer_u=1e5, peer_v=-0.0, zone=17, peer_zone=1, samples=1))),
+    "lease_request": LeaseRequest(robot="r-7", agent="va-1", op="handoff", epoch=2**63 - 1, successor="va-2",
+                                  reason="gate va-2 \u00e9\U0001f6d1"),
+    "lease_reply": LeaseReply(robot="r1", ok=True, epoch=41, holder="va-1", reason="granted", lease_s=3600.0),
+    "lease_reply-nil": LeaseReply(robot="r1", ok=False, epoch=0, holder=None, reason="", lease_s=0.0),
+    "lease_state": LeaseState(robot="r1", epoch=2**32, holder="va-3", cause="holder_left", estop=True,
+                              t_wall=1_766_000_000.123456, accepted=65536, fenced=255, stale=256, moving=True),
+    "command": Command(robot="r1", agent="va-1", epoch=1, seq=2**31 - 1, v=-100.0, w=100.0,
+                       t_wall=1_766_000_000.5, rx_wall=1_766_000_000.25),
+    "forwarded": Forwarded(robot="r1", agent="va-1", epoch=2**63 - 1, seq=0, v_req=0.3, w_req=-1.1,
+                           t_wall=1_766_000_000.0, latency_s=-1e6),
+    "estop": EStop(robot="r1", engage=True, by="x" * 64, reason="y" * 256),
+    "wheel_command": WheelCommand(robot="r1", seq=5, v=1e-300, w=-2.5, t_wall=0.0),
+    "truth": Truth(robot="r1", t=5.5, x=-1e6, y=1e6, yaw=math.pi, v=0.2, w=-0.125, collided=True, rescues=3,
+                   cameras=(CameraTruth(camera="cam-1", visible=True, u=320.1, v=-0.5, heading=-math.pi),
+                            CameraTruth(camera="cam-2", visible=False, u=0.0, v=0.0, heading=math.pi))),
+    "sim_control": SimControl(robot="r1", op="place", x=1.0, y=-2.0, yaw=-0.5),
+    "goal": Goal(robot="r1", goal_id="g-0001", agent="va-3", u=400.0, v=300.5, t_wall=1_766_000_001.0),
+    "goal_status": GoalStatus(robot="r1", goal_id="g-0001", agent="va-1", state="unreachable", next_agent="va-2",
+                              t_wall=1_766_000_002.0, detail="towards gate va-2"),
+    "goal_status-nil": GoalStatus(robot="r1", goal_id="g-2", agent="va-3", state="reached", next_agent=None,
+                                  t_wall=1_766_000_003.0, detail=""),
+    "agent_status": AgentStatus(agent="va-1", robot="r1", t_wall=1_766_000_004.0, mode="lost", sees_robot=True,
+                                holder=True, epoch=4, policy_id=PID, policy_version=3, policy_origin="va-2",
+                                episodes=1200, success_window=0.95, mission=2**31, frames=5000, frames_dropped=3,
+                                detect_ms=2.5, peers=4096, gates=1, rejected=7, adopted_after_s=0.4,
+                                goal_id="g-" + "9" * 62),
+    "agent_status-nil": AgentStatus(agent="va-1", robot="r1", t_wall=1_766_000_005.0, mode="starting",
+                                    sees_robot=False, holder=False, epoch=0, policy_id=None, policy_version=0,
+                                    policy_origin=None, episodes=0, success_window=0.0, mission=-1, frames=0,
+                                    frames_dropped=0, detect_ms=0.0, peers=0, gates=0, rejected=0,
+                                    adopted_after_s=-1.0, goal_id=None),
+}
+
+
+def test_golden_files_cover_every_message_type():
+    assert {m.TYPE for m in GOLDEN.values()} == set(MESSAGE_TYPES)
+    assert sorted(p.stem for p in WIRE_DIR.glob("*.msgpack")) == sorted(GOLDEN)
+    for name, msg in GOLDEN.items():
+        assert name.split("-")[0] == msg.TYPE
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN))
+def test_golden_bytes_decode_to_the_same_values(name):
+    data = (WIRE_DIR / f"{name}.msgpack").read_bytes()
+    msg = GOLDEN[name]
+    back = decode(type(msg), data)
+    assert back == msg and type(back) is type(msg)
+    assert encode(back) == data  # today's encoder writes the very same bytes
+
+
 # --- hypothesis: valid messages built from the field specs round-trip ----------------------------
 def _valid(spec: F) -> st.SearchStrategy:
     k = spec.kind
