@@ -39,7 +39,7 @@ Wire form (``encode_record`` / ``decode_record``)
 -------------------------------------------------
 One msgpack map: ``schema``, ``policy_id``, the header fields, ``shape`` ([n_states, n_actions]),
 ``dtype`` (``"<f8"``) and ``body`` (msgpack *bin*: zlib stream of ``q_bytes``). Decoding is strict:
-no missing or extra keys, exact types, bounded sizes (including the decompressed size, so a zlib
+no missing or extra keys, no key twice in one map (at any depth), exact types, bounded sizes (including the decompressed size, so a zlib
 bomb cannot exhaust memory), finite table values, and a verified digest.
 
 Signature (optional, ``signature``)
@@ -626,10 +626,23 @@ def encode_record(rec: PolicyRecord, signature: RecordSignature | None = None) -
     return msgpack.packb(message, use_bin_type=True, use_single_float=False)
 
 
+def _unique_map(pairs: list[tuple[Any, Any]]) -> dict:
+    """msgpack ``object_pairs_hook``: a map holding one key twice is refused. Last-one-wins would let
+    a record carry a first value no reader sees (the digest covers only the one that is kept)."""
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set = set()
+        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise MalformedRecordError(f"duplicate map key {_show(dup, 40)}")
+    return out
+
+
 def _unpack(data: bytes) -> object:
     try:
         # strict_map_key: only str/bytes keys; msgpack bounds container lengths by len(data).
-        return msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
+        return msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, object_pairs_hook=_unique_map)
+    except PolicyRecordError:
+        raise
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
         # ValueError covers ExtraData, FormatError, StackError, incomplete input, bad UTF-8.
         raise MalformedRecordError(f"not a msgpack record: {type(exc).__name__}: {_show(str(exc))}") from None

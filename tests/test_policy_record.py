@@ -435,6 +435,42 @@ def test_decode_refuses_non_records(data: Any, fragment: str) -> None:
     assert fragment in str(info.value)
 
 
+def _with_duplicate(data: bytes, key: str, first: Any, *, inside: str | None = None) -> bytes:
+    """``data`` (a wire record) re-packed with ``key`` written twice, ``first`` and then its real
+    value (with ``inside``: twice in the nested map of that field). A last-one-wins reader sees the
+    real record, so only a refusal of the repeated key keeps the ``first`` value out."""
+    packer = msgpack.Packer(use_bin_type=True)
+
+    def pack_map(items: dict[str, Any], dup: str | None = None) -> bytes:
+        body = b"".join(packer.pack(k) + (items[k] if k == inside else packer.pack(items[k])) for k in items)
+        if dup is None:
+            return packer.pack_map_header(len(items)) + body
+        return packer.pack_map_header(len(items) + 1) + packer.pack(dup) + packer.pack(first) + body
+
+    message = msgpack.unpackb(data, raw=False)
+    if inside is None:
+        return pack_map(message, key)
+    message[inside] = pack_map(message[inside], key)  # already packed: written as it is
+    return pack_map(message)
+
+
+@pytest.mark.parametrize(("key", "first"), [("preset", "anything at all"), ("preset", 12), ("episodes", -1),
+                                            ("schema", "odvs-policy/9"), ("policy_id", "sha256:" + "0" * 64),
+                                            ("body", b"not zlib")])
+def test_decode_refuses_a_duplicate_key(small: PolicyRecord, key: str, first: Any) -> None:
+    data = _with_duplicate(encode_record(small), key, first)
+    assert msgpack.unpackb(data, raw=False)[key] == msgpack.unpackb(encode_record(small), raw=False)[key]
+    with pytest.raises(MalformedRecordError, match=f"duplicate map key '{key}'"):
+        decode_record(data)
+
+
+def test_decode_refuses_a_duplicate_key_in_a_nested_map(small: PolicyRecord) -> None:
+    data = _with_duplicate(encode_record(small), "scenario", "elsewhere", inside="notes")
+    assert msgpack.unpackb(data, raw=False)["notes"]["scenario"] == "lab"  # last one wins: the real notes
+    with pytest.raises(MalformedRecordError, match="duplicate map key 'scenario'"):
+        decode_record(data)
+
+
 def test_decode_accepts_bytearray_and_memoryview(small: PolicyRecord) -> None:
     data = encode_record(small)
     assert decode_record(bytearray(data)) == small
