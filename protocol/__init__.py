@@ -1,7 +1,7 @@
 """The wire contract: record formats shared by agents, simulator and bridge.
 
-Depends only on numpy, msgpack and the standard library, so any component (or another
-implementation) can use it without pulling in the agent or the simulator.
+Depends only on numpy, msgpack, msgspec and the standard library, so any component (or
+another implementation) can use it without pulling in the agent or the simulator.
 """
 from .policy_record import (
     DEFAULT_MAX_BYTES,

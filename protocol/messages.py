@@ -1,32 +1,44 @@
 """Message types of odvs and their msgpack codec (the policy record lives in ``policy_record``).
 
-Every message is a frozen dataclass. On the wire it is one msgpack map holding the dataclass
-fields plus two envelope keys: ``"type"`` (the message type name, e.g. ``"detection"``) and
-``"ver"`` (its schema version, an int). Decoding is strict and meant for untrusted peers:
+Every message is a frozen ``msgspec.Struct``. Its annotations are its wire schema, written once:
+types, numeric ranges, string and list lengths, the id pattern and enum choices are ``msgspec.Meta``
+constraints, checked in C by msgspec both when a message is decoded and when one is built in Python
+(so a message that encodes is one that decodes). ``FIELDS`` reads them back for documents and tests.
 
-* the payload size is bounded before unpacking (``MAX_BYTES`` per type);
-* the envelope is checked first: a known type name, the expected type for this key, a version this
-  code implements (``UnknownVersionError`` otherwise, so a newer peer is reported as such);
-* then exactly the declared keys (no missing, no extra, no key twice in one map), exact types (an
-  int is not a bool, a float field accepts ints), finite floats inside their ranges, bounded
-  strings and lists.
+On the wire a message is one msgpack map: ``"type"`` (the message type name, e.g. ``"detection"``;
+msgspec's tag), ``"ver"`` (its schema version, an int; the field ``ver``, always ``VERSION``, set by
+the class) and the fields, in that order. Decoding is strict and meant for untrusted peers:
 
-Any failure raises a ``MessageError`` subclass with a message naming the field; no other exception
+* the payload size is bounded before parsing (``MAX_BYTES`` per type);
+* the envelope comes first: a known type name, the expected type for this key (``WrongTypeError``),
+  a version this code implements (``UnknownVersionError``, so a newer peer is reported as such);
+* then exactly the declared keys: none missing (a field with a Python default is still required on
+  the wire), none extra, none twice in one map, nested maps included. msgspec would keep the last
+  of two equal keys, so ``decode`` counts the entries of every map header against the fields;
+* exact types (an int is not a bool, a float field accepts ints and stores a float), finite floats
+  inside their ranges, strings bounded in characters, bounded lists of the declared item type.
+
+Any failure raises a ``MessageError`` subclass whose message names the field (``detection.u``,
+``gates.gates[1].zone``; ``Detection.u`` when a message is built in Python); no other exception
 escapes ``decode`` for any byte string. ``try_decode`` returns ``(message, None)`` or
 ``(None, error)`` for use inside Zenoh callbacks, where raising would lose the sample silently.
+Accepted messages take msgspec's path alone; only a refused one is parsed a second time (by
+msgpack-python, keeping the pairs of every map) to say why, envelope first, in the order above.
 
 Units: metres, seconds, radians, pixels. Image coordinates: u to the right, v down, origin at the
 top-left pixel corner; headings are image angles atan2(dv, du) in [-pi, pi].
 """
-from __future__ import annotations
-
-import dataclasses
 import math
 import numbers
-from dataclasses import dataclass, field
-from typing import Any, ClassVar, Final, TypeVar
+import re
+from dataclasses import dataclass
+from typing import (Annotated, Any, ClassVar, Final, Literal, Optional, TypeVar, Union, get_args, get_origin,
+                    get_type_hints)
 
 import msgpack
+import msgspec
+import msgspec.inspect as mi
+from msgspec import Meta
 
 from .keys import _ID_RE
 
@@ -34,7 +46,7 @@ __all__ = [
     "MessageError", "MalformedMessageError", "UnknownVersionError", "WrongTypeError",
     "Frame", "Detection", "Gate", "GateReport", "LeaseRequest", "LeaseReply", "LeaseState",
     "Command", "Forwarded", "EStop", "WheelCommand", "CameraTruth", "Truth", "SimControl",
-    "Goal", "GoalStatus", "AgentStatus", "MESSAGE_TYPES", "encode", "decode", "try_decode",
+    "Goal", "GoalStatus", "AgentStatus", "MESSAGE_TYPES", "encode", "decode", "try_decode", "replace",
 ]
 
 
@@ -59,10 +71,49 @@ def _show(value: object, limit: int = 60) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-# --- field specifications -------------------------------------------------------------------------
+# --- field types: each annotation carries its bounds -----------------------------------------------
+_ID_PATTERN: Final = "^" + _ID_RE.pattern  # msgspec searches; \Z (not $) refuses a trailing newline
+
+
+def Int(lo: int, hi: int) -> Any:
+    return Annotated[int, Meta(ge=lo, le=hi)]
+
+
+def Float(lo: float, hi: float) -> Any:
+    return Annotated[float, Meta(ge=lo, le=hi)]  # NaN and +-inf fail either bound
+
+
+def Text(max_chars: int) -> Any:
+    return Annotated[str, Meta(max_length=max_chars)]  # characters (code points), not bytes
+
+
+def Bin(max_bytes: int) -> Any:
+    return Annotated[bytes, Meta(max_length=max_bytes)]
+
+
+def Items(item: type, max_items: int) -> Any:
+    return Annotated[tuple[item, ...], Meta(max_length=max_items)]
+
+
+def Enum(*choices: str) -> Any:
+    return Literal[choices]
+
+
+ID: Final = Annotated[str, Meta(pattern=_ID_PATTERN)]  # 1-64 of A-Z a-z 0-9 _ - (protocol.keys)
+ANGLE: Final = Float(-math.pi - 1e-9, math.pi + 1e-9)
+PIXEL: Final = Float(-1e5, 1e5)
+TIME: Final = Float(0.0, 1e12)  # seconds (simulated time or Unix wall time, said per field)
+VEL: Final = Float(-100.0, 100.0)
+COUNT: Final = Int(0, 2**63 - 1)
+TEXT: Final = Text(256)
+AGENT: Final = ID
+OPT_AGENT: Final = Optional[ID]
+
+
 @dataclass(frozen=True)
 class F:
-    """How one field is checked: kind in int, float, bool, str, id, bytes, list, enum."""
+    """One field's check as read back from its annotation (``cls.FIELDS``): kind is int, float,
+    bool, str, id, bytes, list or enum. Documentation and tests use it; decoding does not."""
 
     kind: str
     lo: float = -math.inf
@@ -70,448 +121,437 @@ class F:
     max_len: int = 256
     optional: bool = False  # None allowed
     choices: tuple[str, ...] = ()
-    item: type | None = None  # list of this message-like dataclass
+    item: type | None = None  # list of this nested struct
 
 
-def _check(cls_name: str, name: str, spec: F, value: Any) -> Any:
-    where = f"{cls_name}.{name}"
-    if value is None:
-        if spec.optional:
-            return None
-        raise MalformedMessageError(f"{where}: required, got nil")
-    k = spec.kind
-    if k == "int":
-        if not isinstance(value, numbers.Integral) or isinstance(value, bool):
-            raise MalformedMessageError(f"{where}: expected int, got {type(value).__name__} {_show(value)}")
-        value = int(value)
-        if not spec.lo <= value <= spec.hi:
-            raise MalformedMessageError(f"{where}: {value} outside [{spec.lo:g}, {spec.hi:g}]")
+def _literal(hint: Any) -> tuple[str, ...]:
+    """The choices of the Literal in annotation ``hint``, in the order written (msgspec sorts them)."""
+    if get_origin(hint) is Literal:
+        return get_args(hint)
+    return next((c for a in get_args(hint) if (c := _literal(a))), ())
+
+
+def _spec(owner: str, name: str, t: Any, hint: Any) -> F:
+    """The F of msgspec's type info ``t`` (annotation ``hint``); a field without a bound is refused
+    at import."""
+    optional = False
+    if isinstance(t, mi.UnionType):
+        rest = [x for x in t.types if not isinstance(x, mi.NoneType)]
+        if len(rest) != 1 or len(rest) == len(t.types):
+            raise TypeError(f"{owner}.{name}: a union other than X | None is not a wire type")
+        t, optional = rest[0], True
+
+    def bounded(value: Any, what: str) -> Any:
+        if value is None:
+            raise TypeError(f"{owner}.{name}: no {what}; every wire field is bounded")
         return value
-    if k == "float":
-        if not isinstance(value, numbers.Real) or isinstance(value, bool):
-            raise MalformedMessageError(f"{where}: expected float, got {type(value).__name__} {_show(value)}")
+
+    if isinstance(t, mi.BoolType):
+        return F("bool", optional=optional)
+    if isinstance(t, (mi.IntType, mi.FloatType)):
+        kind = "int" if isinstance(t, mi.IntType) else "float"
+        return F(kind, bounded(t.ge, "lower bound"), bounded(t.le, "upper bound"), optional=optional)
+    if isinstance(t, mi.StrType):
+        if t.pattern == _ID_PATTERN:
+            return F("id", max_len=64, optional=optional)
+        return F("str", max_len=bounded(t.max_length, "max_length"), optional=optional)
+    if isinstance(t, mi.LiteralType):
+        choices = _literal(hint)
+        return F("enum", max_len=max(len(c) for c in choices), optional=optional, choices=choices)
+    if isinstance(t, mi.BytesType):
+        return F("bytes", max_len=bounded(t.max_length, "max_length"), optional=optional)
+    if isinstance(t, mi.VarTupleType) and isinstance(t.item_type, mi.StructType):
+        item = t.item_type.cls
+        if any(s.kind == "list" for s in item.FIELDS.values()):
+            raise TypeError(f"{owner}.{name}: lists inside list items are not counted by _items_unique")
+        return F("list", max_len=bounded(t.max_length, "max_length"), optional=optional, item=item)
+    raise TypeError(f"{owner}.{name}: {t} is not a wire type of this protocol")
+
+
+class _Schema(msgspec.StructMeta):
+    """Builds a message type from its class body. The annotations are the wire schema; a value
+    written in the class body is only a default for building the message in Python (msgspec would
+    make the key optional on the wire, so the value is taken out before msgspec sees it)."""
+
+    def __new__(mcls, name: str, bases: tuple, ns: dict, **kwargs: Any):
+        defaults: dict[str, Any] = {}
+        for base in reversed(bases):
+            defaults.update(getattr(base, "_DEFAULTS", {}))
+        for field_name, annotation in ns.get("__annotations__", {}).items():
+            if field_name in ns and annotation is not ClassVar and get_origin(annotation) is not ClassVar:
+                defaults[field_name] = ns.pop(field_name)
+        ns["_DEFAULTS"] = defaults
+        if "TYPE" in ns:
+            kwargs.setdefault("tag", ns["TYPE"])
+        cls = super().__new__(mcls, name, bases, ns, **kwargs)
+        if cls.__struct_defaults__:  # e.g. annotations not in the class namespace: keys would be optional
+            raise TypeError(f"{name}: a field has a msgspec default; every wire key must stay required")
+        if not name.startswith("_"):
+            _derive(cls)
+        return cls
+
+    def __call__(cls, *args: Any, **kwargs: Any):
+        """Build a message: defaults filled in, each value checked by msgspec against the schema,
+        numbers of other numeric types (numpy's) taken as int or float; a MalformedMessageError
+        naming ``Type.field`` otherwise."""
+        names = cls._NAMES
+        if args:
+            if len(args) > len(names):
+                raise TypeError(f"{cls.__name__}() takes {len(names)} positional arguments but {len(args)} were given")
+            for field_name, value in zip(names, args):
+                if field_name in kwargs:
+                    raise TypeError(f"{cls.__name__}() got multiple values for argument {field_name!r}")
+                kwargs[field_name] = value
+        values = {**cls._DEFAULTS, **kwargs}
+        if values.keys() != cls._NAME_SET:
+            unknown = [k for k in kwargs if k not in cls._NAME_SET]
+            if unknown:
+                raise TypeError(f"{cls.__name__}() got an unexpected keyword argument {unknown[0]!r}")
+            missing = [n for n in names if n not in values]
+            raise TypeError(f"{cls.__name__}() missing required argument(s): {', '.join(missing)}")
+        _prepare(cls, values)
+        if cls._ENVELOPE:
+            values["ver"] = cls.VERSION
         try:
-            value = float(value)
-        except OverflowError:  # a Python int beyond float range (msgpack ints always fit)
-            raise MalformedMessageError(f"{where}: {_show(value)} is too large for a float64") from None
-        if not math.isfinite(value):
-            raise MalformedMessageError(f"{where}: not finite ({value!r})")
-        if not spec.lo <= value <= spec.hi:
-            raise MalformedMessageError(f"{where}: {value:g} outside [{spec.lo:g}, {spec.hi:g}]")
-        return value
-    if k == "bool":
-        if not isinstance(value, bool):
-            raise MalformedMessageError(f"{where}: expected bool, got {type(value).__name__} {_show(value)}")
-        return value
-    if k in ("str", "id", "enum"):
-        if not isinstance(value, str):
-            raise MalformedMessageError(f"{where}: expected str, got {type(value).__name__} {_show(value)}")
-        if len(value) > spec.max_len:
-            raise MalformedMessageError(f"{where}: {len(value)} characters, limit {spec.max_len}")
-        try:
-            value.encode("utf-8")  # lone surrogates: constructible in Python, not packable
-        except UnicodeEncodeError as exc:
-            raise MalformedMessageError(f"{where}: not valid Unicode ({exc.reason})") from None
-        if k == "id" and not _ID_RE.match(value):
-            raise MalformedMessageError(f"{where}: {_show(value)} is not an id (1-64 of A-Z a-z 0-9 _ -)")
-        if k == "enum" and value not in spec.choices:
-            raise MalformedMessageError(f"{where}: {_show(value)} not one of {', '.join(spec.choices)}")
-        return value
-    if k == "bytes":
-        if not isinstance(value, (bytes, bytearray, memoryview)):
-            raise MalformedMessageError(f"{where}: expected bin, got {type(value).__name__}")
-        if len(value) > spec.max_len:
-            raise MalformedMessageError(f"{where}: {len(value)} bytes, limit {spec.max_len}")
-        return bytes(value)
-    if k == "list":
-        if not isinstance(value, (list, tuple)):
-            raise MalformedMessageError(f"{where}: expected array, got {type(value).__name__}")
-        if len(value) > spec.max_len:
-            raise MalformedMessageError(f"{where}: {len(value)} items, limit {spec.max_len}")
-        assert spec.item is not None
-        out = []
-        for i, item in enumerate(value):
-            if not isinstance(item, dict):
-                raise MalformedMessageError(f"{where}[{i}]: expected map, got {type(item).__name__}")
-            out.append(_from_map(spec.item, item, f"{where}[{i}]"))
-        return tuple(out)
-    raise AssertionError(k)
+            return msgspec.convert(values, cls)
+        except msgspec.ValidationError as exc:
+            raise MalformedMessageError(_explain(cls, cls.__name__, str(exc), values)) from None
 
 
-def _from_map(cls: type, data: dict, where: str) -> Any:
-    specs: dict[str, F] = cls.FIELDS
-    missing = [k for k in specs if k not in data]
-    extra = [k for k in data if k not in specs]
-    if missing:
-        raise MalformedMessageError(f"{where}: missing field(s) {', '.join(sorted(missing))}")
-    if extra:
-        raise MalformedMessageError(f"{where}: unknown field(s) {', '.join(sorted(_show(k, 30) for k in extra))}")
-    values = {name: _check(where, name, spec, data[name]) for name, spec in specs.items()}
-    try:
-        return cls(**values)
-    except MessageError:
-        raise
-    except (TypeError, ValueError) as exc:  # cross-field checks in __post_init__
-        raise MalformedMessageError(f"{where}: {exc}") from None
+def _derive(cls: Any) -> None:
+    """The per-type tables the constructor and the decoder use, all read from the annotations."""
+    info = mi.type_info(cls)
+    hints = get_type_hints(cls, include_extras=True)
+    fields = [f for f in info.fields if f.name != "ver"]
+    cls.FIELDS = {f.name: _spec(cls.__name__, f.name, f.type, hints[f.name]) for f in fields}
+    cls._NAMES = tuple(cls.FIELDS)
+    cls._NAME_SET = frozenset(cls._NAMES)
+    cls._ENVELOPE = hasattr(cls, "TYPE")
+    cls._PREPARE = tuple((n, s.kind, s.item) for n, s in cls.FIELDS.items())
+    cls._ENTRIES = len(info.fields) + (1 if cls._ENVELOPE else 0)  # the type tag is no field
+    cls._LISTS = tuple((n, len(s.item.FIELDS)) for n, s in cls.FIELDS.items() if s.kind == "list")
+    if cls._ENVELOPE:
+        # A union with a second tagged type makes msgspec require the "type" key (for one struct
+        # type alone it is optional); _Absent's tag is no message type, so it matches nothing valid.
+        cls._DECODER = msgspec.msgpack.Decoder(Union[cls, _Absent])
+        if cls._LISTS:  # the list fields' items as raw bytes: their map headers are counted
+            probe = msgspec.defstruct(f"_{cls.__name__}Items", [(n, list[msgspec.Raw]) for n, _ in cls._LISTS])
+            cls._ITEMS = msgspec.msgpack.Decoder(probe)
 
 
-def _to_plain(value: Any) -> Any:
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, tuple):
-        return [_to_plain(v) for v in value]
-    return value
-
-
-def _validate_self(obj: Any) -> None:
-    """Construction-time check so that a message that encodes is one that decodes."""
-    for name, spec in type(obj).FIELDS.items():
-        value = getattr(obj, name)
-        if spec.kind == "list":
-            where = f"{type(obj).__name__}.{name}"
+def _prepare(cls: Any, values: dict) -> None:
+    """What msgspec.convert alone would get wrong for values built in Python: numpy numbers (not
+    int or float to msgspec), a str given for bytes (convert reads it as base64), list items of
+    another type (convert builds them from maps), a set for a list, str subclasses (enum members),
+    and lone surrogates (a Python str that msgpack cannot hold)."""
+    for name, kind, item in cls._PREPARE:
+        value = values[name]
+        kind_of = type(value)
+        if isinstance(value, str):  # in any field: msgspec cannot even report a lone surrogate
+            if kind_of is not str:
+                values[name] = value = str.__str__(value)
+            if not value.isascii():
+                try:
+                    value.encode("utf-8")
+                except UnicodeEncodeError as exc:
+                    raise MalformedMessageError(f"{cls.__name__}.{name}: not valid Unicode ({exc.reason})") from None
+        elif kind == "float":
+            if kind_of is not float and isinstance(value, numbers.Real) and kind_of is not bool:
+                try:
+                    values[name] = float(value)
+                except OverflowError:  # a Python int beyond float range (msgpack ints always fit)
+                    raise MalformedMessageError(f"{cls.__name__}.{name}: {_show(value)} is too large "
+                                                "for a float64") from None
+        elif kind == "int":
+            if kind_of is not int and isinstance(value, numbers.Integral) and kind_of is not bool:
+                values[name] = int(value)
+        elif kind == "bytes":
+            if not isinstance(value, (bytes, bytearray, memoryview)):
+                raise MalformedMessageError(f"{cls.__name__}.{name}: expected bin, got {kind_of.__name__}")
+        elif kind == "list":
             if not isinstance(value, (list, tuple)):
-                raise MalformedMessageError(f"{where}: expected a list or tuple, got {type(value).__name__}")
-            if len(value) > spec.max_len:
-                raise MalformedMessageError(f"{where}: {len(value)} items, limit {spec.max_len}")
-            for i, item in enumerate(value):
-                if type(item) is not spec.item:
-                    raise MalformedMessageError(f"{where}[{i}]: expected {spec.item.__name__}, "
-                                                f"got {type(item).__name__}")
-            object.__setattr__(obj, name, tuple(value))
-            continue
-        object.__setattr__(obj, name, _check(type(obj).__name__, name, spec, value))
+                raise MalformedMessageError(f"{cls.__name__}.{name}: expected a list or tuple, "
+                                            f"got {kind_of.__name__}")
+            for i, x in enumerate(value):
+                if type(x) is not item:
+                    raise MalformedMessageError(f"{cls.__name__}.{name}[{i}]: expected {item.__name__}, "
+                                                f"got {type(x).__name__}")
 
 
-ANGLE = F("float", -math.pi - 1e-9, math.pi + 1e-9)
-PIXEL = F("float", -1e5, 1e5)
-TIME = F("float", 0.0, 1e12)  # seconds (simulated time or Unix wall time, said per field)
-VEL = F("float", -100.0, 100.0)
-COUNT = F("int", 0, 2**63 - 1)
-TEXT = F("str", max_len=256)
-AGENT = F("id")
-OPT_AGENT = F("id", optional=True)
+class _Absent(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="type", tag="\x00absent"):
+    """Never a message: the second member of each decoder's union (see _derive)."""
 
 
-class _Message:
+class _Message(msgspec.Struct, metaclass=_Schema, frozen=True, forbid_unknown_fields=True, tag_field="type"):
     TYPE: ClassVar[str]
     VERSION: ClassVar[int] = 1
-    FIELDS: ClassVar[dict[str, F]]
     MAX_BYTES: ClassVar[int] = 64 * 1024
+    FIELDS: ClassVar[dict[str, F]]
 
-    def __post_init__(self) -> None:
-        _validate_self(self)
+    ver: int  # the envelope's "ver": set by the class to VERSION, checked by decode
+
+    def __reduce__(self) -> tuple:  # pickle and copy: every field as it is, ver included
+        return (_rebuild, (type(self), msgspec.structs.astuple(self)))
+
+
+class _Nested(msgspec.Struct, metaclass=_Schema, frozen=True, forbid_unknown_fields=True):
+    """A map inside a message (no envelope)."""
+
+    FIELDS: ClassVar[dict[str, F]]
+
+    def __reduce__(self) -> tuple:
+        return (_rebuild, (type(self), msgspec.structs.astuple(self)))
+
+
+def _rebuild(cls: type, values: tuple) -> Any:
+    return msgspec.convert(dict(zip(cls.__struct_fields__, values)), cls)
 
 
 # --- frames and perception ------------------------------------------------------------------------
-@dataclass(frozen=True)
 class Frame(_Message):
     """One camera image. ``encoding`` "bgr8": ``data`` is height*width*3 bytes, row-major BGR;
     "jpeg": a JPEG file. ``t`` is the capture time in the world's (simulated) seconds."""
 
     TYPE = "frame"
     MAX_BYTES = 8 * 2**20
-    FIELDS = {"camera": AGENT, "seq": COUNT, "t": TIME, "width": F("int", 1, 4096),
-              "height": F("int", 1, 4096), "encoding": F("enum", choices=("bgr8", "jpeg")),
-              "data": F("bytes", max_len=8 * 2**20 - 1024)}
-    camera: str
-    seq: int
-    t: float
-    width: int
-    height: int
-    encoding: str
-    data: bytes
+    camera: AGENT
+    seq: COUNT
+    t: TIME
+    width: Int(1, 4096)
+    height: Int(1, 4096)
+    encoding: Enum("bgr8", "jpeg")
+    data: Bin(8 * 2**20 - 1024)
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         if self.encoding == "bgr8" and len(self.data) != self.width * self.height * 3:
             raise MalformedMessageError(f"Frame.data: {len(self.data)} bytes, bgr8 {self.width}x{self.height} "
                                         f"needs {self.width * self.height * 3}")
 
 
-@dataclass(frozen=True)
 class Detection(_Message):
     """What one agent sees of one robot in its own image (no world coordinates exist).
     ``seen`` False: the robot is not in view (u, v, heading, confidence are then 0, zone -1)."""
 
     TYPE = "detection"
-    FIELDS = {"agent": AGENT, "robot": AGENT, "seq": COUNT, "frame_seq": COUNT, "t": TIME,
-              "seen": F("bool"), "u": PIXEL, "v": PIXEL, "heading": ANGLE,
-              "confidence": F("float", 0.0, 1.0), "radius_px": F("float", 0.0, 1e5),
-              "zone": F("int", -1, 63)}
-    agent: str
-    robot: str
-    seq: int
-    frame_seq: int
-    t: float
+    agent: AGENT
+    robot: AGENT
+    seq: COUNT
+    frame_seq: COUNT
+    t: TIME
     seen: bool
-    u: float = 0.0
-    v: float = 0.0
-    heading: float = 0.0
-    confidence: float = 0.0
-    radius_px: float = 0.0
-    zone: int = -1
+    u: PIXEL = 0.0
+    v: PIXEL = 0.0
+    heading: ANGLE = 0.0
+    confidence: Float(0.0, 1.0) = 0.0
+    radius_px: Float(0.0, 1e5) = 0.0
+    zone: Int(-1, 63) = -1
 
 
-@dataclass(frozen=True)
-class Gate(_Message):
+class Gate(_Nested):
     """A place both views share: the robot seen at (u, v) by the reporter and at (peer_u, peer_v)
     by ``peer`` at the same moment. ``samples`` simultaneous sightings back it."""
 
-    TYPE = "gate"
-    FIELDS = {"peer": AGENT, "u": PIXEL, "v": PIXEL, "peer_u": PIXEL, "peer_v": PIXEL,
-              "zone": F("int", 0, 63), "peer_zone": F("int", 0, 63), "samples": F("int", 1, 2**31)}
-    peer: str
-    u: float
-    v: float
-    peer_u: float
-    peer_v: float
-    zone: int
-    peer_zone: int
-    samples: int
+    peer: AGENT
+    u: PIXEL
+    v: PIXEL
+    peer_u: PIXEL
+    peer_v: PIXEL
+    zone: Int(0, 63)
+    peer_zone: Int(0, 63)
+    samples: Int(1, 2**31)
 
 
-@dataclass(frozen=True)
 class GateReport(_Message):
     """Every gate an agent has found, one per peer (the overlap graph's edges seen from it)."""
 
     TYPE = "gates"
-    FIELDS = {"agent": AGENT, "t": TIME, "gates": F("list", max_len=64, item=Gate)}
-    agent: str
-    t: float
-    gates: tuple[Gate, ...] = ()
+    agent: AGENT
+    t: TIME
+    gates: Items(Gate, 64) = ()
 
 
 # --- the lease (bridge arbitration) ----------------------------------------------------------------
-@dataclass(frozen=True)
 class LeaseRequest(_Message):
     """Query payload to ``lease_request``. op: claim (epoch 0), renew, release, handoff (to
     ``successor``); renew/release/handoff name the epoch the requester believes it holds."""
 
     TYPE = "lease_request"
-    FIELDS = {"robot": AGENT, "agent": AGENT, "op": F("enum", choices=("claim", "renew", "release", "handoff")),
-              "epoch": COUNT, "successor": OPT_AGENT, "reason": TEXT}
-    robot: str
-    agent: str
-    op: str
-    epoch: int = 0
-    successor: str | None = None
-    reason: str = ""
+    robot: AGENT
+    agent: AGENT
+    op: Enum("claim", "renew", "release", "handoff")
+    epoch: COUNT = 0
+    successor: OPT_AGENT = None
+    reason: TEXT = ""
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         if self.op == "handoff" and self.successor is None:
             raise MalformedMessageError("LeaseRequest.successor: required for op handoff")
 
 
-@dataclass(frozen=True)
 class LeaseReply(_Message):
     """The bridge's answer. ``ok``: the request was applied; ``epoch``/``holder`` are the lease
     after it; ``lease_s`` is how long the lease lives without commands (simulated seconds)."""
 
     TYPE = "lease_reply"
-    FIELDS = {"robot": AGENT, "ok": F("bool"), "epoch": COUNT, "holder": OPT_AGENT, "reason": TEXT,
-              "lease_s": F("float", 0.0, 3600.0)}
-    robot: str
+    robot: AGENT
     ok: bool
-    epoch: int
-    holder: str | None
-    reason: str
-    lease_s: float
+    epoch: COUNT
+    holder: OPT_AGENT
+    reason: TEXT
+    lease_s: Float(0.0, 3600.0)
 
 
-@dataclass(frozen=True)
 class LeaseState(_Message):
     """Published by the bridge on every change (``cause`` says why) and as a heartbeat."""
 
     TYPE = "lease_state"
-    FIELDS = {"robot": AGENT, "epoch": COUNT, "holder": OPT_AGENT,
-              "cause": F("enum", choices=("start", "claim", "handoff", "release", "expired", "holder_left",
-                                          "estop", "reset", "heartbeat")),
-              "estop": F("bool"), "t_wall": TIME, "accepted": COUNT, "fenced": COUNT, "stale": COUNT,
-              "moving": F("bool")}
-    robot: str
-    epoch: int
-    holder: str | None
-    cause: str
+    robot: AGENT
+    epoch: COUNT
+    holder: OPT_AGENT
+    cause: Enum("start", "claim", "handoff", "release", "expired", "holder_left", "estop", "reset", "heartbeat")
     estop: bool
-    t_wall: float
-    accepted: int = 0
-    fenced: int = 0
-    stale: int = 0
+    t_wall: TIME
+    accepted: COUNT = 0
+    fenced: COUNT = 0
+    stale: COUNT = 0
     moving: bool = False
 
 
-@dataclass(frozen=True)
 class Command(_Message):
     """A velocity command from the lease holder. ``t_wall``: Unix time of sending (staleness);
     ``rx_wall``: Unix time the frame behind this decision arrived (frame-to-command latency)."""
 
     TYPE = "command"
-    FIELDS = {"robot": AGENT, "agent": AGENT, "epoch": F("int", 1, 2**63 - 1), "seq": COUNT,
-              "v": VEL, "w": VEL, "t_wall": TIME, "rx_wall": TIME}
-    robot: str
-    agent: str
-    epoch: int
-    seq: int
-    v: float
-    w: float
-    t_wall: float
-    rx_wall: float
+    robot: AGENT
+    agent: AGENT
+    epoch: Int(1, 2**63 - 1)
+    seq: COUNT
+    v: VEL
+    w: VEL
+    t_wall: TIME
+    rx_wall: TIME
 
 
-@dataclass(frozen=True)
 class Forwarded(_Message):
     """A command the bridge accepted and passed to the driver, after limits (v, w)."""
 
     TYPE = "forwarded"
-    FIELDS = {"robot": AGENT, "agent": AGENT, "epoch": F("int", 1, 2**63 - 1), "seq": COUNT,
-              "v_req": VEL, "w_req": VEL, "t_wall": TIME, "latency_s": F("float", -1e6, 1e6)}
-    robot: str
-    agent: str
-    epoch: int
-    seq: int
-    v_req: float
-    w_req: float
-    t_wall: float
-    latency_s: float
+    robot: AGENT
+    agent: AGENT
+    epoch: Int(1, 2**63 - 1)
+    seq: COUNT
+    v_req: VEL
+    w_req: VEL
+    t_wall: TIME
+    latency_s: Float(-1e6, 1e6)
 
 
-@dataclass(frozen=True)
 class EStop(_Message):
     """engage True latches the e-stop; False is the explicit reset, the only way to clear it."""
 
     TYPE = "estop"
-    FIELDS = {"robot": AGENT, "engage": F("bool"), "by": F("str", max_len=64), "reason": TEXT}
-    robot: str
+    robot: AGENT
     engage: bool
-    by: str
-    reason: str = ""
+    by: Text(64)
+    reason: TEXT = ""
 
 
 # --- the simulated world ---------------------------------------------------------------------------
-@dataclass(frozen=True)
 class WheelCommand(_Message):
     """Bridge (simulated-platform driver) -> world: body velocities to apply now."""
 
     TYPE = "wheel_command"
-    FIELDS = {"robot": AGENT, "seq": COUNT, "v": VEL, "w": VEL, "t_wall": TIME}
-    robot: str
-    seq: int
-    v: float
-    w: float
-    t_wall: float
+    robot: AGENT
+    seq: COUNT
+    v: VEL
+    w: VEL
+    t_wall: TIME
 
 
-@dataclass(frozen=True)
-class CameraTruth(_Message):
-    TYPE = "camera_truth"
-    FIELDS = {"camera": AGENT, "visible": F("bool"), "u": PIXEL, "v": PIXEL, "heading": ANGLE}
-    camera: str
+class CameraTruth(_Nested):
+    camera: AGENT
     visible: bool
-    u: float
-    v: float
-    heading: float
+    u: PIXEL
+    v: PIXEL
+    heading: ANGLE
 
 
-@dataclass(frozen=True)
 class Truth(_Message):
     """Ground truth of one robot (evaluation and viewers only). Floor frame: metres, radians."""
 
     TYPE = "truth"
-    FIELDS = {"robot": AGENT, "t": TIME, "x": F("float", -1e6, 1e6), "y": F("float", -1e6, 1e6),
-              "yaw": ANGLE, "v": VEL, "w": VEL, "collided": F("bool"), "rescues": COUNT,
-              "cameras": F("list", max_len=64, item=CameraTruth)}
-    robot: str
-    t: float
-    x: float
-    y: float
-    yaw: float
-    v: float
-    w: float
+    robot: AGENT
+    t: TIME
+    x: Float(-1e6, 1e6)
+    y: Float(-1e6, 1e6)
+    yaw: ANGLE
+    v: VEL
+    w: VEL
     collided: bool
-    rescues: int
-    cameras: tuple[CameraTruth, ...] = ()
+    rescues: COUNT
+    cameras: Items(CameraTruth, 64) = ()
 
 
-@dataclass(frozen=True)
 class SimControl(_Message):
     """Operator -> world: place the robot at a floor pose (tests, the demo's operator)."""
 
     TYPE = "sim_control"
-    FIELDS = {"robot": AGENT, "op": F("enum", choices=("place",)), "x": F("float", -1e6, 1e6),
-              "y": F("float", -1e6, 1e6), "yaw": ANGLE}
-    robot: str
-    op: str
-    x: float
-    y: float
-    yaw: float
+    robot: AGENT
+    op: Enum("place")
+    x: Float(-1e6, 1e6)
+    y: Float(-1e6, 1e6)
+    yaw: ANGLE
 
 
 # --- goals and status ------------------------------------------------------------------------------
-@dataclass(frozen=True)
 class Goal(_Message):
     """Drive ``robot`` to pixel (u, v) of agent ``agent``'s image."""
 
     TYPE = "goal"
-    FIELDS = {"robot": AGENT, "goal_id": F("id"), "agent": AGENT, "u": PIXEL, "v": PIXEL, "t_wall": TIME}
-    robot: str
-    goal_id: str
-    agent: str
-    u: float
-    v: float
-    t_wall: float
+    robot: AGENT
+    goal_id: ID
+    agent: AGENT
+    u: PIXEL
+    v: PIXEL
+    t_wall: TIME
 
 
-@dataclass(frozen=True)
 class GoalStatus(_Message):
     TYPE = "goal_status"
-    FIELDS = {"robot": AGENT, "goal_id": F("id"), "agent": AGENT,
-              "state": F("enum", choices=("routing", "handover", "reached", "failed", "unreachable")),
-              "next_agent": OPT_AGENT, "t_wall": TIME, "detail": TEXT}
-    robot: str
-    goal_id: str
-    agent: str
-    state: str
-    next_agent: str | None
-    t_wall: float
-    detail: str = ""
+    robot: AGENT
+    goal_id: ID
+    agent: AGENT
+    state: Enum("routing", "handover", "reached", "failed", "unreachable")
+    next_agent: OPT_AGENT
+    t_wall: TIME
+    detail: TEXT = ""
 
 
-@dataclass(frozen=True)
 class AgentStatus(_Message):
     """An agent's self-report, about once a second, for ``odvs-agent status`` and viewers."""
 
     TYPE = "agent_status"
-    FIELDS = {"agent": AGENT, "robot": AGENT, "t_wall": TIME, "mode": F("enum", choices=(
-                  "starting", "idle", "practice", "route", "goal", "lost")),
-              "sees_robot": F("bool"), "holder": F("bool"), "epoch": COUNT,
-              "policy_id": F("str", optional=True, max_len=80), "policy_version": COUNT,
-              "policy_origin": F("str", optional=True, max_len=80), "episodes": COUNT,
-              "success_window": F("float", 0.0, 1.0), "mission": F("int", -1, 2**31),
-              "frames": COUNT, "frames_dropped": COUNT, "detect_ms": F("float", 0.0, 1e6),
-              "peers": F("int", 0, 4096), "gates": F("int", 0, 4096), "rejected": COUNT,
-              "adopted_after_s": F("float", -1.0, 1e9), "goal_id": F("str", optional=True, max_len=64)}
-    agent: str
-    robot: str
-    t_wall: float
-    mode: str
+    agent: AGENT
+    robot: AGENT
+    t_wall: TIME
+    mode: Enum("starting", "idle", "practice", "route", "goal", "lost")
     sees_robot: bool
     holder: bool
-    epoch: int
-    policy_id: str | None
-    policy_version: int
-    policy_origin: str | None
-    episodes: int
-    success_window: float
-    mission: int
-    frames: int
-    frames_dropped: int
-    detect_ms: float
-    peers: int
-    gates: int
-    rejected: int
-    adopted_after_s: float = -1.0
-    goal_id: str | None = None
+    epoch: COUNT
+    policy_id: Optional[Text(80)]
+    policy_version: COUNT
+    policy_origin: Optional[Text(80)]
+    episodes: COUNT
+    success_window: Float(0.0, 1.0)
+    mission: Int(-1, 2**31)
+    frames: COUNT
+    frames_dropped: COUNT
+    detect_ms: Float(0.0, 1e6)
+    peers: Int(0, 4096)
+    gates: Int(0, 4096)
+    rejected: COUNT
+    adopted_after_s: Float(-1.0, 1e9) = -1.0
+    goal_id: Optional[Text(64)] = None
 
 
 MESSAGE_TYPES: Final[dict[str, type]] = {c.TYPE: c for c in (
@@ -519,24 +559,42 @@ MESSAGE_TYPES: Final[dict[str, type]] = {c.TYPE: c for c in (
     WheelCommand, Truth, SimControl, Goal, GoalStatus, AgentStatus)}
 
 M = TypeVar("M")
+_ENCODER: Final = msgspec.msgpack.Encoder()
 
 
 def encode(msg: Any) -> bytes:
-    """The wire form of a message (a msgpack map with envelope keys ``type`` and ``ver``)."""
-    body = _to_plain(msg)
-    out = {"type": msg.TYPE, "ver": msg.VERSION}
-    out.update(body)
-    return msgpack.packb(out, use_bin_type=True, use_single_float=False)
+    """The wire form of a message (a msgpack map: ``type``, ``ver``, then the fields in order;
+    floats as float64, bytes as bin)."""
+    if not isinstance(msg, _Message):
+        raise TypeError(f"encode: expected a message, got {type(msg).__name__}")
+    return _ENCODER.encode(msg)
 
 
-def _unique_map(pairs: list) -> dict:
-    """msgpack object_pairs_hook: a map with a repeated key is refused, not last-one-wins."""
-    out = dict(pairs)
-    if len(out) != len(pairs):
-        seen: set = set()
-        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
-        raise MalformedMessageError(f"duplicate map key {_show(dup, 30)}")
-    return out
+def replace(msg: M, **changes: Any) -> M:
+    """A copy of ``msg`` with some fields changed, checked like any message built in Python
+    (``msgspec.structs.replace`` would skip the checks)."""
+    return type(msg)(**{**{n: getattr(msg, n) for n in msg.FIELDS}, **changes})  # type: ignore[attr-defined]
+
+
+def _entries(buf: Any) -> int:
+    """The entry count of the msgpack map whose header starts ``buf`` (-1: not a map header)."""
+    head = buf[0]
+    if 0x80 <= head <= 0x8F:
+        return head & 0x0F
+    if head == 0xDE:
+        return int.from_bytes(buf[1:3], "big")
+    if head == 0xDF:
+        return int.from_bytes(buf[1:5], "big")
+    return -1
+
+
+def _items_unique(cls: Any, data: Any, msg: Any) -> bool:
+    """Every map inside the list fields has as many entries as its type has fields (msgspec has
+    already refused a missing or unknown key there, so one entry more is a key twice)."""
+    if not any(getattr(msg, name) for name, _ in cls._LISTS):
+        return True
+    items = cls._ITEMS.decode(data)
+    return all(_entries(memoryview(raw)) == n for name, n in cls._LISTS for raw in getattr(items, name))
 
 
 def decode(cls: type[M], data: bytes | bytearray | memoryview) -> M:
@@ -547,26 +605,16 @@ def decode(cls: type[M], data: bytes | bytearray | memoryview) -> M:
     size = data.nbytes if isinstance(data, memoryview) else len(data)
     if size > cls.MAX_BYTES:  # type: ignore[attr-defined]
         raise MalformedMessageError(f"{name}: {size} bytes exceeds the limit {cls.MAX_BYTES}")  # type: ignore[attr-defined]
+    if isinstance(data, memoryview) and (data.format != "B" or not data.c_contiguous):
+        data = data.tobytes()
     try:
-        obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True,
-                              object_pairs_hook=_unique_map,
-                              max_bin_len=cls.MAX_BYTES, max_str_len=64 * 1024)  # type: ignore[attr-defined]
-    except MessageError as exc:
-        raise MalformedMessageError(f"{name}: {exc}") from None
-    except (ValueError, TypeError, msgpack.UnpackException) as exc:
-        raise MalformedMessageError(f"{name}: not msgpack ({type(exc).__name__}: {_show(str(exc))})") from None
-    if not isinstance(obj, dict):
-        raise MalformedMessageError(f"{name}: expected a msgpack map, got {type(obj).__name__}")
-    kind, ver = obj.pop("type", None), obj.pop("ver", None)
-    if kind != name:
-        if isinstance(kind, str) and kind in MESSAGE_TYPES:
-            raise WrongTypeError(f"{name}: got a {kind!r} message on this key")
-        raise MalformedMessageError(f"{name}: envelope 'type' is {_show(kind)}, expected {name!r}")
-    if not isinstance(ver, int) or isinstance(ver, bool):
-        raise MalformedMessageError(f"{name}: envelope 'ver' must be an int, got {_show(ver)}")
-    if ver != cls.VERSION:  # type: ignore[attr-defined]
-        raise UnknownVersionError(f"{name}: schema version {ver} is not implemented (this code speaks {cls.VERSION})")  # type: ignore[attr-defined]
-    return _from_map(cls, obj, name)
+        msg = cls._DECODER.decode(data)  # type: ignore[attr-defined]
+    except (msgspec.DecodeError, ValueError, RecursionError) as exc:  # ValueError: bad UTF-8 in a key
+        raise _refusal(cls, data, exc) from None
+    if (type(msg) is not cls or _entries(data) != cls._ENTRIES or msg.ver != cls.VERSION  # type: ignore[attr-defined]
+            or (cls._LISTS and not _items_unique(cls, data, msg))):  # type: ignore[attr-defined]
+        raise _refusal(cls, data, None) from None
+    return msg
 
 
 def try_decode(cls: type[M], data: Any) -> tuple[M | None, MessageError | None]:
@@ -577,3 +625,93 @@ def try_decode(cls: type[M], data: Any) -> tuple[M | None, MessageError | None]:
         return None, exc
     except Exception as exc:  # noqa: BLE001 - a decoder bug must not kill a callback thread
         return None, MalformedMessageError(f"{cls.__name__}: decoder failure {type(exc).__name__}: {_show(str(exc))}")
+
+
+# --- why a message was refused (never on the path of an accepted one) ------------------------------
+def _unique_map(pairs: list) -> dict:
+    """msgpack object_pairs_hook: a map with a repeated key is refused, not last-one-wins."""
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set = set()
+        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise MalformedMessageError(f"duplicate map key {_show(dup, 30)}")
+    return out
+
+
+def _refusal(cls: Any, data: Any, exc: Exception | None) -> MessageError:
+    """The error for ``data``, which msgspec refused with ``exc`` (or decoded, but with a key
+    twice, no type or another version: ``exc`` None). The checks run in the documented order:
+    msgpack, a map, no key twice, the envelope's type then version, missing then extra keys, values."""
+    name = cls.TYPE
+    if exc is not None and not isinstance(exc, msgspec.ValidationError):
+        return MalformedMessageError(f"{name}: not msgpack ({type(exc).__name__}: {_show(str(exc))})")
+    try:
+        obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True,
+                              object_pairs_hook=_unique_map, max_bin_len=cls.MAX_BYTES, max_str_len=64 * 1024)
+    except MessageError as err:
+        return MalformedMessageError(f"{name}: {err}")
+    except (ValueError, TypeError, RecursionError, msgpack.UnpackException) as err:
+        return MalformedMessageError(f"{name}: not msgpack ({type(err).__name__}: {_show(str(err))})")
+    if not isinstance(obj, dict):
+        return MalformedMessageError(f"{name}: expected a msgpack map, got {type(obj).__name__}")
+    kind, ver = obj.pop("type", None), obj.pop("ver", None)
+    if kind != name:
+        if isinstance(kind, str) and kind in MESSAGE_TYPES:
+            return WrongTypeError(f"{name}: got a {kind!r} message on this key")
+        return MalformedMessageError(f"{name}: envelope 'type' is {_show(kind)}, expected {name!r}")
+    if not isinstance(ver, int) or isinstance(ver, bool):
+        return MalformedMessageError(f"{name}: envelope 'ver' must be an int, got {_show(ver)}")
+    if ver != cls.VERSION:
+        return UnknownVersionError(f"{name}: schema version {ver} is not implemented (this code speaks {cls.VERSION})")
+    missing = [k for k in cls.FIELDS if k not in obj]
+    if missing:
+        return MalformedMessageError(f"{name}: missing field(s) {', '.join(sorted(missing))}")
+    extra = [k for k in obj if k not in cls.FIELDS]
+    if extra:
+        return MalformedMessageError(f"{name}: unknown field(s) {', '.join(sorted(_show(k, 30) for k in extra))}")
+    if exc is not None:
+        return MalformedMessageError(_explain(cls, name, str(exc), obj))
+    return MalformedMessageError(f"{name}: refused, {_entries(data)} map entries for {cls._ENTRIES} keys")
+
+
+_AT = re.compile(r"(.*) - at `(key` in `)?\$(.*)`", re.S)
+_STEP = re.compile(r"\.([^.\[]+)|\[(\d+)\]")
+_NOTHING = object()
+
+
+def _explain(cls: Any, where: str, text: str, root: Any) -> str:
+    """msgspec's error ``text`` said with the field's full name (``where`` + its path), and the
+    refused value when ``root`` (the message's fields as a map) has it."""
+    m = _AT.fullmatch(text)
+    problem, is_key, path = (m.group(1), m.group(2), m.group(3)) if m else (text, None, "")
+    place = where + path
+    if is_key:
+        return f"{place}: a map key: {problem}"
+    found = re.fullmatch(r"Object missing required field `(.*)`", problem)
+    if found:
+        return f"{place}: missing field(s) {found.group(1)}"
+    found = re.fullmatch(r"Object contains unknown field `(.*)`", problem)
+    if found:
+        return f"{place}: unknown field(s) {_show(found.group(1), 30)}"
+    if not path:  # a rule across fields (__post_init__): its text names the field
+        return problem if where == cls.__name__ and problem.startswith(f"{where}.") else f"{where}: {problem}"
+    value, spec = root, None
+    for field_name, index in _STEP.findall(path):
+        try:
+            if field_name:
+                spec = (spec.item if spec is not None and spec.item else cls).FIELDS.get(field_name)
+                value = value[field_name] if isinstance(value, dict) else getattr(value, field_name)
+            else:
+                value = value[int(index)]
+        except (KeyError, IndexError, TypeError, AttributeError):
+            value = _NOTHING
+            break
+    if value is _NOTHING:
+        return f"{place}: {problem}"
+    if isinstance(value, float) and not math.isfinite(value):
+        return f"{place}: not finite ({value!r})"
+    if spec is not None and spec.kind == "id" and "matching regex" in problem:
+        problem = "not an id (1-64 of A-Z a-z 0-9 _ -)"
+    elif spec is not None and spec.kind == "enum" and problem.startswith("Invalid enum value"):
+        problem = f"not one of {', '.join(spec.choices)}"
+    return f"{place}: {problem} (value {_show(value)})"

@@ -72,7 +72,7 @@ def _pack(obj) -> bytes:
 
 
 def mutants(msg, big_field: str | None = None) -> dict[str, bytes]:
-    """Malformed variants of the valid message ``msg`` (a protocol.messages dataclass), each refused
+    """Malformed variants of the valid message ``msg`` (a protocol.messages message), each refused
     by the strict decoder for its own reason: not msgpack, the wrong msgpack type, a missing or
     extra key, an unknown version, the wrong envelope type, NaN / inf / out-of-range numbers, wrong
     field types, bad ids, and (``big_field``: a str field) more bytes than the type's limit."""
@@ -597,6 +597,5 @@ class HostilePeer:
 
 
 def replace_msg(msg, **changes):
-    """``dataclasses.replace`` for the frozen, self-validating protocol messages."""
-    import dataclasses
-    return dataclasses.replace(msg, **changes)
+    """A copy of a frozen, self-validating protocol message with some fields changed."""
+    return m.replace(msg, **changes)

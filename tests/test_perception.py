@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from agent.perception import Detector, DetectorConfig, Sighting, image_of
-from protocol.messages import Frame
+from protocol.messages import Frame, replace
 from simworld.render import Renderer, frame_message
 from simworld.world import camera_view, to_world
 
@@ -222,8 +222,8 @@ def test_image_of_rejects_garbage():
     with pytest.raises(ValueError, match=r"va1#4: jpeg data does not decode"):
         image_of(garbage)
     with pytest.raises(ValueError, match="does not decode"):
-        image_of(dataclasses.replace(good, data=b""))
+        image_of(replace(good, data=b""))
     with pytest.raises(ValueError, match="does not decode"):
-        image_of(dataclasses.replace(good, data=good.data[:20]))
+        image_of(replace(good, data=good.data[:20]))
     with pytest.raises(ValueError, match=r"decodes to 64x48, the frame says 640x480"):
-        image_of(dataclasses.replace(good, width=640, height=480))
+        image_of(replace(good, width=640, height=480))

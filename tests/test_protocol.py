@@ -6,18 +6,23 @@ Organised by what each part proves:
 * strict decoding: every mutation of a valid payload is refused with the right typed error, naming
   the field; random bytes and random msgpack values never raise anything but a MessageError;
 * construction: an invalid message cannot be built in Python, so what encodes decodes;
+* golden bytes: what the first (msgpack-python) encoder wrote still decodes to the same values;
 * keys: every builder's exact key expression, refusal of hostile ids, exact-shape parsers;
 * the document: protocol/README.md's field tables agree with the code.
 """
 from __future__ import annotations
 
 import array
-import dataclasses
+import copy
+import enum
 import math
+import pickle
 import re
 from pathlib import Path
 
 import msgpack
+import msgspec
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -49,6 +54,7 @@ from protocol.messages import (
     WrongTypeError,
     decode,
     encode,
+    replace,
     try_decode,
 )
 
@@ -125,10 +131,32 @@ def test_samples_cover_every_message_type():
 
 
 @pytest.mark.parametrize("cls", [*MESSAGE_TYPES.values(), *NESTED], ids=lambda c: c.__name__)
-def test_field_specs_match_dataclass_fields(cls):
-    # A field declared in one place but not the other would encode without being checked (or the
-    # reverse): the two lists must be the same, in the same order.
-    assert [f.name for f in dataclasses.fields(cls)] == list(cls.FIELDS)
+def test_fields_are_read_from_the_annotations_and_all_required_on_the_wire(cls):
+    # One declaration: FIELDS is read back from the Struct's annotations, in wire order, after the
+    # envelope's ver; msgspec sees no default, so no key may be left out on the wire.
+    envelope = ("ver",) if cls in MESSAGE_TYPES.values() else ()
+    assert cls.__struct_fields__ == (*envelope, *cls.FIELDS)
+    assert cls.__struct_defaults__ == ()
+    info = msgspec.inspect.type_info(cls)
+    assert all(f.required for f in info.fields)
+    assert info.forbid_unknown_fields and (info.tag_field, info.tag) == (
+        ("type", cls.TYPE) if envelope else (None, None))
+
+
+def test_python_defaults_are_kept_for_building_messages():
+    det = Detection(agent="va-1", robot="r1", seq=1, frame_seq=2, t=0.5, seen=False)
+    assert (det.u, det.v, det.heading, det.confidence, det.radius_px, det.zone) == (0.0, 0.0, 0.0, 0.0, 0.0, -1)
+    assert LeaseRequest(robot="r1", agent="va-1", op="claim") == LeaseRequest(
+        robot="r1", agent="va-1", op="claim", epoch=0, successor=None, reason="")
+    assert GateReport(agent="a", t=0.0).gates == () and det.ver == Detection.VERSION == 1
+    with pytest.raises(TypeError, match="missing required argument.*seen"):
+        Detection(agent="va-1", robot="r1", seq=1, frame_seq=2, t=0.5)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'colour'"):
+        Detection(agent="va-1", robot="r1", seq=1, frame_seq=2, t=0.5, seen=False, colour="red")
+    with pytest.raises(TypeError, match="unexpected keyword argument 'ver'"):  # the class sets it
+        Detection(agent="va-1", robot="r1", seq=1, frame_seq=2, t=0.5, seen=False, ver=2)
+    assert Gate("va-2", 1.0, 2.0, 3.0, 4.0, 1, 2, 3) == Gate(peer="va-2", u=1.0, v=2.0, peer_u=3.0, peer_v=4.0,
+                                                              zone=1, peer_zone=2, samples=3)
 
 
 @pytest.mark.parametrize("msg", SAMPLES, ids=_sid)
@@ -187,16 +215,16 @@ def test_list_given_as_python_list_is_stored_as_tuple():
 
 
 def test_limits_full_size_messages_still_decode():
-    gates = tuple(dataclasses.replace(GATE_A, peer=f"{i:02d}" + "p" * 62) for i in range(64))
+    gates = tuple(replace(GATE_A, peer=f"{i:02d}" + "p" * 62) for i in range(64))
     big = GateReport(agent="a" * 64, t=1e12, gates=gates)
     assert decode(GateReport, encode(big)) == big
-    cams = tuple(dataclasses.replace(CAM_A, camera=f"{i:02d}" + "c" * 62) for i in range(64))
-    truth = dataclasses.replace(SAMPLES[19], cameras=cams)
+    cams = tuple(replace(CAM_A, camera=f"{i:02d}" + "c" * 62) for i in range(64))
+    truth = replace(SAMPLES[19], cameras=cams)
     assert decode(Truth, encode(truth)) == truth
     # strings are limited in characters (code points), not bytes
     wide = EStop(robot="r", engage=True, by="\u00e9" * 64, reason="\U0001f6d1" * 256)
     assert decode(EStop, encode(wide)) == wide
-    with pytest.raises(MalformedMessageError, match=r"reason: 257 characters"):
+    with pytest.raises(MalformedMessageError, match=r"EStop\.reason: Expected `str` of length <= 256"):
         EStop(robot="r", engage=True, by="x", reason="\u00e9" * 257)
 
 
@@ -300,7 +328,7 @@ def _message(cls) -> st.SearchStrategy:
         return st.builds(
             lambda w, h, cam, seq, t: Frame(camera=cam, seq=seq, t=t, width=w, height=h, encoding="bgr8",
                                             data=bytes((i * 7) % 256 for i in range(w * h * 3))),
-            st.integers(1, 6), st.integers(1, 6), _valid(F("id")), _valid(messages.COUNT), _valid(messages.TIME),
+            st.integers(1, 6), st.integers(1, 6), *(_valid(Frame.FIELDS[n]) for n in ("camera", "seq", "t")),
         ) | st.fixed_dictionaries({n: _valid(s) for n, s in cls.FIELDS.items()}).map(
             lambda kw: _build(cls, {**kw, "encoding": "jpeg"}))
     return st.fixed_dictionaries({n: _valid(s) for n, s in cls.FIELDS.items()}).map(
@@ -399,7 +427,7 @@ def test_try_decode_turns_a_decoder_bug_into_an_error(monkeypatch):
     def broken(*args, **kwargs):
         raise KeyError("bug")
 
-    monkeypatch.setattr(messages, "_from_map", broken)
+    monkeypatch.setattr(messages, "_entries", broken)
     got, err = try_decode(Detection, encode(SAMPLES[2]))
     assert got is None and isinstance(err, MalformedMessageError) and "decoder failure KeyError" in str(err)
     with pytest.raises(KeyError):  # decode itself does not hide it: the bug must be visible in tests
@@ -593,7 +621,7 @@ def test_non_str_map_keys_are_refused():
 def test_nested_item_errors_name_the_item_and_field():
     wire = _plain(SAMPLES[4])
     wire["gates"][1]["zone"] = 64
-    with pytest.raises(MalformedMessageError, match=r"gates\.gates\[1\]\.zone: 64 outside"):
+    with pytest.raises(MalformedMessageError, match=r"gates\.gates\[1\]\.zone: Expected `int` <= 63 \(value 64\)"):
         decode(GateReport, _pack(wire))
     wire = _plain(SAMPLES[4])
     del wire["gates"][0]["samples"]
@@ -637,7 +665,7 @@ def test_lease_request_handoff_needs_a_successor():
 
 # --- construction in Python is as strict as decoding -------------------------------------------------
 def _kwargs(msg) -> dict:
-    return {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+    return {name: getattr(msg, name) for name in msg.FIELDS}
 
 
 @pytest.mark.parametrize(("msg", "name", "value"), [p for p in _mutations() if p.values[2] is not MISSING])
@@ -657,7 +685,7 @@ def test_constructing_an_invalid_message_raises(msg, name, value):
 def test_list_fields_accept_only_their_item_type(bad):
     with pytest.raises(MalformedMessageError, match="GateReport.gates"):
         GateReport(agent="va-1", t=0.0, gates=bad)
-    with pytest.raises(MalformedMessageError, match="GateReport.gates: 65 items"):
+    with pytest.raises(MalformedMessageError, match="GateReport.gates: Expected `array` of length <= 64"):
         GateReport(agent="va-1", t=0.0, gates=[GATE_A] * 65)
 
 
@@ -887,7 +915,7 @@ def wire_range(spec: F) -> str:
     if k == "int":
         return f"{_num(int(spec.lo))} .. {_num(int(spec.hi))}"
     if k == "float":
-        if spec == messages.ANGLE:
+        if spec == Detection.FIELDS["heading"]:  # the angle bounds, +-(pi + 1e-9)
             return "-pi .. pi"
         return f"{_num(spec.lo)} .. {_num(spec.hi)}"
     if k == "bool":
