@@ -255,6 +255,9 @@ def _prepare(cls: Any, values: dict) -> None:
                     value.encode("utf-8")
                 except UnicodeEncodeError as exc:
                     raise MalformedMessageError(f"{cls.__name__}.{name}: not valid Unicode ({exc.reason})") from None
+            if kind in ("bytes", "list"):
+                wanted = "bin" if kind == "bytes" else "a list or tuple"
+                raise MalformedMessageError(f"{cls.__name__}.{name}: expected {wanted}, got str")
         elif kind == "float":
             if kind_of is not float and isinstance(value, numbers.Real) and kind_of is not bool:
                 try:

@@ -39,8 +39,9 @@ Wire form (``encode_record`` / ``decode_record``)
 -------------------------------------------------
 One msgpack map: ``schema``, ``policy_id``, the header fields, ``shape`` ([n_states, n_actions]),
 ``dtype`` (``"<f8"``) and ``body`` (msgpack *bin*: zlib stream of ``q_bytes``). Decoding is strict:
-no missing or extra keys, no key twice in one map (at any depth), exact types, bounded sizes (including the decompressed size, so a zlib
-bomb cannot exhaust memory), finite table values, and a verified digest.
+no missing or extra keys, no key twice in one map (at any depth), exact types, bounded sizes
+(including the decompressed size, so a zlib bomb cannot exhaust memory), finite table values, and a
+verified digest.
 
 Signature (optional, ``signature``)
 -----------------------------------

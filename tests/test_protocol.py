@@ -611,6 +611,99 @@ def test_duplicate_map_key_is_refused():
         decode(GateReport, body)
 
 
+def _raw_map(pairs: list, header: bytes | None = None) -> bytes:
+    """A msgpack map of ``pairs`` as given (keys may repeat; a value may be pre-packed bytes in a
+    ``_Packed``), with its own header or ``header``."""
+    packer = msgpack.Packer(use_bin_type=True)
+    body = b"".join(packer.pack(k) + (v.data if isinstance(v, _Packed) else packer.pack(v)) for k, v in pairs)
+    return (packer.pack_map_header(len(pairs)) if header is None else header) + body
+
+
+class _Packed:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+
+@pytest.mark.parametrize("key", ["type", "ver", "agent", "seen", "zone"])
+def test_any_key_twice_is_refused_whichever_value_comes_first(key):
+    wire = _plain(SAMPLES[2])
+    for first in (wire[key], {"type": "command", "ver": 2, "agent": "a/b", "seen": 1, "zone": 99}[key]):
+        data = _raw_map([(key, first), *wire.items()])
+        with pytest.raises(MalformedMessageError, match=f"duplicate map key '{key}'"):
+            decode(Detection, data)
+
+
+def test_a_key_twice_in_place_of_the_type_is_refused():
+    # The entry count alone would match (no "type", one key twice): the type must be there anyway.
+    wire = _plain(SAMPLES[2])
+    del wire["type"]
+    data = _raw_map([*wire.items(), ("seq", wire["seq"])])
+    assert msgpack.unpackb(data, raw=False, strict_map_key=False) == wire
+    with pytest.raises(MalformedMessageError, match="duplicate map key 'seq'"):
+        decode(Detection, data)
+    data = _raw_map([*wire.items(), ("colour", "red")])  # the same count with an unknown key
+    with pytest.raises(MalformedMessageError, match="envelope 'type' is None"):
+        decode(Detection, data)
+
+
+@pytest.mark.parametrize(("msg", "field", "key"), [
+    (SAMPLES[4], "gates", "samples"), (SAMPLES[4], "gates", "peer"),
+    (SAMPLES[19], "cameras", "heading"), (SAMPLES[19], "cameras", "visible")])
+def test_a_key_twice_in_a_nested_map_is_refused(msg, field, key):
+    wire = _plain(msg)
+    items = wire.pop(field)
+    for i in range(len(items)):
+        packed = [_raw_map([*item.items(), (key, item[key])]) if j == i else msgpack.packb(item, use_bin_type=True)
+                  for j, item in enumerate(items)]
+        value = _Packed(msgpack.Packer().pack_array_header(len(items)) + b"".join(packed))
+        with pytest.raises(MalformedMessageError, match=f"duplicate map key '{key}'"):
+            decode(type(msg), _raw_map([*wire.items(), (field, value)]))
+
+
+def test_other_valid_encodings_of_the_same_message_decode_equal():
+    """What another encoder may write: keys in any order, wider map headers, ints in float fields,
+    float32 values, wider str and int forms. All are the same message."""
+    det = SAMPLES[2]
+    wire = _plain(det)
+    assert decode(Detection, _raw_map(sorted(wire.items(), reverse=True))) == det  # "type" last
+    for header in (b"\xde" + len(wire).to_bytes(2, "big"), b"\xdf" + len(wire).to_bytes(4, "big")):
+        assert decode(Detection, _raw_map(list(wire.items()), header)) == det
+    whole = Detection(agent="va-1", robot="r1", seq=3, frame_seq=41, t=2.0, seen=True, u=320.0, v=-7.0)
+    ints = {**_plain(whole), "t": 2, "u": 320, "v": -7}
+    assert decode(Detection, _pack(ints)) == whole
+    f32 = msgpack.packb(_plain(whole), use_bin_type=True, use_single_float=True)
+    assert b"\xca" in f32 and decode(Detection, f32) == whole  # its floats are exact in float32
+    wide = _raw_map([(k, _Packed(b"\xda" + len(v).to_bytes(2, "big") + v.encode()) if isinstance(v, str) else v)
+                     for k, v in wire.items()])  # every str as str16
+    assert decode(Detection, wide) == det
+    wide = _raw_map([(k, _Packed(b"\xcf" + v.to_bytes(8, "big")) if type(v) is int and v >= 0 else v)
+                     for k, v in wire.items()])  # every non-negative int as uint64
+    assert decode(Detection, wide) == det
+    gates = _plain(SAMPLES[4])
+    items = _Packed(b"\x92" + b"".join(_raw_map(list(g.items()), b"\xde\x00\x08") for g in gates["gates"]))
+    assert decode(GateReport, _raw_map([*((k, v) for k, v in gates.items() if k != "gates"), ("gates", items)])) \
+        == SAMPLES[4]
+
+
+def test_accepted_messages_never_reach_the_second_parser(monkeypatch):
+    """msgpack-python only explains refusals: with it broken, every valid message still decodes."""
+    def broken(*args, **kwargs):
+        raise AssertionError("msgpack.unpackb called for a valid message")
+
+    monkeypatch.setattr(messages.msgpack, "unpackb", broken)
+    for msg in SAMPLES:
+        assert decode(type(msg), encode(msg)) == msg
+    with pytest.raises(AssertionError, match="called"):
+        decode(Detection, encode(SAMPLES[4]))  # a refusal does use it
+
+
+def test_the_never_matching_tag_is_refused():
+    with pytest.raises(MalformedMessageError, match="envelope 'type'"):
+        decode(Detection, _pack({"type": "\x00absent"}))
+    with pytest.raises(MalformedMessageError, match="envelope 'type'"):
+        decode(Detection, _pack({**_plain(SAMPLES[2]), "type": "\x00absent"}))
+
+
 def test_non_str_map_keys_are_refused():
     wire = _plain(SAMPLES[2])
     wire[1] = 2
@@ -696,6 +789,69 @@ def test_constructor_refuses_values_that_could_not_encode():
         Detection(agent="a", robot="r", seq=0, frame_seq=0, t=0.0, seen=True, u=10**400)
     with pytest.raises(MalformedMessageError, match="Detection.seq"):
         Detection(agent="a", robot="r", seq=2**64, frame_seq=0, t=0.0, seen=True)
+
+
+def test_numbers_of_other_types_are_stored_as_int_and_float():
+    det = Detection(agent="va-1", robot="r1", seq=np.int64(3), frame_seq=np.uint32(41), t=np.float32(1.5),
+                    seen=True, u=np.float64(320.5), zone=np.int8(3))
+    assert det == Detection(agent="va-1", robot="r1", seq=3, frame_seq=41, t=1.5, seen=True, u=320.5, zone=3)
+    assert [type(det.seq), type(det.frame_seq), type(det.t), type(det.u), type(det.zone)] == [int, int, float,
+                                                                                                float, int]
+    with pytest.raises(MalformedMessageError, match="Detection.seen"):  # a bool is a bool
+        Detection(agent="va-1", robot="r1", seq=3, frame_seq=41, t=1.5, seen=np.bool_(True))
+    with pytest.raises(MalformedMessageError, match="Detection.zone"):
+        Detection(agent="va-1", robot="r1", seq=3, frame_seq=41, t=1.5, seen=True, zone=np.float64(3.0))
+
+
+def test_str_enum_members_are_stored_as_str():
+    class Op(str, enum.Enum):
+        CLAIM = "claim"
+
+    req = LeaseRequest(robot="r1", agent="va-1", op=Op.CLAIM, reason=Op.CLAIM)
+    assert type(req.op) is str and type(req.reason) is str and req == LeaseRequest(
+        robot="r1", agent="va-1", op="claim", reason="claim")
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"data": "abcd"}, "Frame.data: expected bin, got str"),  # msgspec.convert would read it as base64
+    ({"data": bytearray(24)}, None), ({"data": memoryview(bytes(24))}, None),
+])
+def test_frame_data_is_bin(kwargs, match):
+    base = dict(camera="c", seq=0, t=0.0, width=4, height=2, encoding="bgr8", data=bytes(24))
+    if match:
+        with pytest.raises(MalformedMessageError, match=match):
+            Frame(**{**base, **kwargs})
+    else:
+        assert type(Frame(**{**base, **kwargs}).data) is bytes
+
+
+@pytest.mark.parametrize("bad", [{GATE_A}, frozenset([GATE_A]), [msgspec.structs.asdict(GATE_A)]],
+                         ids=["set", "frozenset", "list of maps"])
+def test_list_fields_take_only_lists_of_their_items(bad):
+    with pytest.raises(MalformedMessageError, match="GateReport.gates"):
+        GateReport(agent="va-1", t=0.0, gates=bad)
+
+
+def test_replace_checks_like_the_constructor():
+    assert replace(GATE_A, zone=5) == Gate(**{**{n: getattr(GATE_A, n) for n in Gate.FIELDS}, "zone": 5})
+    with pytest.raises(MalformedMessageError, match="Gate.zone"):
+        replace(GATE_A, zone=64)
+    with pytest.raises(MalformedMessageError, match="LeaseRequest.successor: required for op handoff"):
+        replace(SAMPLES[9], successor=None)
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=_sid)
+def test_pickle_copy_and_hash(msg):
+    for other in (pickle.loads(pickle.dumps(msg)), copy.copy(msg), copy.deepcopy(msg)):
+        assert other == msg and type(other) is type(msg) and hash(other) == hash(msg)
+    with pytest.raises(AttributeError):
+        msg.ver = 2  # frozen
+
+
+def test_encode_takes_messages_only():
+    for bad in (GATE_A, CAM_A, {"type": "detection"}, None):
+        with pytest.raises(TypeError, match="expected a message"):
+            encode(bad)
 
 
 _junk = st.one_of(
