@@ -27,6 +27,7 @@ from test_protocol import SAMPLES  # noqa: E402  (one valid sample of every mess
 
 from agent.policy_file import PolicyFileError, load_policy, save_policy  # noqa: E402
 from agent.policy_store import peek_header  # noqa: E402
+from bench import legacy_codec as legacy  # noqa: E402  (the codec before msgspec)
 from protocol import messages  # noqa: E402
 from protocol.messages import (  # noqa: E402
     MESSAGE_TYPES, MalformedMessageError, MessageError, UnknownVersionError, WrongTypeError, decode, encode,
@@ -176,6 +177,7 @@ def test_messages_wrong_structures(case):
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
 def test_messages_hostile_shapes(cls, data):
     _check_message(cls, data)
+    _same_verdict(cls, data)
 
 
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
@@ -190,6 +192,37 @@ def test_try_decode_never_raises(data):
     for cls in CLASSES:
         got, err = try_decode(cls, data)
         assert got is None and isinstance(err, MessageError)
+
+
+# --- the msgspec codec against the one it replaced ---------------------------------------------------
+def _message_fields(msg) -> dict:
+    """A message's fields as plain values, nested items as maps (comparable across the two codecs)."""
+    return {n: tuple(_message_fields(x) for x in v) if isinstance(v, tuple) else v
+            for n in type(msg).FIELDS for v in [getattr(msg, n)]}
+
+
+def _same_verdict(cls, data) -> None:
+    """The legacy codec (bench/legacy_codec.py, the decoder before msgspec) and today's agree: both
+    accept with the same values, or both refuse with the same error class."""
+    new, new_err = try_decode(cls, data)
+    old, old_err = legacy.try_decode(legacy.MESSAGE_TYPES[cls.TYPE], data)
+    assert (new_err is None) == (old_err is None), (data, new_err, old_err)
+    if new_err is None:
+        assert _message_fields(new) == _message_fields(old)
+    else:
+        assert type(new_err).__name__ == type(old_err).__name__, (data, new_err, old_err)
+
+
+@settings(FUZZ, max_examples=400)
+@given(cls=st.sampled_from(CLASSES), data=st.one_of(st.binary(max_size=200), _mutated_of(WIRE)))
+def test_messages_same_verdict_as_the_legacy_codec_on_bytes(cls, data):
+    _same_verdict(cls, data)
+
+
+@settings(FUZZ, max_examples=400)
+@given(case=wrong_structures())
+def test_messages_same_verdict_as_the_legacy_codec_on_structures(case):
+    _same_verdict(*case)
 
 
 # --- protocol.policy_record (wire form) and agent.policy_store.peek_header -------------------------
