@@ -227,7 +227,7 @@ def _derive(cls: Any) -> None:
     cls._NAMES = tuple(cls.FIELDS)
     cls._NAME_SET = frozenset(cls._NAMES)
     cls._ENVELOPE = hasattr(cls, "TYPE")
-    cls._PREPARE = tuple((n, s.kind, s.item) for n, s in cls.FIELDS.items())
+    cls._PREPARE = tuple((n, _PLAIN.get(s.kind), s.kind, s.item) for n, s in cls.FIELDS.items())
     cls._ENTRIES = len(info.fields) + (1 if cls._ENVELOPE else 0)  # the type tag is no field
     cls._LISTS = tuple((n, len(s.item.FIELDS)) for n, s in cls.FIELDS.items() if s.kind == "list")
     if cls._ENVELOPE:
@@ -239,46 +239,53 @@ def _derive(cls: Any) -> None:
             cls._ITEMS = msgspec.msgpack.Decoder(probe)
 
 
+_PLAIN: Final = {"float": float, "int": int, "bool": bool, "str": str, "id": str, "enum": str, "bytes": bytes}
+
+
 def _prepare(cls: Any, values: dict) -> None:
     """What msgspec.convert alone would get wrong for values built in Python: numpy numbers (not
     int or float to msgspec), a str given for bytes (convert reads it as base64), list items of
     another type (convert builds them from maps), a set for a list, str subclasses (enum members),
     and lone surrogates (a Python str that msgpack cannot hold)."""
-    for name, kind, item in cls._PREPARE:
+    for name, plain, kind, item in cls._PREPARE:
         value = values[name]
-        kind_of = type(value)
-        if isinstance(value, str):  # in any field: msgspec cannot even report a lone surrogate
-            if kind_of is not str:
-                values[name] = value = str.__str__(value)
-            if not value.isascii():
-                try:
-                    value.encode("utf-8")
-                except UnicodeEncodeError as exc:
-                    raise MalformedMessageError(f"{cls.__name__}.{name}: not valid Unicode ({exc.reason})") from None
-            if kind in ("bytes", "list"):
-                wanted = "bin" if kind == "bytes" else "a list or tuple"
-                raise MalformedMessageError(f"{cls.__name__}.{name}: expected {wanted}, got str")
-        elif kind == "float":
-            if kind_of is not float and isinstance(value, numbers.Real) and kind_of is not bool:
-                try:
-                    values[name] = float(value)
-                except OverflowError:  # a Python int beyond float range (msgpack ints always fit)
-                    raise MalformedMessageError(f"{cls.__name__}.{name}: {_show(value)} is too large "
-                                                "for a float64") from None
-        elif kind == "int":
-            if kind_of is not int and isinstance(value, numbers.Integral) and kind_of is not bool:
-                values[name] = int(value)
-        elif kind == "bytes":
-            if not isinstance(value, (bytes, bytearray, memoryview)):
-                raise MalformedMessageError(f"{cls.__name__}.{name}: expected bin, got {kind_of.__name__}")
-        elif kind == "list":
-            if not isinstance(value, (list, tuple)):
-                raise MalformedMessageError(f"{cls.__name__}.{name}: expected a list or tuple, "
-                                            f"got {kind_of.__name__}")
-            for i, x in enumerate(value):
-                if type(x) is not item:
-                    raise MalformedMessageError(f"{cls.__name__}.{name}[{i}]: expected {item.__name__}, "
-                                                f"got {type(x).__name__}")
+        if type(value) is plain and (plain is not str or value.isascii()) or value is None:
+            continue  # the common case: already the type msgspec takes (None: convert decides)
+        _prepare_one(cls, values, name, kind, item)
+
+
+def _prepare_one(cls: Any, values: dict, name: str, kind: str, item: type | None) -> None:
+    value = values[name]
+    kind_of = type(value)
+    where = f"{cls.__name__}.{name}"
+    if isinstance(value, str):  # in any field: msgspec cannot even report a lone surrogate
+        if kind_of is not str:
+            values[name] = value = str.__str__(value)
+        if not value.isascii():
+            try:
+                value.encode("utf-8")
+            except UnicodeEncodeError as exc:
+                raise MalformedMessageError(f"{where}: not valid Unicode ({exc.reason})") from None
+        if kind in ("bytes", "list"):
+            raise MalformedMessageError(f"{where}: expected {'bin' if kind == 'bytes' else 'a list or tuple'}, got str")
+    elif kind == "float":
+        if isinstance(value, numbers.Real) and kind_of is not bool:
+            try:
+                values[name] = float(value)
+            except OverflowError:  # a Python int beyond float range (msgpack ints always fit)
+                raise MalformedMessageError(f"{where}: {_show(value)} is too large for a float64") from None
+    elif kind == "int":
+        if isinstance(value, numbers.Integral) and kind_of is not bool:
+            values[name] = int(value)
+    elif kind == "bytes":
+        if not isinstance(value, (bytes, bytearray, memoryview)):
+            raise MalformedMessageError(f"{where}: expected bin, got {kind_of.__name__}")
+    elif kind == "list":
+        if not isinstance(value, (list, tuple)):
+            raise MalformedMessageError(f"{where}: expected a list or tuple, got {kind_of.__name__}")
+        for i, x in enumerate(value):
+            if type(x) is not item:
+                raise MalformedMessageError(f"{where}[{i}]: expected {item.__name__}, got {type(x).__name__}")
 
 
 class _Absent(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="type", tag="\x00absent"):
