@@ -113,7 +113,8 @@ OPT_AGENT: Final = Optional[ID]
 @dataclass(frozen=True)
 class F:
     """One field's check as read back from its annotation (``cls.FIELDS``): kind is int, float,
-    bool, str, id, bytes, list or enum. Documentation and tests use it; decoding does not."""
+    bool, str, id, bytes, list or enum. The document's tables, the tests, the constructor's type
+    fixes and the error messages read it; msgspec checks the annotations themselves."""
 
     kind: str
     lo: float = -math.inf
