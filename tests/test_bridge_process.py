@@ -379,7 +379,7 @@ def test_cli_usage_and_config_errors(tmp_path):
 
     assert run().returncode == 2
     assert run("run", "--time-scale", "0", "--listen", "tcp/127.0.0.1:1").returncode == 2
-    assert run("run", "--robot", "r/1", "--listen", "tcp/127.0.0.1:1").returncode == 2
+    assert run("run", "--robot", "r/1", "--listen", "tcp/127.0.0.1:1").returncode == 3  # a bad value: a config error
     assert run("estop", "--robot", ROBOT).returncode == 2  # --connect is required
     bad = tmp_path / "bad.toml"
     bad.write_text("[bridge]\nwatchdog_s = 0\n")

@@ -6,18 +6,23 @@ Organised by what each part proves:
 * strict decoding: every mutation of a valid payload is refused with the right typed error, naming
   the field; random bytes and random msgpack values never raise anything but a MessageError;
 * construction: an invalid message cannot be built in Python, so what encodes decodes;
+* golden bytes: what the first (msgpack-python) encoder wrote still decodes to the same values;
 * keys: every builder's exact key expression, refusal of hostile ids, exact-shape parsers;
 * the document: protocol/README.md's field tables agree with the code.
 """
 from __future__ import annotations
 
 import array
-import dataclasses
+import copy
+import enum
 import math
+import pickle
 import re
 from pathlib import Path
 
 import msgpack
+import msgspec
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -49,6 +54,7 @@ from protocol.messages import (
     WrongTypeError,
     decode,
     encode,
+    replace,
     try_decode,
 )
 
@@ -125,10 +131,32 @@ def test_samples_cover_every_message_type():
 
 
 @pytest.mark.parametrize("cls", [*MESSAGE_TYPES.values(), *NESTED], ids=lambda c: c.__name__)
-def test_field_specs_match_dataclass_fields(cls):
-    # A field declared in one place but not the other would encode without being checked (or the
-    # reverse): the two lists must be the same, in the same order.
-    assert [f.name for f in dataclasses.fields(cls)] == list(cls.FIELDS)
+def test_fields_are_read_from_the_annotations_and_all_required_on_the_wire(cls):
+    # One declaration: FIELDS is read back from the Struct's annotations, in wire order, after the
+    # envelope's ver; msgspec sees no default, so no key may be left out on the wire.
+    envelope = ("ver",) if cls in MESSAGE_TYPES.values() else ()
+    assert cls.__struct_fields__ == (*envelope, *cls.FIELDS)
+    assert cls.__struct_defaults__ == ()
+    info = msgspec.inspect.type_info(cls)
+    assert all(f.required for f in info.fields)
+    assert info.forbid_unknown_fields and (info.tag_field, info.tag) == (
+        ("type", cls.TYPE) if envelope else (None, None))
+
+
+def test_python_defaults_are_kept_for_building_messages():
+    det = Detection(agent="va-1", robot="r1", seq=1, frame_seq=2, t=0.5, seen=False)
+    assert (det.u, det.v, det.heading, det.confidence, det.radius_px, det.zone) == (0.0, 0.0, 0.0, 0.0, 0.0, -1)
+    assert LeaseRequest(robot="r1", agent="va-1", op="claim") == LeaseRequest(
+        robot="r1", agent="va-1", op="claim", epoch=0, successor=None, reason="")
+    assert GateReport(agent="a", t=0.0).gates == () and det.ver == Detection.VERSION == 1
+    with pytest.raises(TypeError, match="missing required argument.*seen"):
+        Detection(agent="va-1", robot="r1", seq=1, frame_seq=2, t=0.5)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'colour'"):
+        Detection(agent="va-1", robot="r1", seq=1, frame_seq=2, t=0.5, seen=False, colour="red")
+    with pytest.raises(TypeError, match="unexpected keyword argument 'ver'"):  # the class sets it
+        Detection(agent="va-1", robot="r1", seq=1, frame_seq=2, t=0.5, seen=False, ver=2)
+    assert Gate("va-2", 1.0, 2.0, 3.0, 4.0, 1, 2, 3) == Gate(peer="va-2", u=1.0, v=2.0, peer_u=3.0, peer_v=4.0,
+                                                              zone=1, peer_zone=2, samples=3)
 
 
 @pytest.mark.parametrize("msg", SAMPLES, ids=_sid)
@@ -187,17 +215,81 @@ def test_list_given_as_python_list_is_stored_as_tuple():
 
 
 def test_limits_full_size_messages_still_decode():
-    gates = tuple(dataclasses.replace(GATE_A, peer=f"{i:02d}" + "p" * 62) for i in range(64))
+    gates = tuple(replace(GATE_A, peer=f"{i:02d}" + "p" * 62) for i in range(64))
     big = GateReport(agent="a" * 64, t=1e12, gates=gates)
     assert decode(GateReport, encode(big)) == big
-    cams = tuple(dataclasses.replace(CAM_A, camera=f"{i:02d}" + "c" * 62) for i in range(64))
-    truth = dataclasses.replace(SAMPLES[19], cameras=cams)
+    cams = tuple(replace(CAM_A, camera=f"{i:02d}" + "c" * 62) for i in range(64))
+    truth = replace(SAMPLES[19], cameras=cams)
     assert decode(Truth, encode(truth)) == truth
     # strings are limited in characters (code points), not bytes
     wide = EStop(robot="r", engage=True, by="\u00e9" * 64, reason="\U0001f6d1" * 256)
     assert decode(EStop, encode(wide)) == wide
-    with pytest.raises(MalformedMessageError, match=r"reason: 257 characters"):
+    with pytest.raises(MalformedMessageError, match=r"EStop\.reason: Expected `str` of length <= 256"):
         EStop(robot="r", engage=True, by="x", reason="\u00e9" * 257)
+
+
+# --- golden wire bytes: what the protocol's first encoder wrote, still decoded to the same values ---
+WIRE_DIR = Path(__file__).resolve().parent / "data" / "wire"
+# One message of every type (every field away from its default, nested lists full) and the types
+# with optional ids once more with nil. The bytes in tests/data/wire/ were written by the encoder
+# these messages had before the msgspec codec (see tests/data/wire/README.md) and are never rewritten:
+# a decoder that stops reading them has changed the wire format.
+GOLDEN: dict[str, object] = {
+    "frame": Frame(camera="cam-east_1", seq=2**40 + 3, t=4321.0625, width=3, height=2, encoding="bgr8",
+                   data=bytes(range(250, 256)) + bytes(range(12))),
+    "detection": Detection(agent="va-1", robot="r1", seq=1234567, frame_seq=2**33, t=98.765, seen=True,
+                           u=-12.5, v=99999.0, heading=-math.pi, confidence=1.0, radius_px=0.03125, zone=63),
+    "gates": GateReport(agent="va-9", t=1e12, gates=(
+        Gate(peer="va-2", u=600.25, v=240.5, peer_u=-1e5, peer_v=250.125, zone=0, peer_zone=63, samples=2**31),
+        Gate(peer="va_3", u=0.1, v=1 / 3, peer_u=1e5, peer_v=-0.0, zone=17, peer_zone=1, samples=1))),
+    "lease_request": LeaseRequest(robot="r-7", agent="va-1", op="handoff", epoch=2**63 - 1, successor="va-2",
+                                  reason="gate va-2 \u00e9\U0001f6d1"),
+    "lease_reply": LeaseReply(robot="r1", ok=True, epoch=41, holder="va-1", reason="granted", lease_s=3600.0),
+    "lease_reply-nil": LeaseReply(robot="r1", ok=False, epoch=0, holder=None, reason="", lease_s=0.0),
+    "lease_state": LeaseState(robot="r1", epoch=2**32, holder="va-3", cause="holder_left", estop=True,
+                              t_wall=1_766_000_000.123456, accepted=65536, fenced=255, stale=256, moving=True),
+    "command": Command(robot="r1", agent="va-1", epoch=1, seq=2**31 - 1, v=-100.0, w=100.0,
+                       t_wall=1_766_000_000.5, rx_wall=1_766_000_000.25),
+    "forwarded": Forwarded(robot="r1", agent="va-1", epoch=2**63 - 1, seq=0, v_req=0.3, w_req=-1.1,
+                           t_wall=1_766_000_000.0, latency_s=-1e6),
+    "estop": EStop(robot="r1", engage=True, by="x" * 64, reason="y" * 256),
+    "wheel_command": WheelCommand(robot="r1", seq=5, v=1e-300, w=-2.5, t_wall=0.0),
+    "truth": Truth(robot="r1", t=5.5, x=-1e6, y=1e6, yaw=math.pi, v=0.2, w=-0.125, collided=True, rescues=3,
+                   cameras=(CameraTruth(camera="cam-1", visible=True, u=320.1, v=-0.5, heading=-math.pi),
+                            CameraTruth(camera="cam-2", visible=False, u=0.0, v=0.0, heading=math.pi))),
+    "sim_control": SimControl(robot="r1", op="place", x=1.0, y=-2.0, yaw=-0.5),
+    "goal": Goal(robot="r1", goal_id="g-0001", agent="va-3", u=400.0, v=300.5, t_wall=1_766_000_001.0),
+    "goal_status": GoalStatus(robot="r1", goal_id="g-0001", agent="va-1", state="unreachable", next_agent="va-2",
+                              t_wall=1_766_000_002.0, detail="towards gate va-2"),
+    "goal_status-nil": GoalStatus(robot="r1", goal_id="g-2", agent="va-3", state="reached", next_agent=None,
+                                  t_wall=1_766_000_003.0, detail=""),
+    "agent_status": AgentStatus(agent="va-1", robot="r1", t_wall=1_766_000_004.0, mode="lost", sees_robot=True,
+                                holder=True, epoch=4, policy_id=PID, policy_version=3, policy_origin="va-2",
+                                episodes=1200, success_window=0.95, mission=2**31, frames=5000, frames_dropped=3,
+                                detect_ms=2.5, peers=4096, gates=1, rejected=7, adopted_after_s=0.4,
+                                goal_id="g-" + "9" * 62),
+    "agent_status-nil": AgentStatus(agent="va-1", robot="r1", t_wall=1_766_000_005.0, mode="starting",
+                                    sees_robot=False, holder=False, epoch=0, policy_id=None, policy_version=0,
+                                    policy_origin=None, episodes=0, success_window=0.0, mission=-1, frames=0,
+                                    frames_dropped=0, detect_ms=0.0, peers=0, gates=0, rejected=0,
+                                    adopted_after_s=-1.0, goal_id=None),
+}
+
+
+def test_golden_files_cover_every_message_type():
+    assert {m.TYPE for m in GOLDEN.values()} == set(MESSAGE_TYPES)
+    assert sorted(p.stem for p in WIRE_DIR.glob("*.msgpack")) == sorted(GOLDEN)
+    for name, msg in GOLDEN.items():
+        assert name.split("-")[0] == msg.TYPE
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN))
+def test_golden_bytes_decode_to_the_same_values(name):
+    data = (WIRE_DIR / f"{name}.msgpack").read_bytes()
+    msg = GOLDEN[name]
+    back = decode(type(msg), data)
+    assert back == msg and type(back) is type(msg)
+    assert encode(back) == data  # today's encoder writes the very same bytes
 
 
 # --- hypothesis: valid messages built from the field specs round-trip ----------------------------
@@ -236,7 +328,7 @@ def _message(cls) -> st.SearchStrategy:
         return st.builds(
             lambda w, h, cam, seq, t: Frame(camera=cam, seq=seq, t=t, width=w, height=h, encoding="bgr8",
                                             data=bytes((i * 7) % 256 for i in range(w * h * 3))),
-            st.integers(1, 6), st.integers(1, 6), _valid(F("id")), _valid(messages.COUNT), _valid(messages.TIME),
+            st.integers(1, 6), st.integers(1, 6), *(_valid(Frame.FIELDS[n]) for n in ("camera", "seq", "t")),
         ) | st.fixed_dictionaries({n: _valid(s) for n, s in cls.FIELDS.items()}).map(
             lambda kw: _build(cls, {**kw, "encoding": "jpeg"}))
     return st.fixed_dictionaries({n: _valid(s) for n, s in cls.FIELDS.items()}).map(
@@ -335,7 +427,7 @@ def test_try_decode_turns_a_decoder_bug_into_an_error(monkeypatch):
     def broken(*args, **kwargs):
         raise KeyError("bug")
 
-    monkeypatch.setattr(messages, "_from_map", broken)
+    monkeypatch.setattr(messages, "_entries", broken)
     got, err = try_decode(Detection, encode(SAMPLES[2]))
     assert got is None and isinstance(err, MalformedMessageError) and "decoder failure KeyError" in str(err)
     with pytest.raises(KeyError):  # decode itself does not hide it: the bug must be visible in tests
@@ -519,6 +611,99 @@ def test_duplicate_map_key_is_refused():
         decode(GateReport, body)
 
 
+def _raw_map(pairs: list, header: bytes | None = None) -> bytes:
+    """A msgpack map of ``pairs`` as given (keys may repeat; a value may be pre-packed bytes in a
+    ``_Packed``), with its own header or ``header``."""
+    packer = msgpack.Packer(use_bin_type=True)
+    body = b"".join(packer.pack(k) + (v.data if isinstance(v, _Packed) else packer.pack(v)) for k, v in pairs)
+    return (packer.pack_map_header(len(pairs)) if header is None else header) + body
+
+
+class _Packed:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+
+@pytest.mark.parametrize("key", ["type", "ver", "agent", "seen", "zone"])
+def test_any_key_twice_is_refused_whichever_value_comes_first(key):
+    wire = _plain(SAMPLES[2])
+    for first in (wire[key], {"type": "command", "ver": 2, "agent": "a/b", "seen": 1, "zone": 99}[key]):
+        data = _raw_map([(key, first), *wire.items()])
+        with pytest.raises(MalformedMessageError, match=f"duplicate map key '{key}'"):
+            decode(Detection, data)
+
+
+def test_a_key_twice_in_place_of_the_type_is_refused():
+    # The entry count alone would match (no "type", one key twice): the type must be there anyway.
+    wire = _plain(SAMPLES[2])
+    del wire["type"]
+    data = _raw_map([*wire.items(), ("seq", wire["seq"])])
+    assert msgpack.unpackb(data, raw=False, strict_map_key=False) == wire
+    with pytest.raises(MalformedMessageError, match="duplicate map key 'seq'"):
+        decode(Detection, data)
+    data = _raw_map([*wire.items(), ("colour", "red")])  # the same count with an unknown key
+    with pytest.raises(MalformedMessageError, match="envelope 'type' is None"):
+        decode(Detection, data)
+
+
+@pytest.mark.parametrize(("msg", "field", "key"), [
+    (SAMPLES[4], "gates", "samples"), (SAMPLES[4], "gates", "peer"),
+    (SAMPLES[19], "cameras", "heading"), (SAMPLES[19], "cameras", "visible")])
+def test_a_key_twice_in_a_nested_map_is_refused(msg, field, key):
+    wire = _plain(msg)
+    items = wire.pop(field)
+    for i in range(len(items)):
+        packed = [_raw_map([*item.items(), (key, item[key])]) if j == i else msgpack.packb(item, use_bin_type=True)
+                  for j, item in enumerate(items)]
+        value = _Packed(msgpack.Packer().pack_array_header(len(items)) + b"".join(packed))
+        with pytest.raises(MalformedMessageError, match=f"duplicate map key '{key}'"):
+            decode(type(msg), _raw_map([*wire.items(), (field, value)]))
+
+
+def test_other_valid_encodings_of_the_same_message_decode_equal():
+    """What another encoder may write: keys in any order, wider map headers, ints in float fields,
+    float32 values, wider str and int forms. All are the same message."""
+    det = SAMPLES[2]
+    wire = _plain(det)
+    assert decode(Detection, _raw_map(sorted(wire.items(), reverse=True))) == det  # "type" last
+    for header in (b"\xde" + len(wire).to_bytes(2, "big"), b"\xdf" + len(wire).to_bytes(4, "big")):
+        assert decode(Detection, _raw_map(list(wire.items()), header)) == det
+    whole = Detection(agent="va-1", robot="r1", seq=3, frame_seq=41, t=2.0, seen=True, u=320.0, v=-7.0)
+    ints = {**_plain(whole), "t": 2, "u": 320, "v": -7}
+    assert decode(Detection, _pack(ints)) == whole
+    f32 = msgpack.packb(_plain(whole), use_bin_type=True, use_single_float=True)
+    assert b"\xca" in f32 and decode(Detection, f32) == whole  # its floats are exact in float32
+    wide = _raw_map([(k, _Packed(b"\xda" + len(v).to_bytes(2, "big") + v.encode()) if isinstance(v, str) else v)
+                     for k, v in wire.items()])  # every str as str16
+    assert decode(Detection, wide) == det
+    wide = _raw_map([(k, _Packed(b"\xcf" + v.to_bytes(8, "big")) if type(v) is int and v >= 0 else v)
+                     for k, v in wire.items()])  # every non-negative int as uint64
+    assert decode(Detection, wide) == det
+    gates = _plain(SAMPLES[4])
+    items = _Packed(b"\x92" + b"".join(_raw_map(list(g.items()), b"\xde\x00\x08") for g in gates["gates"]))
+    assert decode(GateReport, _raw_map([*((k, v) for k, v in gates.items() if k != "gates"), ("gates", items)])) \
+        == SAMPLES[4]
+
+
+def test_accepted_messages_never_reach_the_second_parser(monkeypatch):
+    """msgpack-python only explains refusals: with it broken, every valid message still decodes."""
+    def broken(*args, **kwargs):
+        raise AssertionError("msgpack.unpackb called for a valid message")
+
+    monkeypatch.setattr(messages.msgpack, "unpackb", broken)
+    for msg in SAMPLES:
+        assert decode(type(msg), encode(msg)) == msg
+    with pytest.raises(AssertionError, match="called"):
+        decode(Detection, encode(SAMPLES[4]))  # a refusal does use it
+
+
+def test_the_never_matching_tag_is_refused():
+    with pytest.raises(MalformedMessageError, match="envelope 'type'"):
+        decode(Detection, _pack({"type": "\x00absent"}))
+    with pytest.raises(MalformedMessageError, match="envelope 'type'"):
+        decode(Detection, _pack({**_plain(SAMPLES[2]), "type": "\x00absent"}))
+
+
 def test_non_str_map_keys_are_refused():
     wire = _plain(SAMPLES[2])
     wire[1] = 2
@@ -529,7 +714,7 @@ def test_non_str_map_keys_are_refused():
 def test_nested_item_errors_name_the_item_and_field():
     wire = _plain(SAMPLES[4])
     wire["gates"][1]["zone"] = 64
-    with pytest.raises(MalformedMessageError, match=r"gates\.gates\[1\]\.zone: 64 outside"):
+    with pytest.raises(MalformedMessageError, match=r"gates\.gates\[1\]\.zone: Expected `int` <= 63 \(value 64\)"):
         decode(GateReport, _pack(wire))
     wire = _plain(SAMPLES[4])
     del wire["gates"][0]["samples"]
@@ -573,7 +758,7 @@ def test_lease_request_handoff_needs_a_successor():
 
 # --- construction in Python is as strict as decoding -------------------------------------------------
 def _kwargs(msg) -> dict:
-    return {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+    return {name: getattr(msg, name) for name in msg.FIELDS}
 
 
 @pytest.mark.parametrize(("msg", "name", "value"), [p for p in _mutations() if p.values[2] is not MISSING])
@@ -593,7 +778,7 @@ def test_constructing_an_invalid_message_raises(msg, name, value):
 def test_list_fields_accept_only_their_item_type(bad):
     with pytest.raises(MalformedMessageError, match="GateReport.gates"):
         GateReport(agent="va-1", t=0.0, gates=bad)
-    with pytest.raises(MalformedMessageError, match="GateReport.gates: 65 items"):
+    with pytest.raises(MalformedMessageError, match="GateReport.gates: Expected `array` of length <= 64"):
         GateReport(agent="va-1", t=0.0, gates=[GATE_A] * 65)
 
 
@@ -604,6 +789,69 @@ def test_constructor_refuses_values_that_could_not_encode():
         Detection(agent="a", robot="r", seq=0, frame_seq=0, t=0.0, seen=True, u=10**400)
     with pytest.raises(MalformedMessageError, match="Detection.seq"):
         Detection(agent="a", robot="r", seq=2**64, frame_seq=0, t=0.0, seen=True)
+
+
+def test_numbers_of_other_types_are_stored_as_int_and_float():
+    det = Detection(agent="va-1", robot="r1", seq=np.int64(3), frame_seq=np.uint32(41), t=np.float32(1.5),
+                    seen=True, u=np.float64(320.5), zone=np.int8(3))
+    assert det == Detection(agent="va-1", robot="r1", seq=3, frame_seq=41, t=1.5, seen=True, u=320.5, zone=3)
+    assert [type(det.seq), type(det.frame_seq), type(det.t), type(det.u), type(det.zone)] == [int, int, float,
+                                                                                                float, int]
+    with pytest.raises(MalformedMessageError, match="Detection.seen"):  # a bool is a bool
+        Detection(agent="va-1", robot="r1", seq=3, frame_seq=41, t=1.5, seen=np.bool_(True))
+    with pytest.raises(MalformedMessageError, match="Detection.zone"):
+        Detection(agent="va-1", robot="r1", seq=3, frame_seq=41, t=1.5, seen=True, zone=np.float64(3.0))
+
+
+def test_str_enum_members_are_stored_as_str():
+    class Op(str, enum.Enum):
+        CLAIM = "claim"
+
+    req = LeaseRequest(robot="r1", agent="va-1", op=Op.CLAIM, reason=Op.CLAIM)
+    assert type(req.op) is str and type(req.reason) is str and req == LeaseRequest(
+        robot="r1", agent="va-1", op="claim", reason="claim")
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"data": "abcd"}, "Frame.data: expected bin, got str"),  # msgspec.convert would read it as base64
+    ({"data": bytearray(24)}, None), ({"data": memoryview(bytes(24))}, None),
+])
+def test_frame_data_is_bin(kwargs, match):
+    base = dict(camera="c", seq=0, t=0.0, width=4, height=2, encoding="bgr8", data=bytes(24))
+    if match:
+        with pytest.raises(MalformedMessageError, match=match):
+            Frame(**{**base, **kwargs})
+    else:
+        assert type(Frame(**{**base, **kwargs}).data) is bytes
+
+
+@pytest.mark.parametrize("bad", [{GATE_A}, frozenset([GATE_A]), [msgspec.structs.asdict(GATE_A)]],
+                         ids=["set", "frozenset", "list of maps"])
+def test_list_fields_take_only_lists_of_their_items(bad):
+    with pytest.raises(MalformedMessageError, match="GateReport.gates"):
+        GateReport(agent="va-1", t=0.0, gates=bad)
+
+
+def test_replace_checks_like_the_constructor():
+    assert replace(GATE_A, zone=5) == Gate(**{**{n: getattr(GATE_A, n) for n in Gate.FIELDS}, "zone": 5})
+    with pytest.raises(MalformedMessageError, match="Gate.zone"):
+        replace(GATE_A, zone=64)
+    with pytest.raises(MalformedMessageError, match="LeaseRequest.successor: required for op handoff"):
+        replace(SAMPLES[9], successor=None)
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=_sid)
+def test_pickle_copy_and_hash(msg):
+    for other in (pickle.loads(pickle.dumps(msg)), copy.copy(msg), copy.deepcopy(msg)):
+        assert other == msg and type(other) is type(msg) and hash(other) == hash(msg)
+    with pytest.raises(AttributeError):
+        msg.ver = 2  # frozen
+
+
+def test_encode_takes_messages_only():
+    for bad in (GATE_A, CAM_A, {"type": "detection"}, None):
+        with pytest.raises(TypeError, match="expected a message"):
+            encode(bad)
 
 
 _junk = st.one_of(
@@ -823,7 +1071,7 @@ def wire_range(spec: F) -> str:
     if k == "int":
         return f"{_num(int(spec.lo))} .. {_num(int(spec.hi))}"
     if k == "float":
-        if spec == messages.ANGLE:
+        if spec == Detection.FIELDS["heading"]:  # the angle bounds, +-(pi + 1e-9)
             return "-pi .. pi"
         return f"{_num(spec.lo)} .. {_num(spec.hi)}"
     if k == "bool":
