@@ -195,8 +195,8 @@ def test_a_bad_rerun_mode_is_refused_naming_the_option():
         out = subprocess.run([sys.executable, "-m", "robot_bridge.cli", "run", "--listen",
                               f"tcp/127.0.0.1:{free_port()}", "--rerun", mode], cwd=REPO, env=env,
                              capture_output=True, text=True, timeout=30)
-        assert out.returncode == 2, (mode, out.stderr)
-        assert "--rerun" in out.stderr and "Traceback" not in out.stderr, out.stderr
+        assert out.returncode == 3, (mode, out.stderr)  # a configuration error
+        assert "--rerun: bridge.rerun" in out.stderr and "Traceback" not in out.stderr, out.stderr
 
 
 @pytest.mark.timeout(60)

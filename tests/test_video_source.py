@@ -269,18 +269,23 @@ def test_camera_section_parses_and_validates():
         agent_config_from_dict({"agent": {"capture": {}}}, source="a.toml")
 
 
-def test_run_flags():
+def test_run_flags(tmp_path):
     from agent.cli import build_parser
-    from agent.live_cli import capture_from_args
+    from agent.live_cli import agent_config_from_args
     p = build_parser()
     args = p.parse_args(["run", "--source", "file:/v/a.avi", "--ring", "auto", "--fps", "25", "--loop",
                          "--ring-frames", "3"])
-    cap = capture_from_args(args, CaptureConfig())
+    cap = agent_config_from_args(args)[0].capture
     assert cap == CaptureConfig(source="file:/v/a.avi", fps=25.0, loop=True, ring="auto", ring_frames=3)
-    base = CaptureConfig(source="device:1", ring="auto")
-    assert capture_from_args(p.parse_args(["run"]), base) is base  # no flag: the file's section as it is
+    f = tmp_path / "a.toml"
+    f.write_text('[camera]\nsource = "device:1"\nring = "auto"\n')
+    cfg, prov = agent_config_from_args(p.parse_args(["run", "--config", str(f)]))
+    assert cfg.capture == CaptureConfig(source="device:1", ring="auto")  # no flag: the file's section as it is
+    assert prov.of("camera.source") == str(f) and prov.of("camera.fps") == "default"
+    cfg, prov = agent_config_from_args(p.parse_args(["run", "--config", str(f), "--ring", "config"]))
+    assert cfg.capture.ring == "config" and prov.of("camera.ring") == "--ring"  # a flag wins over the file
     with pytest.raises(ValueError, match="camera.loop: only a file"):
-        capture_from_args(p.parse_args(["run", "--loop"]), CaptureConfig())
+        agent_config_from_args(p.parse_args(["run", "--loop"]))
     with pytest.raises(SystemExit):
         p.parse_args(["run", "--ring", "maybe"])
 

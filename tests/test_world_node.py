@@ -112,7 +112,7 @@ def test_a_robot_half_hidden_by_the_blind_disc_is_put_back():
 def test_log_limits_that_the_limiter_cannot_take_are_a_config_error_naming_the_keys(kw):
     from simworld.node import SimRunConfig
 
-    with pytest.raises(ValueError, match="sim.log_burst, sim.log_interval_s"):
+    with pytest.raises(ValueError, match=rf"sim\.{next(iter(kw))}: expected"):
         SimRunConfig(**kw)
 
 
@@ -121,8 +121,8 @@ def test_the_world_command_sets_or_refuses_the_rescue_time_naming_the_option(cap
     from simworld import cli
 
     assert cli.main(["run", "--world", str(Path(__file__).resolve().parent / "data" / "world_two.toml"),
-                     "--rescue-after-s", "-1", "--duration", "0.1"]) == 2
-    assert "sim.rescue_after_s: must be > 0" in capsys.readouterr().err
+                     "--rescue-after-s", "-1", "--duration", "0.1"]) == 3  # a configuration error
+    assert "--rescue-after-s: sim.rescue_after_s: expected a number > 0, got -1" in capsys.readouterr().err
     assert cli.main(["run", "--world", str(Path(__file__).resolve().parent / "data" / "world_two.toml"),
-                     "--time-scale", "0", "--duration", "0.1"]) == 2
-    assert "sim.time_scale: must be > 0" in capsys.readouterr().err
+                     "--time-scale", "0", "--duration", "0.1"]) == 3
+    assert "--time-scale: sim.time_scale: expected a number > 0, got 0" in capsys.readouterr().err
