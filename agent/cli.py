@@ -27,7 +27,7 @@ from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
-from .config import PRESETS, SCENARIOS, LearningConfig, load_config, preset, scenario_config
+from .config import PRESETS, SCENARIOS, LearningConfig, preset, scenario_config
 from .sizes import SIZES
 
 EXIT_USAGE = 2
@@ -36,24 +36,33 @@ EXIT_BAD_INPUT = 3
 
 # --- helpers shared by the commands -----------------------------------------------------------------
 def _config(args, default_preset: str = "paper") -> LearningConfig:
-    cfg = load_config(args.config) if getattr(args, "config", None) else preset(args.preset or default_preset)
+    """The learning configuration of an offline command: --preset, then --config (whose ``preset``
+    wins), --scenario (the camera and robot of a SPEC scenario), --set and the camera/robot flags;
+    through the one loader, so a bad value is a ``ConfigError`` naming its flag and key."""
+    from runtime.config import file_layer, flag_layer, set_layer
+
+    from .config import load_learning
+
+    base = preset(args.preset or default_preset) if getattr(args, "preset", None) or not getattr(args, "config", None) \
+        else None
+    cfg, _ = load_learning([file_layer(args.config)] if getattr(args, "config", None) else [], base)
     if getattr(args, "scenario", None):
         cfg = scenario_config(cfg, args.scenario)
-    cam = {k: v for k, v in (("height_m", args.height), ("xi", args.xi), ("g_px", args.g),
-                             ("mirrored", True if args.mirrored else None)) if v is not None}
-    rob = {k: v for k, v in (("linear_gain", args.linear_gain), ("angular_gain", args.angular_gain),
-                             ("noise", True if args.noise else None)) if v is not None}
-    if cam:
-        cfg = cfg.with_camera(**cam)
-    if rob:
-        cfg = cfg.with_robot(**rob)
-    return cfg
+    named = {"camera.height_m": args.height, "camera.xi": args.xi, "camera.g_px": args.g,
+             "camera.mirrored": True if args.mirrored else None, "robot.linear_gain": args.linear_gain,
+             "robot.angular_gain": args.angular_gain, "robot.noise": True if args.noise else None}
+    flags = {"camera.height_m": "--height", "camera.xi": "--xi", "camera.g_px": "--g", "camera.mirrored": "--mirrored",
+             "robot.linear_gain": "--linear-gain", "robot.angular_gain": "--angular-gain", "robot.noise": "--noise"}
+    layers = [set_layer(getattr(args, "set", None) or []), flag_layer(named, flags)]
+    return load_learning(layers, cfg)[0]
 
 
 def _add_world_options(p: argparse.ArgumentParser, presets: bool = True) -> None:
     if presets:
         p.add_argument("--preset", choices=sorted(PRESETS), help="learning preset (default: paper)")
         p.add_argument("--config", metavar="TOML", help="configuration file (overrides --preset)")
+        p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                       help="set any key of the learning configuration, e.g. --set sarsa.lam=0.5 (repeatable)")
     g = p.add_argument_group("camera and robot (default: the first agent's, 1.8 m)")
     g.add_argument("--scenario", choices=list(SCENARIOS),
                    help="a camera/robot of SPEC section 6 (replaces the configuration's camera and robot)")
@@ -329,7 +338,13 @@ def cmd_experiment(args) -> int:
 
 # --- argument parsing -------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="odvs-agent", description="Vision Agent: learn, evaluate, transfer.")
+    p = argparse.ArgumentParser(
+        prog="odvs-agent", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="odvs-agent: the Vision Agent.\n"
+                    "  run                        the live Vision Agent process (one per camera machine); "
+                    "config: what it would use\n"
+                    "  train, evaluate, transfer, show, experiment   offline learning on a simulated camera\n"
+                    "  status, policy, goal, hub  operator tools on a running site")
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("train", help="learn with SARSA(lambda) + LEM and save a policy file")

@@ -99,6 +99,7 @@ def _add_run_options(r: argparse.ArgumentParser) -> None:
                    help="the ring's centre: config (the preset's cx, cy; default) or auto (measured in the first frames)")
     c.add_argument("--ring-frames", type=int, metavar="N", help="frames the ring is measured in (default 10)")
     add_session_options(r)
+    r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
 
 
 def limit_malloc_arenas(n: int) -> str:
@@ -166,7 +167,6 @@ def add_live_commands(sub) -> None:
 
     r = sub.add_parser("run", help="run one Vision Agent process (one per camera machine)")
     _add_run_options(r)
-    r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     r.set_defaults(func=cmd_run)
 
     cf = sub.add_parser("config", help="print the configuration `run` would use with these options, and where "

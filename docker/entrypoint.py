@@ -24,7 +24,8 @@ check needs to ``$ODVS_RUN_DIR/entrypoint.json``: the PID, the role and the TCP 
 ``health`` then checks that the PID is alive and, for a process that listens, that its Zenoh port
 (the hub: its gRPC and web ports) accepts a TCP connection; for a Zenoh client that does not
 listen, that it holds an established TCP link to one of its routers. Only the standard library is
-imported, so the check costs a few tens of milliseconds.
+imported, so the check costs a few tens of milliseconds. What to probe is asked of the process
+once, before it starts (``odvs-agent config --json`` and its kin: the one configuration loader).
 
 Exit codes: the process's own; 2 for a bad role or variable (the message names it); for
 ``health`` 0 healthy, 1 not.
@@ -34,10 +35,10 @@ from __future__ import annotations
 import json
 import os
 import shlex
+import shutil
 import socket
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 ROLES = ("agent", "bridge", "world", "hub")
@@ -153,19 +154,24 @@ def _flag_values(argv: list[str], flag: str) -> list[str]:
     return out
 
 
-def _zenoh_section(argv: list[str], role: str) -> dict:
-    """The [zenoh] table of the agent's or bridge's --config file ({} when none or unreadable)."""
-    if role not in ("agent", "bridge"):
-        return {}
-    paths = _flag_values(argv, "--config")
-    if not paths:
-        return {}
+MODULES = {"agent": "agent.cli", "bridge": "robot_bridge.cli", "world": "simworld.cli"}
+
+
+def _zenoh_endpoints(argv: list[str], role: str, env: dict[str, str]) -> tuple[list[str], list[str]]:
+    """The listen and connect endpoints the process will use, asked of the process itself
+    (``<command> config --json`` with the same arguments and environment): flags, --set, the
+    environment and the file are merged by the one loader, not read again here. ([], []) when it
+    refuses its configuration (it will say why when it starts)."""
+    import subprocess
+
+    exe = argv[0] if shutil.which(argv[0], path=env.get("PATH")) else None
+    head = [exe, "config"] if exe else [sys.executable, "-m", MODULES[role], "config"]
     try:
-        data = tomllib.loads(Path(paths[-1]).read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
-        return {}  # the process itself refuses a bad file, naming it
-    z = data.get("zenoh", {})
-    return z if isinstance(z, dict) else {}
+        out = subprocess.run([*head, "--json", *argv[2:]], env=env, capture_output=True, text=True, timeout=60)
+        zenoh = json.loads(out.stdout)["config"]["zenoh"] if out.returncode == 0 else {}
+    except (OSError, ValueError, KeyError, TypeError, subprocess.TimeoutExpired):
+        zenoh = {}
+    return list(zenoh.get("listen", [])), list(zenoh.get("connect", []))
 
 
 def tcp_address(endpoint: str) -> tuple[str, int] | None:
@@ -186,20 +192,6 @@ def tcp_address(endpoint: str) -> tuple[str, int] | None:
     return host, int(port)
 
 
-def _text_list(text: str) -> list[str]:
-    """A list given as text, as the processes read it: a TOML list, or comma/space-separated items."""
-    text = text.strip()
-    if not text:
-        return []
-    try:
-        value = tomllib.loads(f"v = {text}")["v"]
-    except (tomllib.TOMLDecodeError, ValueError, RecursionError):
-        value = text
-    if isinstance(value, str):
-        return [v for v in value.replace(",", " ").split() if v]
-    return [v for v in value if isinstance(v, str)] if isinstance(value, list) else []
-
-
 def health_plan(role: str, argv: list[str], env: dict[str, str] | None = None) -> dict:
     """What ``health`` checks for the command line ``argv`` of ``role``: ``probe`` (addresses that
     must accept a TCP connection) and ``links`` (routers one of which must hold an established
@@ -212,16 +204,8 @@ def health_plan(role: str, argv: list[str], env: dict[str, str] | None = None) -
         port = int(ports[-1])
         web_port = int(web[-1]) if web else (9090 if port == 9876 else port + 1)
         return {"probe": [[host, port], [host, web_port]], "links": []}
-    zsec = _zenoh_section(argv, role)
-    env = os.environ if env is None else env
-
-    def endpoints(key: str) -> list[str]:  # the process's own order: flags, --set, environment, file
-        sets = [v.split("=", 1)[1] for v in _flag_values(argv, "--set") if v.startswith(f"zenoh.{key}=")]
-        text = sets[-1] if sets else env.get(f"ODVS_ZENOH__{key.upper()}", "")
-        from_text = _text_list(text)
-        return (_flag_values(argv, f"--{key}") or from_text
-                or [e for e in zsec.get(key, []) if isinstance(e, str)])
-    listen, connect = endpoints("listen"), endpoints("connect")
+    base = {k: v for k, v in os.environ.items() if not k.startswith("ODVS_")}  # PATH, HOME, ...; ODVS_* from env
+    listen, connect = _zenoh_endpoints(argv, role, {**base, **(os.environ if env is None else env)})
     probe = [list(a) for a in map(tcp_address, listen) if a is not None]
     links = [list(a) for a in map(tcp_address, connect) if a is not None] if not probe else []
     return {"probe": probe, "links": links}

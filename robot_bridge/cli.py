@@ -413,6 +413,7 @@ def _add_run_options(r: argparse.ArgumentParser) -> None:
                    help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (bridge.rerun)")
     r.add_argument("--rerun-id", metavar="ID", default=None, help="recording id shared by the processes of one run")
     r.add_argument("--json", action="store_true", help="print JSON objects instead of text lines")
+    r.add_argument("-v", "--verbose", action="store_true")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -429,7 +430,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run the bridge of one robot")
     _add_run_options(r)
-    r.add_argument("-v", "--verbose", action="store_true")
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser("config", help="print the configuration `run` would use with these options, and where "

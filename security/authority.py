@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, Final, Iterable
 
 from protocol import keys
+from runtime.config import int_between, section
 from protocol.policy_record import (
     BadSignatureError,
     PolicyRecord,
@@ -215,18 +216,13 @@ def default_site(name: str, agents: Iterable[str], robots: Iterable[str], ips: I
 
 
 # ---------------------------------------------------------------------------- keys and certificates
-@dataclass(frozen=True)
+@section("authority")
 class AuthorityConfig:
     """Lifetimes of what ``odvs-site`` creates."""
 
-    ca_days: int = 3650  # the site CA (rotate by creating a new site authority)
-    node_days: int = 730  # a node certificate (re-issue with ``odvs-site issue NODE --force``)
-    backdate_s: int = 300  # notBefore this far in the past: clocks of a LAN are never exactly equal
-
-    def __post_init__(self) -> None:
-        for name in ("ca_days", "node_days"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise SecurityError(f"authority.{name}: expected an int >= 1, got {getattr(self, name)!r}")
+    ca_days: int_between(1, 36500) = 3650  # the site CA (rotate by creating a new site authority)
+    node_days: int_between(1, 36500) = 730  # a node certificate (re-issue with ``odvs-site issue NODE --force``)
+    backdate_s: int_between(0, 86400) = 300  # notBefore this far in the past: clocks of a LAN are never exactly equal
 
 
 @dataclass(frozen=True)

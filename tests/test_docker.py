@@ -251,6 +251,13 @@ def test_compose_file_validates_against_the_compose_spec(name):
     assert list(cls(schema).iter_errors(broken)), "the schema check would not catch an unknown key"
 
 
+def _endpoints(text: str) -> list[str]:
+    """Endpoints written in a variable, as the processes read them (a TOML list or comma-separated text)."""
+    from runtime.config import parse_value
+    value = parse_value(text) if text.strip() else []
+    return value if isinstance(value, list) else [x for x in re.split(r"[,\s]+", value) if x]
+
+
 def test_compose_one_image_router_volumes_restart_and_known_variables():
     doc = _compose()
     services = doc["services"]
@@ -295,7 +302,7 @@ def test_compose_one_image_router_volumes_restart_and_known_variables():
             ids.append(env["ODVS_AGENT__ID"])
             assert env["ODVS_AGENT__ID"] == s
         if role != "hub":
-            assert EP.health_plan(role, cmd, env)["probe"], f"{s} does not listen: nothing for the health check to probe"
+            assert _endpoints(env.get("ODVS_ZENOH__LISTEN", "")), f"{s} does not listen: nothing for the health check to probe"
         for key in ("ODVS_CONFIG",):
             if key in env:
                 assert env[key].startswith("/etc/odvs/") and (DOCKER / "config" / env[key][len("/etc/odvs/"):]).is_file()
@@ -321,11 +328,11 @@ def test_compose_host_override_uses_host_networking_on_distinct_ports():
             f"{name}: networks/ports in compose.yaml clash with host networking"
         merged = {**_interpolate(base[name]["environment"]), **_interpolate(svc["environment"])}
         EP.build_command(merged["ODVS_ROLE"], merged)  # refuses unknown variables
-        listen = EP._text_list(merged["ODVS_ZENOH__LISTEN"])
+        listen = _endpoints(merged["ODVS_ZENOH__LISTEN"])
         assert len(listen) == 1 and listen[0].startswith("tcp/127.0.0.1:"), (name, listen)
         ports.append(listen[0].rsplit(":", 1)[1])
         if name != "world":
-            assert EP._text_list(merged["ODVS_ZENOH__CONNECT"]) == ["tcp/127.0.0.1:7447"], name
+            assert _endpoints(merged["ODVS_ZENOH__CONNECT"]) == ["tcp/127.0.0.1:7447"], name
     assert len(ports) == len(set(ports)), f"two services on one host would share a port: {ports}"
     lan = _interpolate(over["va2"]["environment"], {"ODVS_HOST_IP": "192.168.10.12", "ODVS_CONNECT": "tcp/192.168.10.11:7447"})
     assert lan["ODVS_ZENOH__LISTEN"] == "tcp/192.168.10.12:7450" and lan["ODVS_ZENOH__CONNECT"] == "tcp/192.168.10.11:7447"
@@ -777,7 +784,7 @@ def test_compose_tls_override_puts_every_zenoh_link_on_mutual_tls_with_addresses
         svc = over["services"][name]
         merged = {**_interpolate(base[name]["environment"]), **_interpolate(svc["environment"])}
         EP.build_command(merged["ODVS_ROLE"], merged)  # refuses unknown variables
-        endpoints = EP._text_list(merged["ODVS_ZENOH__LISTEN"]) + EP._text_list(merged.get("ODVS_ZENOH__CONNECT", ""))
+        endpoints = _endpoints(merged["ODVS_ZENOH__LISTEN"]) + _endpoints(merged.get("ODVS_ZENOH__CONNECT", ""))
         assert endpoints and all(e.startswith("tls/") for e in endpoints), name
         assert merged["ODVS_ZENOH__TLS_DIR"] == "/etc/odvs/tls", name
         node = {"world": "world", "bridge": "bridge-" + merged.get("ODVS_BRIDGE__ROBOT", "r1")}.get(name, merged.get("ODVS_AGENT__ID"))
