@@ -60,10 +60,9 @@ class OnlineConfig:
     # Before an episode starts with the robot this close to the rim (px inside it) and heading out
     # (|Phi| below rim_turn_until_deg: the heading has an outward component), the agent first turns
     # it inwards with the slowest, sharpest-turning action, for at most rim_turn_max_steps control
-    # steps, and starts the episode after that. The learnt policy alone loses 15.8 % of the robots
-    # that start in the outer 15 px with any heading, and 40.8 % of those in the outer 10 px heading
-    # out (bench.rim_turn); a new holder that took over at its rim (its predecessor died mid-route)
-    # starts there. 0 switches it off.
+    # steps, and starts the episode after that: the learnt policy alone loses many robots that start
+    # at the rim heading out (BENCHMARKS.md, "Robots lost from a start at the rim"). A new holder
+    # that took over at its rim (its predecessor died mid-route) starts there. 0 switches it off.
     rim_turn_band_px: between(0, 1000) = 30.0
     rim_turn_until_deg: between(0, 180) = 90.0
     rim_turn_max_steps: PositiveInt = 6

@@ -72,7 +72,7 @@ class AgentConfig:
     adopt: str = "best"  # best (pushed first, then best ranked) | rank | none | origin:<id>
     adopt_wait_wall_s: positive_up_to(3600) = 1.0  # at most this long a joining agent asks its peers for records
     # one round of that asking: a query ends as soon as every peer answered, so this bounds only a
-    # slow answer (a 0.2-1 MB record over TLS on a loaded machine or a WLAN took more than 50 ms)
+    # slow answer (a large record over TLS on a loaded machine or a WLAN can take longer than 50 ms)
     adopt_query_timeout_wall_s: positive_up_to(3600) = 0.5
     adopt_until_episodes: Count = 50  # a record arriving later is adopted only before this many own episodes
     accept_pushed: bool = True  # adopt a policy pushed while running (odvs-agent policy push)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextvars
 import dataclasses
+import functools
 import math
 import os
 import re
@@ -109,6 +110,12 @@ class Schema:
 
     def keys(self) -> dict[str | None, dict[str, Any]]:
         """{section or None (top level): {key: annotation}} in TOML terms."""
+        cached = _KEYS.get(id(self))
+        if cached is None or cached[0] is not self:
+            cached = _KEYS[id(self)] = (self, self._keys())
+        return cached[1]
+
+    def _keys(self) -> dict[str | None, dict[str, Any]]:
         sections: dict[str | None, dict[str, Any]] = {}
         top: dict[str, Any] = {}
         for name, tp in _hints(self.type).items():
@@ -119,6 +126,10 @@ class Schema:
         return {self.root: top, **sections}
 
 
+_KEYS: dict[int, tuple["Schema", dict]] = {}  # Schema.keys(), computed once per schema
+
+
+@functools.cache
 def _hints(tp: type) -> dict[str, Any]:
     hints = typing.get_type_hints(tp, include_extras=True)
     return {f.name: hints[f.name] for f in dataclasses.fields(tp) if f.init}

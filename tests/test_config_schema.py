@@ -227,3 +227,10 @@ def test_a_configuration_object_built_in_code_is_checked_too():
         Demo(x=-1.0)
     with pytest.raises(ConfigError, match=r"^Demo: demo\.x: must be a finite number, got nan"):
         Demo(x=math.nan)
+
+
+def test_the_configuration_guide_shows_every_refused_example_with_its_message():
+    from pathlib import Path
+    guide = (Path(__file__).resolve().parents[1] / "docs" / "configuration.md").read_text()
+    for _, dotted, _, message in REJECTED:
+        assert f"`{message}`" in guide, message
