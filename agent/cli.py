@@ -345,6 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "config: what it would use\n"
                     "  train, evaluate, transfer, show, experiment   offline learning on a simulated camera\n"
                     "  status, policy, goal, hub  operator tools on a running site")
+    from runtime.options import add_version
+    add_version(p)
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("train", help="learn with SARSA(lambda) + LEM and save a policy file")

@@ -421,6 +421,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _Parser(prog=PROG, description="odvs-bridge: the robot bridge process (lease arbiter, watchdog, limits, "
                 "e-stop, drivers) and its operator tools.")
+    from runtime.options import add_version
+    add_version(p)
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def tool_opts(s) -> None:

@@ -61,7 +61,8 @@ _HOST = re.compile(r"(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.
 BridgeConfigError = ConfigError  # a refused configuration; the message names the source and the key
 
 DRIVERS = ("sim", "udp", "ros2")  # robot_bridge.drivers.DRIVER_KINDS (tests check they agree)
-Host = Annotated[str, Meta(pattern=_HOST.pattern.join(("^(?:", ")?$")), max_length=253)]
+Host = Annotated[str, Meta(pattern=_HOST.pattern.join(("^(?:", ")?$")), max_length=253,
+                           description="a host name or an IP address")]
 
 
 @section("bridge")

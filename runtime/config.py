@@ -526,7 +526,24 @@ def _explain_error(text: str, merged: dict, schema: Schema, sources: Mapping[str
     if problem.startswith("Invalid enum value"):
         choices = _choices(annotation)
         problem = f"expected one of {', '.join(map(str, choices))}" if choices else "not one of the allowed values"
+    elif "matching regex" in problem:  # a pattern with a description says what it wants in words
+        said = _description(annotation, bool(index))
+        problem = f"expected {said}" if said else problem
     return ConfigError(sources.get(dotted, default), dotted + index, f"{problem}, got {value!r}")
+
+
+def _description(annotation: Any, item: bool) -> str | None:
+    """The ``Meta(description=...)`` of an annotation (of its items, for a list's item)."""
+    tp = annotation
+    while typing.get_origin(tp) is Annotated and not item:
+        for m in typing.get_args(tp)[1:]:
+            if isinstance(m, Meta) and m.description:
+                return m.description
+        tp = typing.get_args(tp)[0]
+    tp = _section_type(tp)
+    if item and typing.get_origin(tp) is tuple and typing.get_args(tp):
+        return _description(typing.get_args(tp)[0], False)
+    return None
 
 
 def _choices(annotation: Any) -> tuple:

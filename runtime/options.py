@@ -122,6 +122,16 @@ def layers(args: argparse.Namespace, named: Mapping[str, Any] | None = None,
     return out
 
 
+def add_version(p: argparse.ArgumentParser) -> None:
+    """``--version``: the installed odvs distribution's version."""
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        v = version("odvs")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        v = "unknown (not installed)"
+    p.add_argument("--version", action="version", version=f"%(prog)s (odvs) {v}")
+
+
 def print_config(cfg: Any, schema: Schema, provenance: Provenance, as_json: bool = False,
                  title: str = "") -> None:
     """The effective configuration: one line per key, ``section.key = value  # source``; with

@@ -24,7 +24,8 @@ from runtime.config import int_between, section
 from runtime.wait import WaitTimeout, wait_until
 
 # a Zenoh endpoint: protocol/address, e.g. tcp/127.0.0.1:7447 or tls/host:7447
-Endpoint = Annotated[str, Meta(pattern=r"^[a-z0-9]+/.+", max_length=300)]
+Endpoint = Annotated[str, Meta(pattern=r"^[a-z0-9]+/.+", max_length=300,
+                               description="an endpoint like tcp/HOST:PORT (the protocol, then /)")]
 
 
 @section("zenoh")

@@ -126,7 +126,10 @@ def cmd_sign_policy(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description="the site authority: mTLS certificates, ACL, policy signing")
+    p = argparse.ArgumentParser(prog=PROG, description="odvs-site: the site authority (an operator tool, no process): mTLS "
+                                "certificates, the ACL, policy signing")
+    from runtime.options import add_version
+    add_version(p)
     sub = p.add_subparsers(dest="command", required=True)
 
     i = sub.add_parser("init", help="create the site authority, every node's certificate and the ACL")

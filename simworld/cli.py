@@ -163,6 +163,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="odvs-sim", description="odvs-sim: the simulated world. run: the world process "
                                 "(cameras and robot platforms over Zenoh; config: what it would use); demo: the "
                                 "whole site on this machine; camera, record-video: tools.")
+    from runtime.options import add_version
+    add_version(p)
     sub = p.add_subparsers(dest="command", required=True)
     c = sub.add_parser("camera", help="print a camera's pixel <-> floor map")
     c.add_argument("--height", type=float, default=1.8)

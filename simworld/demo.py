@@ -282,7 +282,10 @@ class Demo:
             codes = site.close()
         summary = self._summary(goals, codes, adopt)
         summary["goals_phase_sim_s"] = round(goals_wall * self.scale, 1)
-        files = sorted(str(p) for p in self.rerun_dir.glob("*.rrd")) if self.rerun_dir else []
+        # world.rrd first: it carries the layout, which the viewer applies reliably only when the
+        # file that holds it opens first (docs/views.md)
+        files = sorted((str(p) for p in self.rerun_dir.glob("*.rrd")), key=lambda f: (Path(f).name != "world.rrd", f)) \
+            if self.rerun_dir else []
         summary["rerun"] = {"recording_id": self.rerun_id if self.rerun_dir else None, "files": files,
                             "hub": hub.urls() if hub is not None else None}
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))

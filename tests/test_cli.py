@@ -108,3 +108,15 @@ def test_usage_errors():
     assert p.returncode == 3 and "missing.npz" in p.stderr
     p = run("train", "--tests", "0", check=False)
     assert p.returncode == 2 and "--tests" in p.stderr
+
+
+def test_every_console_script_has_version_and_says_what_it_runs():
+    import subprocess
+    import sys
+    from importlib.metadata import version
+    for module, prog in (("agent.cli", "odvs-agent"), ("robot_bridge.cli", "odvs-bridge"), ("simworld.cli", "odvs-sim"),
+                         ("security.cli", "odvs-site")):
+        out = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0 and out.stdout.strip() == f"{prog} (odvs) {version('odvs')}", (module, out)
+        helped = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=60)
+        assert helped.returncode == 0 and f"{prog}:" in helped.stdout, (module, helped.stdout[:300])

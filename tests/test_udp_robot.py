@@ -362,7 +362,7 @@ def test_udp_config_is_validated_by_key(tmp_path):
         (dict(udp_port=70000), "bridge.udp_port: expected an integer <= 65535"),
         (dict(udp_ttl_ms=0), "bridge.udp_ttl_ms: expected an integer >= 1"),
         (dict(udp_ttl_ms=80), "bridge.udp_ttl_ms: at least two control periods (100 ms at resend_hz 20)"),
-        (dict(udp_host="bad host!"), "bridge.udp_host: expected a string matching regex"),
+        (dict(udp_host="bad host!"), "bridge.udp_host: expected a host name or an IP address"),
         (dict(udp_host=5), "bridge.udp_host: expected a string"),
     ]:
         with pytest.raises(BridgeConfigError, match=words.replace("(", r"\(").replace(")", r"\)")):
