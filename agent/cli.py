@@ -231,9 +231,18 @@ def cmd_train(args) -> int:
     return 0
 
 
+def _file_preset(path) -> str | None:
+    """The preset a policy file was trained with (its header), when it is one this build knows."""
+    from .policy_file import load_policy
+    rec = load_policy(path)
+    return rec.preset if rec.preset in PRESETS else None
+
+
 def cmd_evaluate(args) -> int:
     from .policy_file import load_policy
     from .train import evaluate
+    if not args.preset and not args.config:  # the file names the preset it was trained with
+        args.preset = _file_preset(args.policy)
     cfg = _config(args)
     rec = load_policy(args.policy, expected_layout=cfg.layout_id)
     t0 = time.perf_counter()

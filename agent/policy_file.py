@@ -299,10 +299,17 @@ def load_policy(
     meta = _parse_meta(source, members["meta.npy"])
     try:
         rec = record_from_header(meta, q)
-        if expected_layout is not None:
-            check_layout(rec, expected_layout)
     except PolicyRecordError as exc:
         raise _file_error(source, exc) from None
+    if expected_layout is not None:
+        try:
+            check_layout(rec, expected_layout)
+        except PolicyRecordError as exc:
+            # say what fixes it: the file names the preset it was trained with
+            from .config import PRESETS
+            hint = (f"; this file was trained with preset {rec.preset!r}: give --preset {rec.preset}"
+                    if rec.preset in PRESETS else "")
+            raise _file_error(source, type(exc)(f"{exc}{hint}")) from None
     return rec
 
 

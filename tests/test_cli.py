@@ -120,3 +120,13 @@ def test_every_console_script_has_version_and_says_what_it_runs():
         assert out.returncode == 0 and out.stdout.strip() == f"{prog} (odvs) {version('odvs')}", (module, out)
         helped = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=60)
         assert helped.returncode == 0 and f"{prog}:" in helped.stdout, (module, helped.stdout[:300])
+
+
+def test_a_policy_of_another_preset_is_evaluated_with_it_or_the_error_says_which_option(tmp_path):
+    out = tmp_path / "tuned.npz"
+    run("train", "--preset", "tuned", "--seed", "0", "--max-episodes", "100", "--tests", "20", "--out", str(out))
+    p = run("evaluate", str(out), "--tests", "20", "--json")  # the file names its preset: no flag needed
+    assert json.loads(p.stdout)["episodes"] == 20
+    p = run("evaluate", str(out), "--tests", "20", "--preset", "paper", check=False)
+    assert p.returncode == 3 and "layout mismatch" in p.stderr
+    assert "this file was trained with preset 'tuned': give --preset tuned" in p.stderr, p.stderr
