@@ -113,12 +113,17 @@ class PolicyKeeper:
             self._use(own, "restored")
             log.info("%s: restored its table from %s (v%d, %s)", self.me, cfg.own_policy_path, own.version,
                      own.policy_id[:19])
+            if cfg.policy:  # say so: a flag that does nothing must not look as if it did
+                log.warning("%s: agent.policy %s is not used: the state directory holds this agent's own table "
+                            "(%s); move that file away to start from the policy file", self.me, cfg.policy,
+                            cfg.own_policy_path)
             return
         if cfg.policy:
             src = load_policy(cfg.policy, expected_layout=self.lcfg.layout_id)
             rec = self._child(src.q, src, 1, src.success, src.success_tests, {"success_source": "parent evaluation"})
             self._use(rec, f"file:{Path(cfg.policy).name}"[:80])
-            log.info("%s: starts from policy file %s (%s)", self.me, cfg.policy, src.policy_id[:19])
+            log.info("%s: starts from policy file %s (%s), as its own record %s (version 1, parent %s)", self.me,
+                     cfg.policy, src.policy_id[:19], rec.policy_id[:19], src.policy_id[:19])
             return
         if cfg.adopt != "none" and self._join(session):
             return

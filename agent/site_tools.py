@@ -53,7 +53,10 @@ def collect_status(sc: SessionConfig, listen_s: float) -> dict:
 
 
 def _status_dict(s: m.AgentStatus) -> dict:
-    return {k: getattr(s, k) for k in m.AgentStatus.FIELDS}
+    out = {k: getattr(s, k) for k in m.AgentStatus.FIELDS}
+    if out.get("adopted_after_s", 0) < 0:  # the wire's "not adopted" (-1) is no measurement: null
+        out["adopted_after_s"] = None
+    return out
 
 
 def format_status(data: dict, now: float | None = None) -> str:
@@ -63,7 +66,7 @@ def format_status(data: dict, now: float | None = None) -> str:
                      f"{', E-STOP latched' if ls['estop'] else ''}); commands accepted {ls['accepted']}, "
                      f"fenced {ls['fenced']}, stale {ls['stale']}")
     head = f"{'agent':<8} {'mode':<9} {'sees':<5} {'drives':<6} {'policy':<22} {'ver':>4} {'episodes':>8} " \
-           f"{'success':>7} {'peers':>5} {'gates':>5} {'detect':>7} {'frames':>7} {'dropped':>7} {'rejected':>8}"
+           f"{'live%':>7} {'peers':>5} {'gates':>5} {'detect':>7} {'frames':>7} {'dropped':>7} {'rejected':>8}"
     lines.append(head)
     hints = []
     now = time.time() if now is None else now
@@ -86,6 +89,9 @@ def format_status(data: dict, now: float | None = None) -> str:
     if not data["agents"]:
         lines.append("(no agent reported; is anything running at the --connect endpoint? Try "
                      "`odvs-bridge status` against the same endpoint, or check the port in its log)")
+    if data["agents"]:
+        lines.append("live%: success of the agent's recent episodes (a moving window while it drives; it "
+                     "starts again when its table is replaced); a policy's tested success: odvs-agent policy list")
     lines += hints
     others = [k for k in data["alive"] if "/va/" not in k]
     lines.append("also alive: " + (", ".join(others) if others else "-"))

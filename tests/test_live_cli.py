@@ -32,12 +32,21 @@ def test_status_table_has_one_row_per_agent_and_the_lease():
     text = format_status(data, now=1000.5)
     lines = text.splitlines()
     assert lines[0] == "robot r1: driven by va1 (epoch 3); commands accepted 900, fenced 2, stale 1"
-    assert lines[1].split() == ["agent", "mode", "sees", "drives", "policy", "ver", "episodes", "success", "peers",
+    assert lines[1].split() == ["agent", "mode", "sees", "drives", "policy", "ver", "episodes", "live%", "peers",
                                 "gates", "detect", "frames", "dropped", "rejected"]
     assert lines[2].split() == ["va1", "practice", "yes", "yes", "sha256:0123456789ab", "4", "25", "80.0%", "2", "1",
                                 "0.31ms", "1200", "7", "0"]
     assert lines[3].split()[:8] == ["va2", "practice", "yes", "no", "sha256:0123456789ab", "4", "0", "-"]
     assert lines[-1] == "also alive: odvs/alive/bridge/r1"
+    assert lines[-2].startswith("live%: success of the agent's recent episodes")  # the column says what it is
+
+
+def test_status_json_has_no_placeholder_that_looks_like_a_measurement():
+    from agent.site_tools import _status_dict
+    from protocol import messages as m
+    fields = {k: v for k, v in _agent().items() if k in m.AgentStatus.FIELDS}
+    assert _status_dict(m.AgentStatus(**fields))["adopted_after_s"] is None  # not adopted: null, not -1.0
+    assert _status_dict(m.AgentStatus(**{**fields, "adopted_after_s": 0.25}))["adopted_after_s"] == 0.25
 
 
 def test_status_hints_say_what_to_look_at():

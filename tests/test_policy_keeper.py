@@ -41,7 +41,8 @@ def replace_wait(k: PolicyKeeper) -> PolicyKeeper:
     return k
 
 
-def test_start_from_a_policy_file_then_restore_the_own_record(tmp_path):
+def test_start_from_a_policy_file_then_restore_the_own_record(tmp_path, caplog):
+    caplog.set_level("INFO", logger="odvs.agent")
     k, _, _ = keeper(tmp_path, policy=POLICY)
     k.start(None)
     src = load_policy(POLICY)
@@ -49,9 +50,15 @@ def test_start_from_a_policy_file_then_restore_the_own_record(tmp_path):
     assert k.current.generation == 0 and np.array_equal(k.current.q, src.q)
     assert k._saves.get_nowait() is k.record
     save_own(k.cfg.own_policy_path, k.record)
+    started = [r.getMessage() for r in caplog.records if "starts from policy file" in r.getMessage()]
+    # the file's id and the agent's own record's id, both named, so a user can tell which is which
+    assert started and src.policy_id[:19] in started[0] and f"as its own record {k.record.policy_id[:19]}" in started[0]
+    caplog.clear()
     again, _, _ = keeper(tmp_path, policy=POLICY)
     again.start(None)
     assert again.origin == "restored" and again.record.policy_id == k.record.policy_id
+    ignored = [r for r in caplog.records if "is not used" in r.getMessage()]
+    assert ignored and ignored[0].levelname == "WARNING" and POLICY in ignored[0].getMessage()
 
 
 def test_a_new_version_every_publish_every_episodes_that_changed_the_table(tmp_path):
