@@ -1,7 +1,7 @@
 """One configuration object for the robot bridge, loaded from TOML.
 
 Every safety value is a named field of ``BridgeConfig`` with the ROS 2 ecosystem's default
-(``../shared/design/ROBOT_BRIDGE.md``). All durations are **simulated seconds** on the process's
+(``robot_bridge/README.md``). All durations are **simulated seconds** on the process's
 ``ScaledClock`` (scale 1 = wall seconds, what a real robot uses), so a demo at 5x keeps the
 proportions of lease, watchdog and stop burst.
 

@@ -11,6 +11,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 INSTALLED = [p for p in PYPROJECT["tool"]["setuptools"]["packages"] if "." not in p]
@@ -88,3 +90,32 @@ def test_every_package_folder_is_installed():
             if sub.is_dir() and sub.name != "__pycache__" and any(sub.glob("*.py")) | any(sub.glob("*.toml")):
                 dotted = ".".join(sub.relative_to(ROOT).parts)
                 assert dotted in listed, f"{dotted} is a package folder not listed in pyproject.toml"
+
+
+def test_nothing_in_the_repository_points_outside_the_clone_and_spec_sections_exist():
+    """The problem definition is docs/spec.md; no tracked file refers to ../shared or to a path of
+    the machine it was written on, and every "SPEC section N" names a section docs/spec.md has."""
+    import re
+    import subprocess
+    files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, timeout=60).stdout.split()
+    if not files:
+        pytest.skip("not a git checkout")
+    spec = (ROOT / "docs" / "spec.md").read_text()
+    sections = set(re.findall(r"^## (\d+)\. ", spec, re.M))
+    assert sections == {str(i) for i in range(1, 8)}, sections
+    outside, missing = [], []
+    for name in files:
+        path = ROOT / name
+        if path.suffix not in (".py", ".md", ".toml", ".yaml", ".json5", ".txt", "") or \
+                name.startswith(("tests/data/", "docs/bench/")):  # recorded outputs: data, not references
+            continue
+        if name == "CHANGELOG.md" or not path.is_file():
+            continue
+        text = path.read_text(errors="replace")
+        if name != "tests/test_packaging.py" and re.search(r"\.\./shared/|/work/(main|shared)\b", text):
+            outside.append(name)
+        for n in re.findall(r"SPEC,? sections? (\d+)", text):
+            if n not in sections:
+                missing.append(f"{name}: SPEC section {n}")
+    assert not outside, f"refer to files outside the clone: {outside}"
+    assert not missing, missing

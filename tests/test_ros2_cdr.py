@@ -1,6 +1,6 @@
 """ROS 2 wire format without ROS: CDR golden bytes, rmw_zenoh keys, graph tokens, the attachment.
 
-Golden: the bytes real rclpy writes (``../shared/design/ROBOT_BRIDGE.md``) for Twist and
+Golden: the bytes real rclpy writes (recorded from rclpy) for Twist and
 TwistStamped; an Odometry built by hand from the CDR rules. Cross-check: ``rosbags`` (a pure
 Python ROS 2 type store, dev extra) serializes and hashes the same messages; skipped without it.
 Property: any truncation of a valid payload raises ``CdrError``, never anything else.

@@ -7,7 +7,7 @@ bytes are options, ignored), then the fields in declaration order, each primitiv
 own size **counted from the end of the header**. A string is a uint32 length that counts the
 terminating NUL, then the bytes and the NUL. Sizes: Twist 52 bytes, TwistStamped 76 bytes with
 frame_id "base_link" (2 padding bytes before the float64s: ROS leaves them uninitialised, we write
-zeros). The golden values are in ``../shared/design/ROBOT_BRIDGE.md`` and the tests.
+zeros). The golden values are in the tests (``tests/test_ros2_cdr.py``), cross-checked against rosbags.
 
 Encoding is little-endian only; decoding accepts either byte order. Every decoding failure raises a
 ``CdrError`` subclass whose message names the message type, the field and the byte offset.

@@ -2,7 +2,7 @@
 names and hashes, the per-sample attachment, graph liveliness tokens and their parser.
 
 Mapping (from rmw_zenoh's ``docs/design.md`` and ``liveliness_utils.cpp``, summarised in
-``../shared/design/ROBOT_BRIDGE.md``):
+``robot_bridge/README.md``):
 
 - a message on topic ``/robot1/cmd_vel`` of domain 0 is a Zenoh put on
   ``0/robot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/RIHS01_<sha256>`` (``data_key``); on Humble
