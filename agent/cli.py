@@ -360,7 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="learn with SARSA(lambda) + LEM and save a policy file")
     _add_world_options(t)
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=int, default=0, help="random seed of the run (default 0)")
     t.add_argument("--init", metavar="FILE", help="start from this policy instead of zero knowledge")
     t.add_argument("--max-episodes", type=int, help="stop after this many learning episodes")
     t.add_argument("--tests", type=int, default=2000, help="greedy test episodes after training (default 2000)")
@@ -371,36 +371,37 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("evaluate", help="greedy success of a policy file")
-    e.add_argument("policy", metavar="FILE")
+    e.add_argument("policy", metavar="FILE", help="the policy file (.npz) to evaluate")
     _add_world_options(e)
     e.add_argument("--tests", type=int, default=2000, help="test episodes (default 2000)")
-    e.add_argument("--json", action="store_true")
+    e.add_argument("--json", action="store_true", help="one JSON object on stdout")
     e.set_defaults(func=cmd_evaluate)
 
     x = sub.add_parser("transfer", help="copy a policy to another camera or robot and re-learn")
-    x.add_argument("policy", metavar="FILE")
+    x.add_argument("policy", metavar="FILE", help="the policy file (.npz) to copy")
     _add_world_options(x)
-    x.add_argument("--seed", type=int, default=0)
-    x.add_argument("--tests", type=int, default=2000)
-    x.add_argument("--out", metavar="FILE")
+    x.add_argument("--seed", type=int, default=0, help="random seed of the re-learning (default 0)")
+    x.add_argument("--tests", type=int, default=2000, help="greedy test episodes before and after (default 2000)")
+    x.add_argument("--out", metavar="FILE", help="write the re-learned policy file here (.npz)")
     _curve_options(x)
-    x.add_argument("--json", action="store_true")
+    x.add_argument("--json", action="store_true", help="one JSON object on stdout")
     _add_rerun_options(x)
     x.set_defaults(func=cmd_transfer)
 
     s = sub.add_parser("show", help="print a policy file's header")
-    s.add_argument("policy", metavar="FILE")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("policy", metavar="FILE", help="the policy file (.npz)")
+    s.add_argument("--json", action="store_true", help="one JSON object on stdout")
     s.set_defaults(func=cmd_show)
 
     r = sub.add_parser("experiment", help="run the paper's experiments, write results and figures")
-    r.add_argument("--size", default="demo", choices=list(SIZES), help="demo (minutes) or paper (full scale)")
-    r.add_argument("--out", default="out/experiment", metavar="DIR")
+    r.add_argument("--size", default="demo", choices=list(SIZES), help="demo (minutes; the default) or paper (full scale)")
+    r.add_argument("--out", default="out/experiment", metavar="DIR",
+                   help="results.json, results.md and the figures go here (default out/experiment)")
     r.add_argument("--workers", type=int, default=2, help="parallel trainings (threads; default 2)")
     r.add_argument("--render-only", action="store_true",
                    help="redraw results.md and the figures from DIR/results.json without training "
                         "(with --rerun: log the stored results)")
-    r.add_argument("--json", action="store_true")
+    r.add_argument("--json", action="store_true", help="one JSON object on stdout")
     _add_rerun_options(r, run_name=False)
     r.set_defaults(func=cmd_experiment)
 

@@ -413,7 +413,7 @@ def _add_run_options(r: argparse.ArgumentParser) -> None:
                    help="live viewing: off (default), save:PATH, connect[:URL] or serve[:PORT] (bridge.rerun)")
     r.add_argument("--rerun-id", metavar="ID", default=None, help="recording id shared by the processes of one run")
     r.add_argument("--json", action="store_true", help="print JSON objects instead of text lines")
-    r.add_argument("-v", "--verbose", action="store_true")
+    r.add_argument("-v", "--verbose", action="store_true", help="log every lease decision (debug)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -442,7 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("estop", help="engage (or --reset) the latched e-stop of a robot and wait for confirmation")
     tool_opts(e)
     e.add_argument("--reset", action="store_true", help="clear the e-stop (the only way)")
-    e.add_argument("--reason", default="", help="why (shown in the bridge's log)")
+    e.add_argument("--reason", default="", help="why (shown in the bridge's log; default none)")
     e.add_argument("--by", default="operator", help="who (default operator)")
     e.add_argument("--timeout", type=_positive, default=5.0, help="wall seconds to wait for the bridge (default 5)")
     e.set_defaults(func=cmd_estop)

@@ -130,3 +130,27 @@ def test_a_policy_of_another_preset_is_evaluated_with_it_or_the_error_says_which
     p = run("evaluate", str(out), "--tests", "20", "--preset", "paper", check=False)
     assert p.returncode == 3 and "layout mismatch" in p.stderr
     assert "this file was trained with preset 'tuned': give --preset tuned" in p.stderr, p.stderr
+
+
+def test_every_argument_of_every_command_has_help_that_names_its_default():
+    import argparse
+
+    from agent.cli import build_parser as agent_parser
+    from robot_bridge.cli import build_parser as bridge_parser
+
+    def walk(name, p):
+        for act in p._actions:
+            if isinstance(act, argparse._SubParsersAction):
+                for sub, sp in act.choices.items():
+                    yield from walk(f"{name} {sub}", sp)
+            elif not isinstance(act, (argparse._HelpAction, argparse._VersionAction)):
+                yield name, act
+
+    bad = []
+    for prog, parser in (("odvs-agent", agent_parser()), ("odvs-bridge", bridge_parser())):
+        for name, act in walk(prog, parser):
+            if not act.help:
+                bad.append(f"{name} {act.dest}: no help")
+            elif act.default not in (None, False, [], argparse.SUPPRESS) and "default" not in act.help:
+                bad.append(f"{name} {act.dest}: the help does not say the default {act.default!r}")
+    assert not bad, "\n".join(bad)
