@@ -38,6 +38,22 @@ def _percentile(xs, q):
     return float(np.percentile(np.asarray(xs, dtype=float), q)) if xs else float("nan")
 
 
+def status_line(phase: str, alive: set[str], lease, policies: dict[str, str], goal: str, gates: int,
+                width: int = 0) -> str:
+    """The demo's live line: who is alive (the world, the bridges, the agents), who drives, the goal,
+    the policies, the gates; cut to ``width`` characters when it is given (a terminal's)."""
+    names = (["world"] if keys.ALIVE_SIM in alive else []) + \
+        [f"bridge {k.rsplit('/', 1)[-1]}" for k in sorted(alive) if "/alive/bridge/" in k]
+    agents = sorted(k.rsplit("/", 1)[-1] for k in alive if "/va/" in k)
+    if agents:
+        names.append(",".join(agents))
+    line = (f"[{phase}] alive: {', '.join(names) or '-'} | drives: {(lease.holder or 'nobody') if lease else '-'} "
+            f"(epoch {lease.epoch if lease else 0}) | goal: {goal} | policies: "
+            f"{' '.join(f'{a}:{v}' for a, v in policies.items()) or '-'} | gates: {gates}")
+    return line if not width or len(line) <= width else line[:max(width - 1, 0)] + "~"
+
+
+
 class Demo:
     def __init__(self, args) -> None:
         self.args = args
@@ -71,17 +87,15 @@ class Demo:
         self._last_line = time.time()
         o = self.obs
         with o.lock:
-            alive = sorted(k.rsplit("/", 1)[-1] for k in o.alive if "/va/" in k)
+            alive = set(o.alive)
             lease = o.leases[-1][1] if o.leases else None
             pols = {a: f"v{s.policy_version}" for a, s in sorted(o.status.items())}
             goal = next((g.goal_id for g in reversed(o.goal_status)), "-")
-        line = (f"[{phase}] alive: {','.join(alive) or '-'} | drives: {(lease.holder or 'nobody') if lease else '-'} "
-                f"(epoch {lease.epoch if lease else 0}) | goal: {goal} | policies: "
-                f"{' '.join(f'{a}:{v}' for a, v in pols.items()) or '-'} | gates: {len(self._edges())}")
-        if sys.stderr.isatty():
-            print("\r" + line[:160].ljust(160), end="", file=sys.stderr, flush=True)
-        else:
-            print(line, file=sys.stderr, flush=True)
+        tty = sys.stderr.isatty()
+        width = shutil.get_terminal_size((100, 24)).columns - 1 if tty else 0
+        line = status_line(phase, alive, lease, pols, goal, len(self._edges()), width)
+        print("\r" + line.ljust(width) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+
 
     # --- goals -----------------------------------------------------------------------------------
     def _goal_pixel(self, cam_id: str, rng) -> tuple[float, float]:

@@ -140,3 +140,20 @@ def test_two_nets_at_once_claim_different_subnets(tmp_path):
         for n in (a, b, c):
             n.down()
     assert not [ns for ns in leftovers() if any(ns.startswith(f"{n.cfg.prefix}{n.suffix}") for n in (a, b, c))]
+
+
+def test_the_demo_status_line_counts_world_and_bridges_and_fits_the_terminal():
+    from simworld.demo import status_line
+
+    class Lease:
+        holder, epoch = "va1", 3
+
+    alive = {"odvs/alive/sim", "odvs/alive/bridge/r1", "odvs/alive/va/va2", "odvs/alive/va/va1"}
+    line = status_line("goals", alive, Lease, {"va1": "v2", "va2": "v1"}, "goal3", 2)
+    assert line == ("[goals] alive: world, bridge r1, va1,va2 | drives: va1 (epoch 3) | goal: goal3 | "
+                    "policies: va1:v2 va2:v1 | gates: 2")
+    assert status_line("discovery", {"odvs/alive/sim", "odvs/alive/bridge/r1"}, None, {}, "-", 0).startswith(
+        "[discovery] alive: world, bridge r1 | drives: -")  # starting up: world and bridge already count
+    for width in (40, 79, 200):
+        cut = status_line("goals", alive, Lease, {"va1": "v2", "va2": "v1"}, "goal3", 2, width)
+        assert len(cut) <= width and (cut == line or cut.endswith("~"))
