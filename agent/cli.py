@@ -424,8 +424,12 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             print(f"odvs-agent: error: {e}", file=sys.stderr)
             return EXIT_USAGE
+    from runtime.options import UsageError
     try:
         return args.func(args)
+    except UsageError as e:  # something the command needs was not given
+        print(f"odvs-agent: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except ValueError as e:  # bad configuration, bad or mismatched policy file: say what, no traceback
         print(f"odvs-agent: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -19,6 +19,7 @@ import threading
 
 from runtime.config import Schema, load
 from runtime.options import (
+    UsageError,
     add_config_options,
     add_session_options,
     layers,
@@ -35,7 +36,7 @@ def client_session(args) -> SessionConfig:
     sc, _ = load(SESSION_SCHEMA, layers(args, sections=("zenoh",)))
     check_security_files(sc)
     if not sc.connect and not sc.multicast:
-        raise ValueError("give --connect ENDPOINT (a running agent, bridge or router) or --multicast")
+        raise UsageError("give --connect ENDPOINT (a running agent, bridge or router) or --multicast")
     return sc
 
 

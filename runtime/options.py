@@ -27,6 +27,10 @@ from .config import (
     to_toml,
 )
 
+class UsageError(Exception):
+    """A command given without what it needs (not a bad value): the commands exit 2 for it."""
+
+
 # every section of every process's configuration (tests/test_config_schema.py checks it against the
 # schemas): an ODVS_<SECTION>__<KEY> variable of another process is left alone, one of no process refused
 ALL_SECTIONS = frozenset({"agent", "control", "online", "detector", "zenoh", "security", "view", "camera", "sarsa",

@@ -154,3 +154,12 @@ def test_every_argument_of_every_command_has_help_that_names_its_default():
             elif act.default not in (None, False, [], argparse.SUPPRESS) and "default" not in act.help:
                 bad.append(f"{name} {act.dest}: the help does not say the default {act.default!r}")
     assert not bad, "\n".join(bad)
+
+
+def test_exit_codes_of_the_tools_follow_the_contract():
+    """2: something needed was not given; 3: a bad value (named, no traceback)."""
+    p = run("status", check=False)
+    assert p.returncode == 2 and "give --connect ENDPOINT" in p.stderr and "Traceback" not in p.stderr
+    p = run("status", "--connect", "127.0.0.1:7447", check=False)
+    assert p.returncode == 3 and "zenoh.connect[0]: expected an endpoint like tcp/HOST:PORT" in p.stderr
+    assert "Traceback" not in p.stderr
