@@ -203,7 +203,7 @@ def cmd_train(args) -> int:
         missions = MissionLog(cb)
         tr = train(cfg, args.seed, q0=q0, max_episodes=args.max_episodes, on_mission=missions)
     ev = evaluate(tr.q, cfg, args.tests)
-    data = {"command": "train", "preset": cfg.name, "seed": args.seed, **_world(cfg),
+    data = {"command": "train", "preset": cfg.name, "overrides": _overrides(cfg), "seed": args.seed, **_world(cfg),
             "episodes": tr.episodes, "steps": tr.steps, "seconds": round(tr.seconds, 4),
             "steps_per_second": round(tr.steps / tr.seconds) if tr.seconds else None,
             "success_rate": ev.success_rate, "tests": ev.tests, "success_200": ev.success_200,
@@ -211,7 +211,8 @@ def cmd_train(args) -> int:
             "missions_empty_skipped": tr.missions_empty_skipped,
             "missions_unsampleable": tr.missions_unsampleable, "missions_capped": tr.missions_capped}
     lines = [
-        f"trained preset={cfg.name} camera={cfg.camera.height_m:g} m seed={args.seed}: {tr.episodes} episodes, "
+        f"trained preset={cfg.name}{_overrides_text(cfg)} camera={cfg.camera.height_m:g} m seed={args.seed}: "
+        f"{tr.episodes} episodes, "
         f"{tr.steps} steps in {tr.seconds:.2f} s ({tr.steps / max(tr.seconds, 1e-9):,.0f} steps/s)",
         f"missions: {tr.missions_total} ({tr.missions_empty_skipped} empty skipped, "
         f"{tr.missions_unsampleable} unsampleable, {tr.missions_capped} ended by the safeguard cap)",
@@ -229,6 +230,24 @@ def cmd_train(args) -> int:
                                              v.send_blueprint(training_blueprint(run))))
     _emit(args, data, lines)
     return 0
+
+
+def _overrides(cfg: LearningConfig) -> dict[str, object]:
+    """The keys where ``cfg`` differs from its preset (``section.key`` -> value), so that what a
+    command reports says what was changed (the camera and robot are reported on their own)."""
+    from runtime.config import to_toml
+
+    from .config import SCHEMA
+    if cfg.name not in PRESETS:
+        return {}
+    mine, base = to_toml(cfg, SCHEMA), to_toml(preset(cfg.name), SCHEMA)
+    return {f"{sec}.{k}": v for sec, table in mine.items() if isinstance(table, dict) and sec not in ("camera", "robot")
+            for k, v in table.items() if base[sec].get(k) != v}
+
+
+def _overrides_text(cfg: LearningConfig) -> str:
+    changed = _overrides(cfg)
+    return f" (+ {', '.join(f'{k}={v}' for k, v in changed.items())})" if changed else ""
 
 
 def _file_preset(path) -> str | None:

@@ -163,3 +163,12 @@ def test_exit_codes_of_the_tools_follow_the_contract():
     p = run("status", "--connect", "127.0.0.1:7447", check=False)
     assert p.returncode == 3 and "zenoh.connect[0]: expected an endpoint like tcp/HOST:PORT" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_train_says_which_keys_differ_from_the_preset(tmp_path):
+    f = tmp_path / "my.toml"
+    f.write_text('preset = "paper"\n[sarsa]\nlam = 0.1\n')
+    p = run("train", "--config", str(f), "--set", "lem.delta_t=5", "--max-episodes", "20", "--tests", "10")
+    assert p.stdout.splitlines()[0].startswith("trained preset=paper (+ sarsa.lam=0.1, lem.delta_t=5) camera=1.8 m")
+    p = run("train", "--config", str(f), "--max-episodes", "20", "--tests", "10", "--json")
+    assert json.loads(p.stdout)["overrides"] == {"sarsa.lam": 0.1}
