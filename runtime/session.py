@@ -160,7 +160,16 @@ def open_session(sc: SessionConfig):
         return zenoh.open(conf)
     except Exception as exc:  # zenoh raises ZError with the Rust message
         raise RuntimeError(f"cannot open a Zenoh session (mode {sc.mode}, listen {list(sc.listen)}, "
-                           f"connect {list(sc.connect)}): {exc}") from None
+                           f"connect {list(sc.connect)}): {_plain(str(exc))}") from None
+
+
+def _plain(rust: str) -> str:
+    """Zenoh's error without the Rust source paths, and what to do about a port in use."""
+    import re
+    text = re.sub(r"\s*at /\S+\.rs:\d+\.?", "", rust).strip()
+    if "Address already in use" in text:
+        text += " -- another process listens on that port: stop it or give this one another port"
+    return text
 
 
 def _links(session) -> int:

@@ -219,7 +219,8 @@ def main(argv=None) -> int:
         print(f"odvs-sim: error: {e}", file=sys.stderr)
         return 3
     except RuntimeError as e:
-        print(f"odvs-sim: {e}", file=sys.stderr)
+        hint = " (the demo's seed port: --listen-port P)" if "already in use" in str(e) and args.func is cmd_demo else ""
+        print(f"odvs-sim: {e}{hint}", file=sys.stderr)
         return 1
 
 

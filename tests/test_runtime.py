@@ -168,3 +168,16 @@ def test_log_limits_refuse_nonsense_and_a_burst_of_one_logs_the_first_then_one_p
     shown = [x for x in lines if x is not None]
     assert shown == ["b: dropped (cmd_fenced #1)", "b: dropped (cmd_fenced #51; 49 more suppressed)"]
     assert rl.counts == {"cmd_fenced": 100} and rl.total == 100 and rl.summary() == "cmd_fenced 100"
+
+
+def test_a_port_in_use_is_said_in_words_without_rust_source_paths():
+    port = session.free_port()
+    first = session.open_session(session.SessionConfig(listen=(f"tcp/127.0.0.1:{port}",)))
+    try:
+        with pytest.raises(RuntimeError) as info:
+            session.open_session(session.SessionConfig(listen=(f"tcp/127.0.0.1:{port}",)))
+        text = str(info.value)
+        assert "Address already in use" in text and "another process listens on that port" in text
+        assert ".rs:" not in text and "/root/" not in text and "cargo" not in text
+    finally:
+        first.close()
