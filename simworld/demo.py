@@ -38,6 +38,25 @@ def _percentile(xs, q):
     return float(np.percentile(np.asarray(xs, dtype=float), q)) if xs else float("nan")
 
 
+def stop_figures(logs: dict) -> dict:
+    """What the processes' last lines say about keeping up: the world's frames and late frames
+    (``odvs-sim: stopped ...; frames N (late L)``) and the bridges' watchdog trips
+    (``odvs-bridge R: stopped (...; watchdog_trips N)``). None where a log holds no such line."""
+    import re
+    sent = late = trips = None
+    for name, path in logs.items():
+        try:
+            text = Path(path).read_text(errors="replace")
+        except OSError:
+            continue
+        for m in re.finditer(r"odvs-sim: stopped at .*?; frames (\d+) \(late (\d+)\)", text):
+            sent, late = int(m.group(1)), int(m.group(2))
+        for m in re.finditer(r"odvs-bridge \S+: stopped \(.*?watchdog_trips (\d+)\)", text):
+            trips = (trips or 0) + int(m.group(1))
+    frac = late / sent if sent else None
+    return {"world_frames": {"sent": sent, "late": late, "late_fraction": frac}, "watchdog_trips": trips}
+
+
 def status_line(phase: str, alive: set[str], lease, policies: dict[str, str], goal: str, gates: int,
                 width: int = 0) -> str:
     """The demo's live line: who is alive (the world, the bridges, the agents), who drives, the goal,
@@ -202,6 +221,7 @@ class Demo:
                          "heading_deg_median": _percentile(err_deg, 50), "heading_deg_p95": _percentile(err_deg, 95),
                          "n": len(err_px)},
             "rescues": truth[-1].rescues if truth else 0,
+            **stop_figures({n: (self.out / "logs" / f"{n}.log") for n in self.site.started_wall}),
             "agents": {a: {"episodes": s.episodes, "policy_version": s.policy_version, "policy_origin": s.policy_origin,
                            "detect_ms": round(s.detect_ms, 3), "frames": s.frames, "frames_dropped": s.frames_dropped}
                        for a, s in sorted(status.items())},
@@ -318,6 +338,8 @@ def format_summary(s: dict) -> str:
     d = s["detector"]
     lat = s["latency_ms"]
     gap = s["command_gap_at_handover_s"]["max"]
+    wf = s["world_frames"]
+    late_pct = "-" if wf["late_fraction"] is None else f"{100 * wf['late_fraction']:.1f}%"
     lines = [
         f"goals reached: {g['reached']}/{g['total']}",
         f"hand-overs: {s['handovers']}; longest command gap at a hand-over: "
@@ -331,6 +353,8 @@ def format_summary(s: dict) -> str:
         f"detector vs ground truth: {d['px_median']:.2f} px median, {d['px_p95']:.2f} px p95; heading "
         f"{d['heading_deg_median']:.1f} deg median, {d['heading_deg_p95']:.1f} deg p95 ({d['n']} sightings)",
         f"operator rescues: {s['rescues']}",
+        f"world frames: {wf['sent']}, late {wf['late']} ({late_pct}: the world fell behind its clock); "
+        f"bridge watchdog trips: {s['watchdog_trips']}",
         *([f"recording {s['rerun']['recording_id']}: replay with: rerun {' '.join(s['rerun']['files'])}"]
           if s.get("rerun", {}).get("files") else []),
         "CPU (fraction of one core at this time scale; per real-time second): " + ", ".join(

@@ -157,3 +157,16 @@ def test_the_demo_status_line_counts_world_and_bridges_and_fits_the_terminal():
     for width in (40, 79, 200):
         cut = status_line("goals", alive, Lease, {"va1": "v2", "va2": "v1"}, "goal3", 2, width)
         assert len(cut) <= width and (cut == line or cut.endswith("~"))
+
+
+def test_the_demo_summary_reads_late_frames_and_watchdog_trips_from_the_processes_last_lines(tmp_path):
+    from simworld.demo import stop_figures
+    (tmp_path / "world.log").write_text("odvs-sim: ready\nodvs-sim: stopped at t=612.0 s; frames 18000 (late 4680); "
+                                        "rescues 1; collisions 0; bad messages 0 ()\n")
+    (tmp_path / "bridge.log").write_text("odvs-bridge r1: stopped (epoch 9; accepted 900, fenced 3, stale 0, "
+                                         "out_of_order 0, estop_dropped 0, bad_request 0, watchdog_trips 2)\n")
+    got = stop_figures({"world": tmp_path / "world.log", "bridge": tmp_path / "bridge.log",
+                        "va1": tmp_path / "missing.log"})
+    assert got == {"world_frames": {"sent": 18000, "late": 4680, "late_fraction": 0.26}, "watchdog_trips": 2}
+    assert stop_figures({}) == {"world_frames": {"sent": None, "late": None, "late_fraction": None},
+                                "watchdog_trips": None}
