@@ -238,29 +238,59 @@ def collect_agent_policies(session, listen_s: float) -> dict[str, str | None]:
 
 
 # --- goal --------------------------------------------------------------------------------------------
+IMAGE_W, IMAGE_H = 640, 480  # the agents' image (SPEC section 1)
+
+
+def check_goal_pixel(u: float, v: float, agent: str) -> None:
+    """A goal's pixel must lie in the agent's 640x480 image (the agent itself checks its ring)."""
+    if not (0 <= u < IMAGE_W and 0 <= v < IMAGE_H):
+        raise ValueError(f"goal: ({u:g}, {v:g}) is outside {agent}'s image ({IMAGE_W}x{IMAGE_H}: "
+                         f"0 <= u < {IMAGE_W}, 0 <= v < {IMAGE_H})")
+
+
 def cmd_goal(args) -> int:
     import zenoh
+    check_goal_pixel(args.u, args.v, args.agent)
     goal = m.Goal(robot=args.robot, goal_id=args.goal_id or f"g{int(time.time() * 1000) % 10**9}",
                   agent=args.agent, u=args.u, v=args.v, t_wall=time.time())
     result: dict = {}
     done = threading.Event()
 
+    def say(text: str) -> None:
+        if not args.json:
+            print(f"goal {goal.goal_id}: {text}", flush=True)
+
     def on_status(sample):
         gs, _ = m.try_decode(m.GoalStatus, sample.payload.to_bytes())
         if gs is not None and gs.goal_id == goal.goal_id:
-            result.update(state=gs.state, agent=gs.agent, detail=gs.detail)
-            if not args.json:
-                print(f"{gs.state}: {gs.detail}", flush=True)
+            result.update(state=gs.state, agent=gs.agent, detail=gs.detail, next_agent=gs.next_agent)
+            via = f" -> {gs.next_agent}" if gs.next_agent else ""
+            say(f"{gs.agent}: {gs.state}{via}" + (f" ({gs.detail})" if gs.detail else ""))
             if gs.state in ("reached", "failed", "unreachable"):
                 done.set()
 
     with open_session(client_session(args)) as session:
         settle_peers(session)
+        alive = sorted(str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(keys.ALL_ALIVE, timeout=1.0)
+                       if r.ok is not None and "/alive/va/" in str(r.ok.key_expr))
+        if args.agent not in alive:
+            msg = f"goal: no agent {args.agent} is alive (alive agents: {', '.join(alive) or 'none'})"
+            print(json.dumps({"goal_id": goal.goal_id, "state": None, "error": msg}) if args.json else msg,
+                  file=sys.stdout if args.json else sys.stderr, flush=True)
+            return 1
         sub = session.declare_subscriber(keys.goal_statuses(args.robot), on_status)
         time.sleep(0.05)
         session.put(keys.goal(args.robot), m.encode(goal), congestion_control=zenoh.CongestionControl.BLOCK)
-        done.wait(args.timeout_s)
+        say(f"sent to {args.agent} for robot {args.robot}: pixel ({args.u:g}, {args.v:g}); waiting up to "
+            f"{args.timeout_s:g} s (--timeout-s)")
+        reached_in_time = done.wait(args.timeout_s)
         sub.undeclare()
+    if not reached_in_time:
+        last = f"; last heard: {result['agent']} {result['state']}" if result else "; no agent answered"
+        result["timed_out"] = True
+        say(f"gave up after {args.timeout_s:g} s{last} (the agents may still pursue it)")
+    elif result.get("state") != "reached":
+        say(f"not reached: {result.get('state')}")
     if args.json:
         print(json.dumps({"goal_id": goal.goal_id, **result}, sort_keys=True))
     return 0 if result.get("state") == "reached" else 1

@@ -172,3 +172,12 @@ def test_train_says_which_keys_differ_from_the_preset(tmp_path):
     assert p.stdout.splitlines()[0].startswith("trained preset=paper (+ sarsa.lam=0.1, lem.delta_t=5) camera=1.8 m")
     p = run("train", "--config", str(f), "--max-episodes", "20", "--tests", "10", "--json")
     assert json.loads(p.stdout)["overrides"] == {"sarsa.lam": 0.1}
+
+
+def test_goal_refuses_a_pixel_outside_the_image_and_an_agent_that_is_not_alive():
+    p = run("goal", "--agent", "va1", "9000", "300", "--connect", "tcp/127.0.0.1:1", check=False)
+    assert p.returncode == 3 and "(9000, 300) is outside va1's image (640x480" in p.stderr
+    from runtime.session import free_port
+    p = run("goal", "--agent", "va9", "100", "100", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout-s", "5",
+            check=False)
+    assert p.returncode == 1 and "no agent va9 is alive (alive agents: none)" in p.stderr, p.stderr
