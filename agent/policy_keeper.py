@@ -157,12 +157,15 @@ class PolicyKeeper:
         a record that came later), which is what ``adopted_after_s`` measures; else a push."""
         version = 1 if self.record is None else self.record.version + 1
         self._use(self._child(src.q, src, version, notes={"adopted_from": origin}), origin)
+        # its own record wraps the adopted table: a new id, whose parent is the adopted one (both named)
+        own = f"as its own record {self.record.policy_id[:19]} v{self.record.version}"
         if not join:
-            self.event(f"{self.me}: adopted the pushed policy {origin} ({src.policy_id[:19]}, success {src.success})")
+            self.event(f"{self.me}: adopted the pushed policy {origin} ({src.policy_id[:19]}, success {src.success}) "
+                       f"{own}")
             return
         if self.adopted_after_s < 0:
             self.adopted_after_s = time.time() - self.session_open_wall
-        self.event(f"{self.me}: adopted {origin}'s policy {src.policy_id[:19]} (success {src.success}) "
+        self.event(f"{self.me}: adopted {origin}'s policy {src.policy_id[:19]} (success {src.success}) {own}, "
                    f"{1000 * self.adopted_after_s:.0f} ms after its session opened")
 
     def apply_pending(self, between_episodes: bool) -> None:

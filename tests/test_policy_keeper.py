@@ -98,6 +98,9 @@ def test_a_push_is_adopted_at_once_a_peer_record_only_between_episodes_and_only_
     k.apply_pending(between_episodes=False)
     assert k.origin.startswith("pushed-") and k.current.generation == 2
     assert any("adopted the pushed policy" in e for e in events) and not warned
+    line = next(e for e in events if "adopted the pushed policy" in e)  # both ids: the push's and its own record's
+    assert pushed.policy_id[:19] in line and f"as its own record {k.record.policy_id[:19]} v{k.record.version}" in line
+    assert k.record.parent == pushed.policy_id
 
 
 def test_records_under_another_origin_and_garbage_are_refused_and_nothing_is_replaced(tmp_path):
