@@ -150,6 +150,9 @@ class EvalConfig:
     # standard errors of the paired difference (0 tests: no acceptance test).
     acceptance_tests: Count = 0
     acceptance_z: between(0, 100) = 2.0
+    # [ours] how a test start's heading is drawn (SPEC section 3): "floor", uniform on the floor (as a
+    # person would place the robot), or "image", uniform in the image (the older test figures).
+    test_heading: Literal["floor", "image"] = "floor"
 
 
 @section("adopt")

@@ -197,12 +197,29 @@ def env_step(pose, a, tu, tv, P, rng):
 
 
 # --- episode starts ---------------------------------------------------------------------------------
+# How a free heading is drawn (SPEC section 3): uniform on the floor (the robot's orientation in the
+# world: the test distribution), or uniform in the image (training's starts, and older test figures).
+HEADING_FLOOR, HEADING_IMAGE = 0, 1
+HEADING_MEASURES = ("floor", "image")
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def sample_start(P, rng, want_d, want_zr, want_zt, want_th, max_tries, out):
-    """Sample a start (robot floor pose, image target) whose state has the wanted classes (-1: any).
-    With every class free this is the test distribution: target uniform over the image area of
-    Z2..Z5, robot uniform over the ring with d > 4 px, heading uniform. Writes
-    out = (x, y, psi, tu, tv) and returns the state index, or -1 after max_tries rejections."""
+    """Sample a training start (robot floor pose, image target) whose state has the wanted classes
+    (-1: any): target uniform over the image area of its zones (Z2..Z5 when free), robot uniform over
+    its zone (the ring when free) with d > 4 px, heading uniform in the image (in its Theta sector
+    when fixed). Writes out = (x, y, psi, tu, tv) and returns the state index, or -1 after max_tries
+    rejections. The test distribution is ``sample_start_as(..., HEADING_FLOOR, ...)``."""
+    return sample_start_as(P, rng, want_d, want_zr, want_zt, want_th, max_tries, HEADING_IMAGE, out)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def sample_start_as(P, rng, want_d, want_zr, want_zt, want_th, max_tries, heading, out):
+    """``sample_start`` with the measure of a free heading (want_th = -1) chosen: HEADING_IMAGE draws
+    the image heading uniformly, HEADING_FLOOR the floor heading psi. Both draw one number for it
+    at the same point of the stream, so for a given stream the two measures give the same robot
+    position and target and differ only in the heading. A fixed Theta sector is always drawn in
+    the image (it is an image class)."""
     r_t_lo = P.zone_edges[P.zt_first]
     r_t_hi = P.r_rim
     if want_zt >= 0:
@@ -244,9 +261,13 @@ def sample_start(P, rng, want_d, want_zr, want_zt, want_th, max_tries, out):
         bearing = math.atan2(tv - v, tu - u)
         if want_th >= 0:
             hd = bearing + (want_th + rng_uniform(rng) - 0.5) * width
+            x, y, psi = unproject(u, v, wrap(hd), P)
+        elif heading == HEADING_FLOOR:
+            x, y, _ = unproject(u, v, 0.0, P)  # the floor position does not depend on the heading
+            psi = 2.0 * math.pi * rng_uniform(rng) - math.pi
         else:
             hd = 2.0 * math.pi * rng_uniform(rng) - math.pi
-        x, y, psi = unproject(u, v, wrap(hd), P)
+            x, y, psi = unproject(u, v, wrap(hd), P)
         # The classes are checked on the forward projection, the agent's own view of the start.
         u2, v2, hd2, r2, d2, theta2, phi2 = observe(x, y, psi, tu, tv, P)
         if r2 <= P.r_blind or r2 >= P.r_rim or d2 <= P.d_edges[0]:
@@ -336,9 +357,10 @@ def lem_chunk(Q, P, L, mission, lo, hi, delta_t, cap, hist, progress, budget,
 
 # --- greedy evaluation -------------------------------------------------------------------------------
 @njit(cache=True, nogil=True, error_model="numpy")
-def evaluate_greedy(Q, P, n_tests, test_seed, max_tries, outcomes, first_k, first_k_success, flags):
+def evaluate_greedy(Q, P, n_tests, test_seed, max_tries, heading, outcomes, first_k, first_k_success, flags):
     """Greedy test episodes, learning off; test i always starts from the same configuration for a given
-    test_seed (its own stream). outcomes[status] counts results; returns total steps.
+    test_seed (its own stream) and heading measure (HEADING_FLOOR or HEADING_IMAGE: the two give test
+    i the same position and target). outcomes[status] counts results; returns total steps.
     first_k_success[0] counts successes among the first ``first_k`` tests; when flags has n_tests
     entries, flags[i] = 1 if test i succeeded (for paired comparisons), else 0."""
     rng = np.empty(1, dtype=np.uint64)
@@ -347,7 +369,7 @@ def evaluate_greedy(Q, P, n_tests, test_seed, max_tries, outcomes, first_k, firs
     steps_total = 0
     for i in range(n_tests):
         episode_rng(test_seed, i, rng)
-        s = sample_start(P, rng, -1, -1, -1, -1, max_tries, start)
+        s = sample_start_as(P, rng, -1, -1, -1, -1, max_tries, heading, start)
         if s < 0:  # no start found within max_tries: counted as a timeout, never a success
             outcomes[TIMEOUT] += 1
             steps_total += P.max_steps

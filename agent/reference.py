@@ -11,6 +11,11 @@ table with a dense eligibility matrix E, exactly as equation (1) of the paper re
 
 It is slow (about 10^4 steps per second) and meant to be read and to be compared with, nothing else.
 With ``trace_cutoff = 0`` the compiled learner gives the same Q-table bit for bit.
+
+``reference_test_start`` and ``reference_evaluate`` are the greedy evaluation written out the same
+way, with both measures of a test start's heading (SPEC section 3): "floor", the robot's
+orientation on the floor uniform (as a person would place it), and "image", the heading seen in
+the image uniform. The compiled ``agent.train.evaluate`` gives the same outcomes test for test.
 """
 from __future__ import annotations
 
@@ -111,3 +116,60 @@ def reference_train(cfg: LearningConfig, seed: int, q0=None, max_episodes: int |
         episodes += 1
         steps += n
     return Q, episodes, steps
+
+
+# --- greedy evaluation ------------------------------------------------------------------------------
+def reference_test_start(P, rng, heading: str, max_tries: int):
+    """One test start, written out: the target uniform over the image area of the target zones, the
+    robot uniform over the ring's image area, then its heading: for "floor" the floor heading psi is
+    uniform in [-pi, pi); for "image" the image heading is, and psi is what it is on the floor. A
+    start already at the target (d <= 4 px) or off the ring is drawn again.
+    Returns (state index, (x, y, psi, tu, tv)), or (-1, None) after max_tries draws."""
+    if heading not in ("floor", "image"):
+        raise ValueError(f"heading: 'floor' or 'image', got {heading!r}")
+    r_t_lo, r_t_hi = P.zone_edges[P.zt_first], P.r_rim
+    r_lo, r_hi = P.r_blind, P.r_rim
+    for _ in range(max_tries):
+        r_t = math.sqrt(r_t_lo ** 2 + K.rng_uniform(rng) * (r_t_hi ** 2 - r_t_lo ** 2))  # area-uniform
+        a_t = 2.0 * math.pi * K.rng_uniform(rng)
+        tu, tv = P.cx + r_t * math.cos(a_t), P.cy + r_t * math.sin(a_t)
+        r = math.sqrt(r_lo ** 2 + K.rng_uniform(rng) * (r_hi ** 2 - r_lo ** 2))
+        a = 2.0 * math.pi * K.rng_uniform(rng)
+        u, v = P.cx + r * math.cos(a), P.cy + r * math.sin(a)
+        if not r_lo < math.hypot(u - P.cx, v - P.cy) < r_hi:
+            continue
+        one = 2.0 * math.pi * K.rng_uniform(rng) - math.pi  # the one number the heading takes
+        if heading == "floor":
+            x, y, _ = K.unproject(u, v, 0.0, P)  # where the robot stands; then its orientation there
+            psi = one
+        else:
+            x, y, psi = K.unproject(u, v, one, P)  # the floor heading that looks like ``one`` in the image
+        _, _, _, r_seen, d, theta, phi = K.observe(x, y, psi, tu, tv, P)  # the agent's own view
+        if r_seen <= P.r_blind or r_seen >= P.r_rim or d <= P.d_edges[0]:
+            continue
+        return int(K.state_index(d, r_seen, r_t, theta, phi, P)), (x, y, psi, tu, tv)
+    return -1, None
+
+
+def reference_evaluate(Q, cfg: LearningConfig, tests: int, seed: int, heading: str):
+    """Greedy test episodes, learning off, each from its own stream ``K.episode_rng(seed, i)``.
+    Returns (outcome counts by name, success flag of each test)."""
+    P = K.env_params(cfg)
+    counts = {name: 0 for name in K.OUTCOME_NAMES[1:]}
+    flags = []
+    rng = np.empty(1, dtype=np.uint64)
+    for i in range(tests):
+        K.episode_rng(seed, i, rng)
+        s, start = reference_test_start(P, rng, heading, cfg.lem.max_start_tries)
+        status = K.TIMEOUT  # also when no start was found: never a success
+        if start is not None:
+            pose = np.array(start[:3])
+            for _ in range(cfg.reward.max_steps):
+                status, _, s = K.env_step(pose, K.greedy(Q, s, rng), start[3], start[4], P, rng)
+                if status != K.RUNNING:
+                    break
+            if status == K.RUNNING:
+                status = K.TIMEOUT
+        counts[K.OUTCOME_NAMES[status]] += 1
+        flags.append(int(status == K.SUCCESS))
+    return counts, flags

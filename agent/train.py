@@ -33,6 +33,7 @@ class EvalResult:
     outcomes: dict[str, int]
     first_200_successes: int
     first_200_tests: int
+    heading: str = "floor"  # how the test starts' headings were drawn: "floor" or "image" (SPEC section 3)
 
     @property
     def success_rate(self) -> float:
@@ -45,7 +46,8 @@ class EvalResult:
     def to_dict(self) -> dict:
         return {"tests": self.tests, "successes": self.successes, "success_rate": self.success_rate,
                 "success_200": self.success_200, "steps": self.steps,
-                "mean_steps": self.steps / self.tests if self.tests else 0.0, "outcomes": dict(self.outcomes)}
+                "mean_steps": self.steps / self.tests if self.tests else 0.0, "outcomes": dict(self.outcomes),
+                "test_heading": self.heading}
 
 
 @dataclass
@@ -87,22 +89,27 @@ class TrainResult:
 
 
 def evaluate(q: np.ndarray, cfg: LearningConfig, tests: int | None = None, seed: int = TEST_SEED,
-             flags: np.ndarray | None = None) -> EvalResult:
+             flags: np.ndarray | None = None, heading: str | None = None) -> EvalResult:
     """Greedy success over ``tests`` test episodes (default: the config's report_tests). If ``flags``
-    (int64, one per test) is given, it receives 1 for each test that succeeded."""
+    (int64, one per test) is given, it receives 1 for each test that succeeded. ``heading`` is the
+    measure the start headings are drawn from, "floor" or "image" (default: the config's
+    ``evaluation.test_heading``); test i has the same position and target under both."""
     tests = cfg.evaluation.report_tests if tests is None else int(tests)
     if tests < 1:
         raise ValueError(f"tests: must be >= 1, got {tests}")
+    heading = cfg.evaluation.test_heading if heading is None else heading
+    if heading not in K.HEADING_MEASURES:
+        raise ValueError(f"heading: one of {', '.join(K.HEADING_MEASURES)}, got {heading!r}")
     check_table(q, cfg)
     P = K.env_params(cfg)
     outcomes = np.zeros(5, dtype=np.int64)
     first = np.zeros(1, dtype=np.int64)
     k = min(cfg.evaluation.tests, tests)  # the paper's test count: the first k of the same starts
     steps = K.evaluate_greedy(np.ascontiguousarray(q, dtype=np.float64), P, tests, seed,
-                              cfg.lem.max_start_tries, outcomes, k, first,
+                              cfg.lem.max_start_tries, K.HEADING_MEASURES.index(heading), outcomes, k, first,
                               flags if flags is not None else np.zeros(0, dtype=np.int64))
     named = {K.OUTCOME_NAMES[i]: int(outcomes[i]) for i in range(1, 5)}
-    return EvalResult(tests, named["success"], int(steps), named, int(first[0]), k)
+    return EvalResult(tests, named["success"], int(steps), named, int(first[0]), k, heading)
 
 
 def significantly_better(q_new: np.ndarray, q_old: np.ndarray, cfg: LearningConfig) -> bool:
