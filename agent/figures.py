@@ -131,6 +131,20 @@ def _thousands(ax, axis: str = "y") -> None:
 # parameter study
 
 
+def _spread(rows: list[dict], base: str) -> tuple[np.ndarray, str]:
+    """Error-bar half widths of ``base`` (e.g. "success") and what they are: the 95% confidence
+    interval of the mean (``base_ci95`` = [low, high]) when the rows have it, else the sample SD
+    (``base_sd``), else the SD of older results files (``base_std``)."""
+    if any(isinstance(r.get(f"{base}_ci95"), (list, tuple)) for r in rows):
+        half = [(_num(r[f"{base}_ci95"][1]) - _num(r[f"{base}_ci95"][0])) / 2
+                if isinstance(r.get(f"{base}_ci95"), (list, tuple)) and len(r[f"{base}_ci95"]) == 2 else float("nan")
+                for r in rows]
+        return np.array(half, dtype=float), "mean, 95% CI over seeds"
+    if _has(rows, f"{base}_sd"):
+        return _stat(rows, f"{base}_sd"), "mean ± sample SD over seeds"
+    return _stat(rows, f"{base}_std"), "mean ± std over seeds"
+
+
 def _errorbar(ax, x, mean, std, scale=1.0, **kw):
     mean = np.asarray(mean, float) * scale
     std = np.asarray(std, float) * scale
@@ -151,8 +165,8 @@ def _fig_delta_t(results: dict, out: Path, written: list[Path]) -> None:
     fig, (ax_e, ax_s) = plt.subplots(1, 2, figsize=(11, 4.3))
 
     if _has(rows, "episodes_mean"):
-        _errorbar(ax_e, x, _stat(rows, "episodes_mean"), _stat(rows, "episodes_std"),
-                  color="tab:blue", label="this project (mean ± std over seeds)")
+        err, what = _spread(rows, "episodes")
+        _errorbar(ax_e, x, _stat(rows, "episodes_mean"), err, color="tab:blue", label=f"this project ({what})")
     ax_e.plot([PAPER_DELTA_T], [PAPER_FIRST_EPISODES], marker="*", markersize=13, color="black",
               linestyle="none", label=f"paper: {PAPER_FIRST_EPISODES:,} episodes")
     ax_e.set_xlabel(r"LEM $\Delta t$ (episodes per mission)")
@@ -162,11 +176,11 @@ def _fig_delta_t(results: dict, out: Path, written: list[Path]) -> None:
 
     f = _pct_factor(list(_stat(rows, "success_mean")) + list(_stat(rows, "success_200_mean")))
     if _has(rows, "success_200_mean"):
-        _errorbar(ax_s, x + 0.12, _stat(rows, "success_200_mean"), _stat(rows, "success_200_std"), f,
+        _errorbar(ax_s, x + 0.12, _stat(rows, "success_200_mean"), _spread(rows, "success_200")[0], f,
                   color="tab:green", alpha=0.45, label="200 tests")
     if _has(rows, "success_mean"):
-        _errorbar(ax_s, x, _stat(rows, "success_mean"), _stat(rows, "success_std"), f,
-                  color="tab:green", label="2000 tests")
+        err, what = _spread(rows, "success")
+        _errorbar(ax_s, x, _stat(rows, "success_mean"), err, f, color="tab:green", label=f"2000 tests ({what})")
     ax_s.plot([PAPER_DELTA_T], [PAPER_FIRST_SUCCESS], marker="*", markersize=13, color="black",
               linestyle="none", label=f"paper: {PAPER_FIRST_SUCCESS:.0f}% (200 tests)")
     ax_s.set_xlabel(r"LEM $\Delta t$ (episodes per mission)")
@@ -205,15 +219,15 @@ def _fig_vs_alpha(results: dict, out: Path, written: list[Path], *, key: str, fi
     colours = [cmap(0.85 * i / max(1, len(keys) - 1)) for i in range(len(keys))]
     f = _pct_factor(_stat(rows, "success_mean").tolist() + _stat(rows, "success_200_mean").tolist())
     s_name = "success_mean" if _has(rows, "success_mean") else "success_200_mean"
-    s_std = "success_std" if s_name == "success_mean" else "success_200_std"
+    s_base = "success" if s_name == "success_mean" else "success_200"
 
     fig, (ax_e, ax_s) = plt.subplots(1, 2, figsize=(11, 4.3))
     for i, g in enumerate(keys):
         grp = sorted(groups[g], key=lambda r: _num(r["alpha"]))
         x = _stat(grp, "alpha") + (i - (len(keys) - 1) / 2) * 0.008 * span  # dodge error bars
         lab = f"{group_label} = {g:g}"
-        _errorbar(ax_e, x, _stat(grp, "episodes_mean"), _stat(grp, "episodes_std"), color=colours[i], label=lab)
-        _errorbar(ax_s, x, _stat(grp, s_name), _stat(grp, s_std), f, color=colours[i], label=lab)
+        _errorbar(ax_e, x, _stat(grp, "episodes_mean"), _spread(grp, "episodes")[0], color=colours[i], label=lab)
+        _errorbar(ax_s, x, _stat(grp, s_name), _spread(grp, s_base)[0], f, color=colours[i], label=lab)
     fixed_sym = {"gamma": r"$\gamma$", "lam": r"$\lambda$"}[fixed]
     ax_e.set_ylabel("learning episodes")
     ax_e.set_title(f"Learning episodes vs " + r"$\alpha$" + f" (paper Fig. {fig_nums[0]})")
@@ -226,7 +240,7 @@ def _fig_vs_alpha(results: dict, out: Path, written: list[Path], *, key: str, fi
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8, loc="best")
     seeds = _num(rows[0].get("seeds"))
-    fig.suptitle(f"First agent at {fixed_sym} = {fixed_value:g}, mean ± std over seeds"
+    fig.suptitle(f"First agent at {fixed_sym} = {fixed_value:g}, {_spread(rows, s_base)[1]}"
                  + (f" ({int(seeds)} per point)" if np.isfinite(seeds) else ""), fontsize=10)
     fig.tight_layout()
     _save(fig, out / file_name, written)
@@ -317,7 +331,8 @@ def _fig_curves(results: dict, out: Path, written: list[Path]) -> None:
         ax.legend(fontsize=7, loc="lower right")
     for idx in range(n, nrows * ncols):
         axes[idx // ncols][idx % ncols].set_visible(False)
-    fig.suptitle("Learning curves: mean ± std over seeds; ◆ = jumpstart of the copied table (episode 0)",
+    sd = "sample SD" if results.get("curve_spread") == "sample_sd" else "std"
+    fig.suptitle(f"Learning curves: mean ± {sd} over seeds; ◆ = jumpstart of the copied table (episode 0)",
                  fontsize=10)
     fig.tight_layout()
     _save(fig, out / FILES[3], written)
