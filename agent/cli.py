@@ -107,7 +107,7 @@ def _record(q, cfg: LearningConfig, *, episodes, episodes_total, success, tests,
     return make_record(q, cfg.layout_id, parent=parent, lineage=tuple(lineage), episodes=episodes,
                        episodes_total=episodes_total, success=success, success_tests=tests,
                        camera_height_m=cfg.camera.height_m, preset=cfg.name, seed=seed,
-                       notes=notes or {})
+                       notes={"test_heading": cfg.evaluation.test_heading, **(notes or {})})  # what success measures
 
 
 def _save(path, rec, data: dict, lines: list[str]) -> None:

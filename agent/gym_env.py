@@ -50,9 +50,10 @@ class VisionAgentEnv(gymnasium.Env):
     w = (-60, -30, 0, +30, +60)[i_w] deg/s, held for one 0.5 s control step (scaled by the robot's
     gains, with actuation noise if switched on).
 
-    **Start** (``reset``): by default the test distribution of SPEC section 3 (target uniform over
-    the image area of Z2..Z5, robot uniform over the ring with d > 4 px, heading uniform), or a fixed
-    configuration given in image coordinates through ``options``.
+    **Start** (``reset``): by default a start as the learner's free starts draw it (target uniform
+    over the image area of Z2..Z5, robot uniform over the ring with d > 4 px, heading uniform in the
+    image; SPEC section 3's test starts draw the heading uniform on the floor instead, see
+    ``agent.train.evaluate``), or a fixed configuration given in image coordinates through ``options``.
 
     **Reward**: +10 on reaching the target (d <= 4 px), -60 on leaving the view (r >= 240 px) or on
     hitting the tripod (the step's arc enters the blind disc r <= 10 px), else the shaping term
@@ -146,7 +147,7 @@ class VisionAgentEnv(gymnasium.Env):
                 entropy on first use). Every reset draws a fresh 64-bit seed from ``self.np_random``
                 for the kernel's random stream (start sampling and actuation noise), so a seeded
                 reset followed by unseeded ones is a reproducible sequence of episodes.
-            options: ``None`` or ``{}`` for a start drawn from the test distribution, or
+            options: ``None`` or ``{}`` for a random start (image-uniform heading), or
                 ``{"robot": (u, v, heading_rad), "target": (tu, tv)}`` for a fixed start in image
                 coordinates (heading measured in the image, atan2 convention: 0 along +u, +pi/2
                 along +v). The robot must lie strictly inside the ring (10 < r < 240 px), the target

@@ -102,7 +102,8 @@ def reference_train(cfg: LearningConfig, seed: int, q0=None, max_episodes: int |
                 break
             if t >= cap:
                 break
-    # Polish (beyond the paper): episodes from the test distribution, no shift rule.
+    # Polish (beyond the paper): episodes from free starts (image-uniform headings, as training's
+    # every start), no shift rule.
     n_polish = min(cfg.lem.polish_episodes, max(0, limit - episodes)) if episodes < limit else 0
     for _ in range(int(n_polish)):
         s = K.sample_start(P, rng, -1, -1, -1, -1, cfg.lem.max_start_tries, start)

@@ -6,7 +6,9 @@ the compiled kernel (``agent.kernel``); ``evaluate`` runs greedy test episodes w
 Seeds: the training stream comes from ``seed``; learning-curve checkpoints use a fixed validation
 stream (``VALIDATION_SEED``) and reported figures a different fixed test stream (``TEST_SEED``), so a
 table chosen on checkpoints is never scored on the episodes it was chosen with, and every policy is
-scored on the same test starts.
+scored on the same test starts. Every evaluation (report, checkpoints, keep-best, acceptance) draws its
+starts' headings as ``evaluation.test_heading`` says (uniform on the floor by default, SPEC section 3);
+training's own starts keep their image-uniform headings, so learning is the same under either.
 """
 from __future__ import annotations
 
@@ -204,7 +206,8 @@ def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
         if on_mission is not None:
             on_mission(done + 1, len(reachable), int(progress[1]))
     if cfg.lem.polish_episodes and progress[1] < limit:
-        # Polish: episodes from the test distribution, no mission value and no shift rule
+        # Polish: episodes from free starts (the test distribution's positions and targets, headings
+        # uniform in the image as in every training start), no mission value and no shift rule
         # (delta_t > cap), a fixed epsilon if one is set.
         n = min(cfg.lem.polish_episodes, limit - int(progress[1]))
         fixed = cfg.lem.polish_epsilon >= 0

@@ -129,3 +129,13 @@ def test_learning_does_not_depend_on_the_test_heading():
     a, b = train(cfg, 2, max_episodes=3000), train(image, 2, max_episodes=3000)
     assert np.array_equal(a.q, b.q) and (a.episodes, a.steps) == (b.episodes, b.steps)
     assert [c.episode for c in a.curve] == [c.episode for c in b.curve]  # only the checkpoints' starts differ
+
+
+def test_a_saved_policy_says_which_heading_its_success_was_measured_on(tmp_path, capsys):
+    from agent.cli import main
+    from agent.policy_file import load_policy
+    out = tmp_path / "p.npz"
+    assert main(["train", "--max-episodes", "200", "--tests", "200", "--out", str(out), "--json"]) == 0
+    capsys.readouterr()
+    rec = load_policy(out)
+    assert rec.notes["test_heading"] == "floor" and rec.success_tests == 200
