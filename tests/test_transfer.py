@@ -4,8 +4,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+import math
+
+from agent import kernel as K
 from agent.config import preset
-from agent.train import evaluate, train
+from agent.train import TEST_SEED, evaluate, train
 from agent.config import SCENARIOS, scenario_config
 from agent.transfer import adopt, mirror_table, relearn
 
@@ -32,10 +35,26 @@ def test_mirror_table_is_an_involution_and_exact_on_a_flipped_camera(source):
     cfg = preset("paper")
     assert np.array_equal(mirror_table(mirror_table(source, cfg), cfg), source)
     plain, flipped = scenario_config(cfg, "T1"), scenario_config(cfg, "T6")
-    a = evaluate(source, plain, 1000).success_rate
-    b = evaluate(mirror_table(source, cfg), flipped, 1000).success_rate
-    assert a > 0.5 and abs(a - b) <= 0.005  # the flip is an exact symmetry of the problem
+    assert evaluate(source, plain, 1000).success_rate > 0.5
     assert evaluate(source, flipped, 1000).success_rate < 0.2  # the copy as it is fails
+    # The flip is an exact symmetry: the flipped camera sees the same floor situation as the mirror
+    # image of the plain camera's view, and the mirrored table drives it as the source drives the
+    # plain camera, test start for test start (up to rounding on a class boundary).
+    Pp, Pf = K.env_params(plain), K.env_params(flipped)
+    q_mirror = mirror_table(source, cfg)
+    rng, start = np.empty(1, dtype=np.uint64), np.empty(5)
+    buf_p, buf_f = np.empty((cfg.reward.max_steps + 2, 4)), np.empty((cfg.reward.max_steps + 2, 4))
+    same = successes = 0
+    for i in range(300):
+        K.episode_rng(TEST_SEED, i, rng)
+        assert K.sample_start_as(Pp, rng, -1, -1, -1, -1, 20000, K.HEADING_FLOOR, start) >= 0
+        u, v, hd = K.observe(start[0], start[1], start[2], start[3], start[4], Pp)[:3]
+        x, y, psi = K.unproject(2 * Pf.cx - u, v, K.wrap(math.pi - hd), Pf)  # the flipped view of that start
+        n_p, out_p = K.greedy_path(source, Pp, start[0], start[1], start[2], start[3], start[4], K.new_rng(i), buf_p)
+        n_f, out_f = K.greedy_path(q_mirror, Pf, x, y, psi, 2 * Pf.cx - start[3], start[4], K.new_rng(i), buf_f)
+        same += (n_p, out_p) == (n_f, out_f)
+        successes += out_p == K.SUCCESS
+    assert same >= 297 and successes > 150
 
 
 def test_adoption_copy_mirror_or_zero(source):
