@@ -252,7 +252,7 @@ def heading_markdown(h: dict, command: str) -> list[str]:
         verdict = {"better": "floor-uniform scores higher", "worse": "floor-uniform scores lower",
                    "not shown": "no difference shown"}[d["verdict"]]
         lines += ["", f"Floor minus image, paired by seed: {100 * d['diff']:+.2f} points "
-                  f"[{100 * d['diff_ci_low']:+.2f}, {100 * d['diff_ci_high']:+.2f}], paired t test p = {_p(d['p'])} "
+                  f"[{100 * d['diff_ci_low']:+.2f}, {100 * d['diff_ci_high']:+.2f}], paired t test p {_p(d['p'])} "
                   f"({verdict} at p < {d['significance']:g})."]
     return lines
 
@@ -438,7 +438,8 @@ def _sd(sd, pct=True):
 
 
 def _p(p):
-    return f"{p:.2g}" if p >= 0.001 else "< 0.001"
+    """"= 0.027" or "< 0.001"."""
+    return f"= {p:.2g}" if p >= 0.001 else "< 0.001"
 
 
 def _row_success(r: dict) -> tuple[str, str, str]:
