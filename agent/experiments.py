@@ -37,8 +37,9 @@ from .transfer import relearn
 TRANSFER_SCENARIOS = ("T1", "T2", "T3", "T4", "T5", "T6")
 
 # Seeds of the paper preset's first agent scored under both test-heading measures, by size (others:
-# the first agent's seeds). SPEC section 3 puts the difference at about 0.6 points against a spread
-# of about 2 points over seeds: 40 seeds give a 95% interval of about +-0.6 on each mean.
+# the first agent's seeds). The difference is about 0.6 points against a spread of about 2 points
+# over seeds: 40 seeds give each mean a 95% interval of about +-0.65 points and the paired
+# difference one of about +-0.14 (docs/results.md, "Test heading").
 HEADING_SEEDS = {"paper": 40}
 
 # The paper's own numbers (SPEC section 5), shown beside ours.
