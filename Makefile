@@ -36,7 +36,7 @@ demo: venv
 test: venv sysdeps
 	$(PY) -m pytest -q
 
-# The paper-scale experiments behind docs/results.md (about 15-25 minutes on 2 cores).
+# The paper-scale experiments behind docs/results.md (3686 s on 2 cores beside other work; results.md names its time).
 experiment: venv
 	$(VENV)/bin/odvs-agent experiment --size paper --out docs
 

@@ -583,7 +583,7 @@ def results_markdown(results: dict, table: str) -> str:
         "that number as a share of the episodes learning from zero took in all.", "",
         table, "",
         "Scenarios: " + "; ".join(f"{k}: {v}" for k, v in results["scenarios"].items()), "",
-        "## The targets of the issue", "",
+        "## The targets: the paper's figures and the project's goals", "",
         "| target | measured | met |", "|---|---|---|",
     ]
     for name, measured, ok in targets(results):
