@@ -31,7 +31,7 @@ from robot_bridge.epochs import EpochStore
 from worldmodel.camera import project
 from worldmodel.kinematics import unicycle_step
 
-POLICY = "docs/first_agent_best.npz"
+POLICY = "tests/data/controller_policy.npz"  # a fixed table: make experiment rewrites docs/first_agent_best.npz
 
 
 @dataclass

@@ -253,7 +253,7 @@ def test_one_controller_at_a_time_and_every_command_under_its_grant(runs):
 
 # --- properties over random inputs ------------------------------------------------------------------
 CFG = live_learning(preset("paper"))  # what a live agent with the paper preset learns with
-Q = load_policy("docs/first_agent_best.npz", expected_layout=CFG.layout_id).q
+Q = load_policy("tests/data/controller_policy.npz", expected_layout=CFG.layout_id).q  # fixed, as the traces
 CONTROL = ControlConfig()
 ONLINE = OnlineConfig()
 PEERS = ("va2", "va3")
