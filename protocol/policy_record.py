@@ -75,6 +75,8 @@ from typing import Any, Final, TypeAlias
 import msgpack
 import numpy as np
 
+from .wire import unique_map_hook
+
 __all__ = [
     "SCHEMA",
     "DTYPE",
@@ -627,15 +629,9 @@ def encode_record(rec: PolicyRecord, signature: RecordSignature | None = None) -
     return msgpack.packb(message, use_bin_type=True, use_single_float=False)
 
 
-def _unique_map(pairs: list[tuple[Any, Any]]) -> dict:
-    """msgpack ``object_pairs_hook``: a map holding one key twice is refused. Last-one-wins would let
-    a record carry a first value no reader sees (the digest covers only the one that is kept)."""
-    out = dict(pairs)
-    if len(out) != len(pairs):
-        seen: set = set()
-        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
-        raise MalformedRecordError(f"duplicate map key {_show(dup, 40)}")
-    return out
+# a map holding one key twice is refused: last-one-wins would let a record carry a first value no
+# reader sees (the digest covers only the one that is kept)
+_unique_map = unique_map_hook(MalformedRecordError, 40)
 
 
 def _unpack(data: bytes) -> object:

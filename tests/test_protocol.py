@@ -427,7 +427,8 @@ def test_try_decode_turns_a_decoder_bug_into_an_error(monkeypatch):
     def broken(*args, **kwargs):
         raise KeyError("bug")
 
-    monkeypatch.setattr(messages, "_entries", broken)
+    from protocol import wire
+    monkeypatch.setattr(wire, "_entries", broken)
     got, err = try_decode(Detection, encode(SAMPLES[2]))
     assert got is None and isinstance(err, MalformedMessageError) and "decoder failure KeyError" in str(err)
     with pytest.raises(KeyError):  # decode itself does not hide it: the bug must be visible in tests
@@ -690,7 +691,8 @@ def test_accepted_messages_never_reach_the_second_parser(monkeypatch):
     def broken(*args, **kwargs):
         raise AssertionError("msgpack.unpackb called for a valid message")
 
-    monkeypatch.setattr(messages.msgpack, "unpackb", broken)
+    from protocol import wire
+    monkeypatch.setattr(wire.msgpack, "unpackb", broken)
     for msg in SAMPLES:
         assert decode(type(msg), encode(msg)) == msg
     with pytest.raises(AssertionError, match="called"):
