@@ -88,17 +88,25 @@ def _valid_id(robot: str) -> bool:
 
 
 # --- run ---------------------------------------------------------------------------------------------
+def _loaded(args):
+    """``bridge_settings_from_args`` for run and config; a refused configuration is said (None)."""
+    try:
+        return bridge_settings_from_args(args)
+    except ValueError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return None
+
+
 def cmd_config(args) -> int:
     """``odvs-bridge config``: the configuration ``run`` would use with the same options."""
     from runtime.options import print_config
 
     from .config import SCHEMA
 
-    try:
-        settings, prov = bridge_settings_from_args(args)
-    except ValueError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+    loaded = _loaded(args)
+    if loaded is None:
         return EXIT_BAD_CONFIG
+    settings, prov = loaded
     print_config(settings, SCHEMA, prov, args.json, title=f"odvs-bridge run: robot {settings.bridge.robot}")
     return EXIT_OK
 
@@ -108,11 +116,10 @@ def cmd_run(args) -> int:
     from .epochs import EpochStoreError
     from .node import BridgeConflictError, run_bridge
 
-    try:
-        settings, _ = bridge_settings_from_args(args)
-    except ValueError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+    loaded = _loaded(args)
+    if loaded is None:
         return EXIT_BAD_CONFIG
+    settings, _ = loaded
     cfg, sc, ros2 = settings.bridge, settings.zenoh, settings.ros2 if settings.bridge.driver == "ros2" else None
     if not sc.listen and not sc.connect:
         print(f"{PROG}: error: give --listen (a peer must be reachable) and/or --connect", file=sys.stderr)

@@ -358,7 +358,7 @@ def load(schema: Schema, layers: Iterable[Layer], base: Any = None,
         for top, value in layer.data.items():
             if top in schema.refused:
                 raise ConfigError(layer.source, f"[{top}]", schema.refused[top])
-            if top in known and top is not None and top != schema.root or (top == schema.root and top is not None):
+            if top in known:  # a section, or the root's table ([agent])
                 if not isinstance(value, dict):
                     raise ConfigError(layer.source, f"[{top}]", "must be a table")
                 for key, v in value.items():
@@ -492,12 +492,7 @@ def _explain_error(text: str, merged: dict, schema: Schema, sources: Mapping[str
     if parts and "[" in parts[-1]:
         parts[-1], _, rest = parts[-1].partition("[")
         index = "[" + rest
-    problem = re.sub(r", got (`[^`]*`|\d+)$", "", problem)
-    for a, b in _WORDS:
-        problem = problem.replace(a, b)
-    if problem.startswith("expected"):
-        problem = re.sub(r"(\d)\.0\b", r"\1", problem)
-    problem = problem.replace("`", "")
+    problem = _wording(problem)
     hints = _hints(schema.type)
     named = re.match(r"^(\w+\.\w+)\b", problem)  # a check's message starts with the key it is about
     if named and (not parts or len(parts) == 1):
