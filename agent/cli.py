@@ -189,9 +189,13 @@ def _rerun_log(args, data: dict, lines: list[str], log) -> None:
 # --- commands ---------------------------------------------------------------------------------------
 def cmd_train(args) -> int:
     from .policy_file import load_policy
-    from .train import evaluate, train
+    from .train import evaluate, train, warm_up
     from .offline_view import MissionLog
     cfg = _with_curve_options(_config(args), args)
+    ready_s, compiled = warm_up(cfg)  # not counted in the steps/s (a first run compiles for seconds)
+    if compiled:
+        print(f"odvs-agent: note: compiled the learning kernel in {ready_s:.1f} s (numba caches it: later runs "
+              "load it in about a second); not counted in the training time below", file=sys.stderr)
     q0, parent, lineage, prior = None, None, (), 0
     if args.init:
         src = load_policy(args.init, expected_layout=cfg.layout_id)

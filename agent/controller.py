@@ -64,7 +64,11 @@ decisions the last command is repeated, so the bridge's watchdog stays fed):
   after ``online.occlusion_frames`` decisions unseen); a hand-over due (at the gate towards the next
   agent of the route or of exploration, or a practice hand-off to a peer that sees it more inner);
   else the next task (``tasks``): the goal in the own image, the gate towards the next agent of the
-  goal's route, a neighbour to explore, a practice target (LEM by target choice).
+  goal's route, a neighbour to explore, a practice target (LEM by target choice). A goal no known
+  route leads to counts as no goal (practice and exploring find the missing gates); the holder says
+  so once per goal and grant (a ``routing`` status with no next agent).
+- Every step: a goal of this agent's that a newer goal replaced (``Situation.replaced``) is
+  reported ``cancelled`` ("replaced by ...") to its client.
 - RIM_TURN: the task stands (a goal or gate is looked up again each decision) while ``RimTurn``
   turns the robot inwards; then its episode begins.
 - EPISODE: one step of ``agent.episode.Episode`` (SARSA(lambda) learns from it). A practice episode
@@ -176,6 +180,8 @@ class Controller:
             self.driving.close()
             self.phase = Phase.READY if s.lease.holding else Phase.WATCHING
         self.driving.use_policy(s.policy, out)
+        for old, new in s.replaced:  # tell the replaced goal's client (every agent forgot it already)
+            out.goal_updates.append(GoalUpdate(old, "cancelled", None, f"replaced by {new}"))
         if self.phase == Phase.EPISODE and self.driving.episode is None:
             self.phase = Phase.READY
         det = s.detection

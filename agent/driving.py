@@ -57,6 +57,7 @@ class Driving:
         self.task: Task | None = None  # the task a rim turn comes before
         self.command = (0.0, 0.0)  # the command in force (repeated between decisions)
         self.handing: str | None = None  # the goal id of the hand-off out
+        self._no_route_told: tuple[str, int] | None = None  # (goal id, epoch) "no route yet" was said for
         self.done_goals: set[str] = set()
         self._grant_epoch = -1
         self._unseen = 0  # decisions without the robot, no episode running
@@ -65,6 +66,13 @@ class Driving:
         self._handing_between_episodes = False
 
     def goal(self, s: Situation) -> Goal | None:
+        """The goal this agent works towards: pending, not over, and reachable over the gates known.
+        Without a route the robot is driven as without a goal (practice, exploring towards the agents
+        not reached yet), which is how the missing gates are found."""
+        g = self.pending_goal(s)
+        return g if g is not None and tasks.route(s.graph, self.me, g) is not None else None
+
+    def pending_goal(self, s: Situation) -> Goal | None:
         g = s.goal
         return None if g is None or g.goal_id in self.done_goals else g
 
@@ -121,6 +129,7 @@ class Driving:
             self.router.new_grant(self.episode is not None)
         self._unseen = 0 if sees else self._unseen + 1
         goal = self.goal(s)
+        self._tell_no_route(s, goal, out)
         ep = self.episode
         if ep is not None and ep.kind == PRACTICE and goal is not None:
             self.abandon("a goal arrived", out)
@@ -255,6 +264,17 @@ class Driving:
         else:
             out.event(f"{self.me}: unusable {task.kind} target: {why}", "WARN", kind="target")
         return Phase.READY
+
+    def _tell_no_route(self, s: Situation, goal: Goal | None, out: Decision) -> None:
+        """A pending goal without a route: said once per goal and grant (the goal's client prints it)."""
+        pending = self.pending_goal(s) if goal is None else None
+        if pending is None or self._no_route_told == (pending.goal_id, s.lease.epoch):
+            return
+        self._no_route_told = (pending.goal_id, s.lease.epoch)
+        how = "practises and explores to find them" if self.control.practice else "holds it (practice is off)"
+        out.goal_updates.append(GoalUpdate(
+            pending.goal_id, "routing", None, f"no route from {self.me} to {pending.agent} yet "
+            f"({len(s.graph.edges())} gates known): {self.me} drives {self.robot} as without a goal and {how}"))
 
     def _finish_goal(self, goal_id: str, state: str, detail: str, out: Decision) -> None:
         self.done_goals.add(goal_id)

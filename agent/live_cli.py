@@ -207,14 +207,22 @@ def add_live_commands(sub) -> None:
     pu.add_argument("--json", action="store_true", help="one JSON object on stdout")
     pu.set_defaults(func=cmd_policy_pull)
 
-    g = sub.add_parser("goal", help="send the robot to a pixel of an agent's image")
-    g.add_argument("u", type=float, help="the target's image column in that agent's image (px, 0-639)")
-    g.add_argument("v", type=float, help="the target's image row (px, 0-479)")
-    g.add_argument("--agent", required=True, help="whose image the pixel is in")
+    g = sub.add_parser("goal", help="send the robot to a pixel of an agent's image (or cancel a goal)",
+                       description="Send the robot to pixel (U, V) of agent VA's image and follow the goal to "
+                       "its end; a goal this command stops waiting for (time-out, Ctrl-C) is cancelled unless "
+                       "--keep. One goal per robot: a new goal replaces the pending one. Exit 0 reached, 1 not "
+                       "(failed, cancelled, timed out), 2 usage, 3 bad input, 130 interrupted.")
+    g.add_argument("u", type=float, nargs="?", help="the target's image column in that agent's image (px, 0-639)")
+    g.add_argument("v", type=float, nargs="?", help="the target's image row (px, 0-479)")
+    g.add_argument("--agent", help="whose image the pixel is in (required unless --cancel)")
     g.add_argument("--robot", default="r1", help="the robot to send there (default r1)")
     g.add_argument("--goal-id", help="the goal's id, to follow it in status and the agents' logs (default: a new one)")
     g.add_argument("--timeout-s", type=float, default=60.0,
-                   help="wall seconds to wait for the goal to be reached before giving up (default 60)")
+                   help="wall seconds to wait for the goal to be reached before giving up (default 60); "
+                   "with --cancel: for the agents to drop it")
+    g.add_argument("--keep", action="store_true",
+                   help="when this command gives up or is interrupted, leave the goal to the agents (default: cancel it)")
+    g.add_argument("--cancel", metavar="GOAL_ID", help="cancel this goal (as status shows it) instead of sending one")
     add_session_options(g)
     g.add_argument("--json", action="store_true", help="one JSON object on stdout")
     g.set_defaults(func=cmd_goal)

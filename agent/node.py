@@ -205,7 +205,8 @@ class VisionAgent:
     def _situation(self, now: float, det: m.Detection | None) -> Situation:
         snap = self.peers.snapshot(now)
         return Situation(now=now, detection=det, lease=snap.lease, goal=snap.goal, peers=snap.peers,
-                         teammates=snap.teammates, graph=snap.graph, policy=self.keeper.current)
+                         teammates=snap.teammates, graph=snap.graph, policy=self.keeper.current,
+                         replaced=self.peers.take_replaced())
 
     def detection(self, frame: Captured, s) -> m.Detection:
         self.det_seq += 1
@@ -312,7 +313,7 @@ def subscribe(session, agent: VisionAgent) -> list:
         session.declare_subscriber(keys.ALL_DETECTIONS, checked("detection", peers.on_detection)),
         session.declare_subscriber(keys.ALL_GATES, checked("gates", peers.on_gates)),
         session.declare_subscriber(keys.lease(robot), checked("lease", lambda k, p: peers.on_lease(p, agent.clock.now()))),
-        session.declare_subscriber(keys.goal(robot), checked("goal", lambda k, p: peers.on_goal(p))),
+        session.declare_subscriber(keys.goal(robot), checked("goal", lambda k, p: peers.on_goal(p, time.monotonic()))),
         session.declare_subscriber(keys.goal_statuses(robot), checked("goal_status", peers.on_goal_status)),
         session.declare_subscriber(keys.ALL_POLICIES, lambda s: keeper.on_policy(str(s.key_expr), s.payload.to_bytes())),
     ]

@@ -24,7 +24,7 @@ from .handover import GateTracker, OverlapGraph
 
 __all__ = ["LeaseTracker", "PeerView", "Snapshot"]
 
-FINAL_GOAL_STATES = ("reached", "failed", "unreachable")
+FINAL_GOAL_STATES = ("reached", "failed", "unreachable", "cancelled")
 
 
 class LeaseTracker:
@@ -116,7 +116,9 @@ class PeerView:
         self.graph = OverlapGraph()
         self.lease = LeaseTracker(me, robot, lease_margin)
         self.goal: m.Goal | None = None
+        self.goal_since = 0.0  # when the pending goal arrived (time.monotonic)
         self.done_goals: set[str] = set()
+        self.replaced: list[tuple[str, str]] = []  # (goal id, by goal id): this agent's goals replaced
 
     # --- messages, as they come -------------------------------------------------------------------
     def on_alive(self, key: str, present: bool) -> None:
@@ -170,14 +172,27 @@ class PeerView:
             why = self.lease.on_state(st, now, self.alive)
         return None if why in (None, "stale") else f"refused a lease state: {why}"
 
-    def on_goal(self, payload: bytes) -> str | None:
+    def on_goal(self, payload: bytes, now: float) -> str | None:
+        """A goal: it replaces the pending one (one goal per robot), which is then over; the agent its
+        replaced goal named tells that goal's client (``take_replaced``). ``now``: time.monotonic()."""
         goal, err = m.try_decode(m.Goal, payload)
         if err is not None or goal.robot != self.robot:
             return f"refused a goal: {err or 'other robot'}"
         with self.lock:
-            if goal.goal_id not in self.done_goals:
-                self.goal = goal
+            if goal.goal_id in self.done_goals or (self.goal is not None and self.goal.goal_id == goal.goal_id):
+                return None  # over already, or the same goal again
+            old, self.goal, self.goal_since = self.goal, goal, now
+            if old is not None:
+                self.done_goals.add(old.goal_id)
+                if old.agent == self.me:
+                    self.replaced.append((old.goal_id, goal.goal_id))
         return None
+
+    def take_replaced(self) -> tuple[tuple[str, str], ...]:
+        """(goal id, replaced by) of this agent's goals replaced since the last call."""
+        with self.lock:
+            out, self.replaced = tuple(self.replaced), []
+            return out
 
     def on_goal_status(self, key: str, payload: bytes) -> str | None:
         gs, err = m.try_decode(m.GoalStatus, payload)
@@ -232,7 +247,10 @@ class PeerView:
                             peers={a: d for a, d in self.detections.items() if a in self.alive},
                             teammates=mates, graph=self.graph.copy())
 
-    def counts(self) -> tuple[int, int, str | None]:
-        """(teammates, gates, pending goal id) for the status report."""
+    def counts(self, now: float) -> tuple[int, int, str | None, float | None]:
+        """(teammates, gates, pending goal id, its age in s) for the status report; ``now``:
+        time.monotonic()."""
         with self.lock:
-            return len(self.teammates()), len(self.graph.edges()), self.goal.goal_id if self.goal else None
+            g = self.goal
+            return (len(self.teammates()), len(self.graph.edges()), g.goal_id if g else None,
+                    max(0.0, now - self.goal_since) if g else None)

@@ -58,7 +58,7 @@ class PolicyKeeper:
         self.deferred: list[tuple[str, bytes]] = []  # replicas collected at the join, stored one per frame
         self.episodes_since_save = 0
         self.episodes = 0  # episodes of the table in use (for the adoption window)
-        self.adopted_after_s = -1.0
+        self.adopted_after_s: float | None = None  # session open -> the join's adoption; None: none yet
         self.session_open_wall = time.time()
         self._saves: queue.Queue = queue.Queue(maxsize=1)
 
@@ -163,7 +163,7 @@ class PolicyKeeper:
             self.event(f"{self.me}: adopted the pushed policy {origin} ({src.policy_id[:19]}, success {src.success}) "
                        f"{own}")
             return
-        if self.adopted_after_s < 0:
+        if self.adopted_after_s is None:
             self.adopted_after_s = time.time() - self.session_open_wall
         self.event(f"{self.me}: adopted {origin}'s policy {src.policy_id[:19]} (success {src.success}) {own}, "
                    f"{1000 * self.adopted_after_s:.0f} ms after its session opened")
@@ -177,7 +177,7 @@ class PolicyKeeper:
             self.pending = None
             held = self.store.get(origin)
         if held is not None:
-            self.adopt(origin, held.record, join=self.adopted_after_s < 0 and self.origin == "zero")
+            self.adopt(origin, held.record, join=self.adopted_after_s is None and self.origin == "zero")
 
     def note(self, notes: list[EpisodeNote], learner: OnlineLearner) -> None:
         """Episodes that ended in one frame: once enough of them changed the table, a new version,

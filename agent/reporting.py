@@ -102,7 +102,7 @@ def agent_status(agent, t_wall: float) -> m.AgentStatus:
     c, keeper, frames = agent.controller, agent.keeper, agent.frames
     L = c.learner
     lease = agent.peers.snapshot(agent.clock.now()).lease
-    peers, gates, goal_id = agent.peers.counts()
+    peers, gates, goal_id, goal_age_s = agent.peers.counts(time.monotonic())
     record = keeper.record
     seen = c.last_seen
     mission = c.chooser.state().get("mission", -1)
@@ -114,4 +114,5 @@ def agent_status(agent, t_wall: float) -> m.AgentStatus:
         policy_origin=keeper.origin, episodes=L.episodes, success_window=float(L.success_rate),
         mission=int(mission if mission is not None else -1), frames=frames.received if frames else 0,
         frames_dropped=frames.dropped if frames else 0, detect_ms=float(agent.detect_ms), peers=peers, gates=gates,
-        rejected=agent.report.limiter.total, adopted_after_s=float(keeper.adopted_after_s), goal_id=goal_id)
+        rejected=agent.report.limiter.total, adopted_after_s=keeper.adopted_after_s,
+        goal_id=goal_id, goal_age_s=goal_age_s)

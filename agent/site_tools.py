@@ -47,16 +47,14 @@ def collect_status(sc: SessionConfig, listen_s: float) -> dict:
         for s in subs:
             s.undeclare()
     with lock:
-        return {"alive": sorted(alive), "agents": {a: _status_dict(s) for a, s in sorted(statuses.items())},
+        agents = {a: _status_dict(s) for a, s in sorted(statuses.items())}
+        return {"alive": sorted(alive), "agents": agents, "goals": pending_goals(agents),
                 "leases": {r: {"holder": s.holder, "epoch": s.epoch, "estop": s.estop, "fenced": s.fenced,
                                "accepted": s.accepted, "stale": s.stale} for r, s in sorted(leases.items())}}
 
 
 def _status_dict(s: m.AgentStatus) -> dict:
-    out = {k: getattr(s, k) for k in m.AgentStatus.FIELDS}
-    if out.get("adopted_after_s", 0) < 0:  # the wire's "not adopted" (-1) is no measurement: null
-        out["adopted_after_s"] = None
-    return out
+    return {k: getattr(s, k) for k in m.AgentStatus.FIELDS}
 
 
 def format_status(data: dict, now: float | None = None) -> str:
@@ -89,6 +87,9 @@ def format_status(data: dict, now: float | None = None) -> str:
     if not data["agents"]:
         lines.append("(no agent reported; is anything running at the --connect endpoint? Try "
                      "`odvs-bridge status` against the same endpoint, or check the port in its log)")
+    for gid, g in pending_goals(data["agents"]).items():
+        age = f"pending for {g['age_s']:.0f} s" if g["age_s"] is not None else "pending"
+        lines.append(f"goal {gid}: {age} at {', '.join(g['agents'])} (cancel: odvs-agent goal --cancel {gid})")
     if data["agents"]:
         lines.append("live%: success of the agent's recent episodes (a moving window while it drives; it "
                      "starts again when its table is replaced); a policy's tested success: odvs-agent policy list")
@@ -248,52 +249,187 @@ def check_goal_pixel(u: float, v: float, agent: str) -> None:
                          f"0 <= u < {IMAGE_W}, 0 <= v < {IMAGE_H})")
 
 
-def cmd_goal(args) -> int:
+GOAL_OVER = ("reached", "failed", "unreachable", "cancelled")  # the states that end a goal (protocol, 9)
+
+
+def operator_name(sc: SessionConfig) -> str:
+    """The name this tool reports goal statuses under: its certificate's name on a secured site
+    (the ACL lets an operator write only ``goal_status/<its name>``), else ``operator``."""
+    files = sc.tls_files()
+    if files is None:
+        return "operator"
+    from pathlib import Path
+
+    from security.authority import describe_certificate
+    return describe_certificate(Path(files.cert).read_bytes())["cn"]
+
+
+def put_cancel(session, robot: str, goal_id: str, name: str, why: str) -> None:
     import zenoh
+    session.put(keys.goal_status(robot, name), m.encode(m.GoalStatus(
+        robot=robot, goal_id=goal_id, agent=name, state="cancelled", next_agent=None, t_wall=time.time(),
+        detail=why[:200])), congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def alive_agents(session) -> list[str]:
+    return sorted(str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(keys.ALL_ALIVE, timeout=1.0)
+                  if r.ok is not None and "/alive/va/" in str(r.ok.key_expr))
+
+
+def _stop_on_signals(event: threading.Event, why: list) -> None:
+    """SIGINT and SIGTERM end the wait (the goal is then cancelled, unless --keep)."""
+    def on_signal(signum, _frame):
+        why.append(signal.Signals(signum).name)
+        event.set()
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+
+
+def cmd_goal(args) -> int:
+    """Send a goal and follow it to its end: every status as it arrives, then one last line. A goal
+    this command stops waiting for (time-out, Ctrl-C, SIGTERM) is cancelled unless ``--keep``."""
+    import zenoh
+
+    from runtime.options import UsageError
+    if args.cancel is not None:
+        return cmd_goal_cancel(args)
+    if args.agent is None or args.u is None or args.v is None:
+        raise UsageError("goal: give --agent VA U V (a pixel of VA's image), or --cancel GOAL_ID")
     check_goal_pixel(args.u, args.v, args.agent)
+    sc = client_session(args)
+    me = operator_name(sc)
     goal = m.Goal(robot=args.robot, goal_id=args.goal_id or f"g{int(time.time() * 1000) % 10**9}",
                   agent=args.agent, u=args.u, v=args.v, t_wall=time.time())
+    gid = goal.goal_id
     result: dict = {}
-    done = threading.Event()
+    over = threading.Event()
+    interrupted: list[str] = []
 
     def say(text: str) -> None:
         if not args.json:
-            print(f"goal {goal.goal_id}: {text}", flush=True)
+            print(f"goal {gid}: {text}", flush=True)
 
     def on_status(sample):
         gs, _ = m.try_decode(m.GoalStatus, sample.payload.to_bytes())
-        if gs is not None and gs.goal_id == goal.goal_id:
+        if gs is None or gs.agent == me:
+            return
+        if gs.goal_id == gid:
             result.update(state=gs.state, agent=gs.agent, detail=gs.detail, next_agent=gs.next_agent)
             via = f" -> {gs.next_agent}" if gs.next_agent else ""
             say(f"{gs.agent}: {gs.state}{via}" + (f" ({gs.detail})" if gs.detail else ""))
-            if gs.state in ("reached", "failed", "unreachable"):
-                done.set()
+            if gs.state in GOAL_OVER:
+                over.set()
+        elif gs.state == "cancelled" and gs.detail == f"replaced by {gid}":
+            result.setdefault("replaced", []).append(gs.goal_id)
+            say(f"replaces goal {gs.goal_id}, which was pending (one goal per robot; {gs.agent} told its client)")
 
-    with open_session(client_session(args)) as session:
+    with open_session(sc) as session:
         settle_peers(session)
-        alive = sorted(str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(keys.ALL_ALIVE, timeout=1.0)
-                       if r.ok is not None and "/alive/va/" in str(r.ok.key_expr))
+        alive = alive_agents(session)
         if args.agent not in alive:
             msg = f"goal: no agent {args.agent} is alive (alive agents: {', '.join(alive) or 'none'})"
-            print(json.dumps({"goal_id": goal.goal_id, "state": None, "error": msg}) if args.json else msg,
+            print(json.dumps({"goal_id": gid, "state": None, "error": msg}) if args.json else msg,
                   file=sys.stdout if args.json else sys.stderr, flush=True)
             return 1
         sub = session.declare_subscriber(keys.goal_statuses(args.robot), on_status)
         time.sleep(0.05)
+        _stop_on_signals(over, interrupted)
         session.put(keys.goal(args.robot), m.encode(goal), congestion_control=zenoh.CongestionControl.BLOCK)
         say(f"sent to {args.agent} for robot {args.robot}: pixel ({args.u:g}, {args.v:g}); waiting up to "
             f"{args.timeout_s:g} s (--timeout-s)")
-        reached_in_time = done.wait(args.timeout_s)
+        ended = over.wait(args.timeout_s) and not interrupted
+        if not ended:
+            why = f"interrupted ({interrupted[0]})" if interrupted else f"gave up after {args.timeout_s:g} s"
+            last = f"last heard: {result['agent']} {result['state']}" if "state" in result else "no agent answered"
+            result["timed_out" if not interrupted else "interrupted"] = True
+            if args.keep:
+                say(f"{why}; {last}; left to the agents (--keep): cancel it with odvs-agent goal --cancel {gid}")
+            else:
+                put_cancel(session, args.robot, gid, me, f"its client {why}")
+                result["cancelled"] = True
+                say(f"{why}; {last}; cancelled it (--keep would leave it to the agents)")
         sub.undeclare()
-    if not reached_in_time:
-        last = f"; last heard: {result['agent']} {result['state']}" if result else "; no agent answered"
-        result["timed_out"] = True
-        say(f"gave up after {args.timeout_s:g} s{last} (the agents may still pursue it)")
-    elif result.get("state") != "reached":
+    if ended and result.get("state") != "reached":
         say(f"not reached: {result.get('state')}")
     if args.json:
-        print(json.dumps({"goal_id": goal.goal_id, **result}, sort_keys=True))
+        print(json.dumps({"goal_id": gid, **result}, sort_keys=True))
+    if interrupted:
+        return 130
     return 0 if result.get("state") == "reached" else 1
+
+
+def pending_goals(statuses: dict[str, dict]) -> dict[str, dict]:
+    """{goal id: {"agents": [...], "age_s": ...}} from the agents' status reports (as dicts)."""
+    out: dict[str, dict] = {}
+    for a, s in sorted(statuses.items()):
+        if s.get("goal_id"):
+            g = out.setdefault(s["goal_id"], {"agents": [], "age_s": None})
+            g["agents"].append(a)
+            if s.get("goal_age_s") is not None:
+                g["age_s"] = max(g["age_s"] or 0.0, s["goal_age_s"])
+    return out
+
+
+def _wait(pred, timeout_s: float, what: str) -> bool:
+    from runtime.wait import WaitTimeout, wait_until
+    try:
+        return bool(wait_until(pred, timeout_s, what, step_s=0.05))
+    except WaitTimeout:
+        return False
+
+
+def cmd_goal_cancel(args) -> int:
+    """Cancel a goal by id: the agents that work on it (by their reports) drop it; waits, bounded by
+    --timeout-s, until their reports show it gone."""
+    sc = client_session(args)
+    me, gid = operator_name(sc), args.cancel
+    reports: dict[str, m.AgentStatus] = {}
+    lock = threading.Lock()
+
+    def on_report(sample):
+        st, _ = m.try_decode(m.AgentStatus, sample.payload.to_bytes())
+        if st is not None and st.robot == args.robot and keys.agent_of_key(str(sample.key_expr)) == st.agent:
+            with lock:
+                reports[st.agent] = st
+
+    def say(text: str) -> None:
+        if not args.json:
+            print(f"goal {gid}: {text}", flush=True)
+
+    with open_session(sc) as session:
+        settle_peers(session)
+        sub = session.declare_subscriber(keys.ALL_STATUS, on_report)
+        alive = set(alive_agents(session))
+        def heard_all():  # every live agent of this robot reported once (about a second apart)
+            with lock:
+                return bool(alive) and alive <= set(reports)
+        _wait(heard_all, min(5.0, args.timeout_s), "a report from every live agent")
+        with lock:
+            working = sorted(a for a, st in reports.items() if st.goal_id == gid)
+            others = pending_goals({a: {"goal_id": st.goal_id, "goal_age_s": st.goal_age_s}
+                                    for a, st in reports.items()})
+        sent = time.time()
+        put_cancel(session, args.robot, gid, me, f"cancelled by {me}")
+
+        def dropped():
+            with lock:
+                return all(reports[a].t_wall >= sent and reports[a].goal_id != gid for a in working if a in reports)
+        gone = _wait(dropped, args.timeout_s, f"{', '.join(working)} dropping {gid}") if working else True
+        sub.undeclare()
+    out = {"goal_id": gid, "cancelled": True, "working_before": working, "dropped": bool(gone and working)}
+    if not working:
+        rest = ", ".join(f"{g} ({', '.join(v['agents'])})" for g, v in others.items()) or "none"
+        say(f"no agent works on it (pending goals: {rest}); the cancel was sent anyway")
+    elif gone:
+        say(f"cancelled; {', '.join(working)} no longer work on it")
+    else:
+        with lock:
+            still = [a for a in working if a in reports and reports[a].goal_id == gid]
+        out["still_working"] = still
+        say(f"cancel sent, but after {args.timeout_s:g} s {', '.join(still) or 'some agent'} still report it")
+    if args.json:
+        print(json.dumps(out, sort_keys=True))
+    return 0 if working and gone else 1
 
 
 # --- hub -----------------------------------------------------------------------------------------

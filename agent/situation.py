@@ -69,6 +69,8 @@ class Situation:
     teammates: frozenset[str] = frozenset()  # live agents that drive this robot
     graph: OverlapGraph = field(default_factory=OverlapGraph)  # gates and routes
     policy: PolicyRef | None = None
+    # this agent's goals a newer goal replaced since the last frame: (goal id, replaced by goal id)
+    replaced: tuple[tuple[str, str], ...] = ()
 
 
 # --- what it answers ----------------------------------------------------------------------------------

@@ -132,6 +132,19 @@ def check_table(q: np.ndarray, cfg: LearningConfig) -> None:
         raise ValueError(f"Q-table shape {getattr(q, 'shape', None)} does not match the layout {want}")
 
 
+def warm_up(cfg: LearningConfig) -> tuple[float, int]:
+    """Make the compiled kernel ready (numba compiles it, or loads it from its cache) on throwaway
+    data: a one-episode training and a one-test evaluation. Returns (seconds, functions compiled)
+    so that a timed run after it counts learning only; nothing of ``cfg``'s runs is touched."""
+    from numba.core.registry import CPUDispatcher
+
+    t0 = time.perf_counter()
+    train(cfg, 0, max_episodes=1)
+    evaluate(np.zeros((cfg.state.n_states, cfg.actions.n)), cfg, 1, 0)
+    compiled = sum(sum(f.stats.cache_misses.values()) for f in vars(K).values() if isinstance(f, CPUDispatcher))
+    return time.perf_counter() - t0, compiled
+
+
 def train(cfg: LearningConfig, seed: int, q0: np.ndarray | None = None,
           max_episodes: int | None = None,
           on_mission: Callable[[int, int, int], None] | None = None) -> TrainResult:

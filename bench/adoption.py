@@ -35,7 +35,7 @@ def main() -> None:
         for i in range(args.joins):
             va = f"join{i}"
             site.start_agent(va, seed=i + 2)
-            site.wait_status(va, lambda s: s.policy_id and s.adopted_after_s >= 0, 60, f"{va} adopting a policy")
+            site.wait_status(va, lambda s: s.policy_id and s.adopted_after_s is not None, 60, f"{va} adopting a policy")
             with site.obs.lock:
                 st = site.obs.status[va]
                 session_ms.append(1000 * st.adopted_after_s)

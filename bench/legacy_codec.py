@@ -472,8 +472,9 @@ class Goal(_Message):
 @dataclass(frozen=True)
 class GoalStatus(_Message):
     TYPE = "goal_status"
+    VERSION = 2  # (kept in step with protocol.messages, so both codecs read the same bytes)
     FIELDS = {"robot": AGENT, "goal_id": F("id"), "agent": AGENT,
-              "state": F("enum", choices=("routing", "handover", "reached", "failed", "unreachable")),
+              "state": F("enum", choices=("routing", "handover", "reached", "failed", "unreachable", "cancelled")),
               "next_agent": OPT_AGENT, "t_wall": TIME, "detail": TEXT}
     robot: str
     goal_id: str
@@ -489,6 +490,7 @@ class AgentStatus(_Message):
     """An agent's self-report, about once a second, for ``odvs-agent status`` and viewers."""
 
     TYPE = "agent_status"
+    VERSION = 2  # (kept in step with protocol.messages, so both codecs read the same bytes)
     FIELDS = {"agent": AGENT, "robot": AGENT, "t_wall": TIME, "mode": F("enum", choices=(
                   "starting", "idle", "practice", "route", "goal", "lost")),
               "sees_robot": F("bool"), "holder": F("bool"), "epoch": COUNT,
@@ -497,7 +499,8 @@ class AgentStatus(_Message):
               "success_window": F("float", 0.0, 1.0), "mission": F("int", -1, 2**31),
               "frames": COUNT, "frames_dropped": COUNT, "detect_ms": F("float", 0.0, 1e6),
               "peers": F("int", 0, 4096), "gates": F("int", 0, 4096), "rejected": COUNT,
-              "adopted_after_s": F("float", -1.0, 1e9), "goal_id": F("str", optional=True, max_len=64)}
+              "adopted_after_s": F("float", 0.0, 1e9, optional=True), "goal_id": F("str", optional=True, max_len=64),
+              "goal_age_s": F("float", 0.0, 1e9, optional=True)}
     agent: str
     robot: str
     t_wall: float
@@ -517,8 +520,9 @@ class AgentStatus(_Message):
     peers: int
     gates: int
     rejected: int
-    adopted_after_s: float = -1.0
+    adopted_after_s: float | None = None
     goal_id: str | None = None
+    goal_age_s: float | None = None
 
 
 MESSAGE_TYPES: Final[dict[str, type]] = {c.TYPE: c for c in (

@@ -415,7 +415,7 @@ class LoadRun:
     # --- goals ------------------------------------------------------------------------------------
     def _goals(self, now: float) -> None:
         c = self.cfg
-        done_states = ("reached", "failed", "unreachable")
+        done_states = ("reached", "failed", "unreachable", "cancelled")
         for r, g in self.goals.items():
             if g.current is not None:
                 gid = g.current["goal"]
@@ -539,7 +539,7 @@ class LoadRun:
             states = Counter(x["state"] for x in res)
             fwd = self.forwarded.get(r, [])
             robots[r] = {"goals": {"sent": len(res), "reached": states.get("reached", 0),
-                                   "failed": states.get("failed", 0) + states.get("unreachable", 0),
+                                   "failed": states.get("failed", 0) + states.get("unreachable", 0) + states.get("cancelled", 0),
                                    "timeout": states.get("timeout", 0), "open_at_end": states.get("open", 0),
                                    "reached_sim_s_median": _r(percentile([x["sim_s"] for x in res
                                                                           if x["state"] == "reached"], 50)),

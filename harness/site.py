@@ -427,12 +427,13 @@ class ProcessSite:
         self.put(keys.goal(r), m.encode(m.Goal(robot=r, goal_id=goal_id, agent=agent, u=u, v=v, t_wall=time.time())),
                  f"an agent subscribed to {r}'s goals")
 
-    def cancel_goal(self, goal_id: str, detail: str = "operator timeout", robot: str | None = None) -> None:
+    def cancel_goal(self, goal_id: str, detail: str = "cancelled by the operator: timed out",
+                    robot: str | None = None) -> None:
         import zenoh
 
         r = robot or self.robot  # no wait: with no agent listening there is nothing to cancel
         self.session.put(keys.goal_status(r, "operator"), m.encode(m.GoalStatus(
-            robot=r, goal_id=goal_id, agent="operator", state="failed", next_agent=None,
+            robot=r, goal_id=goal_id, agent="operator", state="cancelled", next_agent=None,
             t_wall=time.time(), detail=detail)), congestion_control=zenoh.CongestionControl.BLOCK)
 
     # --- reading ---------------------------------------------------------------------------------

@@ -252,20 +252,26 @@ class Goal(_Message):
 
 
 class GoalStatus(_Message):
+    """A goal's progress, from an agent working on it or (``cancelled``, ``failed``) an operator node.
+    ver 2: the state ``cancelled`` (by the operator, or replaced by a newer goal)."""
+
     TYPE = "goal_status"
+    VERSION = 2
     robot: AGENT
     goal_id: ID
     agent: AGENT
-    state: Enum("routing", "handover", "reached", "failed", "unreachable")
+    state: Enum("routing", "handover", "reached", "failed", "unreachable", "cancelled")
     next_agent: OPT_AGENT
     t_wall: TIME
     detail: TEXT = ""
 
 
 class AgentStatus(_Message):
-    """An agent's self-report, about once a second, for ``odvs-agent status`` and viewers."""
+    """An agent's self-report, about once a second, for ``odvs-agent status`` and viewers. ver 2:
+    ``adopted_after_s`` nil when it has not adopted (was -1), and ``goal_age_s``."""
 
     TYPE = "agent_status"
+    VERSION = 2
     agent: AGENT
     robot: AGENT
     t_wall: TIME
@@ -285,5 +291,6 @@ class AgentStatus(_Message):
     peers: Int(0, 4096)
     gates: Int(0, 4096)
     rejected: COUNT
-    adopted_after_s: Float(-1.0, 1e9) = -1.0
+    adopted_after_s: Optional[Float(0.0, 1e9)] = None
     goal_id: Optional[Text(64)] = None
+    goal_age_s: Optional[Float(0.0, 1e9)] = None

@@ -200,9 +200,9 @@ def cmd_estop(args) -> int:
     try:
         sc = _session_config(args)
         keys.check_id("robot", args.robot)
-    except (_ConfigError, keys.BadIdError) as exc:
+    except (_ConfigError, keys.BadIdError) as exc:  # a bad value: bad input, named
         print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_BAD_CONFIG
     engage = not args.reset
     deadline = time.monotonic() + args.timeout
     try:
@@ -253,9 +253,9 @@ def cmd_status(args) -> int:
     try:
         sc = _session_config(args)
         keys.check_id("robot", args.robot)
-    except (_ConfigError, keys.BadIdError) as exc:
+    except (_ConfigError, keys.BadIdError) as exc:  # a bad value: bad input, named
         print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_BAD_CONFIG
     deadline = time.monotonic() + args.timeout
     try:
         session = open_session(sc)

@@ -137,8 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--site", default="odvs", help="site name (default odvs)")
     i.add_argument("--agents", default="", metavar="VA,VA@R,...",
                    help="agent ids (each a node with CN = its id); VA@R: the agent drives only robot R "
-                        "(a bare VA: the only robot of the site, or any robot when there are several)")
-    i.add_argument("--robots", default="", metavar="R,R,...", help="robots (each gets a bridge node bridge-<robot>)")
+                        "(a bare VA: the only robot of the site, or any robot when there are several; default none)")
+    i.add_argument("--robots", default="", metavar="R,R,...",
+                   help="robots (each gets a bridge node bridge-<robot>; default none)")
     i.add_argument("--ip", action="append", metavar="ADDR", help="IP address in every certificate (repeatable; "
                    "default 127.0.0.1)")
     i.add_argument("--dns", action="append", metavar="NAME", help="DNS name in every certificate (repeatable)")
@@ -148,39 +149,39 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--operators", default="operator", metavar="NAME,...", help="operator nodes (default operator)")
     i.add_argument("--no-world", action="store_true", help="no simulated world node (a real site)")
     i.add_argument("--force", action="store_true", help="replace an existing authority (every node needs new files)")
-    i.add_argument("--json", action="store_true")
+    i.add_argument("--json", action="store_true", help="one JSON object on stdout")
     i.set_defaults(func=cmd_init)
 
     s = sub.add_parser("issue", help="add a node (or re-issue its certificate with --force)")
     s.add_argument("node", help="the node's name (its certificate CN; the agent id for an agent)")
-    s.add_argument("--role", required=True, choices=S.ROLES)
+    s.add_argument("--role", required=True, choices=S.ROLES, help="what the node may do (the ACL's role)")
     s.add_argument("--robot", help="the robot a bridge owns, or the only robot an agent drives (an agent's "
                                    "default: the site's robot when it has exactly one, else any)")
     s.add_argument("--ip", action="append", metavar="ADDR", help="IP address of the node (repeatable)")
     s.add_argument("--dns", action="append", metavar="NAME", help="DNS name of the node (repeatable)")
     s.add_argument("--dir", required=True, help="the site directory")
     s.add_argument("--force", action="store_true", help="replace the node's existing key and certificate")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--json", action="store_true", help="one JSON object on stdout")
     s.set_defaults(func=cmd_issue)
 
     a = sub.add_parser("acl", help="regenerate acl.json5 from site.json")
-    a.add_argument("--dir", required=True)
+    a.add_argument("--dir", required=True, help="the site directory")
     a.add_argument("--print", action="store_true", help="print it instead of writing it")
-    a.add_argument("--json", action="store_true")
+    a.add_argument("--json", action="store_true", help="one JSON object on stdout")
     a.set_defaults(func=cmd_acl)
 
     w = sub.add_parser("show", help="the site's nodes and their certificates")
-    w.add_argument("--dir", required=True)
-    w.add_argument("--json", action="store_true")
+    w.add_argument("--dir", required=True, help="the site directory")
+    w.add_argument("--json", action="store_true", help="one JSON object on stdout")
     w.set_defaults(func=cmd_show)
 
     g = sub.add_parser("sign-policy", help="a detached signature for a policy file (for policy push --signature)")
     g.add_argument("file", metavar="FILE", help="a policy file (.npz)")
     g.add_argument("--key", required=True, help=f"the site's signing key ({S.SIGN_KEY})")
     g.add_argument("--out", help="signature file (default FILE.sig)")
-    g.add_argument("--preset", default="paper", help="the agents' learning preset (layout check)")
+    g.add_argument("--preset", default="paper", help="the agents' learning preset (layout check; default paper)")
     g.add_argument("--force", action="store_true", help="replace an existing signature file")
-    g.add_argument("--json", action="store_true")
+    g.add_argument("--json", action="store_true", help="one JSON object on stdout")
     g.set_defaults(func=cmd_sign_policy)
     return p
 
@@ -191,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except (S.SecurityError, ValueError) as exc:  # PolicyFileError and BadIdError are ValueErrors too
         print(f"{PROG} {args.command}: {exc}", file=sys.stderr)
-        return 1
+        return 3  # bad input (the README's exit codes): a name, a file, an existing authority
 
 
 if __name__ == "__main__":

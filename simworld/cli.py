@@ -158,8 +158,7 @@ def cmd_record_video(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="odvs-sim", description="odvs-sim: the simulated world. run: the world process "
                                 "(cameras and robot platforms over Zenoh; config: what it would use); demo: the "
                                 "whole site on this machine; camera, record-video: tools.")
@@ -167,10 +166,10 @@ def main(argv=None) -> int:
     add_version(p)
     sub = p.add_subparsers(dest="command", required=True)
     c = sub.add_parser("camera", help="print a camera's pixel <-> floor map")
-    c.add_argument("--height", type=float, default=1.8)
-    c.add_argument("--xi", type=float, default=0.9)
-    c.add_argument("--g", type=float, default=328.64)
-    c.add_argument("--json", action="store_true")
+    c.add_argument("--height", type=float, default=1.8, help="the mirror's height above the floor, m (default 1.8)")
+    c.add_argument("--xi", type=float, default=0.9, help="the unified model's mirror parameter xi (default 0.9)")
+    c.add_argument("--g", type=float, default=328.64, help="the camera's focal scale g, px (default 328.64)")
+    c.add_argument("--json", action="store_true", help="one JSON object on stdout")
     c.set_defaults(func=cmd_camera)
     from .demo import DEFAULT_WORLD
     r = sub.add_parser("run", help="the world process: cameras and robot platform over Zenoh")
@@ -184,19 +183,20 @@ def main(argv=None) -> int:
     d = sub.add_parser("demo", help="world, bridge and three agents as processes; goals across all views")
     d.add_argument("--goals", type=int, default=6, help="goals to reach (default 6)")
     d.add_argument("--time-scale", type=float, default=4.0, help="simulated seconds per wall second (default 4)")
-    d.add_argument("--listen-port", type=int, default=7447, help="the operator's Zenoh port on 127.0.0.1 (the seed)")
-    d.add_argument("--world", default=str(DEFAULT_WORLD))
+    d.add_argument("--listen-port", type=int, default=7447, help="the operator's Zenoh port on 127.0.0.1, the seed (default 7447)")
+    d.add_argument("--world", default=str(DEFAULT_WORLD), help="world file (TOML; default the demo world, "
+                   "simworld/worlds/demo.toml)")
     d.add_argument("--policy", help="the first agent's policy file (default docs/first_agent_best.npz)")
-    d.add_argument("--out", default="out/demo", help="logs, state and summary.json go here")
-    d.add_argument("--discover-timeout", type=float, default=1500.0, help="simulated s for the agents to find gates")
-    d.add_argument("--goal-timeout", type=float, default=300.0, help="simulated s per goal")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--out", default="out/demo", help="logs, state and summary.json go here (default out/demo)")
+    d.add_argument("--discover-timeout", type=float, default=1500.0, help="simulated s for the agents to find gates (default 1500)")
+    d.add_argument("--goal-timeout", type=float, default=300.0, help="simulated s per goal (default 300)")
+    d.add_argument("--seed", type=int, default=0, help="random seed of the world and the agents (default 0)")
     d.add_argument("--json", action="store_true", help="one JSON summary on stdout")
     d.add_argument("--view", choices=("hub", "files", "off"), default="hub",
                    help="Rerun: a live hub plus one file per process (default), only the files, or nothing")
     d.add_argument("--rerun-port", type=int, default=9876, help="the hub's gRPC port (default 9876; the web viewer is on 9090, or on port + 1 for another port)")
     d.add_argument("--rerun-bind", default="127.0.0.1",
-                   help="the hub's address; 0.0.0.0 to open the viewer from another machine")
+                   help="the hub's address (default 127.0.0.1); 0.0.0.0 to open the viewer from another machine")
     d.set_defaults(func=cmd_demo)
     v = sub.add_parser("record-video", help="render one camera's frames (the robot driving a circle) into a video file")
     v.add_argument("--world", default=str(DEFAULT_WORLD), help="world file (TOML; default the demo world)")
@@ -206,13 +206,17 @@ def main(argv=None) -> int:
                    "the ground truth goes to PATH with the suffix .json")
     v.add_argument("--fps", type=float, default=10.0, help="frame rate (default 10)")
     v.add_argument("--centre-offset", type=_offset, default=(0.0, 0.0), metavar="DX,DY",
-                   help="shift the image so the ring's centre moves by DX,DY px (negative: --centre-offset=-3,4)")
+                   help="shift the image so the ring's centre moves by DX,DY px (default 0,0; negative: --centre-offset=-3,4)")
     v.add_argument("--fourcc", default="MJPG", help="codec (default MJPG; this OpenCV build has no H.264)")
     v.add_argument("--speed", type=float, default=0.4, help="the robot's speed on its circle, m/s (default 0.4)")
     v.add_argument("--seed", type=int, help="image noise seed (default the world's)")
     v.add_argument("--json", action="store_true", help="print a JSON summary")
     v.set_defaults(func=cmd_record_video)
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except ValueError as e:

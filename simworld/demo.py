@@ -302,7 +302,7 @@ class Demo:
                 for va in joiners:
                     s = self.obs.status.get(va)
                     adopt[va] = {"origin": s.policy_origin if s else None,
-                                 "after_session_open_ms": round(1000 * s.adopted_after_s, 1) if s else None,
+                                 "after_session_open_ms": round(1000 * s.adopted_after_s, 1) if s and s.adopted_after_s is not None else None,
                                  "after_process_start_s": round(self.obs.first_policy_wall[va] -
                                                                 site.started_wall[f"agent-{va}"], 2)
                                  if va in self.obs.first_policy_wall else None}

@@ -338,7 +338,7 @@ class HostilePeer:
         good = m.AgentStatus(agent="ghost1", robot=self.robot, t_wall=time.time(), mode="idle", sees_robot=False,
                              holder=True, epoch=10**6, policy_id=None, policy_version=0, policy_origin=None,
                              episodes=0, success_window=0.0, mission=-1, frames=0, frames_dropped=0, detect_ms=0.0,
-                             peers=0, gates=0, rejected=0, adopted_after_s=-1.0, goal_id=None)
+                             peers=0, gates=0, rejected=0, adopted_after_s=None, goal_id=None)
         for a in self.agents:
             self._send("status", "refused", keys.status(a), mutants(good).values())
         self._send("status", "ignored", keys.status("ghost2"), [m.encode(good)])

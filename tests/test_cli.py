@@ -8,6 +8,8 @@ import pytest
 
 from agent.policy_file import load_policy
 
+POLICY = Path(__file__).resolve().parents[1] / "docs" / "first_agent_best.npz"
+
 
 def run(*args, check=True):
     p = subprocess.run([sys.executable, "-m", "agent.cli", *args], capture_output=True, text=True, timeout=300)
@@ -137,6 +139,8 @@ def test_every_argument_of_every_command_has_help_that_names_its_default():
 
     from agent.cli import build_parser as agent_parser
     from robot_bridge.cli import build_parser as bridge_parser
+    from security.cli import build_parser as site_parser
+    from simworld.cli import build_parser as sim_parser
 
     def walk(name, p):
         for act in p._actions:
@@ -147,7 +151,8 @@ def test_every_argument_of_every_command_has_help_that_names_its_default():
                 yield name, act
 
     bad = []
-    for prog, parser in (("odvs-agent", agent_parser()), ("odvs-bridge", bridge_parser())):
+    for prog, parser in (("odvs-agent", agent_parser()), ("odvs-bridge", bridge_parser()), ("odvs-sim", sim_parser()),
+                         ("odvs-site", site_parser())):
         for name, act in walk(prog, parser):
             if not act.help:
                 bad.append(f"{name} {act.dest}: no help")
@@ -181,3 +186,100 @@ def test_goal_refuses_a_pixel_outside_the_image_and_an_agent_that_is_not_alive()
     p = run("goal", "--agent", "va9", "100", "100", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout-s", "5",
             check=False)
     assert p.returncode == 1 and "no agent va9 is alive (alive agents: none)" in p.stderr, p.stderr
+
+
+# --- one CLI contract over every command: 2 usage, 3 bad input (named, no traceback) -----------------
+def _programs():
+    import agent.cli
+    import robot_bridge.cli
+    import security.cli
+    import simworld.cli
+    return {"odvs-agent": agent.cli, "odvs-bridge": robot_bridge.cli, "odvs-sim": simworld.cli,
+            "odvs-site": security.cli}
+
+
+def _leaf_commands():
+    import argparse
+
+    def walk(path, p):
+        subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs:
+            yield path, {a.dest for a in p._actions}
+            return
+        for name, sp in subs[0].choices.items():
+            yield from walk([*path, name], sp)
+    for prog, mod in _programs().items():
+        for path, dests in walk([], mod.build_parser()):
+            yield prog, path, dests
+
+
+LEAVES = list(_leaf_commands())
+# what a command needs besides the option under test, so that it is the option that is checked
+NEEDS = {"evaluate": [str(POLICY)], "transfer": [str(POLICY)], "show": [str(POLICY)], "push": [str(POLICY)],
+         "pull": ["va1", "--out", "{tmp}/x.npz"], "goal": ["--agent", "va1", "100", "100"],
+         "estop": ["--robot", "r1"], "record-video": ["--seconds", "1", "--out", "{tmp}/v.avi"],
+         "init": ["--dir", "{tmp}/site"], "issue": ["x", "--role", "agent", "--dir", "{tmp}/site"],
+         "acl": ["--dir", "{tmp}/site"], "sign-policy": [str(POLICY), "--key", "{tmp}/k"]}
+NEEDS_BY_PROG = {("odvs-bridge", "status"): ["--robot", "r1"], ("odvs-site", "show"): ["--dir", "{tmp}/site"]}
+
+
+def _needs(prog: str, path: list[str], tmp) -> list[str]:
+    got = NEEDS_BY_PROG.get((prog, path[-1]), NEEDS.get(path[-1], []))
+    return [a.replace("{tmp}", str(tmp)) for a in got]
+
+
+def _call(prog: str, argv: list[str], capsys) -> tuple[int, str]:
+    try:
+        code = _programs()[prog].main(argv)
+    except SystemExit as exc:
+        code = exc.code
+    return code, capsys.readouterr().err
+
+
+def _id(leaf):
+    return f"{leaf[0]} {' '.join(leaf[1])}"
+
+
+def test_the_contract_covers_every_command_of_the_four_programs():
+    names = {_id(leaf) for leaf in LEAVES}
+    assert {"odvs-agent goal", "odvs-agent policy push", "odvs-bridge estop", "odvs-sim demo", "odvs-site init"} <= names
+    assert len(names) == len(LEAVES) >= 28
+
+
+@pytest.mark.parametrize("leaf", LEAVES, ids=_id)
+def test_every_command_refuses_an_unknown_option_with_exit_2(leaf, capsys, tmp_path):
+    prog, path, _ = leaf
+    seed = ["--connect", "tcp/127.0.0.1:1"] if prog == "odvs-bridge" and path[-1] in ("estop", "status") else []
+    code, err = _call(prog, [*path, *_needs(prog, path, tmp_path), *seed, "--no-such-option"], capsys)
+    assert code == 2 and "usage:" in err and "--no-such-option" in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("leaf", [leaf for leaf in LEAVES if "connect" in leaf[2]], ids=_id)
+def test_every_command_that_joins_a_site_refuses_a_bare_host_port_with_exit_3(leaf, capsys, tmp_path):
+    prog, path, _ = leaf
+    code, err = _call(prog, [*path, *_needs(prog, path, tmp_path), "--connect", "127.0.0.1:7447"], capsys)
+    assert code == 3 and "expected an endpoint like tcp/HOST:PORT" in err and "Traceback" not in err, (code, err)
+
+
+@pytest.mark.parametrize("leaf", [leaf for leaf in LEAVES if "config" in leaf[2]], ids=_id)
+def test_every_command_with_a_configuration_refuses_a_missing_file_with_exit_3(leaf, capsys, tmp_path):
+    prog, path, _ = leaf
+    missing = tmp_path / "no-such.toml"
+    code, err = _call(prog, [*path, *_needs(prog, path, tmp_path), "--config", str(missing)], capsys)
+    assert code == 3 and str(missing) in err and "Traceback" not in err, (code, err)
+
+
+@pytest.mark.slow
+def test_train_says_when_it_compiled_the_kernel_and_does_not_count_it(tmp_path):
+    """A first run (an empty numba cache) compiles for many seconds: train says so on stderr and
+    leaves it out of its steps/s; a second run loads the cache and says nothing."""
+    import os
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    args = [sys.executable, "-m", "agent.cli", "train", "--max-episodes", "200", "--tests", "10", "--json"]
+    cold = subprocess.run(args, capture_output=True, text=True, timeout=600, env=env, check=True)
+    note = [ln for ln in cold.stderr.splitlines() if "compiled the learning kernel in" in ln]
+    assert len(note) == 1 and "not counted in the training time below" in note[0], cold.stderr
+    compile_s = float(note[0].split("kernel in ")[1].split(" s")[0])
+    assert compile_s > json.loads(cold.stdout)["seconds"]  # 200 episodes learn in far less than a compile
+    warm = subprocess.run(args, capture_output=True, text=True, timeout=600, env=env, check=True)
+    assert "compiled the learning kernel" not in warm.stderr, warm.stderr

@@ -556,3 +556,39 @@ def test_a_refused_hand_off_goes_on_with_the_next_task_in_the_same_decision():
             assert follow.started is not None and c.handovers == 0
         else:  # granted: nothing more is driven by this agent
             assert c.phase == Phase.WATCHING and follow.command is None and c.handovers == 1 and c.episode is None
+
+
+def test_a_goal_without_a_route_is_said_once_and_the_robot_is_driven_as_without_one():
+    """A goal in va3's image while va1 knows no gate: va1 says so once per grant (its client prints
+    it), and practises (how gates are found) instead of holding the robot still for ever; once a
+    route exists the goal is pursued."""
+    c = _holder()
+    goal = m.Goal(robot="r1", goal_id="g9", agent="va3", u=330.0, v=300.0, t_wall=0.0)
+    d = c.step(Situation(now=0.0, detection=_det(0.0), lease=Lease(True, 1, False), goal=goal,
+                         teammates=frozenset({"va3"}), policy=PolicyRef(0, Q)))
+    said = [u for u in d.goal_updates if u.goal_id == "g9"]
+    assert len(said) == 1 and said[0].state == "routing" and said[0].next_agent is None
+    assert said[0].detail.startswith("no route from va1 to va3 yet (0 gates known)")
+    assert c.episode is not None and c.episode.kind == "practice"
+    for t in (0.5, 1.0, 1.5):  # the same grant: not said again
+        d = c.step(Situation(now=t, detection=_det(t), lease=Lease(True, 1, False), goal=goal,
+                             teammates=frozenset({"va3"}), policy=PolicyRef(0, Q)))
+        assert not [u for u in d.goal_updates if u.detail.startswith("no route")]
+    # gates found: the practice episode gives way to the goal's route (towards va2's gate)
+    d = c.step(Situation(now=2.0, detection=_det(2.0), lease=Lease(True, 1, False), goal=goal, graph=_graph(),
+                         teammates=frozenset({"va2", "va3"}), policy=PolicyRef(0, Q)))
+    assert c.episode is not None and c.episode.kind == "gate" and c.episode.key == "va2"
+    assert [(u.state, u.next_agent) for u in d.goal_updates] == [("routing", "va2")]
+
+
+def test_a_replaced_goal_is_reported_cancelled_to_its_client():
+    c = _holder()
+    d = c.step(Situation(now=0.0, detection=_det(0.0), lease=Lease(True, 1, False), replaced=(("g1", "g2"),),
+                         policy=PolicyRef(0, Q)))
+    assert [(u.goal_id, u.state, u.detail) for u in d.goal_updates][:1] == [("g1", "cancelled", "replaced by g2")]
+
+
+def _det(t: float) -> m.Detection:
+    cx, cy = CFG.camera.cx, CFG.camera.cy
+    return m.Detection(agent="va1", robot="r1", seq=1, frame_seq=1, t=t, seen=True, u=cx + 120.0, v=cy,
+                       heading=math.pi, confidence=0.9, radius_px=120.0, zone=4)

@@ -20,7 +20,7 @@ def _agent(**kw):
     s = {"agent": "va1", "robot": "r1", "t_wall": 1000.0, "mode": "practice", "sees_robot": True, "holder": True,
          "epoch": 3, "policy_id": "sha256:0123456789abcdef0123", "policy_version": 4, "policy_origin": "file:x.npz",
          "episodes": 25, "success_window": 0.8, "mission": -1, "frames": 1200, "frames_dropped": 7, "detect_ms": 0.31,
-         "peers": 2, "gates": 1, "rejected": 0, "adopted_after_s": -1.0, "goal_id": None}
+         "peers": 2, "gates": 1, "rejected": 0, "adopted_after_s": None, "goal_id": None, "goal_age_s": None}
     s.update(kw)
     return s
 
@@ -46,6 +46,8 @@ def test_status_json_has_no_placeholder_that_looks_like_a_measurement():
     from protocol import messages as m
     fields = {k: v for k, v in _agent().items() if k in m.AgentStatus.FIELDS}
     assert _status_dict(m.AgentStatus(**fields))["adopted_after_s"] is None  # not adopted: null, not -1.0
+    with pytest.raises(m.MessageError, match="adopted_after_s"):  # and the wire has no -1 for it either
+        m.AgentStatus(**{**fields, "adopted_after_s": -1.0})
     assert _status_dict(m.AgentStatus(**{**fields, "adopted_after_s": 0.25}))["adopted_after_s"] == 0.25
 
 

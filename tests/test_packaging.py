@@ -119,3 +119,17 @@ def test_nothing_in_the_repository_points_outside_the_clone_and_spec_sections_ex
                 missing.append(f"{name}: SPEC section {n}")
     assert not outside, f"refer to files outside the clone: {outside}"
     assert not missing, missing
+
+
+def test_what_the_docs_commands_write_into_the_checkout_is_ignored_by_git():
+    """The tutorial and the README write into the checkout (policies, state, recordings, the demo's
+    output); none of it may show up as something to commit."""
+    import shutil
+    import subprocess
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
+    written = ["my_policy.npz", "va2.npz", "tuned.npz", "state/va1/policy.npz", "state/bridge-r1/epoch.json",
+               "rec/train.rrd", "rec/va1.rrd", "out/demo/summary.json", "out/demo/rerun/world.rrd", "x.rrd"]
+    kept = ["docs/first_agent_best.npz", "tests/data/controller_policy.npz", "docs/tutorial.md"]
+    p = subprocess.run(["git", "check-ignore", "--no-index", *written, *kept], cwd=ROOT, capture_output=True, text=True)
+    assert sorted(p.stdout.split()) == sorted(written), p.stdout

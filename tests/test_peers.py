@@ -108,18 +108,45 @@ def test_replies_tell_the_agent_at_once_that_it_no_longer_holds():
 def test_goals_and_their_final_statuses():
     pv = view()
     goal = m.Goal(robot="r1", goal_id="g1", agent="va2", u=300.0, v=200.0, t_wall=0.0)
-    assert pv.on_goal(m.encode(goal)) is None and pv.snapshot(0.0).goal == goal
+    assert pv.on_goal(m.encode(goal), 0.0) is None and pv.snapshot(0.0).goal == goal
     assert "other robot" in pv.on_goal(m.encode(m.Goal(robot="r2", goal_id="g2", agent="va2", u=1.0, v=1.0,
-                                                       t_wall=0.0)))
+                                                       t_wall=0.0)), 0.0)
     gs = m.GoalStatus(robot="r1", goal_id="g1", agent="va3", state="reached", next_agent=None, t_wall=0.0, detail="")
     assert "came on" in pv.on_goal_status(keys.goal_status("r1", "va2"), m.encode(gs))  # not its sender's key
     assert pv.snapshot(0.0).goal == goal
     assert pv.on_goal_status(keys.goal_status("r1", "va3"), m.encode(gs)) is None
     assert pv.snapshot(0.0).goal is None
-    assert pv.on_goal(m.encode(goal)) is None and pv.snapshot(0.0).goal is None  # a finished goal stays finished
-    pv.on_goal(m.encode(m.Goal(robot="r1", goal_id="g3", agent="va1", u=1.0, v=1.0, t_wall=0.0)))
+    assert pv.on_goal(m.encode(goal), 0.0) is None and pv.snapshot(0.0).goal is None  # a finished goal stays finished
+    pv.on_goal(m.encode(m.Goal(robot="r1", goal_id="g3", agent="va1", u=1.0, v=1.0, t_wall=0.0)), 0.0)
     pv.finish_goal("g-other")
     assert pv.snapshot(0.0).goal.goal_id == "g3"
+
+
+def test_a_new_goal_replaces_the_pending_one_and_the_replaced_goals_agent_tells_its_client():
+    pv = view()  # va1
+    mine = m.Goal(robot="r1", goal_id="g1", agent="va1", u=300.0, v=200.0, t_wall=0.0)
+    theirs = m.Goal(robot="r1", goal_id="g2", agent="va3", u=300.0, v=200.0, t_wall=0.0)
+    pv.on_goal(m.encode(mine), 10.0)
+    assert pv.counts(12.5)[2:] == ("g1", 2.5)  # the pending goal and its age, for the status report
+    pv.on_goal(m.encode(mine), 11.0)  # the same goal again: nothing replaced, its age unchanged
+    assert pv.take_replaced() == () and pv.counts(12.5)[3] == 2.5
+    pv.on_goal(m.encode(theirs), 20.0)
+    assert pv.snapshot(0.0).goal == theirs and pv.counts(21.0)[2:] == ("g2", 1.0)
+    assert pv.take_replaced() == (("g1", "g2"),) and pv.take_replaced() == ()  # said once
+    pv.on_goal(m.encode(mine), 22.0)  # the replaced goal is over: it never comes back
+    assert pv.snapshot(0.0).goal == theirs
+    pv.on_goal(m.encode(m.Goal(robot="r1", goal_id="g3", agent="va2", u=1.0, v=1.0, t_wall=0.0)), 30.0)
+    assert pv.take_replaced() == ()  # g2 named va3: va3 tells its client, not va1
+    assert pv.counts(30.0)[2] == "g3"
+
+
+def test_an_operators_cancel_ends_the_goal():
+    pv = view()
+    pv.on_goal(m.encode(m.Goal(robot="r1", goal_id="g1", agent="va2", u=300.0, v=200.0, t_wall=0.0)), 0.0)
+    cancel = m.GoalStatus(robot="r1", goal_id="g1", agent="operator", state="cancelled", next_agent=None,
+                          t_wall=0.0, detail="cancelled by the operator")
+    assert pv.on_goal_status(keys.goal_status("r1", "operator"), m.encode(cancel)) is None
+    assert pv.snapshot(0.0).goal is None and pv.counts(1.0)[2:] == (None, None)
 
 
 @settings(max_examples=300, deadline=None, derandomize=True, database=None)
@@ -128,7 +155,7 @@ def test_goals_and_their_final_statuses():
 def test_no_message_ever_raises(kind, payload, key):
     pv = view()
     handler = {"detection": lambda: pv.on_detection(key, payload), "gates": lambda: pv.on_gates(key, payload),
-               "lease": lambda: pv.on_lease(payload, 0.0), "goal": lambda: pv.on_goal(payload),
+               "lease": lambda: pv.on_lease(payload, 0.0), "goal": lambda: pv.on_goal(payload, 0.0),
                "goal_status": lambda: pv.on_goal_status(key, payload)}[kind]
     why = handler()
     assert why is None or isinstance(why, str)
@@ -143,7 +170,7 @@ def test_gate_reports_come_from_own_and_peer_sightings():
     rep = pv.gate_report(4.0)
     assert rep.agent == "va1" and [g.peer for g in rep.gates] == ["va2"] and rep.gates[0].samples == 4
     assert pv.snapshot(0.0).graph.gate("va1", "va2") is not None
-    assert math.isclose(pv.counts()[1], 1)
+    assert math.isclose(pv.counts(0.0)[1], 1)
 
 
 def test_holding_needs_the_epoch_of_its_own_grant():

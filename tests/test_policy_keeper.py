@@ -86,7 +86,7 @@ def test_a_push_is_adopted_at_once_a_peer_record_only_between_episodes_and_only_
     assert k.origin == "zero"  # an episode is running: later
     k.apply_pending(between_episodes=True)
     assert k.origin == "va2" and k.current.generation == 1 and k.record.parent == peer.policy_id
-    assert k.adopted_after_s >= 0 and any("adopted va2's policy" in e for e in events)
+    assert k.adopted_after_s is not None and k.adopted_after_s >= 0 and any("adopted va2's policy" in e for e in events)
     # no longer zero knowledge: a better peer record is stored, not adopted
     better = make_record(src.q * 1.01, src.layout, agent="va3", version=1, success=0.99, success_tests=200,
                          preset="paper")

@@ -101,11 +101,13 @@ SAMPLES: list = [
     AgentStatus(agent="va-1", robot="r1", t_wall=1.7e9, mode="route", sees_robot=True, holder=True, epoch=4,
                 policy_id=PID, policy_version=3, policy_origin="va-2", episodes=1200,
                 success_window=0.95, mission=17, frames=5000, frames_dropped=3, detect_ms=2.5, peers=2,
-                gates=1, rejected=0, adopted_after_s=0.4, goal_id="g-1"),
+                gates=1, rejected=0, adopted_after_s=0.4, goal_id="g-1", goal_age_s=12.5),
     AgentStatus(agent="va-1", robot="r1", t_wall=1.7e9, mode="starting", sees_robot=False, holder=False, epoch=0,
                 policy_id=None, policy_version=0, policy_origin=None, episodes=0, success_window=0.0,
                 mission=-1, frames=0, frames_dropped=0, detect_ms=0.0, peers=0, gates=0, rejected=0),
 ]
+# The schema version of each type (protocol/README.md, "Versioning"): a change of one is deliberate.
+VERSIONS = {t: 1 for t in MESSAGE_TYPES} | {"goal_status": 2, "agent_status": 2}
 SAMPLE_OF = {}
 for _s in SAMPLES:
     SAMPLE_OF.setdefault(type(_s), _s)
@@ -166,7 +168,7 @@ def test_round_trip(msg):
     assert back == msg
     assert encode(back) == data
     wire = _plain(msg)
-    assert wire["type"] == msg.TYPE and wire["ver"] == msg.VERSION == 1
+    assert wire["type"] == msg.TYPE and wire["ver"] == msg.VERSION == VERSIONS[msg.TYPE]
     assert set(wire) == {"type", "ver", *type(msg).FIELDS}
     assert len(data) <= type(msg).MAX_BYTES
 
@@ -231,9 +233,9 @@ def test_limits_full_size_messages_still_decode():
 # --- golden wire bytes: what the protocol's first encoder wrote, still decoded to the same values ---
 WIRE_DIR = Path(__file__).resolve().parent / "data" / "wire"
 # One message of every type (every field away from its default, nested lists full) and the types
-# with optional ids once more with nil. The bytes in tests/data/wire/ were written by the encoder
-# these messages had before the msgspec codec (see tests/data/wire/README.md) and are never rewritten:
-# a decoder that stops reading them has changed the wire format.
+# with optional ids once more with nil. The bytes in tests/data/wire/ were written by the first
+# encoder of each type's version (see tests/data/wire/README.md) and are never rewritten: a decoder
+# that stops reading them has changed the wire format.
 GOLDEN: dict[str, object] = {
     "frame": Frame(camera="cam-east_1", seq=2**40 + 3, t=4321.0625, width=3, height=2, encoding="bgr8",
                    data=bytes(range(250, 256)) + bytes(range(12))),
@@ -259,26 +261,32 @@ GOLDEN: dict[str, object] = {
                             CameraTruth(camera="cam-2", visible=False, u=0.0, v=0.0, heading=math.pi))),
     "sim_control": SimControl(robot="r1", op="place", x=1.0, y=-2.0, yaw=-0.5),
     "goal": Goal(robot="r1", goal_id="g-0001", agent="va-3", u=400.0, v=300.5, t_wall=1_766_000_001.0),
-    "goal_status": GoalStatus(robot="r1", goal_id="g-0001", agent="va-1", state="unreachable", next_agent="va-2",
-                              t_wall=1_766_000_002.0, detail="towards gate va-2"),
+    "goal_status": GoalStatus(robot="r1", goal_id="g-0001", agent="va-1", state="cancelled", next_agent="va-2",
+                              t_wall=1_766_000_002.0, detail="replaced by g-0002"),
     "goal_status-nil": GoalStatus(robot="r1", goal_id="g-2", agent="va-3", state="reached", next_agent=None,
                                   t_wall=1_766_000_003.0, detail=""),
     "agent_status": AgentStatus(agent="va-1", robot="r1", t_wall=1_766_000_004.0, mode="lost", sees_robot=True,
                                 holder=True, epoch=4, policy_id=PID, policy_version=3, policy_origin="va-2",
                                 episodes=1200, success_window=0.95, mission=2**31, frames=5000, frames_dropped=3,
                                 detect_ms=2.5, peers=4096, gates=1, rejected=7, adopted_after_s=0.4,
-                                goal_id="g-" + "9" * 62),
+                                goal_id="g-" + "9" * 62, goal_age_s=1e9),
     "agent_status-nil": AgentStatus(agent="va-1", robot="r1", t_wall=1_766_000_005.0, mode="starting",
                                     sees_robot=False, holder=False, epoch=0, policy_id=None, policy_version=0,
                                     policy_origin=None, episodes=0, success_window=0.0, mission=-1, frames=0,
                                     frames_dropped=0, detect_ms=0.0, peers=0, gates=0, rejected=0,
-                                    adopted_after_s=-1.0, goal_id=None),
+                                    adopted_after_s=None, goal_id=None, goal_age_s=None),
+}
+# What earlier versions of a type sent: files written by the encoder of that version, which today's
+# decoder must refuse as a version it does not implement (not as garbage); (type, ver, fields).
+EARLIER: dict[str, tuple[str, int, int]] = {
+    "goal_status-v1": ("goal_status", 1, 7), "goal_status-nil-v1": ("goal_status", 1, 7),
+    "agent_status-v1": ("agent_status", 1, 21), "agent_status-nil-v1": ("agent_status", 1, 21),
 }
 
 
 def test_golden_files_cover_every_message_type():
     assert {m.TYPE for m in GOLDEN.values()} == set(MESSAGE_TYPES)
-    assert sorted(p.stem for p in WIRE_DIR.glob("*.msgpack")) == sorted(GOLDEN)
+    assert sorted(p.stem for p in WIRE_DIR.glob("*.msgpack")) == sorted([*GOLDEN, *EARLIER])
     for name, msg in GOLDEN.items():
         assert name.split("-")[0] == msg.TYPE
 
@@ -290,6 +298,19 @@ def test_golden_bytes_decode_to_the_same_values(name):
     back = decode(type(msg), data)
     assert back == msg and type(back) is type(msg)
     assert encode(back) == data  # today's encoder writes the very same bytes
+
+
+@pytest.mark.parametrize("name", sorted(EARLIER))
+def test_an_earlier_version_is_refused_as_such(name):
+    kind, ver, n_fields = EARLIER[name]
+    data = (WIRE_DIR / f"{name}.msgpack").read_bytes()
+    raw = msgpack.unpackb(data)
+    assert (raw["type"], raw["ver"], len(raw) - 2) == (kind, ver, n_fields)
+    cls = MESSAGE_TYPES[kind]
+    assert cls.VERSION > ver
+    with pytest.raises(UnknownVersionError, match=f"{kind}: schema version {ver} is not implemented "
+                                                  f"\\(this code speaks {cls.VERSION}\\)"):
+        decode(cls, data)
 
 
 # --- hypothesis: valid messages built from the field specs round-trip ----------------------------
@@ -524,7 +545,7 @@ def test_envelope_errors_are_typed(msg):
         with pytest.raises(MalformedMessageError, match="type") as info:
             decode(cls, with_envelope(type=bad))
         assert not isinstance(info.value, WrongTypeError)
-    for ver in (2, 0, 99, -1):
+    for ver in (cls.VERSION + 1, cls.VERSION - 1, 0, 99, -1):
         with pytest.raises(UnknownVersionError, match=f"version {ver}"):
             decode(cls, with_envelope(ver=ver))
     for ver in (MISSING, None, "1", 1.0, True):

@@ -159,7 +159,7 @@ def test_init_never_overwrites_an_authority_without_force(tmp_path, capsys):
     out = capsys.readouterr().out
     assert f"wrote {d / S.CA_KEY}" in out and "policy_signing.key" in out
     ca_before = (d / S.CA_CERT).read_bytes()
-    assert site_cli.main(["init", "--dir", str(d), "--agents", "va1", "--robots", "r1"]) == 1
+    assert site_cli.main(["init", "--dir", str(d), "--agents", "va1", "--robots", "r1"]) == 3
     err = capsys.readouterr().err
     assert "a site authority exists already" in err and "--force" in err
     assert (d / S.CA_CERT).read_bytes() == ca_before
@@ -180,13 +180,13 @@ def test_issue_adds_a_node_and_regenerates_every_acl_copy(tmp_path, capsys):
         acl = S.load_acl(d / S.NODES_DIR / node / S.NODE_ACL)
         assert S.acl_decision(acl, "va9", "put", keys.detection("va9")) == "allow"
     capsys.readouterr()
-    assert site_cli.main(["issue", "va9", "--role", "agent", "--ip", "127.0.0.2", "--dir", str(d)]) == 1
+    assert site_cli.main(["issue", "va9", "--role", "agent", "--ip", "127.0.0.2", "--dir", str(d)]) == 3
     assert "already" in capsys.readouterr().err
-    assert site_cli.main(["issue", "b2", "--role", "bridge", "--ip", "127.0.0.1", "--dir", str(d)]) == 1
+    assert site_cli.main(["issue", "b2", "--role", "bridge", "--ip", "127.0.0.1", "--dir", str(d)]) == 3
     assert "a bridge needs the robot it owns" in capsys.readouterr().err
-    assert site_cli.main(["issue", "x", "--role", "agent", "--ip", "not-an-ip", "--dir", str(d)]) == 1
+    assert site_cli.main(["issue", "x", "--role", "agent", "--ip", "not-an-ip", "--dir", str(d)]) == 3
     assert "is not an IP address" in capsys.readouterr().err
-    assert site_cli.main(["issue", "x", "--role", "agent", "--ip", "127.0.0.1", "--dir", str(tmp_path / "no")]) == 1
+    assert site_cli.main(["issue", "x", "--role", "agent", "--ip", "127.0.0.1", "--dir", str(tmp_path / "no")]) == 3
     assert "odvs-site init" in capsys.readouterr().err
 
 

@@ -219,9 +219,9 @@ def test_sign_policy_writes_a_detached_signature_that_push_reads_back(tmp_path, 
     with pytest.raises(S.SecurityError, match="not this policy"):
         S.read_signature_file(f"{f}.sig", "sha256:" + "0" * 64)
     capsys.readouterr()
-    assert site_cli.main(["sign-policy", str(f), "--key", str(d / S.CA_KEY)]) == 1  # the CA key is not a signing key
+    assert site_cli.main(["sign-policy", str(f), "--key", str(d / S.CA_KEY)]) == 3  # the CA key is not a signing key
     assert "expected an Ed25519 key" in capsys.readouterr().err
-    assert site_cli.main(["sign-policy", str(f), "--key", str(d / S.SIGN_KEY)]) == 1  # exists: not overwritten
+    assert site_cli.main(["sign-policy", str(f), "--key", str(d / S.SIGN_KEY)]) == 3  # exists: not overwritten
     assert "exists" in capsys.readouterr().err
 
 

@@ -17,6 +17,7 @@ something else and fails the test normally. Measured figures are printed (run wi
 from __future__ import annotations
 
 import json
+import re
 import os
 import signal
 import subprocess
@@ -197,7 +198,7 @@ def test_late_joiner_adopts_the_peer_policy(tmp_path, make_site):
     site = make_site(time_scale=SCALE)
     site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
     s1 = site.wait_status("va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
-    assert s1.policy_origin == f"file:{POLICY.name}" and s1.adopted_after_s == -1.0
+    assert s1.policy_origin == f"file:{POLICY.name}" and s1.adopted_after_s is None
     site.start_agent("va2", extra=["--no-practice"], seed=2)
     s2 = site.wait_status("va2", lambda s: s.policy_id is not None, START_S, "va2 has a policy")
     print(f"\n[adopt] va2 adopted after {1000 * s2.adopted_after_s:.0f} ms (session open -> adoption)")
@@ -244,7 +245,7 @@ def test_restart_restores_the_stored_table(tmp_path, make_site):
                            "the restarted va2 reports a policy")
     assert s2b.policy_origin == "restored"
     assert s2b.policy_id == rec.policy_id and s2b.policy_version == rec.version
-    assert s2b.adopted_after_s == -1.0
+    assert s2b.adopted_after_s is None
     # a late record from va1 must not replace a restored table: one more second of va2 linked to va1
     s2c = site.wait_status("va2", lambda s: s.t_wall > s2b.t_wall + 1.0 and s.peers == 1, 20.0,
                            "va2 reporting, linked to va1, a second later")
@@ -367,7 +368,7 @@ def test_policy_push_reaches_present_and_future_agents(tmp_path, make_site):
     for a in ("va1", "va2"):
         st = site.status(a)
         assert st.policy_origin.startswith("pushed-") and st.policy_version == 2
-        assert st.adopted_after_s == -1.0  # a push while running is not a join (they began from a file)
+        assert st.adopted_after_s is None  # a push while running is not a join (they began from a file)
     recs = wait_served(site, lambda r: len(r.get(origin, [])) == 2, 20.0, "both replicas serve the pushed record")
     assert all(r.policy_id == pushed.policy_id for r in recs[origin])
     for a in ("va1", "va2"):  # each agent's own new record descends from the pushed one
@@ -378,7 +379,7 @@ def test_policy_push_reaches_present_and_future_agents(tmp_path, make_site):
     s3 = site.wait_status("va3", lambda s: s.policy_id is not None, START_S, "va3 has a policy")
     print(f"[push] va3 (started after the push) adopted {s3.policy_origin} after "
           f"{1000 * s3.adopted_after_s:.0f} ms")
-    assert s3.policy_origin == origin and s3.adopted_after_s >= 0.0
+    assert s3.policy_origin == origin and s3.adopted_after_s is not None and s3.adopted_after_s >= 0.0
     recs = wait_served(site, lambda r: any(x.policy_id == s3.policy_id for x in r.get("va3", [])), 20.0,
                        "va3's record served")
     assert next(x for x in recs["va3"] if x.policy_id == s3.policy_id).parent == pushed.policy_id
@@ -409,6 +410,73 @@ def test_status_tool_lists_the_running_agents(tmp_path, make_site):
     rows = {ln.split()[0]: ln.split() for ln in lines[lines.index(head) + 1:] if ln.split()}
     assert rows["va1"][1] == data["agents"]["va1"]["mode"] and rows["va2"][1] == data["agents"]["va2"]["mode"]
     print("\n" + text.stdout)
+
+
+def test_a_goal_lives_as_long_as_its_client_unless_kept_and_can_be_replaced_or_cancelled(tmp_path, make_site):
+    """Two agents and no world (nobody can drive, so no goal is ever reached): a goal the command gives
+    up on is cancelled (every agent drops it); with --keep it stays, status shows it with its age,
+    and `goal --cancel ID` ends it; a new goal replaces a pending one and the replaced goal's
+    client is told by the agent it named."""
+    site = make_site(time_scale=SCALE)
+    for i, a in enumerate(("va1", "va2")):
+        site.start_agent(a, policy=POLICY, extra=["--no-practice"], seed=i + 1)
+    site.wait(lambda o: all(a in o.status and o.status[a].peers == 1 for a in ("va1", "va2")), START_S, "two agents")
+
+    def goal_at_every_agent(gid):
+        return lambda o: all(o.status[a].goal_id == gid for a in ("va1", "va2"))
+
+    def dropped_by_every_agent(gid, since):
+        return lambda o: all(o.status[a].goal_id != gid and o.status[a].t_wall > since for a in ("va1", "va2"))
+
+    # gives up: cancelled (exit 1), and the agents drop it
+    p = cli(site, "goal", "--agent", "va2", "300", "250", "--goal-id", "g-give-up", "--timeout-s", "2")
+    assert p.returncode == 1, p.stderr
+    assert "gave up after 2 s; no agent answered; cancelled it (--keep would leave it to the agents)" in p.stdout
+    site.wait(dropped_by_every_agent("g-give-up", time.time()), 20, "the agents dropping the abandoned goal")
+    assert any(g.goal_id == "g-give-up" and g.state == "cancelled" and g.agent == "operator"
+               for g in site.obs.goal_status)
+
+    # kept: pending, shown by status with its age, then cancelled by id
+    p = cli(site, "goal", "--agent", "va2", "300", "250", "--goal-id", "g-kept", "--timeout-s", "1", "--keep")
+    assert p.returncode == 1 and "left to the agents (--keep): cancel it with odvs-agent goal --cancel g-kept" \
+        in p.stdout, p.stdout + p.stderr
+    site.wait(goal_at_every_agent("g-kept"), 20, "g-kept pending at both agents")
+    site.wait(lambda o: all((o.status[a].goal_age_s or 0) >= 1.0 for a in ("va1", "va2")), 20, "an age of 1 s")
+    st = cli(site, "status")
+    assert re.search(r"^goal g-kept: pending for \d+ s at va1, va2 \(cancel: odvs-agent goal --cancel g-kept\)$",
+                     st.stdout, re.M), st.stdout
+    data = json.loads(cli(site, "status", "--json").stdout)
+    assert data["goals"]["g-kept"]["agents"] == ["va1", "va2"] and data["goals"]["g-kept"]["age_s"] >= 1.0
+    c = cli(site, "goal", "--cancel", "g-kept")
+    assert c.returncode == 0 and "goal g-kept: cancelled; va1, va2 no longer work on it" in c.stdout, c.stdout + c.stderr
+    c = cli(site, "goal", "--cancel", "g-kept")  # over already: nothing to cancel
+    assert c.returncode == 1 and "no agent works on it (pending goals: none)" in c.stdout, c.stdout
+
+    # replaced: the first goal's client (here the harness) hears from va1, which its goal named
+    site.send_goal("g-first", "va1", 300.0, 250.0)
+    site.wait(goal_at_every_agent("g-first"), 20, "g-first pending at both agents")
+    p = cli(site, "goal", "--agent", "va2", "300", "250", "--goal-id", "g-second", "--timeout-s", "3")
+    assert "goal g-second: replaces goal g-first, which was pending" in p.stdout, p.stdout + p.stderr
+    told = [g for g in site.obs.goal_status if g.goal_id == "g-first"]
+    assert [(g.agent, g.state, g.detail) for g in told] == [("va1", "cancelled", "replaced by g-second")]
+    assert p.returncode == 1 and "gave up after 3 s; no agent answered; cancelled it" in p.stdout, p.stdout + p.stderr
+    site.wait(dropped_by_every_agent("g-second", time.time()), 20, "the agents dropping g-second (its client gave up)")
+
+    # interrupted (Ctrl-C): cancelled too, exit 130
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    tool = subprocess.Popen([sys.executable, "-m", "agent.cli", "goal", "--agent", "va1", "300", "250", "--goal-id",
+                             "g-ctrl-c", *site.tool_args()], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        site.wait(goal_at_every_agent("g-ctrl-c"), 30, "g-ctrl-c pending at both agents")
+        tool.send_signal(signal.SIGINT)
+        out, err = tool.communicate(timeout=30)
+    finally:
+        if tool.poll() is None:
+            tool.kill()
+            tool.communicate(timeout=10)
+    assert tool.returncode == 130 and "interrupted (SIGINT); no agent answered; cancelled it" in out, out + err
+    site.wait(dropped_by_every_agent("g-ctrl-c", time.time()), 20, "the agents dropping the interrupted goal")
 
 
 # ------------------------------------------------------------------------------------------ bugs
