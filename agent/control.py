@@ -29,3 +29,4 @@ class ControlConfig:
     status_period_wall_s: positive_up_to(3600) = 1.0  # agent status reports (wall seconds)
     publish_every_episodes: PositiveInt = 20  # new own policy record (disk + network) after this many episodes
     request_timeout_wall_s: positive_up_to(60) = 0.2  # lease request round trip bound
+    goal_memory: PositiveInt = 1024  # goal ids remembered as over (a replay of one is ignored); older ones are forgotten

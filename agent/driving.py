@@ -22,6 +22,7 @@ from .image_state import ABANDONED, HIT_TRIPOD, LEFT_VIEW, OCCLUDED, SUCCESS, cl
 from .learner import OnlineLearner
 from .online import OnlineConfig
 from .practice import PracticeChooser
+from .recent import RecentIds
 from .control import ControlConfig
 from .situation import Decision, EpisodeNote, EpisodeStart, GoalUpdate, LeaseOp, Phase, PolicyRef, Situation
 from .tasks import DETOUR, GATE, GOAL, PRACTICE, Task
@@ -58,7 +59,7 @@ class Driving:
         self.command = (0.0, 0.0)  # the command in force (repeated between decisions)
         self.handing: str | None = None  # the goal id of the hand-off out
         self._no_route_told: tuple[str, int] | None = None  # (goal id, epoch) "no route yet" was said for
-        self.done_goals: set[str] = set()
+        self.done_goals = RecentIds(control.goal_memory)
         self._grant_epoch = -1
         self._unseen = 0  # decisions without the robot, no episode running
         self._sense: _Sense | None = None

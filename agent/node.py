@@ -48,6 +48,16 @@ from .situation import Decision, LeaseOp, Situation
 log = logging.getLogger("odvs.agent")
 
 
+def site_operators(sc) -> frozenset[str] | None:
+    """The operator nodes of a site with an ACL (whose word may end any goal), or None without one:
+    then any sender that is not a live agent counts as an operator (a plain site trusts everyone)."""
+    path = sc.acl_path()
+    if path is None:
+        return None
+    from security.authority import load_acl, role_members
+    return role_members(load_acl(path), "operator")
+
+
 class VisionAgent:
     def __init__(self, cfg: AgentConfig) -> None:
         self.cfg = cfg
@@ -75,7 +85,8 @@ class VisionAgent:
 
     def _build(self, cx: float, cy: float, view: bool = True) -> None:
         cfg = self.cfg
-        self.peers = PeerView(self.me, cfg.robot, cfg.control.lease_margin, cx, cy)
+        self.peers = PeerView(self.me, cfg.robot, cfg.control.lease_margin, cx, cy, cfg.control.goal_memory,
+                              operators=site_operators(cfg.zenoh))
         self.controller = Controller(self.me, cfg.robot, self.lcfg, cfg.control, cfg.online, cfg.seed, cx, cy,
                                      mirrored=self.lcfg.camera.mirrored)
         if view:

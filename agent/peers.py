@@ -21,6 +21,7 @@ from protocol import messages as m
 
 from .situation import Lease
 from .handover import GateTracker, OverlapGraph
+from .recent import RecentIds
 
 __all__ = ["LeaseTracker", "PeerView", "Snapshot"]
 
@@ -104,7 +105,8 @@ class PeerView:
     """Everything the Zenoh callbacks store, behind ``lock`` (see the module docstring). ``cx, cy``:
     the ring centre this agent's gate depths are measured from."""
 
-    def __init__(self, me: str, robot: str, lease_margin: float, cx: float = 320.0, cy: float = 240.0) -> None:
+    def __init__(self, me: str, robot: str, lease_margin: float, cx: float = 320.0, cy: float = 240.0,
+                 goal_memory: int = 1024, operators: frozenset[str] | None = None) -> None:
         self.me, self.robot = me, robot
         self.lock = threading.Lock()
         self.alive: set[str] = set()
@@ -117,7 +119,10 @@ class PeerView:
         self.lease = LeaseTracker(me, robot, lease_margin)
         self.goal: m.Goal | None = None
         self.goal_since = 0.0  # when the pending goal arrived (time.monotonic)
-        self.done_goals: set[str] = set()
+        self.done_goals = RecentIds(goal_memory)  # bounded, whatever peers send
+        # who may end any goal: the site's operator nodes (from its ACL); None: a plain site, where any
+        # sender that is not a live agent counts as one
+        self.operators = operators
         self.replaced: list[tuple[str, str]] = []  # (goal id, by goal id): this agent's goals replaced
 
     # --- messages, as they come -------------------------------------------------------------------
@@ -142,13 +147,14 @@ class PeerView:
         key_agent = keys.agent_of_key(key)
         if key_agent == self.me:
             return None  # its own detection (it keeps its own locally), or a forgery of it: ignored
-        if key_agent == det.agent and det.robot != self.robot:
-            with self.lock:
-                self.other_robot.add(det.agent)  # a peer of another robot: normal traffic, not ours
-            return None
         if key_agent != det.agent:
             return f"refused a detection on {key[:100]}: it names agent {det.agent}"
         with self.lock:
+            if det.agent not in self.alive:  # not (yet) a live agent: nothing is kept for it (bounded tables)
+                return None
+            if det.robot != self.robot:
+                self.other_robot.add(det.agent)  # a peer of another robot: normal traffic, not ours
+                return None
             self.other_robot.discard(det.agent)
             self.detections[det.agent] = det
             self.tracker.on_peer(det)
@@ -204,8 +210,21 @@ class PeerView:
             err = f"it names {gs.robot}/{gs.agent} but came on {key[:100]}"
         if err is not None:
             return f"refused a goal status: {err}"
-        if gs.state in FINAL_GOAL_STATES:
-            self.finish_goal(gs.goal_id)
+        if gs.state not in FINAL_GOAL_STATES:
+            return None
+        with self.lock:
+            g = self.goal
+            operator = gs.agent in self.operators if self.operators is not None else \
+                gs.agent != self.me and gs.agent not in self.alive
+            if g is None or g.goal_id != gs.goal_id:  # not pending here: over already, or not arrived yet
+                if operator:
+                    self.done_goals.add(gs.goal_id)  # (an operator's cancel that overtook its goal)
+                return None
+            if not operator and gs.agent != g.agent:
+                # only the agent in whose image the goal lies (it reaches it, or finds the target
+                # unusable) or an operator node ends a goal: another agent's word is not enough
+                return f"refused a goal status: {gs.agent} reported goal {gs.goal_id} {gs.state}, but it is {g.agent}'s"
+        self.finish_goal(gs.goal_id)
         return None
 
     # --- this agent's own ------------------------------------------------------------------------------

@@ -740,6 +740,14 @@ def read_signature_file(path: str | Path, policy_id: str) -> RecordSignature:
 
 
 # ------------------------------------------------------------------------- reading an ACL back
+def role_members(acl: dict[str, Any], role: str) -> frozenset[str]:
+    """The certificate names the ACL gives ``role`` (its ``role-<role>`` subject; empty without one)."""
+    for s in acl.get("subjects", ()):
+        if s.get("id") == f"role-{role}":
+            return frozenset(s.get("cert_common_names", ()))
+    return frozenset()
+
+
 def acl_decision(acl: dict[str, Any], cn: str, message: str, key: str, flow: str = "ingress") -> str:
     """What ``acl`` decides for a ``message`` on ``key`` from (ingress) or to (egress) a remote whose
     certificate CN is ``cn``: "allow" or "deny". Zenoh's documented precedence: an explicit deny

@@ -114,7 +114,12 @@ def test_goals_and_their_final_statuses():
     gs = m.GoalStatus(robot="r1", goal_id="g1", agent="va3", state="reached", next_agent=None, t_wall=0.0, detail="")
     assert "came on" in pv.on_goal_status(keys.goal_status("r1", "va2"), m.encode(gs))  # not its sender's key
     assert pv.snapshot(0.0).goal == goal
-    assert pv.on_goal_status(keys.goal_status("r1", "va3"), m.encode(gs)) is None
+    # va3 is a live agent, but the goal lies in va2's image: its word does not end it (a rogue's
+    # "failed" would cancel an operator's goal for everyone)
+    assert "but it is va2's" in pv.on_goal_status(keys.goal_status("r1", "va3"), m.encode(gs))
+    assert pv.snapshot(0.0).goal == goal
+    by_va2 = m.GoalStatus(robot="r1", goal_id="g1", agent="va2", state="reached", next_agent=None, t_wall=0.0)
+    assert pv.on_goal_status(keys.goal_status("r1", "va2"), m.encode(by_va2)) is None
     assert pv.snapshot(0.0).goal is None
     assert pv.on_goal(m.encode(goal), 0.0) is None and pv.snapshot(0.0).goal is None  # a finished goal stays finished
     pv.on_goal(m.encode(m.Goal(robot="r1", goal_id="g3", agent="va1", u=1.0, v=1.0, t_wall=0.0)), 0.0)
@@ -182,3 +187,55 @@ def test_holding_needs_the_epoch_of_its_own_grant():
     assert not pv.holding(0.1)
     with pytest.raises(AttributeError):
         pv.snapshot(0.0).lease.holding = True  # frozen
+
+
+def test_a_status_for_a_goal_not_pending_is_ignored_and_an_operators_cancel_is_remembered():
+    pv = view()
+    honest = m.GoalStatus(robot="r1", goal_id="g-old", agent="va2", state="cancelled", next_agent=None,
+                          t_wall=0.0, detail="replaced by g-new")
+    assert pv.on_goal_status(keys.goal_status("r1", "va2"), m.encode(honest)) is None  # not counted as a refusal
+    early = m.GoalStatus(robot="r1", goal_id="g-late", agent="operator", state="cancelled", next_agent=None,
+                         t_wall=0.0, detail="cancelled by operator")
+    assert pv.on_goal_status(keys.goal_status("r1", "operator"), m.encode(early)) is None
+    pv.on_goal(m.encode(m.Goal(robot="r1", goal_id="g-late", agent="va2", u=300.0, v=200.0, t_wall=0.0)), 0.0)
+    assert pv.snapshot(0.0).goal is None  # cancelled before it arrived: never taken up
+
+
+def test_per_peer_tables_stay_bounded_whatever_peers_send():
+    pv = PeerView("va1", "r1", lease_margin=0.8, goal_memory=50)
+    for i in range(2000):  # goal ids, each ended by an operator
+        pv.on_goal(m.encode(m.Goal(robot="r1", goal_id=f"g{i}", agent="va2", u=300.0, v=200.0, t_wall=0.0)), 0.0)
+        gs = m.GoalStatus(robot="r1", goal_id=f"g{i}", agent="operator", state="cancelled", next_agent=None, t_wall=0.0)
+        pv.on_goal_status(keys.goal_status("r1", "operator"), m.encode(gs))
+    assert len(pv.done_goals) == 50 and "g1999" in pv.done_goals and "g0" not in pv.done_goals
+    for i in range(2000):  # detections from agents that are not alive: nothing kept
+        det = m.Detection(agent=f"ghost{i}", robot="r9", seq=1, frame_seq=1, t=0.0, seen=True, u=1.0, v=1.0,
+                          heading=0.0, confidence=1.0, radius_px=1.0, zone=1)
+        assert pv.on_detection(keys.detection(f"ghost{i}"), m.encode(det)) is None
+    assert pv.detections == {} and pv.other_robot == set()
+
+
+def test_on_a_secured_site_only_its_operator_nodes_speak_for_the_operator():
+    """With the site's ACL the agent knows its operator nodes: an agent that keeps its liveliness
+    token back (so that it looks like no agent) still cannot end another agent's goal."""
+    pv = PeerView("va1", "r1", lease_margin=0.8, operators=frozenset({"operator"}))
+    pv.on_goal(m.encode(m.Goal(robot="r1", goal_id="g1", agent="va2", u=300.0, v=200.0, t_wall=0.0)), 0.0)
+    rogue = m.GoalStatus(robot="r1", goal_id="g1", agent="va9", state="failed", next_agent=None, t_wall=0.0)
+    assert "but it is va2's" in pv.on_goal_status(keys.goal_status("r1", "va9"), m.encode(rogue))
+    assert pv.snapshot(0.0).goal.goal_id == "g1"
+    op = m.GoalStatus(robot="r1", goal_id="g1", agent="operator", state="cancelled", next_agent=None, t_wall=0.0)
+    assert pv.on_goal_status(keys.goal_status("r1", "operator"), m.encode(op)) is None
+    assert pv.snapshot(0.0).goal is None
+
+
+def test_the_site_acl_names_its_operators(tmp_path):
+    from agent.node import site_operators
+    from runtime.session import SessionConfig
+    from security import authority as S
+    from security import cli as site_cli
+    d = tmp_path / "site"
+    assert site_cli.main(["init", "--dir", str(d), "--agents", "va1,va2", "--robots", "r1",
+                          "--operators", "operator,ops2"]) == 0
+    sc = SessionConfig(listen=("tls/127.0.0.1:7447",), tls_dir=str(d / S.NODES_DIR / "va1"))
+    assert site_operators(sc) == frozenset({"operator", "ops2"})
+    assert site_operators(SessionConfig()) is None
