@@ -456,6 +456,11 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:  # bad configuration, bad or mismatched policy file: say what, no traceback
         print(f"odvs-agent: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except RuntimeError as e:  # the live system could not do it (a Zenoh session refused: a taken port)
+        if "cannot open a Zenoh session" not in str(e):
+            raise
+        print(f"odvs-agent: error: {e}", file=sys.stderr)
+        return 1
     except OSError as e:  # e.g. --out in a directory that does not exist or is not writable
         print(f"odvs-agent: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -168,7 +168,7 @@ def _plain(rust: str) -> str:
     import re
     text = re.sub(r"\s*at /\S+\.rs:\d+\.?", "", rust).strip()
     if "Address already in use" in text:
-        text += " -- another process listens on that port: stop it or give this one another port"
+        text += " -- another process listens on that port: stop it or give this one another port (--listen)"
     return text
 
 

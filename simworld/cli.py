@@ -223,8 +223,10 @@ def main(argv=None) -> int:
         print(f"odvs-sim: error: {e}", file=sys.stderr)
         return 3
     except RuntimeError as e:
-        hint = " (the demo's seed port: --listen-port P)" if "already in use" in str(e) and args.func is cmd_demo else ""
-        print(f"odvs-sim: {e}{hint}", file=sys.stderr)
+        text = str(e)
+        if "already in use" in text and args.func is cmd_demo:  # the demo's processes take ports from --listen-port
+            text = text.replace(" (--listen)", "") + " (the demo's seed port: --listen-port P)"
+        print(f"odvs-sim: {text}", file=sys.stderr)
         return 1
 
 

@@ -283,3 +283,18 @@ def test_train_says_when_it_compiled_the_kernel_and_does_not_count_it(tmp_path):
     assert compile_s > json.loads(cold.stdout)["seconds"]  # 200 episodes learn in far less than a compile
     warm = subprocess.run(args, capture_output=True, text=True, timeout=600, env=env, check=True)
     assert "compiled the learning kernel" not in warm.stderr, warm.stderr
+
+
+def test_a_taken_port_is_said_with_the_option_that_moves_it_by_every_process(tmp_path):
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        for cmd in (["agent.cli", "run", "--id", "va1", "--state-dir", str(tmp_path), "--listen", ep],
+                    ["robot_bridge.cli", "run", "--robot", "r1", "--state-dir", str(tmp_path), "--listen", ep],
+                    ["simworld.cli", "run", "--listen", ep]):
+            p = subprocess.run([sys.executable, "-m", *cmd], capture_output=True, text=True, timeout=120)
+            assert p.returncode == 1, (cmd, p.returncode, p.stderr)
+            assert "another process listens on that port" in p.stderr and "(--listen)" in p.stderr, p.stderr
+            assert "Traceback" not in p.stderr and ".rs:" not in p.stderr, p.stderr
