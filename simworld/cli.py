@@ -106,7 +106,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .demo import Demo, format_summary
+    from .demo import Demo, format_summary, written_line
     if args.goals < 1 or args.time_scale <= 0:
         print("odvs-sim demo: --goals must be >= 1 and --time-scale > 0", file=sys.stderr)
         return 2
@@ -125,7 +125,7 @@ def cmd_demo(args) -> int:
         print(json.dumps(summary, sort_keys=True))
     else:
         print("\n" + format_summary(summary))
-        print(f"summary written to {args.out}/summary.json; process logs in {args.out}/logs/")
+        print(written_line(args.out))
     ok = summary["clean_exit"] and summary["two_controller_moments"] == 0 and summary["goals"]["reached"] > 0
     return 0 if ok else 1
 

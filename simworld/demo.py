@@ -156,8 +156,7 @@ class Demo:
             results.append({"goal": gid, "agent": cam_id, "u": round(u, 1), "v": round(v, 1), "reached": reached,
                             "sim_s": round(took, 1), "agents": sorted(set(by))})
             if not self.args.json:
-                print(f"\n{gid}: {'reached' if reached else 'NOT reached'} in {cam_id}'s view after {took:.1f} "
-                      f"simulated s (driven by {', '.join(dict.fromkeys(by)) or '-'})", file=sys.stderr, flush=True)
+                print("\n" + goal_line(gid, reached, cam_id, took, by), file=sys.stderr, flush=True)
         return results
 
     # --- summary ---------------------------------------------------------------------------------
@@ -272,9 +271,7 @@ class Demo:
             (self.out / "logs").mkdir(parents=True, exist_ok=True)
             hub.start()
             urls = hub.urls()
-            print("\nlive view (Rerun hub, open either while the demo runs):\n"
-                  f"  native viewer: {urls['native']}\n"
-                  f"  browser:       {urls['web']}\n", file=sys.stderr, flush=True)
+            print(viewing_text(urls), file=sys.stderr, flush=True)
         return hub
 
     def _run(self, a, policy: Path, hub) -> dict:
@@ -331,6 +328,24 @@ class Demo:
         subprocess.run([sys.executable, "-m", "agent.cli", "train", "--preset", "paper", "--seed", "2",
                         "--out", str(out)], check=True, cwd=str(ROOT))
         return out
+
+
+def viewing_text(urls: dict[str, str]) -> str:
+    """What the demo prints once its hub is up (``Hub.urls()``): how to open the live view."""
+    return ("\nlive view (Rerun hub, open either while the demo runs):\n"
+            f"  native viewer: {urls['native']}\n"
+            f"  browser:       {urls['web']}\n")
+
+
+def goal_line(gid: str, reached: bool, cam_id: str, sim_s: float, by: list[str]) -> str:
+    """The demo's line on one goal: reached or not, in whose view, after how long, driven by whom."""
+    return (f"{gid}: {'reached' if reached else 'NOT reached'} in {cam_id}'s view after {sim_s:.1f} "
+            f"simulated s (driven by {', '.join(dict.fromkeys(by)) or '-'})")
+
+
+def written_line(out: str | Path) -> str:
+    """The demo's last line: where the summary and the logs are."""
+    return f"summary written to {out}/summary.json; process logs in {out}/logs/"
 
 
 def format_summary(s: dict) -> str:
