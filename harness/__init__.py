@@ -5,6 +5,8 @@
 - ``harness.observe``: ``Observed``, what that session hears, and ``controller_violations``;
 - ``harness.netns``: ``Net``, hosts in network namespaces on one switch, with cuts, loss and delay
   (root only), and ``harness.delay_relay``, the user-space relay behind its delay.
+- ``harness.docrun``: runs the commands a Markdown page shows and compares what they print with
+  what it shows (``tests/test_docs_run.py``, for docs/tutorial.md).
 
 Used by ``odvs-sim demo``, the tests and the benchmarks. It starts the processes as programs and
 never imports ``agent``, ``tests`` or ``bench``. Its waits build on ``runtime.wait.wait_until``,
