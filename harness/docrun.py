@@ -328,8 +328,10 @@ class DocRun:
         self.close()
 
     def close(self) -> None:
+        """End every background process still running (after a failure: the page's stop did not come),
+        latest first, by its PID."""
         for p in reversed(self.background):
-            self.done.append((p, end_process(p.popen, self.stop_signal(p.argv), self.stop_timeout_s)))
+            self.done.append((p, end_process(p.popen, self.stop_signal(p.argv), min(self.stop_timeout_s, 15.0))))
         self.background = []
 
     def where(self, line: int) -> str:
