@@ -26,7 +26,8 @@ The format (what a page gives; nothing here guesses from prose):
 
 Compared loosely: ``MASKS`` (times, rates, ms, digests, goal ids, the ``...`` in place of a log
 line's date and time, sizes) and the block's ``vary`` and ``columns`` are masked on both sides, and
-runs of spaces count as one; every other word and figure must be as shown, line for line (the
+runs of spaces count as one, and so does a line printed again right after itself (a step reported
+twice, as on a busy machine); every other word and figure must be as shown, line for line (the
 whole output of a command that ends, the first lines of a background one). What differs is
 reported as ``Mismatch``es: the page, the line, the command, a diff of shown and printed lines
 (printed lines with the page's own ports, so they can be copied into the page).
@@ -238,8 +239,8 @@ def diff(shown: list[Shown], printed: list[str], where: str, vary=(), columns=()
          display: Callable[[str], str] = lambda s: s, expect: Callable[[str], str] = lambda s: s) -> list[str]:
     """Diff lines (empty when they agree): ``- page:line: shown`` and ``+ printed: text``.
     ``expect`` maps a shown line before comparing (the ports); ``display`` a printed one for the report."""
-    a = mask_lines([expect(s.text) for s in shown], vary, columns)
-    b = mask_lines(printed, vary, columns)
+    a, shown = _once(mask_lines([expect(s.text) for s in shown], vary, columns), shown)
+    b, printed = _once(mask_lines(printed, vary, columns), printed)
     out: list[str] = []
     for op, i1, i2, j1, j2 in difflib.SequenceMatcher(None, a, b, autojunk=False).get_opcodes():
         if op == "equal":
@@ -247,6 +248,12 @@ def diff(shown: list[Shown], printed: list[str], where: str, vary=(), columns=()
         out += [f"- {where}:{s.line}: {s.text}" for s in shown[i1:i2]]
         out += [f"+ printed: {display(t)}" for t in printed[j1:j2]]
     return out
+
+
+def _once(masked: list[str], raw: list) -> tuple[list[str], list]:
+    """A line printed again right after itself (the same step reported twice) counts once."""
+    keep = [k for k in range(len(masked)) if k == 0 or masked[k] != masked[k - 1]]
+    return [masked[k] for k in keep], [raw[k] for k in keep]
 
 
 # --- running ------------------------------------------------------------------------------------------

@@ -212,6 +212,9 @@ def test_the_masks_keep_words_and_stable_figures():
     assert m(["stopped; episodes 2, policy v3"], vary=["episodes", "policy"]) == \
         m(["stopped; episodes 14, policy v2"], vary=["episodes", "policy"])
     assert m(["21456 episodes"], vary=["episodes"]) != m(["21455 episodes"], vary=["episodes"])
+    twice = ["goal g12345678: va1: routing", "goal g12345678: va1: routing", "goal g12345678: va1: reached"]
+    assert docrun.diff([docrun.Shown(1, twice[0]), docrun.Shown(2, twice[2])], twice, "p.md") == []  # a step again
+    assert docrun.diff([docrun.Shown(1, twice[0])], twice, "p.md") == ["+ printed: goal g12345678: va1: reached"]
     table = ["agent mode sees drives ver", "va1   practice yes  yes  1", "va2   idle     yes  no   1"]
     other = ["agent mode sees drives ver", "va1   lost     no   yes  1", "va2   practice no   no   1"]
     cols = ["mode", "sees"]
