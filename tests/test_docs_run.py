@@ -99,6 +99,11 @@ def test_the_tutorial_runs_as_written(tmp_path):
     commands = [c.text.split()[:2] for b in doc.blocks for c in b.commands]
     assert len(commands) >= 12 and any(b.hints.get("stop") is not None for b in doc.blocks), commands
     work = site_dir(tmp_path)
+    # the page's output is a warm run: a first run also prints "compiled the learning kernel in ..."
+    # (the page says so); compile here so that this test does not depend on which ran before it
+    from agent.config import preset
+    from agent.train import warm_up
+    warm_up(preset("paper"))
     t0 = time.monotonic()
     with DocRun(doc, work, command_env(), rewrite=explicit_defaults, stop_signal=ctrl_c_or_term) as run:
         mismatches = run.run()
