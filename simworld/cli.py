@@ -182,7 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     cf.set_defaults(func=cmd_config)
     d = sub.add_parser("demo", help="world, bridge and three agents as processes; goals across all views")
     d.add_argument("--goals", type=int, default=6, help="goals to reach (default 6)")
-    d.add_argument("--time-scale", type=float, default=4.0, help="simulated seconds per wall second (default 4)")
+    # 2: the world keeps its clock on 2 cores (measured late frames per scale: docs/commands.md, odvs-sim demo)
+    d.add_argument("--time-scale", type=float, default=2.0, help="simulated seconds per wall second (default 2)")
     d.add_argument("--listen-port", type=int, default=7447, help="the operator's Zenoh port on 127.0.0.1, the seed (default 7447)")
     d.add_argument("--world", default=str(DEFAULT_WORLD), help="world file (TOML; default the demo world, "
                    "simworld/worlds/demo.toml)")
