@@ -5,6 +5,12 @@ without zenoh installed. Rules from ZENOH_NOTES.md applied here: never a bare ``
 mode, listen and connect endpoints and multicast scouting are always set explicitly;
 ``scouting/delay`` is 0 so ``open()`` does not sit out 500 ms.
 
+Limits against a hostile peer (``docs/security.md``, "Transport limits"), in every session: a
+message larger than the protocol's largest is dropped by Zenoh while it is reassembled, before any
+of it is handed to Python (``max_message_bytes``); connections that never finish their handshake
+are dropped after ``accept_timeout_ms`` and at most ``accept_pending`` of them are held at once;
+at most ``max_sessions`` peers are linked at once.
+
 Security (``docs/security.md``): with ``tls_dir`` (a node directory written by ``odvs-site``) or the
 three ``tls_*`` files, every link is mutual TLS (``transport/link/tls``, only the ``tls`` link
 protocol, every endpoint ``tls/...``) and the site's access control (``acl``, by default the node
@@ -20,8 +26,16 @@ from typing import Annotated, Any, Literal
 
 from msgspec import Meta
 
+from protocol.messages import Frame
+from protocol.policy_record import DEFAULT_MAX_BYTES as RECORD_MAX_BYTES
 from runtime.config import int_between, section
 from runtime.wait import WaitTimeout, wait_until
+
+# The largest message the protocol has (protocol/README.md, 2.7): a policy record (16 MiB), which an
+# agent puts and serves as a query reply; a frame is at most 8 MiB. Zenoh counts the whole message
+# it reassembles: the key, the encoding and its own headers come on top of the payload.
+ZENOH_HEADROOM_BYTES: int = 64 * 1024
+MAX_MESSAGE_BYTES: int = max(RECORD_MAX_BYTES, Frame.MAX_BYTES) + ZENOH_HEADROOM_BYTES
 
 # a Zenoh endpoint: protocol/address, e.g. tcp/127.0.0.1:7447 or tls/host:7447
 Endpoint = Annotated[str, Meta(pattern=r"^[a-z0-9]+/.+", max_length=300,
@@ -45,6 +59,26 @@ class SessionConfig:
     # transport/shared_memory/enabled. Zenoh's default is on; off here because each receiver keeps
     # every sender's pool locked for its whole life (docs/load.md, "Shared memory", has the figures).
     shared_memory: bool = False
+    # transport/link/rx/max_message_size: a message larger than this is dropped while Zenoh
+    # reassembles it (the link stays up), so a peer's 50 MB message never reaches Python; Zenoh's
+    # default is 1 GiB. The default is the protocol's largest message (MAX_MESSAGE_BYTES); what it
+    # saves is measured in docs/reliability.md, "Floods and oversized messages".
+    max_message_bytes: int_between(ZENOH_HEADROOM_BYTES, 2**30) = MAX_MESSAGE_BYTES
+    # transport/unicast/accept_timeout and accept_pending: an incoming link that has not finished
+    # Zenoh's handshake this long after it connected is closed, and at most accept_pending such links
+    # are held at once (more are closed at once). Zenoh's 10 s and 100 let 300 idle TCP connections
+    # shut a plain-TCP peer to every new link for 11 s; with these it linked at once
+    # (docs/reliability.md, "Floods and oversized messages"). A handshake takes 3-6 ms here.
+    accept_timeout_ms: int_between(100, 600_000) = 2000
+    accept_pending: int_between(1, 100_000) = 1000
+    # transport/unicast/max_sessions: peers linked at once (Zenoh's default 1000). Each linked
+    # session may hold a message in reassembly (up to max_message_bytes per priority), so a
+    # certified insider opening sessions gets this many; a 16-agent site links about 25.
+    max_sessions: int_between(1, 100_000) = 128
+    # tls_handshake_timeout_ms of every tls/ listen endpoint: a connection that has not finished
+    # the TLS handshake by then is dropped (Zenoh's default, 10 s, kept: what a flood of idle
+    # connections does to a TLS listener does not depend on it; docs/security.md, "Transport limits")
+    tls_handshake_timeout_ms: int_between(100, 600_000) = 10_000
     extra: tuple[tuple[str, Any], ...] = field(default=())  # further (key, value) json5 inserts
     # mutual TLS and access control (docs/security.md); all empty: plain TCP, no ACL
     tls_dir: str = ""  # a node directory of odvs-site: ca.pem, cert.pem, key.pem (and acl.json5)
@@ -127,7 +161,7 @@ def zenoh_config(sc: SessionConfig):
 
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(sc.mode))
-    conf.insert_json5("listen/endpoints", json.dumps(list(sc.listen)))
+    conf.insert_json5("listen/endpoints", json.dumps([_listen_endpoint(e, sc) for e in sc.listen]))
     conf.insert_json5("connect/endpoints", json.dumps(list(sc.connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(sc.multicast)))
     if sc.multicast:
@@ -137,6 +171,10 @@ def zenoh_config(sc: SessionConfig):
         conf.insert_json5("transport/link/tx/lease", str(sc.lease_ms))
         conf.insert_json5("transport/link/tx/keep_alive", str(sc.keep_alive))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(sc.shared_memory))
+    conf.insert_json5("transport/link/rx/max_message_size", str(sc.max_message_bytes))
+    conf.insert_json5("transport/unicast/accept_timeout", str(sc.accept_timeout_ms))
+    conf.insert_json5("transport/unicast/accept_pending", str(sc.accept_pending))
+    conf.insert_json5("transport/unicast/max_sessions", str(sc.max_sessions))
     files = sc.tls_files()
     if files is not None:
         from security.authority import load_acl, tls_config
@@ -149,6 +187,15 @@ def zenoh_config(sc: SessionConfig):
     for key, value in sc.extra:
         conf.insert_json5(key, json.dumps(value))
     return conf
+
+
+def _listen_endpoint(endpoint: str, sc: SessionConfig) -> str:
+    """``endpoint`` with this session's TLS handshake timeout in its configuration part (after
+    ``#``, which stays local: the locator peers gossip is what comes before it)."""
+    if not endpoint.startswith("tls/"):
+        return endpoint
+    sep = ";" if "#" in endpoint else "#"
+    return f"{endpoint}{sep}tls_handshake_timeout_ms={sc.tls_handshake_timeout_ms}"
 
 
 def open_session(sc: SessionConfig):
@@ -170,6 +217,16 @@ def _plain(rust: str) -> str:
     if "Address already in use" in text:
         text += " -- another process listens on that port: stop it or give this one another port"
     return text
+
+
+def sized_payload(payload, limit: int, what: str) -> tuple[bytes | None, str | None]:
+    """``(bytes, None)`` of a sample's or query's ``payload`` (``zenoh.ZBytes``), or ``(None, why)``
+    when it is larger than ``limit``: measured before Python copies it, so a callback refuses an
+    oversized message for the cost of a ``len``. ``why`` reads like the decoders' own refusal."""
+    n = len(payload)
+    if n > limit:
+        return None, f"{what}: {n} bytes exceeds the limit {limit}"
+    return payload.to_bytes(), None
 
 
 def _links(session) -> int:
