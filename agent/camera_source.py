@@ -24,6 +24,7 @@ import numpy as np
 from protocol import keys
 from protocol import messages as m
 from runtime.config import Count, NonNegative, Positive, int_between, section
+from runtime.session import sized_payload
 
 from .perception import image_of
 from .ring_finder import Ring, RingNotFound, find_ring_frames
@@ -96,14 +97,20 @@ class ZenohCameraSource(_Mailboxed):
     def __init__(self, session, camera: str) -> None:
         self.camera = camera
         self._box = LatestFrame()
-        self._sub = session.declare_subscriber(keys.frame(camera), lambda s: self._box.put(s.payload.to_bytes()))
+        self._sub = session.declare_subscriber(keys.frame(camera), self._on_frame)
+
+    def _on_frame(self, sample) -> None:
+        # an oversized payload is refused before it is copied out of Zenoh: its refusal (a str) is
+        # what the frame loop takes, and reports
+        data, why = sized_payload(sample.payload, m.Frame.MAX_BYTES, "frame")
+        self._box.put(why if data is None else data)
 
     def take(self, timeout: float) -> Captured | None:
         item = self._box.take(timeout)
         if item is None:
             return None
         data, rx_wall = item
-        frame, err = m.try_decode(m.Frame, data)
+        frame, err = (None, data) if isinstance(data, str) else m.try_decode(m.Frame, data)
         if err is not None:
             raise ValueError(f"refused a frame of camera {self.camera}: {err}")
         if frame.camera != self.camera:

@@ -31,8 +31,9 @@ from dataclasses import replace
 
 from protocol import keys
 from protocol import messages as m
+from protocol.policy_record import DEFAULT_MAX_BYTES as RECORD_MAX_BYTES
 from runtime.clock import ScaledClock
-from runtime.session import open_session, wait_for_peers
+from runtime.session import open_session, sized_payload, wait_for_peers
 
 from .camera_source import Captured, locate_ring, open_source
 from .controller import Controller
@@ -266,7 +267,8 @@ class VisionAgent:
             for reply in replies:
                 if reply.ok is None:
                     continue
-                rep, err = m.try_decode(m.LeaseReply, reply.ok.payload.to_bytes())
+                data, err = sized_payload(reply.ok.payload, m.LeaseReply.MAX_BYTES, "lease reply")
+                rep, err = (None, err) if data is None else m.try_decode(m.LeaseReply, data)
                 if err is not None:
                     self.report.warn("lease_reply", f"{self.me}: bad lease reply: {err}")
                     continue
@@ -294,28 +296,41 @@ class VisionAgent:
 # --- the Zenoh declarations of a running agent ----------------------------------------------------------
 def subscribe(session, agent: VisionAgent) -> list:
     """The agent's subscribers: each callback hands the message to the peers' view or the policy
-    keeper, which check and store it; a refusal is logged rate-limited, nothing raises."""
+    keeper, which check and store it; a refusal is logged rate-limited, nothing raises. A payload
+    larger than its message type's ``MAX_BYTES`` is refused before it is copied out of Zenoh."""
     import zenoh
 
     me, robot, peers, keeper, warn = agent.me, agent.cfg.robot, agent.peers, agent.keeper, agent.report.warn
     put = zenoh.SampleKind.PUT
 
-    def checked(kind, handler):
+    def checked(kind, cls, handler):
         def callback(sample):
-            why = handler(str(sample.key_expr), sample.payload.to_bytes())
+            key = str(sample.key_expr)
+            data, why = sized_payload(sample.payload, cls.MAX_BYTES, f"refused a {cls.TYPE} on {key[:100]}")
+            if data is not None:
+                why = handler(key, data)
             if why is not None:
                 warn(kind, f"{me}: {why}")
         return callback
 
+    def on_policy(sample):
+        key = str(sample.key_expr)
+        data, why = sized_payload(sample.payload, RECORD_MAX_BYTES, f"refused a policy record on {key[:100]}")
+        if data is None:
+            warn("policy", f"{me}: {why}")
+            return
+        keeper.on_policy(key, data)
+
     return [
         session.liveliness().declare_subscriber(
             keys.ALL_ALIVE_AGENTS, lambda s: peers.on_alive(str(s.key_expr), s.kind == put), history=True),
-        session.declare_subscriber(keys.ALL_DETECTIONS, checked("detection", peers.on_detection)),
-        session.declare_subscriber(keys.ALL_GATES, checked("gates", peers.on_gates)),
-        session.declare_subscriber(keys.lease(robot), checked("lease", lambda k, p: peers.on_lease(p, agent.clock.now()))),
-        session.declare_subscriber(keys.goal(robot), checked("goal", lambda k, p: peers.on_goal(p, time.monotonic()))),
-        session.declare_subscriber(keys.goal_statuses(robot), checked("goal_status", peers.on_goal_status)),
-        session.declare_subscriber(keys.ALL_POLICIES, lambda s: keeper.on_policy(str(s.key_expr), s.payload.to_bytes())),
+        session.declare_subscriber(keys.ALL_DETECTIONS, checked("detection", m.Detection, peers.on_detection)),
+        session.declare_subscriber(keys.ALL_GATES, checked("gates", m.GateReport, peers.on_gates)),
+        session.declare_subscriber(keys.lease(robot), checked("lease", m.LeaseState,
+                                                              lambda k, p: peers.on_lease(p, agent.clock.now()))),
+        session.declare_subscriber(keys.goal(robot), checked("goal", m.Goal, lambda k, p: peers.on_goal(p, time.monotonic()))),
+        session.declare_subscriber(keys.goal_statuses(robot), checked("goal_status", m.GoalStatus, peers.on_goal_status)),
+        session.declare_subscriber(keys.ALL_POLICIES, on_policy),
     ]
 
 

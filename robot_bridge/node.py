@@ -45,7 +45,7 @@ from runtime.ratelimit import RateLimitedLog as _Limiter
 from viewer import recording as rv
 from protocol.messages import Command, EStop, Forwarded, LeaseRequest, LeaseState, encode, try_decode
 from runtime.clock import ScaledClock
-from runtime.session import SessionConfig, open_session, wait_for_peers
+from runtime.session import SessionConfig, open_session, sized_payload, wait_for_peers
 
 from .config import BridgeConfig
 from .core import BridgeCore
@@ -207,7 +207,9 @@ class BridgeNode:
         with query:  # always answered or dropped, so the querier never waits out its timeout
             try:
                 payload = query.payload
-                req, err = (None, "empty payload") if payload is None else try_decode(LeaseRequest, payload.to_bytes())
+                data, err = (None, "empty payload") if payload is None else \
+                    sized_payload(payload, LeaseRequest.MAX_BYTES, "lease request")
+                req, err = (None, err) if data is None else try_decode(LeaseRequest, data)
                 if req is not None:
                     err = _key_mismatch(keys.of_lease_request_key(query.key_expr), req.robot, req.agent, "lease request")
                     if err is not None:
@@ -231,7 +233,8 @@ class BridgeNode:
 
     def _on_command(self, sample) -> None:
         try:
-            cmd, err = try_decode(Command, sample.payload.to_bytes())
+            data, err = sized_payload(sample.payload, Command.MAX_BYTES, "command")
+            cmd, err = (None, err) if data is None else try_decode(Command, data)
             if cmd is not None:
                 err = _key_mismatch(keys.of_command_key(sample.key_expr), cmd.robot, cmd.agent, "command")
                 if err is not None:
@@ -255,7 +258,8 @@ class BridgeNode:
 
     def _on_estop(self, sample) -> None:
         try:
-            msg, err = try_decode(EStop, sample.payload.to_bytes())
+            data, err = sized_payload(sample.payload, EStop.MAX_BYTES, "e-stop")
+            msg, err = (None, err) if data is None else try_decode(EStop, data)
             if msg is None:
                 with self._lock:
                     self.core.arbiter.count("bad_request")

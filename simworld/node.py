@@ -34,7 +34,7 @@ from viewer import recording as rv
 from runtime.ratelimit import LogLimits, RateLimitedLog
 from runtime.clock import ScaledClock
 from runtime.config import NonNegative, Positive, PositiveInt, Schema, positive_up_to, section
-from runtime.session import SessionConfig, open_session
+from runtime.session import SessionConfig, open_session, sized_payload
 
 from worldmodel.camera import wrap_angle
 from worldmodel.kinematics import unicycle_step
@@ -258,7 +258,8 @@ def run_world(world: WorldConfig, run: SimRunConfig, zenoh_cfg: SessionConfig, s
 
     def on_cmd(sample) -> None:
         try:
-            cmd, err = m.try_decode(m.WheelCommand, sample.payload.to_bytes())
+            data, err = sized_payload(sample.payload, m.WheelCommand.MAX_BYTES, "wheel command")
+            cmd, err = (None, err) if data is None else m.try_decode(m.WheelCommand, data)
             if err is not None:
                 refusals.warn("cmd_vel_malformed", f"refused a wheel command: {err}")
                 return
@@ -273,7 +274,8 @@ def run_world(world: WorldConfig, run: SimRunConfig, zenoh_cfg: SessionConfig, s
 
     def on_control(sample) -> None:
         try:
-            ctl, err = m.try_decode(m.SimControl, sample.payload.to_bytes())
+            data, err = sized_payload(sample.payload, m.SimControl.MAX_BYTES, "control request")
+            ctl, err = (None, err) if data is None else m.try_decode(m.SimControl, data)
             if err is not None:
                 refusals.warn("control_malformed", f"refused a control request: {err}")
                 return
