@@ -14,7 +14,7 @@ Threads: the frame loop (``start``, ``apply_pending``, ``note``, ``offer_deferre
 (``on_policy``, ``on_query``) and the saver thread (``saver_loop``) share ``store``, ``origin``,
 ``episodes`` and ``pending`` under ``lock``, which is never held while anything else is locked.
 ``record`` and ``current`` are replaced by the frame loop only (under the lock), which also reads
-them without it.
+them without it. ``query_budget`` (the serving budget of ``on_query``) has a lock of its own.
 """
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ import numpy as np
 
 from protocol import keys
 from protocol.policy_record import PolicyRecord, encode_record, make_record
+from runtime.ratelimit import TokenBucket
 
 from .situation import EpisodeNote, PolicyRef
 from .image_state import ABANDONED
@@ -61,6 +62,7 @@ class PolicyKeeper:
         self.adopted_after_s: float | None = None  # session open -> the join's adoption; None: none yet
         self.session_open_wall = time.time()
         self._saves: queue.Queue = queue.Queue(maxsize=1)
+        self.query_budget = TokenBucket(cfg.policy_queries_per_s, cfg.policy_query_burst)  # on_query's
 
     # --- records ---------------------------------------------------------------------------------------
     def _record(self, q: np.ndarray, parent_id: str | None, lineage: tuple[str, ...], prior: int, *, version: int,
@@ -239,14 +241,33 @@ class PolicyKeeper:
                 self.pending = origin
 
     def on_query(self, query) -> None:
+        """Serve the records a query asks for, within the serving budget: a query over
+        ``policy_queries_per_s`` (burst ``policy_query_burst``) gets no reply, and the replies to one
+        query stop at ``policy_reply_max_bytes`` (own record first, then pushed ones, then the rest;
+        the first is always sent). Both are refusals, counted like any other."""
         import zenoh
         with query:
+            asked = str(query.key_expr)[:100]
+            if not self.query_budget.take():
+                self.warn("policy_query", f"{self.me}: refused a record query on {asked}: over "
+                                          f"{self.cfg.policy_queries_per_s:g} a second (burst "
+                                          f"{self.cfg.policy_query_burst})")
+                return
             with self.lock:
                 held = list(self.store.held().values())
-            for h in held:
-                key = keys.policy(h.origin)
-                if zenoh.KeyExpr(key).intersects(query.key_expr):
-                    query.reply(key, h.wire)
+            wanted = [h for h in held if zenoh.KeyExpr(keys.policy(h.origin)).intersects(query.key_expr)]
+            wanted.sort(key=lambda h: (h.origin != self.me, not h.origin.startswith("pushed-")))
+            cap, sent, left_out = self.cfg.policy_reply_max_bytes, 0, 0
+            for h in wanted:
+                if sent and sent + len(h.wire) > cap:
+                    left_out += 1
+                    continue
+                query.reply(keys.policy(h.origin), h.wire)
+                sent += len(h.wire)
+            if left_out:
+                self.warn("policy_reply_cap", f"{self.me}: answered a record query on {asked} with "
+                                              f"{len(wanted) - left_out} of {len(wanted)} records ({sent} bytes; "
+                                              f"agent.policy_reply_max_bytes is {cap})")
 
     # --- the saver thread -------------------------------------------------------------------------------------
     def queue_save(self, rec: PolicyRecord) -> None:

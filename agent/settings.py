@@ -75,6 +75,16 @@ class AgentConfig:
     # slow answer (a large record over TLS on a loaded machine or a WLAN can take longer than 50 ms)
     adopt_query_timeout_wall_s: positive_up_to(3600) = 0.5
     adopt_until_episodes: Count = 50  # a record arriving later is adopted only before this many own episodes
+    # Serving the records it holds (queries on odvs/policy/*; docs/security.md, "Transport limits";
+    # docs/reliability.md has 180 queries of 30 bytes that once brought back 666 MB). The querier's
+    # certificate is not visible to the application, so one budget covers every querier: this many
+    # queries a second, up to a burst (a site whose agents all join at once asks each about twice
+    # per joiner); a refused query gets no reply and counts in the status's ``rejected``.
+    policy_queries_per_s: positive_up_to(1000) = 2.0
+    policy_query_burst: int_between(1, 100_000) = 20
+    # at most this many reply bytes per query: its own record first, then pushed ones, then the
+    # others that fit; the first record is always sent (about 9 learnt tables of the paper's size)
+    policy_reply_max_bytes: int_between(1024, 2**30) = 2 * 2**20
     accept_pushed: bool = True  # adopt a policy pushed while running (odvs-agent policy push)
     time_scale: positive_up_to(1000) = 1.0  # the world's clock speed (simulation); 1 with a real camera
     seed: Count = 0

@@ -10,6 +10,9 @@ kind every ``interval_s`` wall seconds, saying how many were suppressed since th
 ``flush`` (at exit) writes one line per kind with suppressed lines still unreported and, when
 ``totals_label`` is set, the counts by kind. Thread-safe: every Zenoh callback thread of a
 process shares one limiter. Only the standard library is used.
+
+``TokenBucket`` is the budget of a served resource (an agent's record queries): ``rate_per_s``
+tokens a second, at most ``burst`` saved up; ``take()`` spends one or says no.
 """
 from __future__ import annotations
 
@@ -89,3 +92,28 @@ class RateLimitedLog:
         """``kind n, kind n, ...`` sorted by kind, or ``none``."""
         with self._lock:
             return ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items())) or "none"
+
+
+class TokenBucket:
+    """``rate_per_s`` tokens a second, at most ``burst`` held (full at the start); thread-safe."""
+
+    def __init__(self, rate_per_s: float, burst: int, clock: Callable[[], float] = time.monotonic) -> None:
+        if not (isinstance(rate_per_s, (int, float)) and rate_per_s > 0 and math.isfinite(rate_per_s)):
+            raise ValueError(f"token bucket: rate_per_s must be a finite number > 0, got {rate_per_s!r}")
+        if isinstance(burst, bool) or not isinstance(burst, int) or burst < 1:
+            raise ValueError(f"token bucket: burst must be an int >= 1, got {burst!r}")
+        self.rate_per_s, self.burst, self.clock = float(rate_per_s), burst, clock
+        self._tokens = float(burst)
+        self._at = clock()
+        self._lock = threading.Lock()
+
+    def take(self) -> bool:
+        """Spend one token: True, or False (nothing spent) when none is left."""
+        with self._lock:
+            now = self.clock()
+            self._tokens = min(float(self.burst), self._tokens + (now - self._at) * self.rate_per_s)
+            self._at = now
+            if self._tokens < 1.0:
+                return False
+            self._tokens -= 1.0
+            return True

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from agent.control import ControlConfig
 from agent.learner import OnlineLearner
@@ -113,3 +114,81 @@ def test_records_under_another_origin_and_garbage_are_refused_and_nothing_is_rep
     k.on_policy(keys.policy("va2"), b"\x00not a record")
     assert k.pending is None and k.origin == "zero" and k.store.get("va3") is None and k.store.get("va2") is None
     assert [kind for kind, _ in warned] == ["policy", "policy"] and "made by agent 'va2'" in warned[0][1]
+
+
+class FakeQuery:
+    """What ``on_query`` uses of a Zenoh query: its key expression, ``reply`` and the context."""
+
+    def __init__(self, key: str) -> None:
+        import zenoh
+        self.key_expr = zenoh.KeyExpr(key)
+        self.replies: list[tuple[str, bytes]] = []
+
+    def reply(self, key, payload) -> None:
+        self.replies.append((str(key), payload))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
+def _serving_keeper(tmp_path, **kw):
+    """A keeper holding its own record, a pushed one and two peers' (each about 220 KB)."""
+    k, warned, _ = keeper(tmp_path, policy=POLICY, **kw)
+    k.start(NoPeers())
+    k.store.offer_record("va1", k.record, encode_record(k.record))  # what the saver thread does
+    src = load_policy(POLICY)
+    for origin in ("va2", "va3"):
+        rec = make_record(src.q, src.layout, agent=origin, version=1, preset="paper")
+        assert k.store.offer(origin, encode_record(rec), authoritative=True)[0]
+    pushed = make_record(src.q * 0.5, src.layout, agent=None, version=1, preset="paper")
+    push_origin = keys.pushed_origin(pushed.policy_id)
+    # (no site key in this keeper's configuration: an unsigned push is stored)
+    assert k.store.offer(push_origin, encode_record(pushed), authoritative=True)[0]
+    return k, warned, push_origin
+
+
+def test_a_record_query_is_answered_own_record_first_then_pushed_within_the_reply_cap(tmp_path):
+    k, warned, push_origin = _serving_keeper(tmp_path)
+    q = FakeQuery(keys.ALL_POLICIES)
+    k.on_query(q)
+    assert [key for key, _ in q.replies][:2] == [keys.policy("va1"), keys.policy(push_origin)]
+    assert len(q.replies) == 4 and not warned  # 0.9 MB: under the 2 MiB cap
+    size = len(q.replies[0][1])
+    k.cfg = replace(k.cfg, policy_reply_max_bytes=2 * size + 100)
+    q = FakeQuery(keys.ALL_POLICIES)
+    k.on_query(q)
+    assert [key for key, _ in q.replies] == [keys.policy("va1"), keys.policy(push_origin)]
+    assert [kind for kind, _ in warned] == ["policy_reply_cap"] and "2 of 4 records" in warned[0][1]
+    k.cfg = replace(k.cfg, policy_reply_max_bytes=1024)  # smaller than any record: the first still goes
+    q = FakeQuery(keys.policy("va3"))
+    k.on_query(q)
+    assert [key for key, _ in q.replies] == [keys.policy("va3")]
+
+
+def test_record_queries_over_the_budget_get_no_reply_and_are_counted(tmp_path):
+    k, warned, _ = _serving_keeper(tmp_path, policy_queries_per_s=0.001, policy_query_burst=3)
+    answered = []
+    for _ in range(10):
+        q = FakeQuery(keys.ALL_POLICIES)
+        k.on_query(q)
+        answered.append(bool(q.replies))
+    assert answered == [True] * 3 + [False] * 7
+    assert [kind for kind, _ in warned] == ["policy_query"] * 7
+    assert "over 0.001 a second (burst 3)" in warned[0][1]
+
+
+def test_a_token_bucket_refills_at_its_rate_up_to_its_burst():
+    from runtime.ratelimit import TokenBucket
+    t = [0.0]
+    b = TokenBucket(2.0, 3, clock=lambda: t[0])
+    assert [b.take() for _ in range(4)] == [True, True, True, False]
+    t[0] += 0.5  # one token back
+    assert [b.take(), b.take()] == [True, False]
+    t[0] += 100.0  # never more than the burst
+    assert sum(b.take() for _ in range(10)) == 3
+    for bad in ((0, 3), (float("nan"), 3), (1.0, 0), (1.0, True)):
+        with pytest.raises(ValueError, match="token bucket"):
+            TokenBucket(*bad)

@@ -358,3 +358,74 @@ def test_a_certified_node_gets_back_to_a_tls_node_under_an_idle_flood_through_th
             s.close()
         flooded.close()
         seed.close()
+
+
+# ------------------------------------------------------------------------------ record queries
+QUERY_FLOOD = 180  # record queries of the measured attack (about 30 bytes each)
+PEER_RECORDS = 4  # records the agent holds besides its own (incompressible tables: 870 KB each)
+
+
+def _status(site, agent: str):
+    st = site.status(agent)
+    assert st is not None, f"no status from {agent}"
+    return st
+
+
+@pytest.mark.slow
+def test_record_queries_are_rate_limited_and_each_reply_is_capped(make_site):
+    """An agent holding five records (about 3.7 MB) gets ``QUERY_FLOOD`` queries on
+    ``odvs/policy/*`` as fast as one session sends them. It answers at most its burst plus its rate
+    over the flood's duration, each answer at most ``policy_reply_max_bytes`` (its own record first),
+    counts every refused query in its status ``rejected``, and answers an honest query once its
+    budget has refilled."""
+    import numpy as np
+
+    from agent.config import preset
+    from agent.settings import AgentConfig
+    from protocol.policy_record import encode_record, make_record
+    cfg = AgentConfig()
+    layout = preset("paper")
+    site = make_site(time_scale=SCALE)
+    site.start_agent("va1", policy=POLICY)
+    site.wait_status("va1", lambda st: st.policy_id is not None, START_S, "va1 running with its policy")
+    rng = np.random.default_rng(7)
+    for i in range(PEER_RECORDS):  # records of other origins, which va1 stores and re-serves
+        rec = make_record(rng.random((layout.state.n_states, layout.actions.n)), layout.layout_id,
+                          agent=f"va{5 + i}", version=1)
+        site.put(keys.policy(f"va{5 + i}"), encode_record(rec), "va1's policy subscriber")
+
+    origins = ["va1", *(f"va{5 + i}" for i in range(PEER_RECORDS))]
+
+    def served() -> dict[str, int]:  # one query per origin: each answer is one record, under the cap
+        return {str(r.ok.key_expr): len(r.ok.payload) for o in origins
+                for r in site.session.get(keys.policy(o), timeout=5.0) if r.ok is not None}
+    wait_until(lambda: len(served()) == len(origins), ARRIVE_S, "va1 serving every record", 1.0, detail=served)
+    held = sum(served().values())
+    rejected0 = _status(site, "va1").rejected
+    time.sleep(cfg.policy_query_burst / cfg.policy_queries_per_s)  # the budget the queries above used, back
+    with open_session(SessionConfig(connect=(site.seed,))) as rogue:
+        assert wait_for_peers(rogue, 2, ARRIVE_S)
+        got = [0] * QUERY_FLOOD
+        ended: list[int] = []  # queries Zenoh has finished (every reply in, or the timeout)
+        t0 = time.monotonic()
+        for i in range(QUERY_FLOOD):  # each get returns at once; the replies come on Zenoh's threads
+            def on_reply(reply, i=i):
+                if reply.ok is not None:
+                    got[i] += len(reply.ok.payload)
+            rogue.get(keys.ALL_POLICIES, zenoh.handlers.Callback(on_reply, lambda i=i: ended.append(i)), timeout=5.0)
+        flood_s = time.monotonic() - t0
+        wait_until(lambda: len(ended) == QUERY_FLOOD, 60.0, "every query finished", detail=lambda: len(ended))
+    answered = sum(1 for n in got if n)
+    total = sum(got)
+    print(f"\n{QUERY_FLOOD} record queries in {flood_s:.2f} s to an agent holding {held / 1e6:.2f} MB of records: "
+          f"{answered} answered, {total / 1e6:.1f} MB sent back (largest answer {max(got) / 1e6:.2f} MB)")
+    allowed = cfg.policy_query_burst + cfg.policy_queries_per_s * (flood_s + 1.0)
+    assert answered <= allowed, f"{answered} queries answered, at most {allowed:.0f} allowed"
+    assert max(got) <= cfg.policy_reply_max_bytes, f"an answer of {max(got)} bytes"
+    refused = QUERY_FLOOD - answered
+    site.wait_status("va1", lambda st: st.rejected >= rejected0 + refused, ARRIVE_S,
+                     f"va1 counting the {refused} refused queries")
+    # an honest query is answered again once the budget refills (one query per 1/rate s)
+    def honest() -> int:
+        return sum(len(r.ok.payload) for r in site.session.get(keys.ALL_POLICIES, timeout=5.0) if r.ok is not None)
+    wait_until(honest, 10.0, "va1 answering an honest query again", 1.0 / cfg.policy_queries_per_s)
