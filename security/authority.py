@@ -12,7 +12,8 @@ The pieces (``docs/security.md`` explains the threat model and how to deploy the
 * **Access control** (``acl_config``): one default-deny ACL for the whole site, generated from the
   site description. Every node loads it and enforces it on its own **ingress**: what a remote may
   put, declare, query or reply, decided by the remote's certificate CN. Egress is allowed (a rogue
-  peer controls its own egress anyway; honest receivers are the enforcement points).
+  peer controls its own egress anyway; honest receivers are the enforcement points), except ground
+  truth and wheel commands, which an honest world and bridge send only to the roles that read them.
 * **TLS fragment** (``tls_config``): the ``transport/link/tls`` table of a node, mutual TLS on.
 * **Signed pushes** (``sign_policy`` / ``PushVerifier``): the signature covers the record's
   ``policy_id`` (the sha256 of the whole record, ``protocol.policy_record``), so the table and every
@@ -439,6 +440,14 @@ def _rule(rid: str, messages: Iterable[str], key_exprs: Iterable[str], flows=("i
 
 R = keys.ROOT
 _READ_ALL = (f"{R}/**",)
+# Puts that go out only to some roles (egress): name -> (key expression, the roles that read it).
+PRIVATE_PUTS: Final = {
+    "truth": (f"{R}/sim/robot/*/truth", ("viewer", "operator")),  # evaluation and viewing, never an agent
+    "cmd_vel": (f"{R}/sim/robot/*/cmd_vel", ("world",)),  # the bridge's wheel commands, to the simulated platform
+}
+# Every other put goes out to everyone: these cover every key of protocol/keys.py but PRIVATE_PUTS
+# (tests/test_security.py checks it key by key).
+PUBLIC_PUTS: Final = (f"{R}/va/**", f"{R}/robot/**", f"{R}/cam/**", f"{R}/policy/**", f"{R}/sim/robot/*/control")
 
 
 def acl_config(site: SiteDescription) -> dict[str, Any]:
@@ -450,7 +459,8 @@ def acl_config(site: SiteDescription) -> dict[str, Any]:
     Per-node rules bind an agent to its own keys (detections, gates, status, its policy origin, its commands,
     lease requests and goal statuses (their keys end with its id; only for its robot when its node
     names one), its token), an operator to goal statuses under its own name, and a bridge to its own
-    robot's keys. Egress is allowed for everyone.
+    robot's keys. Egress is allowed for everyone, except the puts of ``PRIVATE_PUTS`` (ground truth
+    to viewers and operators, wheel commands to the world).
     """
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
@@ -459,10 +469,15 @@ def acl_config(site: SiteDescription) -> dict[str, Any]:
     def subject(sid: str, names: list[str]) -> None:
         subjects.append({"id": sid, "cert_common_names": sorted(names)})
 
-    # Egress: every node may send to everyone; what a receiver accepts is its own ingress decision.
-    rules.append(_rule("egress-all", ACL_MESSAGES, ("**",), flows=("egress",)))
+    # Egress: every node may send to everyone, and what a receiver accepts is its own ingress
+    # decision, except the puts of PRIVATE_PUTS: ground truth and wheel commands go out only to the
+    # roles that use them (an honest world and bridge are the enforcement points: without this, a
+    # peer that reconnects in a loop caught a few of them while its links came up, before the
+    # sender knew that none of its subscriptions was allowed).
+    rules.append(_rule("egress-all", [x for x in ACL_MESSAGES if x != "put"], ("**",), flows=("egress",)))
+    rules.append(_rule("egress-put", ("put",), PUBLIC_PUTS, flows=("egress",)))
     subjects.append({"id": "any-node"})  # no criteria: matches every (already CA-verified) link
-    policies.append({"id": "egress", "rules": ["egress-all"], "subjects": ["any-node"]})
+    policies.append({"id": "egress", "rules": ["egress-all", "egress-put"], "subjects": ["any-node"]})
 
     read_tokens = ("declare_liveliness_subscriber", "liveliness_query")
     # ---- shared role rules
@@ -488,10 +503,14 @@ def acl_config(site: SiteDescription) -> dict[str, Any]:
         _rule("world-token", ("liveliness_token",), (keys.ALIVE_SIM,)),
         _rule("world-read", ("declare_subscriber",), (f"{R}/sim/robot/*/cmd_vel", f"{R}/sim/robot/*/control")),
     ]
+    # the private puts, each to the roles that read it (PRIVATE_PUTS)
+    rules += [_rule(f"egress-{name}", ("put",), (key,), flows=("egress",)) for name, (key, _) in PRIVATE_PUTS.items()]
     role_rules = {"agent": ["agent-read", "agent-presence", "agent-policies"],
-                  "viewer": ["viewer-read", "viewer-policies"],
-                  "operator": ["viewer-read", "viewer-policies", "operator-act"],
-                  "world": ["world-publish", "world-token", "world-read"]}
+                  "viewer": ["viewer-read", "viewer-policies", "egress-truth"],
+                  "operator": ["viewer-read", "viewer-policies", "operator-act", "egress-truth"],
+                  "world": ["world-publish", "world-token", "world-read", "egress-cmd_vel"]}
+    assert all(f"egress-{name}" in rids for name, (_, roles) in PRIVATE_PUTS.items() for role, rids in
+               role_rules.items() if role in roles)
     for role, rids in role_rules.items():
         names = [n.name for n in site.of_role(role)]
         if names:

@@ -481,6 +481,67 @@ def test_no_agent_may_subscribe_to_ground_truth(mesh):
     assert got == {"viewer": 5, "rogue-va1": 0}
 
 
+RECONNECTS = 20  # reconnections of the rogue (the old ACL let 22 truth samples through in 30)
+RECONNECT_WINDOW_S = 0.2  # how long each reconnected rogue listens while world and bridge publish
+
+
+def test_ground_truth_and_wheel_commands_go_out_only_to_their_readers_even_to_a_rogue_reconnecting(site_dir):
+    """The ACL's egress rules: an honest world sends ground truth only to viewers and operators,
+    an honest bridge wheel commands only to the world. A rogue with an agent certificate (no ACL of
+    its own) that reconnects in a loop, each time subscribing to both, receives none, while a viewer
+    receives truth and the world receives wheel commands all along."""
+    seed = [f"tls/127.0.0.1:{free_port()}"]
+    world = _tls_session(site_dir, "world", listen=seed)
+    sessions = [world]
+    got = {"rogue truth": 0, "rogue cmd_vel": 0, "viewer truth": 0, "world cmd_vel": 0}
+    lock = threading.Lock()
+
+    def count(what):
+        def on(_):
+            with lock:
+                got[what] += 1
+        return on
+    stop = threading.Event()
+    try:
+        bridge = _tls_session(site_dir, "bridge-r1", listen=[f"tls/127.0.0.1:{free_port()}"], connect=seed)
+        viewer = _tls_session(site_dir, "viewer", listen=[f"tls/127.0.0.1:{free_port()}"], connect=seed)
+        sessions += [bridge, viewer]
+        subs = [viewer.declare_subscriber(keys.sim_truth("r1"), count("viewer truth")),
+                world.declare_subscriber(keys.sim_cmd_vel("r1"), count("world cmd_vel"))]
+        truth = world.declare_publisher(keys.sim_truth("r1"))
+        cmd_vel = bridge.declare_publisher(keys.sim_cmd_vel("r1"))
+        _matched([truth, cmd_vel], "the viewer's and the world's subscribers known to the publishers")
+
+        def publish():  # as the world and the bridge do, every millisecond here
+            for _ in range(600_000):  # bounded: at most 10 minutes at 1 kHz
+                if stop.wait(0.001):
+                    return
+                truth.put(b"truth")
+                cmd_vel.put(b"cmd_vel")
+        pump = threading.Thread(target=publish, daemon=True)
+        pump.start()
+        for _ in range(RECONNECTS):
+            with _tls_session(site_dir, "va1", listen=[f"tls/127.0.0.1:{free_port()}"], connect=seed,
+                              acl=False) as rogue:
+                rs = [rogue.declare_subscriber(keys.sim_truth("r1"), count("rogue truth")),
+                      rogue.declare_subscriber(keys.sim_cmd_vel("r1"), count("rogue cmd_vel"))]
+                wait_until(lambda: _peers(rogue) >= 3, LINK_WAIT_S, "the rogue linked to world, bridge and viewer")
+                time.sleep(RECONNECT_WINDOW_S)  # the window in which a leaked sample would arrive (under test)
+                for sub in rs:
+                    sub.undeclare()
+        stop.set()
+        pump.join(timeout=5)
+        for sub in subs:
+            sub.undeclare()
+    finally:
+        stop.set()
+        for sess in sessions:
+            sess.close()
+    print(f"\n{RECONNECTS} reconnections of a rogue agent certificate: {got}")
+    assert got["viewer truth"] > 0 and got["world cmd_vel"] > 0, got  # the readers were served all along
+    assert got["rogue truth"] == 0 and got["rogue cmd_vel"] == 0, got
+
+
 def test_presence_tokens_are_bound_to_their_node_and_a_leave_still_arrives(mesh):
     seen: set[str] = set()
     left: set[str] = set()
@@ -606,6 +667,17 @@ def test_the_acl_names_the_writers_of_every_key_of_protocol_keys(site_dir):
     for message in S.ACL_MESSAGES:
         assert S.acl_decision(acl, "stranger", message, keys.command("r1", "va1")) == "deny"
         assert S.acl_decision(acl, "stranger", message, keys.command("r1", "va1"), flow="egress") == "allow"
+    # egress: every put goes out to everyone, except ground truth (viewers and operators) and wheel
+    # commands (the world)
+    readers = {"sim_truth": {n.name for n in site.nodes if n.role in ("viewer", "operator")},
+               "sim_cmd_vel": {n.name for n in site.nodes if n.role == "world"}}
+    for what, message, key, _ in table:
+        if message != "put":
+            continue
+        to = {cn for cn in names if S.acl_decision(acl, cn, "put", key, flow="egress") == "allow"}
+        assert to == readers.get(what, set(names)), f"{what}: a put on {key} goes out to {sorted(to)}"
+    for message in set(S.ACL_MESSAGES) - {"put"}:  # declarations, queries, replies, tokens: to everyone
+        assert S.acl_decision(acl, "va1", message, keys.sim_truth("r1"), flow="egress") == "allow", message
 
 
 # ------------------------------------------------------------------------------ the whole system
