@@ -41,7 +41,7 @@ import zenoh
 
 from protocol import keys
 from protocol import messages as m
-from protocol.policy_record import SCHEMA, encode_record, make_record
+from protocol.policy_record import DEFAULT_MAX_BYTES, SCHEMA, encode_record, make_record
 from runtime.wait import wait_until
 from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
 
@@ -505,7 +505,7 @@ class HostilePeer:
         return self._family_total("goals", before)
 
     def attack_policies(self, q: np.ndarray, layout: str, genuine: dict[str, bytes]) -> int:
-        """Policy records every agent must refuse: random, truncated, oversized (over 16 MiB), a zlib
+        """Policy records every agent must refuse: random, truncated, oversized (16 MiB + 1 byte), a zlib
         bomb, a wrong digest, an unknown schema, valid records under an origin they do not belong
         to (another agent's id, a ghost's, a pushed origin that is not derived from their id), and
         genuine records (``genuine``: origin -> wire bytes, as served) replayed under another
@@ -518,7 +518,9 @@ class HostilePeer:
         tampered = _pack({**d, "success_tests": d["success_tests"] - 1})
         schema2 = _pack({**d, "schema": SCHEMA.rsplit("/", 1)[0] + "/2"})
         bombs = [zlib_bomb(wire)]
-        huge = bytes(17 * 2**20)
+        # one byte over the record limit: larger ones (over SessionConfig.max_message_bytes) Zenoh drops
+        # before any agent sees them (tests/test_transport_limits.py), this one each agent must refuse
+        huge = bytes(DEFAULT_MAX_BYTES + 1)
         rng = np.random.default_rng(9)
         bad = [rng.bytes(3000), wire[: len(wire) // 2], tampered, schema2, *bombs]
         for a in (*self.agents, "ghost1"):  # an agent ignores its own origin's key
