@@ -73,7 +73,7 @@ class SessionConfig:
     accept_pending: int_between(1, 100_000) = 1000
     # transport/unicast/max_sessions: peers linked at once (Zenoh's default 1000). Each linked
     # session may hold a message in reassembly (up to max_message_bytes per priority), so a
-    # certified insider opening sessions gets this many; a 16-agent site links about 25.
+    # certified insider opening sessions gets this many; a 16-agent site links about 20.
     max_sessions: int_between(1, 100_000) = 128
     # tls_handshake_timeout_ms of every tls/ listen endpoint: a connection that has not finished
     # the TLS handshake by then is dropped (Zenoh's default, 10 s, kept: what a flood of idle
@@ -161,7 +161,7 @@ def zenoh_config(sc: SessionConfig):
 
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(sc.mode))
-    conf.insert_json5("listen/endpoints", json.dumps([_listen_endpoint(e, sc) for e in sc.listen]))
+    conf.insert_json5("listen/endpoints", json.dumps([listen_endpoint(e, sc) for e in sc.listen]))
     conf.insert_json5("connect/endpoints", json.dumps(list(sc.connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(sc.multicast)))
     if sc.multicast:
@@ -189,7 +189,7 @@ def zenoh_config(sc: SessionConfig):
     return conf
 
 
-def _listen_endpoint(endpoint: str, sc: SessionConfig) -> str:
+def listen_endpoint(endpoint: str, sc: SessionConfig) -> str:
     """``endpoint`` with this session's TLS handshake timeout in its configuration part (after
     ``#``, which stays local: the locator peers gossip is what comes before it)."""
     if not endpoint.startswith("tls/"):

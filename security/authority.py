@@ -46,7 +46,7 @@ from protocol.policy_record import (
     signing_key_id,
 )
 
-ROLES: Final = ("agent", "bridge", "world", "viewer", "operator")
+ROLES: Final = ("agent", "bridge", "world", "viewer", "operator", "router")
 ROLE_HELP: Final = {
     "agent": "a Vision Agent: claims leases, commands the robot, publishes its own detections, gates, status "
              "and policy record",
@@ -55,6 +55,8 @@ ROLE_HELP: Final = {
     "world": "the simulated world or a camera driver: publishes frames and ground truth",
     "viewer": "reads everything (subscribes, lists policies), writes nothing",
     "operator": "a viewer that may also push signed policies, send goals, e-stop and place the simulated robot",
+    "router": "a Zenoh router (zenohd) joining network segments or sites: every node trusts it to forward, and "
+              "it enforces the site ACL on the links it holds itself",
 }
 
 # File names inside a site directory (``odvs-site init``).
@@ -71,6 +73,8 @@ NODE_KEY: Final = "key.pem"
 NODE_CA: Final = "ca.pem"
 NODE_ACL: Final = "acl.json5"
 NODE_SIGN_PUB: Final = "policy_signing.pub"
+ROUTER_CONFIG: Final = "router.json5"  # a router node's zenohd configuration (written with the ACL)
+ROUTER_TLS_PATH: Final = "/etc/zenoh/tls"  # where the router's container mounts its node directory
 
 ACL_MESSAGES: Final = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                        "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
@@ -442,9 +446,10 @@ R = keys.ROOT
 _READ_ALL = (f"{R}/**",)
 # Puts that go out only to some roles (egress): name -> (key expression, the roles that read it).
 PRIVATE_PUTS: Final = {
-    "truth": (f"{R}/sim/robot/*/truth", ("viewer", "operator")),  # evaluation and viewing, never an agent
-    "cmd_vel": (f"{R}/sim/robot/*/cmd_vel", ("world",)),  # the bridge's wheel commands, to the simulated platform
+    "truth": (f"{R}/sim/robot/*/truth", ("viewer", "operator", "router")),  # evaluation and viewing, never an agent
+    "cmd_vel": (f"{R}/sim/robot/*/cmd_vel", ("world", "router")),  # the bridge's wheel commands, to the simulated platform
 }
+# (a router forwards them on, and sends them out only to those roles itself)
 # Every other put goes out to everyone: these cover every key of protocol/keys.py but PRIVATE_PUTS
 # (tests/test_security.py checks it key by key).
 PUBLIC_PUTS: Final = (f"{R}/va/**", f"{R}/robot/**", f"{R}/cam/**", f"{R}/policy/**", f"{R}/sim/robot/*/control")
@@ -503,14 +508,19 @@ def acl_config(site: SiteDescription) -> dict[str, Any]:
         _rule("world-token", ("liveliness_token",), (keys.ALIVE_SIM,)),
         _rule("world-read", ("declare_subscriber",), (f"{R}/sim/robot/*/cmd_vel", f"{R}/sim/robot/*/control")),
     ]
+    # routers: every node trusts a router to forward whatever it forwards (the router's certificate
+    # hides the sender); the router holds the senders' links and applies the role rules to them
+    rules.append(_rule("router-forward", [x for x in ACL_MESSAGES if x != "delete"], _READ_ALL))
     # the private puts, each to the roles that read it (PRIVATE_PUTS)
     rules += [_rule(f"egress-{name}", ("put",), (key,), flows=("egress",)) for name, (key, _) in PRIVATE_PUTS.items()]
     role_rules = {"agent": ["agent-read", "agent-presence", "agent-policies"],
-                  "viewer": ["viewer-read", "viewer-policies", "egress-truth"],
-                  "operator": ["viewer-read", "viewer-policies", "operator-act", "egress-truth"],
-                  "world": ["world-publish", "world-token", "world-read", "egress-cmd_vel"]}
-    assert all(f"egress-{name}" in rids for name, (_, roles) in PRIVATE_PUTS.items() for role, rids in
-               role_rules.items() if role in roles)
+                  "viewer": ["viewer-read", "viewer-policies"],
+                  "operator": ["viewer-read", "viewer-policies", "operator-act"],
+                  "world": ["world-publish", "world-token", "world-read"],
+                  "router": ["router-forward"]}
+    for name, (_, readers) in PRIVATE_PUTS.items():
+        for role in readers:
+            role_rules[role].append(f"egress-{name}")
     for role, rids in role_rules.items():
         names = [n.name for n in site.of_role(role)]
         if names:
@@ -547,6 +557,34 @@ def acl_config(site: SiteDescription) -> dict[str, Any]:
                                                            ("publish", "grant", "token", "read", "presence")],
                          "subjects": [f"node-{n.name}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def router_config(acl: dict[str, Any], tls_path: str | Path = ROUTER_TLS_PATH,
+                  listen: Iterable[str] = ("tls/0.0.0.0:7447",), connect: Iterable[str] = ()) -> dict[str, Any]:
+    """The zenohd configuration of a router node: mutual TLS only (its node directory's files under
+    ``tls_path``), the site ACL inline (zenohd reads no other file), and the transport limits of
+    every odvs session (``runtime.session.SessionConfig``'s defaults). Other sites' routers go in
+    ``connect`` (or zenohd's ``-e ENDPOINT``)."""
+    from runtime.session import SessionConfig, listen_endpoint
+    sc = SessionConfig()
+    for e in (*listen, *connect):
+        if not str(e).startswith("tls/"):
+            raise SecurityError(f"router endpoint {e!r:.80}: a router on the site's TLS uses tls/HOST:PORT")
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [listen_endpoint(str(e), sc) for e in listen]},
+        "connect": {"endpoints": [str(e) for e in connect]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {
+            "shared_memory": {"enabled": False},  # docs/load.md, "Shared memory"
+            "unicast": {"accept_timeout": sc.accept_timeout_ms, "accept_pending": sc.accept_pending,
+                        "max_sessions": sc.max_sessions},
+            "link": {"protocols": ["tls"], "tls": tls_config(TlsFiles.in_dir(tls_path)),
+                     "tx": {"lease": sc.lease_ms, "keep_alive": sc.keep_alive},
+                     "rx": {"max_message_size": sc.max_message_bytes}},
+        },
+        "access_control": check_acl(acl),
+    }
 
 
 def check_acl(acl: Any, source: str = "acl") -> dict[str, Any]:
@@ -678,6 +716,11 @@ def write_acl(site_dir: str | Path, site: SiteDescription, out: Written | None =
     for n in site.nodes:
         if (d / NODES_DIR / n.name).is_dir():
             _write(d / NODES_DIR / n.name / NODE_ACL, text, 0o644, True, out, f"ACL copy for {n.name}")
+            if n.role == "router":  # its zenohd configuration carries the ACL inline: rewritten with it
+                conf = json.dumps(router_config(acl_config(site)), indent=2) + "\n"
+                _write(d / NODES_DIR / n.name / ROUTER_CONFIG, conf.encode(), 0o644, True, out,
+                       f"zenohd configuration of router {n.name} (mutual TLS, the site ACL; its files at "
+                       f"{ROUTER_TLS_PATH})")
     return out
 
 

@@ -2,7 +2,7 @@
 
     odvs-site init --dir site --agents va1,va2,va3[@R] --robots r1 --ip 127.0.0.1 [--dns HOST] [--node-dns] [--site NAME]
                    [--viewers viewer] [--operators operator] [--no-world] [--force] [--json]
-    odvs-site issue NODE --role agent|bridge|world|viewer|operator [--robot R] --ip A [--dns H] --dir site [--force]
+    odvs-site issue NODE --role agent|bridge|world|viewer|operator|router [--robot R] --ip A [--dns H] --dir site [--force]
     odvs-site acl --dir site [--print]            regenerate acl.json5 from site.json (and every node's copy)
     odvs-site show --dir site [--json]            nodes, roles and what their certificates say
     odvs-site sign-policy FILE --key site/policy_signing.key [--out FILE.sig] [--preset paper]

@@ -323,6 +323,8 @@ def test_compose_host_override_uses_host_networking_on_distinct_ports():
     ports = []
     for name, svc in over.items():
         assert name in base, f"compose.host.yaml overrides {name}, which compose.yaml does not define"
+        if name == "router":  # keeps its bridge network and published port (the next test)
+            continue
         assert svc["network_mode"] == "host", name
         assert "networks" not in base[name] and "ports" not in base[name], \
             f"{name}: networks/ports in compose.yaml clash with host networking"
@@ -336,6 +338,49 @@ def test_compose_host_override_uses_host_networking_on_distinct_ports():
     assert len(ports) == len(set(ports)), f"two services on one host would share a port: {ports}"
     lan = _interpolate(over["va2"]["environment"], {"ODVS_HOST_IP": "192.168.10.12", "ODVS_CONNECT": "tcp/192.168.10.11:7447"})
     assert lan["ODVS_ZENOH__LISTEN"] == "tcp/192.168.10.12:7450" and lan["ODVS_ZENOH__CONNECT"] == "tcp/192.168.10.11:7447"
+
+
+def test_compose_host_router_runs_on_mutual_tls_with_the_configuration_odvs_site_writes(tmp_path):
+    """compose.host.yaml's router: zenohd on the configuration ``odvs-site issue ... --role router``
+    writes into the router's node directory, mounted where that configuration names its TLS files;
+    it keeps compose.yaml's image, profile and published port. The command in the header writes a
+    configuration zenoh's own parser reads: TLS only, mutual TLS, the site ACL, the odvs limits."""
+    from runtime.session import SessionConfig
+    from security import authority as S
+    from security import cli as site_cli
+    base, over = _compose()["services"]["router"], _compose("compose.host.yaml")["services"]["router"]
+    assert "network_mode" not in over and base["ports"] and base["profiles"] == ["router"]
+    mounts = {v.split(":")[1]: v.split(":")[0] for v in over["volumes"]}
+    assert mounts[S.ROUTER_TLS_PATH] == "./site/nodes/router", mounts
+    assert over["command"] == ["-c", f"{S.ROUTER_TLS_PATH}/{S.ROUTER_CONFIG}"]
+    header = (DOCKER / "compose.host.yaml").read_text()
+    issue = next(line for line in header.splitlines() if "odvs-site issue" in line).lstrip("# ").split()
+    assert issue[2:5] == ["router", "--role", "router"] and "--dir" in issue
+    d = tmp_path / "site"
+    assert site_cli.main(["init", "--dir", str(d), "--agents", "va1", "--robots", "r1", "--json"]) == 0
+    assert site_cli.main(["issue", "router", "--role", "router", "--ip", "192.168.10.5", "--dir", str(d), "--json"]) == 0
+    zenoh = pytest.importorskip("zenoh")
+    conf = zenoh.Config.from_file(str(d / S.NODES_DIR / "router" / S.ROUTER_CONFIG))  # zenohd's parser
+    assert json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("transport/link/protocols")) == ["tls"]
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True and tls["verify_name_on_connect"] is True
+    assert {tls[k] for k in ("root_ca_certificate", "listen_certificate", "listen_private_key")} == \
+        {f"{S.ROUTER_TLS_PATH}/{f}" for f in (S.NODE_CA, S.NODE_CERT, S.NODE_KEY)}
+    got, want = json.loads(conf.get_json("access_control")), S.acl_config(S.read_site(d))  # (zenoh adds nulls)
+    assert got["enabled"] is True and got["default_permission"] == "deny"
+    assert {r["id"]: r["key_exprs"] for r in got["rules"]} == {r["id"]: r["key_exprs"] for r in want["rules"]}
+    assert {x["id"]: x.get("cert_common_names") for x in got["subjects"]} == \
+        {x["id"]: x.get("cert_common_names") for x in want["subjects"]}
+    _assert_odvs_limits(conf, SessionConfig())
+
+
+def _assert_odvs_limits(conf, sc) -> None:
+    """A router configuration carries the limits of every odvs session (docs/security.md)."""
+    assert json.loads(conf.get_json("transport/link/rx/max_message_size")) == sc.max_message_bytes
+    unicast = json.loads(conf.get_json("transport/unicast"))
+    assert (unicast["accept_timeout"], unicast["accept_pending"], unicast["max_sessions"]) == \
+        (sc.accept_timeout_ms, sc.accept_pending, sc.max_sessions)
 
 
 def test_config_examples_load_with_the_processes_own_loaders():
@@ -354,6 +399,8 @@ def test_config_examples_load_with_the_processes_own_loaders():
     zenoh = pytest.importorskip("zenoh")
     conf = zenoh.Config.from_file(str(DOCKER / "config" / "router.json5"))  # zenohd's own parser
     assert conf.get_json("transport/shared_memory/enabled") == "false"
+    from runtime.session import SessionConfig
+    _assert_odvs_limits(conf, SessionConfig())
 
 
 # --- the entrypoint: command lines -----------------------------------------------------------------

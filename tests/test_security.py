@@ -542,6 +542,70 @@ def test_ground_truth_and_wheel_commands_go_out_only_to_their_readers_even_to_a_
     assert got["rogue truth"] == 0 and got["rogue cmd_vel"] == 0, got
 
 
+def test_a_router_on_mutual_tls_forwards_for_the_site_and_enforces_its_acl_on_its_own_links(tmp_path):
+    """A site with a router node (``odvs-site issue router --role router``): the zenohd
+    configuration written into its node directory runs (here in a Python session in router mode:
+    the same configuration parser as zenohd) on mutual TLS only; the world is a peer behind it, a
+    viewer and a rogue with an agent certificate (no ACL of its own) are its clients. The nodes
+    behind the router trust it to forward; the router applies the role rules to its own links: the
+    viewer gets ground truth and the agent's own detection, the rogue gets no truth and its e-stop
+    goes nowhere; a client without a certificate gets no session."""
+    d = tmp_path / "site"
+    assert site_cli.main(["init", "--dir", str(d), "--site", "test", "--agents", "va1", "--robots", "r1",
+                          "--ip", "127.0.0.1", "--json"]) == 0
+    assert site_cli.main(["issue", "router", "--role", "router", "--ip", "127.0.0.1", "--dir", str(d), "--json"]) == 0
+    written = json.loads((d / S.NODES_DIR / "router" / S.ROUTER_CONFIG).read_text())
+    acl = S.acl_config(S.read_site(d))
+    assert written == S.router_config(acl) and written["access_control"] == acl
+    ep = f"tls/127.0.0.1:{free_port()}"
+    conf = S.router_config(acl, tls_path=d / S.NODES_DIR / "router", listen=[ep])
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    sessions = [router]
+    got: dict[str, set[str]] = {"viewer": set(), "world": set(), "rogue": set()}
+    lock = threading.Lock()
+
+    def into(who):
+        def on(sample):
+            with lock:
+                got[who].add(f"{sample.key_expr}={sample.payload.to_bytes().decode()}")
+        return on
+    try:
+        def open_(name, mode="client", acl_on=True):
+            sc = SessionConfig(mode=mode, connect=(ep,), tls_dir=str(d / S.NODES_DIR / name), acl="" if acl_on else "off",
+                               listen=(f"tls/127.0.0.1:{free_port()}",) if mode == "peer" else ())
+            sessions.append(open_session(sc))
+            assert wait_for_peers(sessions[-1], 1, LINK_WAIT_S), f"{name} did not link to the router"
+            return sessions[-1]
+        world, viewer, rogue = open_("world", mode="peer"), open_("viewer"), open_("va1", acl_on=False)
+        subs = [viewer.declare_subscriber("odvs/**", into("viewer")), world.declare_subscriber(keys.estop("r1"), into("world")),
+                rogue.declare_subscriber(keys.sim_truth("r1"), into("rogue"))]
+        truth = world.declare_publisher(keys.sim_truth("r1"))
+        det = rogue.declare_publisher(keys.detection("va1"))
+        estop = rogue.declare_publisher(keys.estop("r1"))
+        _matched([truth, det, estop], "the subscribers known to every publisher through the router")
+        for _ in range(3):
+            truth.put(b"t")
+            det.put(b"d")
+            estop.put(b"e")
+
+        def arrived():
+            with lock:
+                return {f"{keys.sim_truth('r1')}=t", f"{keys.detection('va1')}=d"} <= got["viewer"]
+        wait_until(arrived, ARRIVE_S, "truth and va1's detection at the viewer, through the router",
+                   detail=lambda: dict(got))
+        time.sleep(AFTER_S)  # the window in which a forbidden one would show up (the thing under test)
+        for sub in subs:
+            sub.undeclare()
+        with lock:
+            assert got["rogue"] == set() and got["world"] == set(), got  # no truth to an agent; its e-stop dropped
+            assert f"{keys.estop('r1')}=e" not in got["viewer"]
+        with pytest.raises(RuntimeError, match="Unable to connect"):  # TLS only: no session on plain TCP
+            open_session(SessionConfig(mode="client", connect=(f"tcp/{ep.split('/', 1)[1]}",))).close()
+    finally:
+        for sess in reversed(sessions):
+            sess.close()
+
+
 def test_presence_tokens_are_bound_to_their_node_and_a_leave_still_arrives(mesh):
     seen: set[str] = set()
     left: set[str] = set()
@@ -678,6 +742,20 @@ def test_the_acl_names_the_writers_of_every_key_of_protocol_keys(site_dir):
         assert to == readers.get(what, set(names)), f"{what}: a put on {key} goes out to {sorted(to)}"
     for message in set(S.ACL_MESSAGES) - {"put"}:  # declarations, queries, replies, tokens: to everyone
         assert S.acl_decision(acl, "va1", message, keys.sim_truth("r1"), flow="egress") == "allow", message
+
+
+def test_every_node_trusts_a_router_to_forward_and_sends_it_the_private_puts():
+    site = S.default_site("s", ["va1"], ["r1"]).with_node(S.SiteNode("router", "router", None, ("127.0.0.1",)))
+    acl = S.acl_config(site)
+    for message in S.ACL_MESSAGES:
+        for key in (keys.command("r1", "va1"), keys.estop("r1"), keys.sim_truth("r1"), keys.policy("va1")):
+            want = "deny" if message == "delete" else "allow"
+            assert S.acl_decision(acl, "router", message, key) == want, (message, key)
+    assert S.acl_decision(acl, "router", "put", "elsewhere/x") == "deny"  # only the site's key space
+    for key in (keys.sim_truth("r1"), keys.sim_cmd_vel("r1")):
+        assert S.acl_decision(acl, "router", "put", key, flow="egress") == "allow"
+    with pytest.raises(S.SecurityError, match="uses tls/HOST:PORT"):
+        S.router_config(acl, listen=["tcp/0.0.0.0:7447"])
 
 
 # ------------------------------------------------------------------------------ the whole system

@@ -65,8 +65,8 @@ def test_every_limit_is_in_the_zenoh_configuration_of_every_session():
     assert RECORD_MAX_BYTES < MAX_MESSAGE_BYTES <= RECORD_MAX_BYTES + 2**20
     tls = SessionConfig(listen=("tls/127.0.0.1:7447", "tls/127.0.0.1:7448#so_rcvbuf=65536"), tls_dir="d",
                         acl="off", tls_handshake_timeout_ms=1500)
-    from runtime.session import _listen_endpoint
-    assert [_listen_endpoint(e, tls) for e in tls.listen] == [
+    from runtime.session import listen_endpoint
+    assert [listen_endpoint(e, tls) for e in tls.listen] == [
         "tls/127.0.0.1:7447#tls_handshake_timeout_ms=1500",
         "tls/127.0.0.1:7448#so_rcvbuf=65536;tls_handshake_timeout_ms=1500"]
 
