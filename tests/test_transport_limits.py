@@ -84,10 +84,49 @@ def test_a_limit_out_of_range_is_refused_naming_its_key(kwargs, key):
         SessionConfig(**kwargs)
 
 
-def _pair(receiver: SessionConfig | None = None):
-    """A listening receiver (``receiver``'s limits) and a sender linked to it."""
+class _Payload:
+    """A Zenoh payload stand-in that counts copies (``to_bytes``)."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.copies = n, 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def to_bytes(self) -> bytes:
+        self.copies += 1
+        return bytes(self.n)
+
+
+def test_an_oversized_payload_is_refused_by_its_size_before_it_is_copied():
+    from protocol import messages as m
+    from runtime.session import sized_payload
+    big = _Payload(m.Detection.MAX_BYTES + 1)
+    assert sized_payload(big, m.Detection.MAX_BYTES, "refused a detection on odvs/va/va3/detection") == \
+        (None, f"refused a detection on odvs/va/va3/detection: {m.Detection.MAX_BYTES + 1} bytes exceeds the limit "
+               f"{m.Detection.MAX_BYTES}")
+    assert big.copies == 0
+    ok = _Payload(m.Detection.MAX_BYTES)
+    assert sized_payload(ok, m.Detection.MAX_BYTES, "x") == (bytes(m.Detection.MAX_BYTES), None) and ok.copies == 1
+    # the agent's camera source: the refusal reaches the frame loop as a ValueError naming the size
+    from agent.camera_source import ZenohCameraSource
+
+    class _Sample:
+        payload = _Payload(m.Frame.MAX_BYTES + 1)
+    src = ZenohCameraSource.__new__(ZenohCameraSource)
+    from agent.camera_source import LatestFrame
+    src.camera, src._box = "va1", LatestFrame()
+    src._on_frame(_Sample)
+    with pytest.raises(ValueError, match=f"refused a frame of camera va1: frame: {m.Frame.MAX_BYTES + 1} bytes "
+                                         f"exceeds the limit {m.Frame.MAX_BYTES}"):
+        src.take(0.1)
+    assert _Sample.payload.copies == 0
+
+
+def _pair():
+    """A listening receiver and a sender linked to it, both with the default limits."""
     port = free_port()
-    rx = open_session(receiver or SessionConfig(listen=(f"tcp/127.0.0.1:{port}",)))
+    rx = open_session(SessionConfig(listen=(f"tcp/127.0.0.1:{port}",)))
     tx = open_session(SessionConfig(connect=(f"tcp/127.0.0.1:{port}",)))
     assert wait_for_peers(tx, 1, ARRIVE_S) and wait_for_peers(rx, 1, ARRIVE_S)
     return rx, tx
