@@ -14,8 +14,8 @@
 # with `odvs-agent policy push FILE --sign-key docker/site/policy_signing.key
 # --tls-dir docker/site/nodes/operator --connect tls/172.28.0.10:7447` (from a host on that network).
 # The odvs services are on `site` only, so each gossips one address, the one in the certificates.
-# The hub is not Zenoh; it joins `site` too (the processes send to it by name) and keeps its ports; the router profile needs its own certificate
-# and ACL before it can join (docs/security.md, "What docker/ has and still needs").
+# The hub is not Zenoh; it joins `site` too (the processes send to it by name) and keeps its ports; the router profile
+# here stays plain TCP: a router on the site's TLS is a node of its own (docker/compose.host.yaml; docs/security.md, "Routers").
 
 x-tls: &tls
   ODVS_ZENOH__LISTEN: tls/0.0.0.0:7447

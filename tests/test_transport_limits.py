@@ -41,8 +41,8 @@ PLACE = (2.75, 0.0, 0.5)  # seen by both va1 and va2 (tests/test_system_control.
 BIG = 50 * 10**6  # bytes of each oversized message (the attack measured in docs/reliability.md)
 REPEAT = 3  # oversized messages per key
 # How much a process's resident memory may grow under the attack. Measured with the limits on:
-# +0 to +14 MB (docs/reliability.md, "Floods and oversized messages"); without them +200 MB to
-# +1.9 GB. The bound leaves room for the world's and the agents' own ups and downs at 4x.
+# +14 to +28 MB at the peak; with Zenoh's 1 GiB default, +573 to +942 MB, kept (docs/reliability.md,
+# "Floods and oversized messages"). The bound leaves room for the processes' own ups and downs at 4x.
 RSS_BOUND_MB = 64.0
 START_S = 120.0  # wall seconds for the processes to start and an agent to drive (2 shared cores)
 SETTLE_S = 60.0  # bound for the processes to show they are past the attack
