@@ -191,8 +191,9 @@ def zenoh_config(sc: SessionConfig):
 
 def listen_endpoint(endpoint: str, sc: SessionConfig) -> str:
     """``endpoint`` with this session's TLS handshake timeout in its configuration part (after
-    ``#``, which stays local: the locator peers gossip is what comes before it)."""
-    if not endpoint.startswith("tls/"):
+    ``#``, which stays local: the locator peers gossip is what comes before it). An endpoint that
+    names its own timeout keeps it."""
+    if not endpoint.startswith("tls/") or "tls_handshake_timeout_ms=" in endpoint.partition("#")[2]:
         return endpoint
     sep = ";" if "#" in endpoint else "#"
     return f"{endpoint}{sep}tls_handshake_timeout_ms={sc.tls_handshake_timeout_ms}"

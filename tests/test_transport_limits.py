@@ -69,6 +69,8 @@ def test_every_limit_is_in_the_zenoh_configuration_of_every_session():
     assert [listen_endpoint(e, tls) for e in tls.listen] == [
         "tls/127.0.0.1:7447#tls_handshake_timeout_ms=1500",
         "tls/127.0.0.1:7448#so_rcvbuf=65536;tls_handshake_timeout_ms=1500"]
+    assert listen_endpoint("tls/127.0.0.1:7447#tls_handshake_timeout_ms=900", tls) == \
+        "tls/127.0.0.1:7447#tls_handshake_timeout_ms=900"  # its own timeout is kept
 
 
 @pytest.mark.parametrize(("kwargs", "key"), [
