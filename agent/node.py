@@ -31,7 +31,6 @@ from dataclasses import replace
 
 from protocol import keys
 from protocol import messages as m
-from protocol.policy_record import DEFAULT_MAX_BYTES as RECORD_MAX_BYTES
 from runtime.clock import ScaledClock
 from runtime.session import open_session, sized_payload, wait_for_peers
 
@@ -297,7 +296,9 @@ class VisionAgent:
 def subscribe(session, agent: VisionAgent) -> list:
     """The agent's subscribers: each callback hands the message to the peers' view or the policy
     keeper, which check and store it; a refusal is logged rate-limited, nothing raises. A payload
-    larger than its message type's ``MAX_BYTES`` is refused before it is copied out of Zenoh."""
+    larger than its message type's ``MAX_BYTES`` (a policy record: larger than a record of the
+    agent's layout can be, ``AgentConfig.max_record_bytes``) is refused before it is copied out of
+    Zenoh."""
     import zenoh
 
     me, robot, peers, keeper, warn = agent.me, agent.cfg.robot, agent.peers, agent.keeper, agent.report.warn
@@ -313,9 +314,11 @@ def subscribe(session, agent: VisionAgent) -> list:
                 warn(kind, f"{me}: {why}")
         return callback
 
+    record_max = agent.cfg.max_record_bytes  # a record of its layout, much smaller than the protocol's 16 MiB
+
     def on_policy(sample):
         key = str(sample.key_expr)
-        data, why = sized_payload(sample.payload, RECORD_MAX_BYTES, f"refused a policy record on {key[:100]}")
+        data, why = sized_payload(sample.payload, record_max, f"refused a policy record on {key[:100]}")
         if data is None:
             warn("policy", f"{me}: {why}")
             return

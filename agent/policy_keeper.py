@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 
 from protocol import keys
-from protocol.policy_record import PolicyRecord, encode_record, make_record
+from protocol.policy_record import DEFAULT_MAX_BYTES, PolicyRecord, encode_record, make_record
 from runtime.ratelimit import TokenBucket
 
 from .situation import EpisodeNote, PolicyRef
@@ -136,7 +136,8 @@ class PolicyKeeper:
         """Verify the best-looking record the peers serve first and adopt it; the other replicas are
         verified and stored afterwards, one per frame, so adoption does not wait for all of them."""
         cfg = self.cfg
-        found = collect_records(session, self.me, cfg.adopt_wait_wall_s, cfg.adopt_query_timeout_wall_s)
+        found = collect_records(session, self.me, cfg.adopt_wait_wall_s, cfg.adopt_query_timeout_wall_s,
+                                cfg.max_record_bytes, lambda why: self.warn("policy", f"{self.me}: {why}"))
         ordered = candidate_order(found, cfg.adopt)
         while ordered:
             origin, data = ordered.pop(0)
@@ -299,13 +300,17 @@ class PolicyKeeper:
                 publisher.put(held.wire)
 
 
-def collect_records(session, me: str, wait_s: float, query_timeout_s: float) -> list[tuple[str, bytes]]:
+def collect_records(session, me: str, wait_s: float, query_timeout_s: float, max_bytes: int = DEFAULT_MAX_BYTES,
+                    refuse: Callable[[str], None] = lambda why: None) -> list[tuple[str, bytes]]:
     """Every peer's records: (origin, wire bytes) of every reply, unverified. Gossip links this
     session to the peers a few ms after the first link, so a query that finds nobody is repeated
     until one answers or ``wait_s`` has passed; then one more round collects the stragglers. A
     query ends when every peer it reached has answered, or after ``query_timeout_s``. Identical
-    replicas are kept once."""
+    replicas are kept once. A reply over ``max_bytes`` is refused (``refuse(why)``) before it is
+    copied."""
     import zenoh
+
+    from runtime.session import sized_payload
 
     def query(into: dict) -> int:
         replies = session.get(keys.ALL_POLICIES, target=zenoh.QueryTarget.ALL,
@@ -318,7 +323,11 @@ def collect_records(session, me: str, wait_s: float, query_timeout_s: float) -> 
             if origin is None or origin == me:
                 continue
             n += 1
-            into.setdefault((origin, reply.ok.payload.to_bytes()), None)
+            data, why = sized_payload(reply.ok.payload, max_bytes, f"refused a policy record from {origin}")
+            if data is None:
+                refuse(why)
+                continue
+            into.setdefault((origin, data), None)
         return n
 
     deadline = time.monotonic() + wait_s

@@ -85,6 +85,12 @@ class AgentConfig:
     # at most this many reply bytes per query: its own record first, then pushed ones, then the
     # others that fit; the first record is always sent (about 9 learnt tables of the paper's size)
     policy_reply_max_bytes: int_between(1024, 2**30) = 2 * 2**20
+    # A policy record larger than a record of this agent's layout can be (its table at zlib's worst
+    # case, plus this much for the header: lineage, notes, signature) is refused by its size before
+    # it is copied out of Zenoh (max_record_bytes). The protocol allows 16 MiB; 40 records of 15 MB
+    # on a key an agent may write once took another agent from 234 to 869 MB (docs/security.md,
+    # "Transport limits"). 1 MiB of header holds a lineage of about 14,000 ancestors.
+    record_header_max_bytes: int_between(4096, 2**24) = 2**20
     accept_pushed: bool = True  # adopt a policy pushed while running (odvs-agent policy push)
     time_scale: positive_up_to(1000) = 1.0  # the world's clock speed (simulation); 1 with a real camera
     seed: Count = 0
@@ -142,6 +148,17 @@ class AgentConfig:
     def learning(self) -> LearningConfig:
         """The preset with this agent's [sarsa] and [lem] (its online learning's constants)."""
         return replace(preset(self.preset), sarsa=self.sarsa, lem=self.lem)
+
+    @property
+    def max_record_bytes(self) -> int:
+        """The largest policy record of this agent's layout (``record_header_max_bytes``): the
+        table's bytes as zlib's worst case (its ``compressBound``) plus the header allowance, never
+        more than the protocol's 16 MiB. The paper's layout: 1,970,470 bytes."""
+        from protocol.policy_record import DEFAULT_MAX_BYTES
+        state = self.learning.state
+        raw = state.n_states * self.learning.actions.n * 8
+        bound = raw + (raw >> 12) + (raw >> 14) + (raw >> 25) + 13  # zlib's compressBound
+        return min(DEFAULT_MAX_BYTES, bound + self.record_header_max_bytes)
 
     @property
     def own_policy_path(self) -> Path:

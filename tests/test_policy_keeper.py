@@ -192,3 +192,38 @@ def test_a_token_bucket_refills_at_its_rate_up_to_its_burst():
     for bad in ((0, 3), (float("nan"), 3), (1.0, 0), (1.0, True)):
         with pytest.raises(ValueError, match="token bucket"):
             TokenBucket(*bad)
+
+
+def test_a_record_larger_than_the_layout_allows_is_refused_by_its_size_at_the_join():
+    """``AgentConfig.max_record_bytes``: the layout's table at zlib's worst case plus the header
+    allowance; a reply over it is refused before it is copied, the others are kept."""
+    cfg = AgentConfig()
+    raw = cfg.learning.state.n_states * cfg.learning.actions.n * 8
+    assert raw < cfg.max_record_bytes == 1_970_470 < 16 * 2**20
+    from protocol.policy_record import DEFAULT_MAX_BYTES
+    assert replace(cfg, record_header_max_bytes=2**24).max_record_bytes == DEFAULT_MAX_BYTES  # never above
+
+    class Payload:
+        def __init__(self, n):
+            self.n = n
+
+        def __len__(self):
+            return self.n
+
+        def to_bytes(self):
+            return bytes(self.n)
+
+    class Reply:
+        def __init__(self, origin, n):
+            import zenoh
+            self.ok = type("S", (), {"key_expr": zenoh.KeyExpr(keys.policy(origin)), "payload": Payload(n)})()
+
+    class Peers:
+        def get(self, *args, **kwargs):
+            return [Reply("va2", 1000), Reply("va3", cfg.max_record_bytes + 1)]
+    from agent.policy_keeper import collect_records
+    refused: list[str] = []
+    found = collect_records(Peers(), "va1", 0.0, 0.1, cfg.max_record_bytes, refused.append)
+    assert [origin for origin, _ in found] == ["va2"]
+    assert refused and f"refused a policy record from va3: {cfg.max_record_bytes + 1} bytes exceeds the limit " \
+                      f"{cfg.max_record_bytes}" == refused[0]
