@@ -256,7 +256,6 @@ def test_fifty_megabyte_messages_to_every_process_kind_leave_memory_and_links_al
     names = ["world", "bridge", "agent-va1", "agent-va2"]
     tokens = {keys.ALIVE_SIM, keys.alive_bridge("r1"), keys.alive_agent("va1"), keys.alive_agent("va2")}
     site.wait_alive(*tokens)
-    before = _rss(site, names)
 
     left: list[str] = []  # liveliness leaves seen during the attack: a lost link shows up here
 
@@ -270,18 +269,9 @@ def test_fifty_megabyte_messages_to_every_process_kind_leave_memory_and_links_al
             keys.sim_cmd_vel("r1"), keys.sim_control("r1")]  # the world's (the bridge's and the operator's)
     queries = [keys.lease_request("r1", rogue_id), keys.ALL_POLICIES]  # the bridge's and the agents' queryables
     big = bytes(BIG)
-    peak = dict(before)
-    stop = threading.Event()
-
-    def sample_rss():  # the peak while the attack runs, read every 50 ms
-        while not stop.wait(0.05):
-            for name, mb in _rss(site, names).items():
-                peak[name] = max(peak[name], mb)
-    sampler = threading.Thread(target=sample_rss, daemon=True)
-    sampler.start()
     t_attack = time.time()
     try:
-        with open_session(SessionConfig(connect=(site.seed,))) as rogue:
+        with open_session(SessionConfig(connect=(site.seed,))) as rogue, _PeakRss(site, names) as mem:
             assert wait_for_peers(rogue, 5, 20.0), "the rogue did not link to every process"
             pubs = [rogue.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in puts]
             wait_until(lambda: all(p.matching_status.matching for p in pubs), 20.0, "a subscriber of every key",
@@ -293,18 +283,18 @@ def test_fifty_megabyte_messages_to_every_process_kind_leave_memory_and_links_al
                     list(rogue.get(k, payload=big, target=zenoh.QueryTarget.ALL, timeout=2.0))
             for p in pubs:
                 p.undeclare()
-        t_end = time.time()
-        # past the attack: every agent reports again, the bridge forwards the holder's commands, the world simulates
-        for va in ("va1", "va2"):
-            site.wait_status(va, lambda st: st.t_wall > t_end, SETTLE_S, f"{va} reporting after the attack")
-        with site.obs.lock:
-            n = len(site.obs.forwarded)
-        site.wait(lambda o: len(o.forwarded) > n + 10, SETTLE_S, "commands forwarded after the attack")
-        site.wait_sim_s(1.0, SETTLE_S, "the world simulating after the attack")
+            t_end = time.time()
+            # past the attack: every agent reports again, the bridge forwards the holder's commands,
+            # the world simulates
+            for va in ("va1", "va2"):
+                site.wait_status(va, lambda st: st.t_wall > t_end, SETTLE_S, f"{va} reporting after the attack")
+            with site.obs.lock:
+                n = len(site.obs.forwarded)
+            site.wait(lambda o: len(o.forwarded) > n + 10, SETTLE_S, "commands forwarded after the attack")
+            site.wait_sim_s(1.0, SETTLE_S, "the world simulating after the attack")
     finally:
-        stop.set()
-        sampler.join(timeout=5)
         watch.undeclare()
+    before, peak = mem.before, mem.peak
     after = _rss(site, names)
     rows = {n: (before[n], peak[n], after[n]) for n in names}
     print(f"\n{REPEAT} x {BIG // 10**6} MB on {len(puts)} keys and {len(queries)} queryables, "
@@ -385,8 +375,7 @@ def test_a_certified_node_gets_back_to_a_tls_node_under_an_idle_flood_through_th
             wait_until(lambda: zid in b_peers(), RECONNECT_BOUND_S, "va1 linked to the flooded bridge again")
             back = time.monotonic() - t_stall
         t_direct = time.monotonic()
-        with open_session(tls("va2", listen=False, connect=b_cfg.listen)) as direct:
-            direct_linked = wait_for_peers(direct, 1, STALL_WATCH_S)
+        direct_linked = _direct_dial(b_cfg.listen[0], nodes / "va2")
         direct_s = time.monotonic() - t_direct
         print(f"\nTLS node, {FLOOD} idle connections: handshakes timed out after {t_stall - t_flood:.1f} s; "
               f"va1 back through the mesh in {back:.3f} s; a direct dial linked {direct_linked} "
@@ -395,10 +384,91 @@ def test_a_certified_node_gets_back_to_a_tls_node_under_an_idle_flood_through_th
         assert not direct_linked, "a direct dial linked during the stall"
         assert str(seed.info.zid()) in b_peers(), "the flooded node lost an established link"
     finally:
+        flooded.close()
         for s in socks:
             s.close()
-        flooded.close()
         seed.close()
+
+
+_DIAL = """
+import os, sys
+from runtime.session import SessionConfig, open_session, wait_for_peers
+s = open_session(SessionConfig(connect=(sys.argv[1],), tls_dir=sys.argv[2]))
+print("linked" if wait_for_peers(s, 1, float(sys.argv[3])) else "no link", flush=True)
+os._exit(0)  # no close: closing while Zenoh still dials the stalled listener can wait out its own timeout
+"""
+
+
+def _direct_dial(endpoint: str, node_dir) -> bool:
+    """Does a certified session that dials only ``endpoint`` get a link within ``STALL_WATCH_S``?
+    In a process of its own (ended by its PID), so a dial still pending cannot hold up this one."""
+    import subprocess
+    import sys
+    p = subprocess.Popen([sys.executable, "-c", _DIAL, endpoint, str(node_dir), str(STALL_WATCH_S)], cwd=ROOT,
+                         stdout=subprocess.PIPE, text=True)
+    try:
+        out, _ = p.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        out, _ = p.communicate(timeout=10)
+    return out.strip() == "linked"
+
+
+RECORD_FLOOD = 40  # valid-looking records of 15 MB (the protocol allows 16 MiB) on a key an agent may write
+
+
+class _PeakRss:
+    """The largest VmRSS of some of a site's processes while the block runs, read every 50 ms."""
+
+    def __init__(self, site, names) -> None:
+        self.site, self.names = site, names
+        self.before = _rss(site, names)
+        self.peak = dict(self.before)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.05):
+            for name, mb in _rss(self.site, self.names).items():
+                self.peak[name] = max(self.peak[name], mb)
+
+    def __enter__(self) -> "_PeakRss":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+
+@pytest.mark.slow
+def test_records_larger_than_the_agents_layout_allows_are_refused_before_they_are_copied(make_site):
+    """A record of the agent's layout is at most ``AgentConfig.max_record_bytes`` (1.97 MB for the
+    paper's); ``RECORD_FLOOD`` well-formed records of 15 MB (under the transport limit) on a key an
+    agent may write are each refused by their size before they are copied, and counted."""
+    import numpy as np
+
+    from agent.settings import AgentConfig
+    from protocol.policy_record import encode_record, make_record
+    site = make_site(time_scale=SCALE)
+    site.start_agent("va1", policy=POLICY)
+    st = site.wait_status("va1", lambda st: st.policy_id is not None, START_S, "va1 running with its policy")
+    rec = make_record(np.random.default_rng(1).random((133_000, 15)), "another-layout", agent="va3", version=1)
+    wire = encode_record(rec)
+    assert AgentConfig().max_record_bytes < len(wire) < RECORD_MAX_BYTES
+    with open_session(SessionConfig(connect=(site.seed,))) as rogue, _PeakRss(site, ["agent-va1"]) as mem:
+        assert wait_for_peers(rogue, 2, ARRIVE_S)
+        pub = rogue.declare_publisher(keys.policy("va3"), congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_until(lambda: pub.matching_status.matching, ARRIVE_S, "va1's policy subscriber known to the rogue")
+        for _ in range(RECORD_FLOOD):
+            pub.put(wire)
+        site.wait_status("va1", lambda s: s.rejected >= st.rejected + RECORD_FLOOD, SETTLE_S,
+                         f"va1 counting the {RECORD_FLOOD} records it refused")
+        pub.undeclare()
+    b, pk = mem.before["agent-va1"], mem.peak["agent-va1"]
+    print(f"\n{RECORD_FLOOD} records of {len(wire) / 1e6:.1f} MB on va3's policy key: va1 RSS {b:.1f} MB before, "
+          f"peak {pk:.1f} MB (+{pk - b:.1f})")
+    assert pk - b <= RSS_BOUND_MB, f"va1 grew by {pk - b:.1f} MB"
 
 
 # ------------------------------------------------------------------------------ record queries
