@@ -106,16 +106,33 @@ def cmd_status(args) -> int:
 
 
 # --- policies ----------------------------------------------------------------------------------------
-def fetch_records(sc: SessionConfig, timeout_s: float = 1.0) -> tuple[dict, list[str]]:
-    """Every record the agents serve: {origin: (record, holders)}, plus refusals."""
+def fetch_records(sc: SessionConfig, timeout_s: float = 1.0, status_s: float = 1.5) -> tuple[dict, list[str]]:
+    """Every record the agents serve: {origin: (record, holders)}, plus refusals.
+
+    Every replier is heard (all targets, no consolidation). Each agent origin's records are checked
+    against what that agent itself reports running (its ``agent_status``, which only it may put on
+    a secured site): a served record of a version it does not report, or another record under the
+    version it reports, is refused, named, and the record it reports is kept if any replica holds
+    it. Origins with no report within ``status_s`` (pushed records, a silent agent) are unchecked."""
     import zenoh
 
     from protocol.policy_record import PolicyRecordError, decode_record
 
-    found: dict[str, tuple] = {}
+    served: dict[str, dict[str, list]] = {}  # origin -> policy_id -> [record, holders]
     refused: list[str] = []
+    running: dict[str, tuple[str | None, int]] = {}  # agent -> (policy_id, version) it reports
+    lock = threading.Lock()
+
+    def on_report(sample):
+        st, _ = m.try_decode(m.AgentStatus, sample.payload.to_bytes())
+        if st is not None and keys.agent_of_key(str(sample.key_expr)) == st.agent:
+            with lock:
+                running[st.agent] = (st.policy_id, st.policy_version)
+
     with open_session(sc) as session:
         settle_peers(session)
+        sub = session.declare_subscriber(keys.ALL_STATUS, on_report)
+        t0 = time.monotonic()
         replies = session.get(keys.ALL_POLICIES, target=zenoh.QueryTarget.ALL,
                               consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
         for reply in replies:
@@ -129,11 +146,33 @@ def fetch_records(sc: SessionConfig, timeout_s: float = 1.0) -> tuple[dict, list
             except PolicyRecordError as exc:
                 refused.append(f"{origin}: {exc}")
                 continue
-            old = found.get(origin)
-            if old is None or rec.version > old[0].version:
-                found[origin] = (rec, 1)
-            elif rec.policy_id == old[0].policy_id:
-                found[origin] = (old[0], old[1] + 1)
+            slot = served.setdefault(origin, {}).setdefault(rec.policy_id, [rec, 0])
+            slot[1] += 1
+
+        def heard():  # a report from every agent origin served (about one a second each)
+            with lock:
+                return all(o in running for o in served if not o.startswith("pushed-"))
+        from runtime.wait import WaitTimeout, wait_until
+        try:
+            wait_until(heard, max(0.0, status_s - (time.monotonic() - t0)), "the agents' status reports", 0.05)
+        except WaitTimeout:
+            pass  # what is unheard stays unchecked
+        sub.undeclare()
+    found: dict[str, tuple] = {}
+    with lock:
+        reports = dict(running)
+    for origin, by_id in served.items():
+        copies = sorted(by_id.values(), key=lambda c: c[0].version, reverse=True)
+        report = reports.get(origin)
+        if report is not None and report[0] is not None:
+            pid, ver = report
+            for rec, n in copies:
+                if rec.policy_id != pid and rec.version >= ver:
+                    refused.append(f"{origin}: v{rec.version} {rec.policy_id[:19]} served by {n} replier(s) is not "
+                                   f"what {origin} reports running (v{ver} {pid[:19]}): refused")
+            copies = [c for c in copies if c[0].policy_id == pid or c[0].version < ver]
+        if copies:
+            found[origin] = (copies[0][0], copies[0][1])
     return found, refused
 
 

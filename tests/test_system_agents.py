@@ -322,6 +322,33 @@ def test_corrupt_and_hostile_records_are_refused(tmp_path, make_site):
     assert site.procs["agent-va1"].poll() is None and site.status("va1").policy_id == s1.policy_id
 
 
+def test_the_tools_refuse_a_served_record_that_its_origin_does_not_report_running(tmp_path, make_site):
+    """A rogue replier answers record queries for va1 with a well-formed record of its own making
+    (valid digest, version 99, success 1.0). `policy list` and `policy pull` hear every replier and
+    check each agent origin's records against what that agent reports running: the forgery is
+    refused and named, and va1's genuine record is listed and pulled."""
+    src = load_policy(POLICY, expected_layout=LAYOUT)
+    site = make_site(time_scale=SCALE)
+    site.start_agent("va1", policy=POLICY, extra=["--no-practice"])
+    s1 = site.wait_status("va1", lambda s: s.policy_id is not None, START_S, "va1 has its policy")
+    forged = make_record(src.q * 0.0, LAYOUT, parent=src.policy_id, lineage=(src.policy_id,), episodes=0,
+                         episodes_total=10**6, success=1.0, success_tests=10**6, preset="paper", agent="va1",
+                         version=99)
+    payload = encode_record(forged)
+    rogue = site.session.declare_queryable(keys.policy("va1"), lambda q: q.reply(keys.policy("va1"), payload))
+    try:
+        data = json.loads(cli(site, "policy", "list", "--json").stdout)
+        assert [(r["origin"], r["policy_id"], r["version"]) for r in data["records"]] == \
+            [("va1", s1.policy_id, s1.policy_version)], data
+        assert any(f"v99 {forged.policy_id[:19]} served by 1 replier(s) is not what va1 reports running" in line
+                   for line in data["refused"]), data["refused"]
+        pulled = tmp_path / "pulled.npz"
+        out = cli(site, "policy", "pull", "va1", "--out", str(pulled), "--json")
+        assert out.returncode == 0 and json.loads(out.stdout)["policy_id"] == s1.policy_id, out.stdout + out.stderr
+    finally:
+        rogue.undeclare()
+
+
 def test_rejected_counts_each_refused_record_once(tmp_path, make_site):
     src = load_policy(POLICY, expected_layout=LAYOUT)
     bad = list(_tampered_records(src).values())[:3]
