@@ -827,6 +827,36 @@ def test_the_system_runs_on_mtls_with_the_acl_and_only_the_holder_commands(site_
         assert site.obs.bad == 0
 
 
+@pytest.mark.timeout(300)
+def test_a_certified_rogues_failed_does_not_end_a_goal_only_an_operator_does(site_dir, make_site):
+    """Two agents on mutual TLS with the ACL, a goal in va2's image. A rogue holding va3's
+    certificate (which the ACL lets report goal statuses under va3) and no liveliness token, so
+    that it looks like no agent, reports the goal failed: both agents refuse it (the site's operator
+    nodes come from the ACL) and keep the goal; the operator's cancel then ends it."""
+    site = make_site(tls_site=site_dir, time_scale=SYSTEM_SCALE)
+    for i, va in enumerate(("va1", "va2")):
+        site.start_agent(va, policy=SYSTEM_POLICY, extra=["--no-practice"], seed=i + 1)
+    site.wait(lambda o: all(a in o.status and o.status[a].peers == 1 for a in ("va1", "va2")), 90, "two agents")
+    site.send_goal("g-op", "va2", 300.0, 250.0)
+    site.wait(lambda o: all(o.status[a].goal_id == "g-op" for a in ("va1", "va2")), 30, "the goal at both agents")
+    base = {a: site.status(a).rejected for a in ("va1", "va2")}
+    with _tls_session(site_dir, "va3", connect=[site.seed], acl=False) as rogue:
+        # peers do not forward: the rogue needs its own links to both agents (gossip makes them)
+        assert wait_for_peers(rogue, 3, LINK_WAIT_S), "the rogue linked to the operator and both agents"
+        pub = rogue.declare_publisher(keys.goal_status("r1", "va3"))
+        _matched([pub], "goal-status subscribers known to the rogue")
+        pub.put(m.encode(m.GoalStatus(robot="r1", goal_id="g-op", agent="va3", state="failed", next_agent=None,
+                                      t_wall=time.time(), detail="rogue")))
+        site.wait(lambda o: all(o.status[a].rejected > base[a] for a in ("va1", "va2")), 30,
+                  "both agents counting the rogue's status",
+                  detail=lambda: {a: (base[a], site.status(a).rejected) for a in ("va1", "va2")})
+    sent = time.time()
+    site.wait(lambda o: all(o.status[a].t_wall > sent + 1.0 for a in ("va1", "va2")), 30, "reports after it")
+    assert all(site.status(a).goal_id == "g-op" for a in ("va1", "va2")), "a rogue's 'failed' ended the goal"
+    site.cancel_goal("g-op")  # the harness's session is the site's operator node
+    site.wait(lambda o: all(o.status[a].goal_id is None for a in ("va1", "va2")), 30, "the operator's cancel")
+
+
 # --------------------------------------------------------------------------- what it costs (bench)
 @dataclasses.dataclass(frozen=True)
 class BenchConfig:
