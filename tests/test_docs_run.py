@@ -18,11 +18,12 @@ README.md shows two runnable commands, both marked ``skip`` there: ``make test``
 and ``odvs-sim demo``. Even ``odvs-sim demo --goals 1 --view off`` took 73 s here, and most of that
 is the agents' practice until they find their gates, whose length is chance (bounded only by
 ``--discover-timeout``, 1500 simulated s, 375 s of wall time); beside the tutorial's minute that is
-too long for a test of ``make test``. So instead of running the demo, its excerpt is checked
+too long to run as the excerpt shows it (six goals, 7.5 minutes). So its excerpt is checked
 against the functions that print it (``simworld.demo``): the live-view lines and the last line
 exactly (the demo's default hub and the excerpt's ``--out``), each status line and goal line is what
 ``status_line``/``goal_line`` print for the values it shows, and the summary lines are
-``format_summary``'s, figures aside, in order. (The output of that one-goal run passes this check.)
+``format_summary``'s, figures aside, in order; and the command runs for real, shortened (one goal,
+4x, no viewer), and must print every summary line the excerpt shows, figures aside.
 """
 from __future__ import annotations
 
@@ -367,3 +368,40 @@ def _summary(ids: list[str]) -> dict:
         "cpu": {p: {"core_fraction": 0.5, "core_fraction_per_real_time": 0.125} for p in procs},
         "exit_codes": {p: 0 for p in procs},
     }
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_the_readme_demo_command_runs_and_prints_the_lines_its_excerpt_shows(tmp_path):
+    """README's `odvs-sim demo`, run for real but short (one goal, 4x, no viewer, a free seed port):
+    it exits 0 and prints every summary line the excerpt shows, figures aside, and a status line of
+    each phase the excerpt shows. The agents' search for their gates is chance: this takes about
+    1.5 minutes, at most about 8 (the demo's own time-outs: discovery 1500 and the goal 300
+    simulated s)."""
+    import subprocess
+
+    from runtime.session import free_port
+    doc = parse(README, "README.md")
+    cmd = next(c for b in doc.blocks for c in b.commands if "odvs-sim demo" in c.text)
+    p = subprocess.run([str(BIN / "odvs-sim"), "demo", "--goals", "1", "--time-scale", "4", "--view", "off",
+                        "--out", str(tmp_path / "demo"), "--listen-port", str(free_port())],
+                       capture_output=True, text=True, timeout=840, env=command_env(), cwd=ROOT)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    printed = [ln.strip() for ln in (p.stdout + p.stderr).splitlines() if ln.strip()]
+    masked = {_figures(ln) for ln in printed}
+    phases = {ln.split("]")[0] for ln in printed if ln.startswith("[")}
+    missing = []
+    for s in cmd.shown:
+        t = s.text.strip()
+        if not t or t == "..." or t.startswith(("native viewer", "browser", "live view", "recording ",
+                                                 "summary written", "goal6", "goals reached")):
+            continue  # the viewer's lines (--view off), the paths, the goals this short run does not send
+        if t.startswith("["):
+            phase = t.split("]")[0].replace("/6", "/1")
+            if phase not in phases:
+                missing.append(f"README.md:{s.line}: no status line of phase {phase}]")
+        elif _figures(t) not in masked and not re.match(r"^goal\d+: reached in ", t):
+            missing.append(f"README.md:{s.line}: not printed (figures aside): {t}")
+    assert any(re.match(r"^goal1: (reached|NOT reached) in va3's view after ", ln) for ln in printed), printed[-20:]
+    assert "goals reached: #/#" in masked
+    assert not missing, "\n".join(missing) + "\n--- printed:\n" + "\n".join(printed[-40:])
