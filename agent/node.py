@@ -54,7 +54,7 @@ def site_operators(sc) -> frozenset[str] | None:
     path = sc.acl_path()
     if path is None:
         return None
-    from security.authority import load_acl, role_members
+    from security.acl import load_acl, role_members
     return role_members(load_acl(path), "operator")
 
 

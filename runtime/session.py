@@ -149,7 +149,7 @@ def check_security_files(sc: SessionConfig) -> None:
     files = sc.tls_files()
     if files is None:
         return
-    from security.authority import load_acl
+    from security.acl import load_acl
     files.check()
     acl = sc.acl_path()
     if acl is not None:
@@ -177,7 +177,8 @@ def zenoh_config(sc: SessionConfig):
     conf.insert_json5("transport/unicast/max_sessions", str(sc.max_sessions))
     files = sc.tls_files()
     if files is not None:
-        from security.authority import load_acl, tls_config
+        from security.acl import load_acl
+        from security.authority import tls_config
         files.check()
         conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
         conf.insert_json5("transport/link/tls", json.dumps(tls_config(files)))

@@ -22,6 +22,7 @@ import json
 import sys
 from pathlib import Path
 
+from . import acl as A
 from . import authority as S
 
 PROG = "odvs-site"
@@ -85,7 +86,7 @@ def cmd_issue(args) -> int:
 def cmd_acl(args) -> int:
     site = S.read_site(args.dir)
     if args.print:
-        print(S.acl_text(S.acl_config(site)), end="")
+        print(A.acl_text(A.acl_config(site)), end="")
         return 0
     _print_written(args, S.write_acl(args.dir, site))
     return 0

@@ -347,6 +347,7 @@ def test_compose_host_router_runs_on_mutual_tls_with_the_configuration_odvs_site
     configuration zenoh's own parser reads: TLS only, mutual TLS, the site ACL, the odvs limits."""
     from runtime.session import SessionConfig
     from security import authority as S
+    from security.acl import acl_config
     from security import cli as site_cli
     base, over = _compose()["services"]["router"], _compose("compose.host.yaml")["services"]["router"]
     assert "network_mode" not in over and base["ports"] and base["profiles"] == ["router"]
@@ -367,7 +368,7 @@ def test_compose_host_router_runs_on_mutual_tls_with_the_configuration_odvs_site
     assert tls["enable_mtls"] is True and tls["verify_name_on_connect"] is True
     assert {tls[k] for k in ("root_ca_certificate", "listen_certificate", "listen_private_key")} == \
         {f"{S.ROUTER_TLS_PATH}/{f}" for f in (S.NODE_CA, S.NODE_CERT, S.NODE_KEY)}
-    got, want = json.loads(conf.get_json("access_control")), S.acl_config(S.read_site(d))  # (zenoh adds nulls)
+    got, want = json.loads(conf.get_json("access_control")), acl_config(S.read_site(d))  # (zenoh adds nulls)
     assert got["enabled"] is True and got["default_permission"] == "deny"
     assert {r["id"]: r["key_exprs"] for r in got["rules"]} == {r["id"]: r["key_exprs"] for r in want["rules"]}
     assert {x["id"]: x.get("cert_common_names") for x in got["subjects"]} == \

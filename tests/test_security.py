@@ -32,6 +32,7 @@ import zenoh
 
 from protocol import keys
 from protocol import messages as m
+from security import acl as A
 from security import authority as S
 from security import cli as site_cli
 from runtime.wait import WaitTimeout, wait_until
@@ -150,7 +151,7 @@ def test_init_writes_a_ca_node_certificates_the_acl_and_the_signing_key_with_saf
     x509.load_pem_x509_certificate((site_dir / S.NODES_DIR / "va1" / S.NODE_CERT).read_bytes()) \
         .verify_directly_issued_by(ca)
     # the ACL file loads and is the generated one
-    assert S.load_acl(site_dir / S.ACL_FILE) == S.acl_config(S.read_site(site_dir))
+    assert A.load_acl(site_dir / S.ACL_FILE) == A.acl_config(S.read_site(site_dir))
 
 
 def test_init_never_overwrites_an_authority_without_force(tmp_path, capsys):
@@ -170,15 +171,15 @@ def test_init_never_overwrites_an_authority_without_force(tmp_path, capsys):
 def test_issue_adds_a_node_and_regenerates_every_acl_copy(tmp_path, capsys):
     d = tmp_path / "s"
     assert site_cli.main(["init", "--dir", str(d), "--agents", "va1", "--robots", "r1"]) == 0
-    assert S.acl_decision(S.load_acl(d / S.NODES_DIR / "va1" / S.NODE_ACL), "va9", "put", keys.detection("va9")) == "deny"
+    assert A.acl_decision(A.load_acl(d / S.NODES_DIR / "va1" / S.NODE_ACL), "va9", "put", keys.detection("va9")) == "deny"
     assert site_cli.main(["issue", "va9", "--role", "agent", "--ip", "127.0.0.2", "--dns", "cam9.lab",
                           "--dir", str(d)]) == 0
     info = S.describe_certificate((d / S.NODES_DIR / "va9" / S.NODE_CERT).read_bytes())
     assert info["cn"] == "va9" and info["ou"] == "agent" and info["sans"] == ["IP:127.0.0.2", "DNS:cam9.lab"]
     assert S.read_site(d).node("va9").robot == "r1"  # the site's only robot, as init binds its agents
     for node in ("va1", "va9"):  # the older node's copy changed too
-        acl = S.load_acl(d / S.NODES_DIR / node / S.NODE_ACL)
-        assert S.acl_decision(acl, "va9", "put", keys.detection("va9")) == "allow"
+        acl = A.load_acl(d / S.NODES_DIR / node / S.NODE_ACL)
+        assert A.acl_decision(acl, "va9", "put", keys.detection("va9")) == "allow"
     capsys.readouterr()
     assert site_cli.main(["issue", "va9", "--role", "agent", "--ip", "127.0.0.2", "--dir", str(d)]) == 3
     assert "already" in capsys.readouterr().err
@@ -206,12 +207,12 @@ def test_session_config_refuses_plain_endpoints_with_tls_and_an_acl_without_tls(
 
 
 def test_an_acl_that_would_enforce_nothing_is_refused(tmp_path, site_dir):
-    acl = S.acl_config(S.read_site(site_dir))
+    acl = A.acl_config(S.read_site(site_dir))
     for broken in ({**acl, "subjects": []}, {**acl, "policies": []}, {**acl, "enabled": False}):
         with pytest.raises(S.SecurityError, match="enforc"):
-            S.check_acl(broken)
+            A.check_acl(broken)
     with pytest.raises(S.SecurityError, match="expected an access_control object"):
-        S.check_acl([])
+        A.check_acl([])
     p = tmp_path / "acl.json5"
     p.write_text(json.dumps({**acl, "subjects": []}))
     with pytest.raises(S.SecurityError, match="empty"):
@@ -374,11 +375,11 @@ def test_site_agents_are_bound_to_a_robot_when_the_site_says_which():
     assert one.node("va1").robot == "r1"
     two = S.default_site("s", ["va1@r2", "va2", "va3@r1"], ["r1", "r2"])
     assert (two.node("va1").robot, two.node("va2").robot, two.node("va3").robot) == ("r2", None, "r1")
-    acl = S.acl_config(two)
+    acl = A.acl_config(two)
     for cn, robot, verdict in (("va1", "r2", "allow"), ("va1", "r1", "deny"), ("va2", "r1", "allow"),
                                ("va2", "r2", "allow"), ("va3", "r2", "deny")):
-        assert S.acl_decision(acl, cn, "put", keys.command(robot, cn)) == verdict, (cn, robot)
-        assert S.acl_decision(acl, cn, "query", keys.lease_request(robot, cn)) == verdict, (cn, robot)
+        assert A.acl_decision(acl, cn, "put", keys.command(robot, cn)) == verdict, (cn, robot)
+        assert A.acl_decision(acl, cn, "query", keys.lease_request(robot, cn)) == verdict, (cn, robot)
     with pytest.raises(S.SecurityError, match="robot 'r9' is not one of the site's robots"):
         S.default_site("s", ["va1@r9"], ["r1"])
     with pytest.raises(S.SecurityError, match="only a bridge or an agent names a robot"):
@@ -555,10 +556,10 @@ def test_a_router_on_mutual_tls_forwards_for_the_site_and_enforces_its_acl_on_it
                           "--ip", "127.0.0.1", "--json"]) == 0
     assert site_cli.main(["issue", "router", "--role", "router", "--ip", "127.0.0.1", "--dir", str(d), "--json"]) == 0
     written = json.loads((d / S.NODES_DIR / "router" / S.ROUTER_CONFIG).read_text())
-    acl = S.acl_config(S.read_site(d))
-    assert written == S.router_config(acl) and written["access_control"] == acl
+    acl = A.acl_config(S.read_site(d))
+    assert written == A.router_config(acl) and written["access_control"] == acl
     ep = f"tls/127.0.0.1:{free_port()}"
-    conf = S.router_config(acl, tls_path=d / S.NODES_DIR / "router", listen=[ep])
+    conf = A.router_config(acl, tls_path=d / S.NODES_DIR / "router", listen=[ep])
     router = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
     sessions = [router]
     got: dict[str, set[str]] = {"viewer": set(), "world": set(), "rogue": set()}
@@ -666,7 +667,7 @@ def test_an_acl_with_an_empty_subject_list_applies_none_of_its_rules(site_dir):
                     "policies": [{"id": "p", "rules": ["no-viewer-commands"], "subjects": ["viewers"]}]}
     assert not _put_arrives(site_dir, with_subject, "viewer")  # the rule works with a subject ...
     assert _put_arrives(site_dir, {**with_subject, "subjects": [], "policies": []}, "viewer")  # ... and not without
-    site_acl = S.acl_config(S.read_site(site_dir))
+    site_acl = A.acl_config(S.read_site(site_dir))
     assert _put_arrives(site_dir, site_acl, "va1")  # the site ACL lets an agent command ...
     assert not _put_arrives(site_dir, {**site_acl, "subjects": [], "policies": []}, "va1")  # ... not without subjects
 
@@ -714,7 +715,7 @@ def _expected_writers(site: S.SiteDescription) -> list[tuple[str, str, set[str]]
 
 def test_the_acl_names_the_writers_of_every_key_of_protocol_keys(site_dir):
     site = S.read_site(site_dir)
-    acl = S.acl_config(site)
+    acl = A.acl_config(site)
     table = _expected_writers(site)
     builders = {name for name, f in inspect.getmembers(keys, inspect.isfunction)
                 if f.__module__ == keys.__name__ and name not in ("check_id", "agent_of_alive_key", "agent_of_key",
@@ -725,12 +726,12 @@ def test_the_acl_names_the_writers_of_every_key_of_protocol_keys(site_dir):
     assert builders | constants <= {row[0] for row in table}, "a key of protocol/keys.py has no ACL expectation"
     names = [n.name for n in site.nodes] + ["stranger"]
     for what, message, key, writers in table:
-        allowed = {cn for cn in names if S.acl_decision(acl, cn, message, key) == "allow"}
+        allowed = {cn for cn in names if A.acl_decision(acl, cn, message, key) == "allow"}
         assert allowed == writers, f"{what}: {message} on {key}: allowed {sorted(allowed)}, expected {sorted(writers)}"
     # and every message type from a CN the site does not know is denied everywhere (default deny)
     for message in S.ACL_MESSAGES:
-        assert S.acl_decision(acl, "stranger", message, keys.command("r1", "va1")) == "deny"
-        assert S.acl_decision(acl, "stranger", message, keys.command("r1", "va1"), flow="egress") == "allow"
+        assert A.acl_decision(acl, "stranger", message, keys.command("r1", "va1")) == "deny"
+        assert A.acl_decision(acl, "stranger", message, keys.command("r1", "va1"), flow="egress") == "allow"
     # egress: every put goes out to everyone, except ground truth (viewers and operators) and wheel
     # commands (the world)
     readers = {"sim_truth": {n.name for n in site.nodes if n.role in ("viewer", "operator")},
@@ -738,24 +739,24 @@ def test_the_acl_names_the_writers_of_every_key_of_protocol_keys(site_dir):
     for what, message, key, _ in table:
         if message != "put":
             continue
-        to = {cn for cn in names if S.acl_decision(acl, cn, "put", key, flow="egress") == "allow"}
+        to = {cn for cn in names if A.acl_decision(acl, cn, "put", key, flow="egress") == "allow"}
         assert to == readers.get(what, set(names)), f"{what}: a put on {key} goes out to {sorted(to)}"
     for message in set(S.ACL_MESSAGES) - {"put"}:  # declarations, queries, replies, tokens: to everyone
-        assert S.acl_decision(acl, "va1", message, keys.sim_truth("r1"), flow="egress") == "allow", message
+        assert A.acl_decision(acl, "va1", message, keys.sim_truth("r1"), flow="egress") == "allow", message
 
 
 def test_every_node_trusts_a_router_to_forward_and_sends_it_the_private_puts():
     site = S.default_site("s", ["va1"], ["r1"]).with_node(S.SiteNode("router", "router", None, ("127.0.0.1",)))
-    acl = S.acl_config(site)
+    acl = A.acl_config(site)
     for message in S.ACL_MESSAGES:
         for key in (keys.command("r1", "va1"), keys.estop("r1"), keys.sim_truth("r1"), keys.policy("va1")):
             want = "deny" if message == "delete" else "allow"
-            assert S.acl_decision(acl, "router", message, key) == want, (message, key)
-    assert S.acl_decision(acl, "router", "put", "elsewhere/x") == "deny"  # only the site's key space
+            assert A.acl_decision(acl, "router", message, key) == want, (message, key)
+    assert A.acl_decision(acl, "router", "put", "elsewhere/x") == "deny"  # only the site's key space
     for key in (keys.sim_truth("r1"), keys.sim_cmd_vel("r1")):
-        assert S.acl_decision(acl, "router", "put", key, flow="egress") == "allow"
+        assert A.acl_decision(acl, "router", "put", key, flow="egress") == "allow"
     with pytest.raises(S.SecurityError, match="uses tls/HOST:PORT"):
-        S.router_config(acl, listen=["tcp/0.0.0.0:7447"])
+        A.router_config(acl, listen=["tcp/0.0.0.0:7447"])
 
 
 # ------------------------------------------------------------------------------ the whole system
