@@ -427,9 +427,9 @@ def cmd_goal_cancel(args) -> int:
 
     def on_report(sample):
         st, _ = m.try_decode(m.AgentStatus, sample.payload.to_bytes())
-        if st is not None and st.robot == args.robot and keys.agent_of_key(str(sample.key_expr)) == st.agent:
+        if st is not None and keys.agent_of_key(str(sample.key_expr)) == st.agent:
             with lock:
-                reports[st.agent] = st
+                reports[st.agent] = st  # every agent's (those of another robot too: heard_all waits for all)
 
     def say(text: str) -> None:
         if not args.json:
@@ -444,9 +444,9 @@ def cmd_goal_cancel(args) -> int:
                 return bool(alive) and alive <= set(reports)
         _wait(heard_all, min(5.0, args.timeout_s), "a report from every live agent")
         with lock:
-            working = sorted(a for a, st in reports.items() if st.goal_id == gid)
-            others = pending_goals({a: {"goal_id": st.goal_id, "goal_age_s": st.goal_age_s}
-                                    for a, st in reports.items()})
+            mine = {a: st for a, st in reports.items() if st.robot == args.robot}
+            working = sorted(a for a, st in mine.items() if st.goal_id == gid)
+            others = pending_goals({a: {"goal_id": st.goal_id, "goal_age_s": st.goal_age_s} for a, st in mine.items()})
         sent = time.time()
         put_cancel(session, args.robot, gid, me, f"cancelled by {me}")
 

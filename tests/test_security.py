@@ -454,15 +454,20 @@ def test_a_viewer_cannot_claim_a_lease_and_only_the_bridge_grants(mesh):
             q.undeclare()
 
 
-def test_no_agent_may_subscribe_to_ground_truth(mesh):
-    got: dict[str, int] = {"viewer": 0, "rogue-va1": 0}
-    lock = threading.Lock()
-
+def _counter(got: dict[str, int], lock: threading.Lock):
+    """counter(name): a sample callback that counts into got[name]."""
     def counter(name):
         def on(_):
             with lock:
                 got[name] += 1
         return on
+    return counter
+
+
+def test_no_agent_may_subscribe_to_ground_truth(mesh):
+    got: dict[str, int] = {"viewer": 0, "rogue-va1": 0}
+    lock = threading.Lock()
+    counter = _counter(got, lock)
     subs = [mesh[name].declare_subscriber(keys.sim_truth("r1"), counter(name)) for name in got]
     pub = mesh["world"].declare_publisher(keys.sim_truth("r1"))
     try:
@@ -496,12 +501,7 @@ def test_ground_truth_and_wheel_commands_go_out_only_to_their_readers_even_to_a_
     sessions = [world]
     got = {"rogue truth": 0, "rogue cmd_vel": 0, "viewer truth": 0, "world cmd_vel": 0}
     lock = threading.Lock()
-
-    def count(what):
-        def on(_):
-            with lock:
-                got[what] += 1
-        return on
+    count = _counter(got, lock)
     stop = threading.Event()
     try:
         bridge = _tls_session(site_dir, "bridge-r1", listen=[f"tls/127.0.0.1:{free_port()}"], connect=seed)
