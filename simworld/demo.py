@@ -99,11 +99,14 @@ class Demo:
         return all(tuple(sorted(p)) in edges for p in zip(self.ids, self.ids[1:]))
 
     _last_line = 0.0
+    _last_phase = ""
 
     def _status_line(self, phase: str) -> None:
-        if self.args.json or time.time() - self._last_line < (0.5 if sys.stderr.isatty() else 5.0):
+        """A status line on the first tick of each phase, then every 5 s (0.5 s on a terminal)."""
+        if self.args.json or (phase == self._last_phase and
+                              time.time() - self._last_line < (0.5 if sys.stderr.isatty() else 5.0)):
             return
-        self._last_line = time.time()
+        self._last_line, self._last_phase = time.time(), phase
         o = self.obs
         with o.lock:
             alive = set(o.alive)

@@ -104,8 +104,8 @@ def mesh(site_dir):
 
 def _deliveries(mesh, receiver: str, key: str, sends: list[tuple[str, str]], allowed: set[str]) -> set[str]:
     """Subscribe ``receiver`` to ``key``; once every sender knows that subscriber, each (sender, key)
-    of ``sends`` puts its sender's name; wait until every ``allowed`` sender arrived (bounded), then
-    ``AFTER_S`` more. Returns who arrived."""
+    of ``sends`` puts its sender's name, again every 0.1 s until every ``allowed`` sender arrived
+    (bounded), then ``AFTER_S`` more. Returns who arrived."""
     got: set[str] = set()
     lock = threading.Lock()
 
@@ -116,13 +116,21 @@ def _deliveries(mesh, receiver: str, key: str, sends: list[tuple[str, str]], all
     pubs = [(sender, mesh[sender].declare_publisher(k)) for sender, k in sends]
     try:
         _matched([p for _, p in pubs], f"{receiver}'s subscriber on {key} known to every sender")
-        for sender, pub in pubs:
-            pub.put(sender.encode())
 
         def arrived():
             with lock:
                 return allowed <= got
-        wait_until(arrived, ARRIVE_S, f"{sorted(allowed)} arriving at {receiver}", detail=lambda: sorted(got))
+
+        def put_all():
+            for sender, pub in pubs:
+                pub.put(sender.encode())
+        # Every sender puts again on each round until the allowed ones arrived: a sender's matching
+        # status may still rest on a subscriber an earlier test just undeclared (its undeclaration
+        # and this declaration travel apart), and a put sent in that gap is lost. Forbidden senders
+        # get the same number of chances, so what stays out was refused.
+        put_all()
+        wait_until(arrived, ARRIVE_S, f"{sorted(allowed)} arriving at {receiver}", step_s=0.1,
+                   detail=lambda: sorted(got), on_tick=put_all)
         time.sleep(AFTER_S)  # the window in which a forbidden put would show up (the thing under test)
     finally:
         for _, pub in pubs:
