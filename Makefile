@@ -55,7 +55,7 @@ reliability: venv sysdeps
 	$(PY) -m pytest -q -s tests/test_system_control.py tests/test_bridge_process.py tests/test_udp_robot.py \
 	    tests/test_ros2_zenoh.py tests/test_save_crash.py tests/test_fuzz_decoders.py tests/test_fuzz_configs.py \
 	    tests/test_system_agents.py tests/test_netns_faults.py tests/test_hostile_peer.py tests/test_security.py \
-	    tests/test_signed_push.py tests/test_transport_limits.py tests/test_load_smoke.py
+	    tests/test_signed_push.py tests/test_record_trust.py tests/test_transport_limits.py tests/test_load_smoke.py
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

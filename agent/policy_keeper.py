@@ -35,7 +35,7 @@ from .situation import EpisodeNote, PolicyRef
 from .image_state import ABANDONED
 from .learner import OnlineLearner
 from .policy_file import PolicyFileError, load_policy
-from .policy_store import PolicyStore, candidate_order, load_own, origin_mismatch, save_own
+from .policy_store import Held, PolicyStore, candidate_order, load_own, origin_mismatch, rank_key, save_own
 from .settings import AgentConfig
 
 log = logging.getLogger("odvs.agent")
@@ -51,7 +51,9 @@ class PolicyKeeper:
         self.lcfg = cfg.learning
         self.warn, self.event = warn, event
         self.lock = threading.Lock()
-        self.store = PolicyStore(self.lcfg.layout_id, verifier=cfg.push_verifier())
+        self.store = PolicyStore(self.lcfg.layout_id, verifier=cfg.push_verifier(),
+                                 origin_verifier=cfg.origin_verifier())
+        self.signer = cfg.origin_signer()  # signs this agent's own records (a secured site)
         self.record: PolicyRecord | None = None
         self.origin: str | None = None  # where the table in use came from: restored, file:..., zero, an origin
         self.current: PolicyRef | None = None
@@ -63,6 +65,16 @@ class PolicyKeeper:
         self.session_open_wall = time.time()
         self._saves: queue.Queue = queue.Queue(maxsize=1)
         self.query_budget = TokenBucket(cfg.policy_queries_per_s, cfg.policy_query_burst)  # on_query's
+        self.probes: dict[str, float] = {}  # the last adoption's probe successes, by origin (and "zero")
+        self._zero_probe: float | None = None
+        if self.will_probe():
+            self.zero_probe()  # before the session opens: loads the kernel, so the join probes in milliseconds
+
+    def will_probe(self) -> bool:
+        """Whether this agent may join by probing: nothing of its own, no policy file, probes on."""
+        cfg = self.cfg
+        return (cfg.adopt in ("best", "rank") and cfg.adopt_probe_tests > 0 and not cfg.policy
+                and not cfg.own_policy_path.exists())
 
     # --- records ---------------------------------------------------------------------------------------
     def _record(self, q: np.ndarray, parent_id: str | None, lineage: tuple[str, ...], prior: int, *, version: int,
@@ -139,20 +151,58 @@ class PolicyKeeper:
         found = collect_records(session, self.me, cfg.adopt_wait_wall_s, cfg.adopt_query_timeout_wall_s,
                                 cfg.max_record_bytes, lambda why: self.warn("policy", f"{self.me}: {why}"))
         ordered = candidate_order(found, cfg.adopt)
-        while ordered:
+        stored = 0
+        while ordered and stored < (1 if cfg.adopt_probe_tests == 0 else cfg.adopt_probe_max):
             origin, data = ordered.pop(0)
             ok, why = self._offer(origin, data)
-            if not ok and why != "duplicate":
-                if not why.startswith("stale"):
+            if not ok:
+                if why != "duplicate" and not why.startswith("stale"):
                     self.warn("policy", f"{self.me}: {why}")
                 continue
-            with self.lock:
-                held = self.store.choose(self.cfg.adopt, exclude=self.me)
-            if held is not None:
-                self.adopt(held.origin, held.record, join=True)
-                self.deferred = ordered
-                return True
-        return False
+            stored += 1
+            if cfg.adopt == "best" and origin.startswith("pushed-"):
+                break  # the newest signed push comes first: the operator's choice, not probed
+        self.deferred = ordered
+        held = self._choose()
+        if held is None:
+            return False
+        self.adopt(held.origin, held.record, join=True)
+        return True
+
+    def _choose(self) -> Held | None:
+        """The record to adopt among those held: a push under ``best`` (the newest), a named origin,
+        else (probes on) the best of up to ``adopt_probe_max`` candidates by probe success on this
+        agent's own camera model, if it beats zero knowledge there; the claims only order the
+        candidates and break ties. Probing costs a few ms a candidate (``warm_probe`` ran first)."""
+        cfg = self.cfg
+        with self.lock:
+            held = self.store.choose(cfg.adopt, exclude=self.me)
+            pool = [h for o, h in self.store.held().items() if o != self.me]
+        if held is None or cfg.adopt_probe_tests == 0 or cfg.adopt.startswith("origin:") \
+                or (cfg.adopt == "best" and held.origin.startswith("pushed-")):
+            return held
+        pool.sort(key=lambda h: rank_key(h.record), reverse=True)
+        pool = pool[:cfg.adopt_probe_max]
+        probes = {h.origin: probe(h.record.q, self.lcfg, cfg.adopt_probe_tests) for h in pool}
+        probes["zero"] = self.zero_probe()
+        self.probes = probes
+        best = max(pool, key=lambda h: (probes[h.origin], rank_key(h.record)))
+        if probes[best.origin] <= probes["zero"]:
+            self.warn("policy", f"{self.me}: no record beats zero knowledge on this camera ({self.probes_text()}): "
+                                f"adopts none")
+            return None
+        return best
+
+    def zero_probe(self) -> float:
+        """The probe success of a zero table (what starting from nothing would do), computed once."""
+        if self._zero_probe is None:
+            self._zero_probe = probe(np.zeros((self.lcfg.state.n_states, self.lcfg.actions.n)), self.lcfg,
+                                     self.cfg.adopt_probe_tests)
+        return self._zero_probe
+
+    def probes_text(self) -> str:
+        return "probes here: " + ", ".join(f"{o} {v:.0%}" for o, v in self.probes.items()) + \
+            f", {self.cfg.adopt_probe_tests} episodes each"
 
     # --- while running -------------------------------------------------------------------------------------
     def adopt(self, origin: str, src: PolicyRecord, join: bool) -> None:
@@ -168,8 +218,9 @@ class PolicyKeeper:
             return
         if self.adopted_after_s is None:
             self.adopted_after_s = time.time() - self.session_open_wall
-        self.event(f"{self.me}: adopted {origin}'s policy {src.policy_id[:19]} (success {src.success}) {own}, "
-                   f"{1000 * self.adopted_after_s:.0f} ms after its session opened")
+        probed = f"; {self.probes_text()}" if origin in self.probes else ""
+        self.event(f"{self.me}: adopted {origin}'s policy {src.policy_id[:19]} (success {src.success}{probed}) "
+                   f"{own}, {1000 * self.adopted_after_s:.0f} ms after its session opened")
 
     def apply_pending(self, between_episodes: bool) -> None:
         """Adopt the record a callback marked: a push at once, a peer's record between episodes."""
@@ -179,8 +230,15 @@ class PolicyKeeper:
                 return
             self.pending = None
             held = self.store.get(origin)
-        if held is not None:
-            self.adopt(origin, held.record, join=self.adopted_after_s is None and self.origin == "zero")
+        if held is None:
+            return
+        join = self.adopted_after_s is None and self.origin == "zero"
+        if join and not origin.startswith("pushed-"):
+            held = self._choose()  # a peer's record that came later: probed against the others held
+            if held is None:
+                return
+            origin = held.origin
+        self.adopt(origin, held.record, join=join)
 
     def note(self, notes: list[EpisodeNote], learner: OnlineLearner) -> None:
         """Episodes that ended in one frame: once enough of them changed the table, a new version,
@@ -292,7 +350,7 @@ class PolicyKeeper:
                 save_own(self.cfg.own_policy_path, rec)
             except (OSError, PolicyFileError) as exc:
                 log.error("%s: could not store its table at %s: %s", self.me, self.cfg.own_policy_path, exc)
-            wire = encode_record(rec)
+            wire = encode_record(rec, origin_signature=self.signer.sign(rec) if self.signer is not None else None)
             with self.lock:
                 self.store.offer_record(self.me, rec, wire)
                 held = self.store.get(self.me)
@@ -341,3 +399,12 @@ def collect_records(session, me: str, wait_s: float, query_timeout_s: float, max
             break
         time.sleep(0.005)
     return list(seen)
+
+
+def probe(q: np.ndarray, cfg, tests: int) -> float:
+    """Greedy success of table ``q`` on this agent's own camera model (``tests`` episodes of the
+    probe stream, ``agent.transfer.PROBE_SEED``): how a candidate would do here, whatever it claims."""
+    from .train import evaluate
+    from .transfer import PROBE_SEED
+    return evaluate(np.ascontiguousarray(q, dtype=np.float64), cfg, tests, PROBE_SEED).success_rate
+

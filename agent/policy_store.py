@@ -12,6 +12,11 @@ to adopt. Rules:
   public key), a pushed record must carry a valid site signature, and any signature must verify,
   before it is stored, hence before it can be adopted or re-served; refusals are counted
   (``refused``, and ``refused_signature`` for these) and reported like every other refusal;
+* with an ``origin_verifier`` (``security.origin.OriginVerifier``: a secured site), an agent's
+  record must carry its origin's signature, certified by the site CA, whoever delivered it;
+* signed pushes are dated by their signature: the newest one held supersedes every older one,
+  which is dropped (no longer re-served), and an older push that arrives later is refused as
+  superseded (``superseded``), so a replayed push cannot come back;
 * the agent's own table goes to disk with ``agent.policy_file.save_policy`` (temporary file,
   fsync, rename), so a crash mid-write leaves the previous file or the new one, never half.
 """
@@ -28,11 +33,13 @@ from protocol import keys
 from protocol.policy_record import (
     DEFAULT_MAX_BYTES,
     PolicyRecord,
+    OriginSignature,
     PolicyRecordError,
     RecordSignature,
     SignatureError,
+    SupersededPushError,
     check_layout,
-    decode_signed_record,
+    decode_sealed_record,
     encode_record,
 )
 
@@ -41,7 +48,9 @@ from .policy_file import PolicyFileMissingError, load_policy, save_policy
 log = logging.getLogger("odvs.policy")
 
 # "best": the newest pushed record if there is one (an operator's explicit choice), else the best
-# ranked; "rank": the best ranked, pushed or not; "none": never adopt (learn from zero).
+# ranked; "rank": the best ranked, pushed or not; "none": never adopt (learn from zero). Ranked by
+# what the records claim (``rank_key``): ``agent.policy_keeper`` then probes the best-ranked ones on
+# the agent's own camera and adopts by the probes.
 STRATEGIES = ("best", "rank", "none")
 
 
@@ -53,6 +62,15 @@ class Held:
     # from a put on the origin's own key (which the site ACL lets only that agent write), not from
     # another agent's reply: an authoritative record replaces a relayed one whatever its version
     authoritative: bool = False
+    pushed_at_ms: int | None = None  # a signed push: its signing time (the push's epoch)
+
+    @property
+    def push_order(self) -> tuple:
+        """How pushes are ordered, newest last: signed ones by their signing time, before any
+        unsigned one (plain sites), which go by creation time."""
+        if self.pushed_at_ms is not None:
+            return (1, self.pushed_at_ms, self.record.policy_id)
+        return (0, self.record.created_unix, self.record.policy_id)
 
 
 def rank_key(rec: PolicyRecord) -> tuple:
@@ -69,15 +87,23 @@ class RecordVerifier(Protocol):
     def check(self, origin: str, rec: PolicyRecord, sig: RecordSignature | None) -> None: ...
 
 
+class OriginChecker(Protocol):
+    """What ``PolicyStore`` asks of an agent's record (``security.origin.OriginVerifier``)."""
+
+    def check(self, origin: str, rec: PolicyRecord, osig: OriginSignature | None) -> None: ...
+
+
 class PolicyStore:
     def __init__(self, layout: str, max_bytes: int = DEFAULT_MAX_BYTES,
-                 verifier: RecordVerifier | None = None) -> None:
+                 verifier: RecordVerifier | None = None, origin_verifier: OriginChecker | None = None) -> None:
         self.layout = layout
         self.max_bytes = max_bytes
         self.verifier = verifier
+        self.origin_verifier = origin_verifier
         self._held: dict[str, Held] = {}
         self.refused = 0
-        self.refused_signature = 0  # of ``refused``: unsigned pushes, bad or unknown signatures
+        self.refused_signature = 0  # of ``refused``: unsigned, badly or wrongly signed, superseded pushes
+        self.superseded = 0  # of ``refused_signature``: signed pushes older than the newest held
         self.stale = 0
 
     # --- records from the network ------------------------------------------------------------
@@ -86,16 +112,36 @@ class PolicyStore:
         store it when it passes and is newer. ``authoritative``: it came as a put on the origin's
         own key, not as another agent's query reply (``Held.authoritative``). Returns (stored, why)."""
         try:
-            rec, sig = decode_signed_record(data, self.max_bytes)
+            rec, sig, osig = decode_sealed_record(data, self.max_bytes)
             check_layout(rec, self.layout)
             if self.verifier is not None:
                 self.verifier.check(origin, rec, sig)
+            if self.origin_verifier is not None:
+                self.origin_verifier.check(origin, rec, osig)
+            pushed_at = sig.signed_at_ms if sig is not None and origin.startswith("pushed-") else None
+            if pushed_at is not None:
+                self._check_newest_push(rec, pushed_at)
         except PolicyRecordError as exc:
             self.refused += 1
             if isinstance(exc, SignatureError):
                 self.refused_signature += 1
+            if isinstance(exc, SupersededPushError):
+                self.superseded += 1
             return False, f"refused record from {origin}: {exc}"
-        return self._keep(origin, rec, bytes(data), authoritative)
+        return self._keep(origin, rec, bytes(data), authoritative, pushed_at)
+
+    def _check_newest_push(self, rec: PolicyRecord, pushed_at_ms: int) -> None:
+        """Raise SupersededPushError when a newer signed push is held than this one."""
+        newest = self.newest_push()
+        if newest is not None and newest.pushed_at_ms is not None and newest.record.policy_id != rec.policy_id \
+                and newest.pushed_at_ms > pushed_at_ms:
+            raise SupersededPushError(
+                f"pushed record {rec.policy_id[:19]} signed at {pushed_at_ms} ms is older than the push held "
+                f"({newest.record.policy_id[:19]}, signed at {newest.pushed_at_ms} ms): a replay, or superseded")
+
+    def newest_push(self) -> Held | None:
+        pushed = [h for o, h in self._held.items() if o.startswith("pushed-")]
+        return max(pushed, key=lambda h: h.push_order) if pushed else None
 
     def offer_record(self, origin: str, rec: PolicyRecord, wire: bytes | None = None) -> tuple[bool, str]:
         """Store a record built in this process (already a valid PolicyRecord). ``wire``: its
@@ -107,12 +153,15 @@ class PolicyStore:
             return False, f"refused record from {origin}: {exc}"
         return self._keep(origin, rec, encode_record(rec) if wire is None else wire)
 
-    def _keep(self, origin: str, rec: PolicyRecord, wire: bytes, authoritative: bool = False) -> tuple[bool, str]:
+    def _keep(self, origin: str, rec: PolicyRecord, wire: bytes, authoritative: bool = False,
+              pushed_at_ms: int | None = None) -> tuple[bool, str]:
         old = self._held.get(origin)
-        if old is not None:
+        pushed_again = old is not None and old.record.policy_id == rec.policy_id and pushed_at_ms is not None \
+            and (old.pushed_at_ms is None or pushed_at_ms > old.pushed_at_ms)
+        if old is not None and not pushed_again:
             if old.record.policy_id == rec.policy_id:
                 if authoritative and not old.authoritative:
-                    self._held[origin] = Held(origin, old.record, old.wire, True)
+                    self._held[origin] = Held(origin, old.record, old.wire, True, old.pushed_at_ms)
                 return False, "duplicate"
             # A relayed record (another agent's reply) never outranks the origin's own put, and the
             # origin's put always replaces a relayed one: a certified agent could otherwise serve a
@@ -125,7 +174,10 @@ class PolicyStore:
                 self.stale += 1
                 return False, (f"stale record from {origin}: version {rec.version} <= held version "
                                f"{old.record.version}")
-        self._held[origin] = Held(origin, rec, wire, authoritative)
+        self._held[origin] = Held(origin, rec, wire, authoritative or (pushed_again and old.authoritative), pushed_at_ms)
+        if pushed_at_ms is not None:  # the newest signed push supersedes the older ones: not re-served
+            for o in [o for o, h in self._held.items() if o != origin and h.pushed_at_ms is not None]:
+                del self._held[o]
         return True, f"stored {origin} v{rec.version} {rec.policy_id[:19]}"
 
     def forget(self, origin: str) -> None:
@@ -149,7 +201,7 @@ class PolicyStore:
         if strategy == "best":
             pushed = [h for h in pool if h.origin.startswith("pushed-")]
             if pushed:
-                return max(pushed, key=lambda h: (h.record.created_unix, h.record.policy_id))
+                return max(pushed, key=lambda h: h.push_order)
         return max(pool, key=lambda h: rank_key(h.record))
 
 
@@ -199,9 +251,11 @@ def candidate_order(cands: list[tuple[str, bytes]], strategy: str) -> list[tuple
         origin, data = item
         h = peek_header(data) or {}
         pushed = strategy == "best" and origin.startswith("pushed-")
-        if pushed:
-            return (1, num(h, "created_unix", 0.0), 0, 0, 0.0)
-        return (0, round(num(h, "success", -1.0), 6), num(h, "success_tests", 0), num(h, "episodes_total", 0),
+        if pushed:  # the newest signed push first (its signing time), then unsigned ones by creation
+            sig = h.get("signature")
+            at = num(sig, "signed_at_ms", None) if isinstance(sig, dict) else None
+            return (1, 1 if at is not None else 0, at or 0, num(h, "created_unix", 0.0), 0.0)
+        return (0, 0, round(num(h, "success", -1.0), 6), num(h, "success_tests", 0), num(h, "episodes_total", 0),
                 num(h, "created_unix", 0.0))
     if strategy.startswith("origin:"):
         want = strategy.split(":", 1)[1]

@@ -46,6 +46,11 @@ class SecurityConfig:
 
     site_public_key: str = ""  # PEM path; "": the one in zenoh.tls_dir when it holds one; "off": none
     require_signed_push: bool = True  # with a key: refuse unsigned pushed records (false: verify only signed ones)
+    # With a node directory (zenoh.tls_dir): sign this agent's records with its node key, and refuse
+    # an agent's record that its origin did not sign (certificate by the site CA, CN = the origin),
+    # whoever delivered it (docs/security.md, "Records signed by their origin").
+    sign_records: bool = True
+    require_origin_signature: bool = True
 
     def key_path(self, zenoh: SessionConfig) -> str | None:
         """The public key file in force, or None (no verification)."""
@@ -69,12 +74,19 @@ class AgentConfig:
     preset: str = "paper"  # the learning problem (agent.config presets); policies must share its layout
     policy: str | None = None  # a policy file to start from (used when the state dir holds none)
     state_dir: str = "state"  # the agent's own table lives in <state_dir>/<id>/policy.npz
-    adopt: str = "best"  # best (pushed first, then best ranked) | rank | none | origin:<id>
+    adopt: str = "best"  # best (the newest push, else the best probed) | rank | none | origin:<id>
     adopt_wait_wall_s: positive_up_to(3600) = 1.0  # at most this long a joining agent asks its peers for records
     # one round of that asking: a query ends as soon as every peer answered, so this bounds only a
     # slow answer (a large record over TLS on a loaded machine or a WLAN can take longer than 50 ms)
     adopt_query_timeout_wall_s: positive_up_to(3600) = 0.5
     adopt_until_episodes: Count = 50  # a record arriving later is adopted only before this many own episodes
+    # A joiner does not rank its peers' records on what they claim (a record carries its own success
+    # rate): it probes the candidates with this many greedy episodes each on its own camera model
+    # (about 8 ms a candidate of the paper's layout; docs/security.md, "What a record claims") and adopts the best one that
+    # beats zero knowledge on the same episodes; 0: rank on the claims alone. A signed push is
+    # an operator's choice and is not probed.
+    adopt_probe_tests: int_between(0, 100_000) = 50
+    adopt_probe_max: int_between(1, 1000) = 8  # candidates probed at most (the best-claimed first)
     # Serving the records it holds (queries on odvs/policy/*; docs/security.md, "Transport limits";
     # docs/reliability.md has 180 queries of 30 bytes that once brought back 666 MB). The querier's
     # certificate is not visible to the application, so one budget covers every querier: this many
@@ -139,6 +151,21 @@ class AgentConfig:
             return None
         from security.authority import PushVerifier
         return PushVerifier.from_files([path], self.security.require_signed_push)
+
+    def origin_verifier(self):
+        """The ``PolicyStore`` origin check (``security.origin.OriginVerifier``), or None on a site
+        without a node directory. An unreadable CA raises ``SecurityError``: the agent does not start."""
+        if not self.zenoh.tls_dir:
+            return None
+        from security.origin import OriginVerifier
+        return OriginVerifier.from_dir(self.zenoh.tls_dir, self.security.require_origin_signature)
+
+    def origin_signer(self):
+        """What signs this agent's records (``security.origin.OriginSigner``), or None."""
+        if not (self.zenoh.tls_dir and self.security.sign_records):
+            return None
+        from security.origin import OriginSigner
+        return OriginSigner.from_dir(self.zenoh.tls_dir)
 
     @property
     def camera_id(self) -> str:

@@ -9,6 +9,7 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 
 from protocol import keys
 from protocol import messages as m
@@ -113,10 +114,16 @@ def fetch_records(sc: SessionConfig, timeout_s: float = 1.0, status_s: float = 1
     against what that agent itself reports running (its ``agent_status``, which only it may put on
     a secured site): a served record of a version it does not report, or another record under the
     version it reports, is refused, named, and the record it reports is kept if any replica holds
-    it. Origins with no report within ``status_s`` (pushed records, a silent agent) are unchecked."""
+    it. Origins with no report within ``status_s`` (pushed records, a silent agent) are unchecked.
+    With a node directory (a secured site) every record must also carry its origin agent's
+    signature, certified by the site CA, and every push the site's signature, whoever served it
+    (``agent.policy_store.PolicyStore.offer``'s checks, the ones agents apply)."""
     import zenoh
 
-    from protocol.policy_record import PolicyRecordError, decode_record
+    from protocol.policy_record import PolicyRecordError, decode_sealed_record
+
+    from .policy_store import origin_mismatch
+    checks = record_checks(sc)
 
     served: dict[str, dict[str, list]] = {}  # origin -> policy_id -> [record, holders]
     refused: list[str] = []
@@ -141,8 +148,16 @@ def fetch_records(sc: SessionConfig, timeout_s: float = 1.0, status_s: float = 1
             origin = keys.origin_of_policy_key(str(reply.ok.key_expr))
             if origin is None:
                 continue
+            data = reply.ok.payload.to_bytes()
+            why = origin_mismatch(origin, data)
+            if why is not None:
+                refused.append(f"{origin}: {why}")
+                continue
             try:
-                rec = decode_record(reply.ok.payload.to_bytes())
+                rec, sig, osig = decode_sealed_record(data)
+                for check, seal in zip(checks, (sig, osig)):
+                    if check is not None:
+                        check.check(origin, rec, seal)
             except PolicyRecordError as exc:
                 refused.append(f"{origin}: {exc}")
                 continue
@@ -174,6 +189,16 @@ def fetch_records(sc: SessionConfig, timeout_s: float = 1.0, status_s: float = 1
         if copies:
             found[origin] = (copies[0][0], copies[0][1])
     return found, refused
+
+
+def record_checks(sc: SessionConfig) -> tuple:
+    """(push verifier, origin verifier) of a tool's node directory, (None, None) on a plain site."""
+    if not sc.tls_dir:
+        return None, None
+    from security.authority import NODE_SIGN_PUB, PushVerifier
+    from security.origin import OriginVerifier
+    pub = Path(sc.tls_dir) / NODE_SIGN_PUB
+    return (PushVerifier.from_files([pub]) if pub.exists() else None), OriginVerifier.from_dir(sc.tls_dir)
 
 
 def cmd_policy_list(args) -> int:

@@ -43,20 +43,13 @@ no missing or extra keys, no key twice in one map (at any depth), exact types, b
 (including the decompressed size, so a zlib bomb cannot exhaust memory), finite table values, and a
 verified digest.
 
-Signature (optional, ``signature``)
------------------------------------
-A pushed record may carry one more key, ``signature``: a map of exactly ``alg`` (``"ed25519"``),
-``key_id`` (16 lowercase hex digits naming the signing key) and ``sig`` (bin, 64 bytes), an Ed25519
-signature over ``signed_message(policy_id)`` = ``b"odvs-policy-signature/1\n" + policy_id``, by the key
-whose raw 32-byte public key hashes to ``key_id`` (``signing_key_id``); the site's keys and the
-cryptography live in the ``security`` package. It is a
-property of the container, not of the record: it is **outside the digest** (the policy_id it signs
-covers every other field and every table bit), so signing does not change a record's id, and the
-``.npz`` file form has no signature. ``decode_record`` accepts and checks its shape but does not
-verify it; ``decode_signed_record`` also returns it, and the verifier (an agent configured with
-the site's public key) refuses pushed records that are unsigned or whose signature does not verify
-(``UnsignedRecordError``, ``BadSignatureError``). The schema stays ``odvs-policy/1``: an unsigned
-record is byte-for-byte what it was before signatures existed.
+Signatures (optional: ``signature``, ``origin_signature``)
+----------------------------------------------------------
+A wire record may carry the site's push signature (``signature``) and its origin agent's
+signature (``origin_signature``): both outside the digest, defined in ``protocol.record_signatures``.
+``decode_record`` checks their shapes only; ``decode_sealed_record`` also returns them for the
+receiver to verify (``security``). The schema stays ``odvs-policy/1``: a record without signatures
+is byte-for-byte what it was before signatures existed.
 """
 from __future__ import annotations
 
@@ -75,6 +68,32 @@ from typing import Any, Final, TypeAlias
 import msgpack
 import numpy as np
 
+from .record_checks import (
+    BadSignatureError,
+    DigestMismatchError,
+    LayoutMismatchError,
+    MalformedRecordError,
+    PolicyRecordError,
+    SchemaVersionError,
+    SignatureError,
+    SupersededPushError,
+    UnsignedRecordError,
+    _check_keys,
+    _show,
+    _type_name,
+)
+from .record_signatures import (
+    ORIGIN_ALG,
+    SIGNATURE_ALG,
+    SIGNED_DOMAIN,
+    OriginSignature,
+    RecordSignature,
+    origin_message,
+    parse_origin_signature,
+    parse_signature,
+    signed_message,
+    signing_key_id,
+)
 from .wire import unique_map_hook
 
 __all__ = [
@@ -93,10 +112,14 @@ __all__ = [
     "SignatureError",
     "UnsignedRecordError",
     "BadSignatureError",
+    "SupersededPushError",
     "RecordSignature",
+    "OriginSignature",
     "SIGNATURE_ALG",
     "SIGNED_DOMAIN",
+    "ORIGIN_ALG",
     "signed_message",
+    "origin_message",
     "signing_key_id",
     "make_record",
     "compute_policy_id",
@@ -107,6 +130,7 @@ __all__ = [
     "encode_record",
     "decode_record",
     "decode_signed_record",
+    "decode_sealed_record",
 ]
 
 SCHEMA: Final = "odvs-policy/1"
@@ -133,11 +157,7 @@ HEADER_FIELDS: Final[tuple[str, ...]] = (
 )
 _RECORD_KEYS: Final = frozenset(("schema", "policy_id", *HEADER_FIELDS))
 _WIRE_KEYS: Final = _RECORD_KEYS | {"shape", "dtype", "body"}
-_SIGNED_WIRE_KEYS: Final = _WIRE_KEYS | {"signature"}
-SIGNATURE_ALG: Final = "ed25519"
-SIGNED_DOMAIN: Final = b"odvs-policy-signature/1\n"  # domain separation: the site key signs nothing else
-_SIGNATURE_KEYS: Final = frozenset(("alg", "key_id", "sig"))
-_KEY_ID_RE: Final = re.compile(r"[0-9a-f]{16}\Z")
+_SEALS: Final = ("signature", "origin_signature")  # optional wire keys, outside the digest
 
 NoteValue: TypeAlias = str | int | float | bool | None
 
@@ -146,92 +166,6 @@ _PLACEHOLDER_ID: Final = "sha256:" + "0" * 64
 _INT64_MIN: Final = -(2**63)
 _INT64_MAX: Final = 2**63 - 1
 _UINT64_MAX: Final = 2**64 - 1
-
-
-# ----------------------------------------------------------------------------------------- errors
-
-
-class PolicyRecordError(ValueError):
-    """Base of every refusal of a policy record; callers can catch this one class."""
-
-
-class SchemaVersionError(PolicyRecordError):
-    """The record declares a schema version this code does not implement."""
-
-
-class MalformedRecordError(PolicyRecordError):
-    """The bytes or fields do not form a valid record (type, range, size, encoding)."""
-
-
-class DigestMismatchError(PolicyRecordError):
-    """The content does not hash to its policy_id: altered, damaged, or built incorrectly."""
-
-
-class LayoutMismatchError(PolicyRecordError):
-    """The record is valid but its state/action layout is not the one the caller uses."""
-
-
-class SignatureError(PolicyRecordError):
-    """The record is valid but its signature is missing where one is required, or does not verify."""
-
-
-class UnsignedRecordError(SignatureError):
-    """A record that must be signed (a pushed one, on an agent that requires signed pushes) is not."""
-
-
-class BadSignatureError(SignatureError):
-    """The signature is by an unknown key, does not verify, or the record is under a wrong origin."""
-
-
-@dataclass(frozen=True)
-class RecordSignature:
-    """The ``signature`` field of a wire record: Ed25519 over the policy_id (see the module docstring)."""
-
-    alg: str
-    key_id: str
-    sig: bytes
-
-    def __post_init__(self) -> None:
-        if self.alg != SIGNATURE_ALG:
-            raise MalformedRecordError(f"field 'signature.alg': expected {SIGNATURE_ALG!r}, got {_show(self.alg)}")
-        if not isinstance(self.key_id, str) or not _KEY_ID_RE.match(self.key_id):
-            raise MalformedRecordError(f"field 'signature.key_id': expected 16 lowercase hex digits, got "
-                                       f"{_show(self.key_id)}")
-        if not isinstance(self.sig, bytes) or len(self.sig) != 64:
-            shown = f"{len(self.sig)} bytes" if isinstance(self.sig, bytes) else _type_name(self.sig)
-            raise MalformedRecordError(f"field 'signature.sig': expected bin of 64 bytes, got {shown}")
-
-    def to_wire(self) -> dict[str, Any]:
-        return {"alg": self.alg, "key_id": self.key_id, "sig": self.sig}
-
-
-def signed_message(policy_id: str) -> bytes:
-    """The bytes a record's signature covers: the domain tag and the record's policy_id (which covers
-    every header field and every table bit)."""
-    return SIGNED_DOMAIN + policy_id.encode("ascii")
-
-
-def signing_key_id(raw_public_key: bytes) -> str:
-    """The ``key_id`` naming an Ed25519 signing key: the first 16 hex digits of sha256 of its 32 raw
-    public-key bytes."""
-    return hashlib.sha256(bytes(raw_public_key)).hexdigest()[:16]
-
-
-def _signature(value: object) -> RecordSignature:
-    if not isinstance(value, dict):
-        raise MalformedRecordError(f"field 'signature': expected a map, got {_type_name(value)}")
-    _check_keys(value, _SIGNATURE_KEYS)
-    return RecordSignature(value["alg"], value["key_id"], value["sig"])
-
-
-def _show(value: object, limit: int = 80) -> str:
-    """repr() cut to ``limit`` characters, so hostile input cannot flood an error message."""
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _type_name(value: object) -> str:
-    return type(value).__name__
 
 
 # ------------------------------------------------------------------------------- field validation
@@ -590,15 +524,6 @@ def _check_schema(header: Mapping[Any, Any]) -> None:
         raise SchemaVersionError(f"schema version {_show(schema)} is not supported; this code supports {SCHEMA!r}")
 
 
-def _check_keys(header: Mapping[Any, Any], expected: frozenset[str]) -> None:
-    missing = sorted(expected - header.keys())
-    if missing:
-        raise MalformedRecordError(f"missing field(s): {', '.join(missing)}")
-    extra = sorted(_show(k, 40) for k in header.keys() - expected)
-    if extra:
-        raise MalformedRecordError(f"unexpected field(s): {', '.join(extra)}")
-
-
 def record_from_header(header: Mapping[Any, Any], q: np.ndarray) -> PolicyRecord:
     """Build and fully verify a record from a container's header map and table.
 
@@ -617,15 +542,18 @@ def record_from_header(header: Mapping[Any, Any], q: np.ndarray) -> PolicyRecord
 # -------------------------------------------------------------------------------------- wire form
 
 
-def encode_record(rec: PolicyRecord, signature: RecordSignature | None = None) -> bytes:
-    """The msgpack wire form of ``rec`` (see the module docstring), with ``signature`` when given.
-    Does not re-verify the digest, nor the signature."""
+def encode_record(rec: PolicyRecord, signature: RecordSignature | None = None,
+                  origin_signature: OriginSignature | None = None) -> bytes:
+    """The msgpack wire form of ``rec`` (see the module docstring), with ``signature`` and
+    ``origin_signature`` when given. Does not re-verify the digest, nor the signatures."""
     message = header_of(rec)
     message["shape"] = list(rec.shape)
     message["dtype"] = DTYPE
     message["body"] = zlib.compress(rec.q.astype(DTYPE, copy=False).tobytes(order="C"))
     if signature is not None:
         message["signature"] = signature.to_wire()
+    if origin_signature is not None:
+        message["origin_signature"] = origin_signature.to_wire()
     return msgpack.packb(message, use_bin_type=True, use_single_float=False)
 
 
@@ -688,16 +616,23 @@ def decode_record(
     """Parse and fully verify a wire-form record; raise a PolicyRecordError subclass otherwise.
 
     Meant for untrusted input (network peers): every size is bounded before allocation, and no
-    exception other than PolicyRecordError escapes for any byte string. A ``signature`` field is
-    checked for shape only (``decode_signed_record`` returns it for verification).
+    exception other than PolicyRecordError escapes for any byte string. Signatures are checked for
+    shape only (``decode_sealed_record`` returns them for verification).
     """
-    return decode_signed_record(data, max_bytes, max_cells=max_cells)[0]
+    return decode_sealed_record(data, max_bytes, max_cells=max_cells)[0]
 
 
 def decode_signed_record(
     data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, *, max_cells: int = DEFAULT_MAX_CELLS
 ) -> tuple[PolicyRecord, RecordSignature | None]:
-    """``decode_record``, and the record's signature (None when it has none), not yet verified."""
+    """``decode_record``, and the record's push signature (None when it has none), not yet verified."""
+    return decode_sealed_record(data, max_bytes, max_cells=max_cells)[:2]
+
+
+def decode_sealed_record(
+    data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, *, max_cells: int = DEFAULT_MAX_CELLS
+) -> tuple[PolicyRecord, RecordSignature | None, OriginSignature | None]:
+    """``decode_record``, and both signatures (None where absent), not yet verified."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise MalformedRecordError(f"record: expected bytes, got {_type_name(data)}")
     data = bytes(data)
@@ -707,12 +642,13 @@ def decode_signed_record(
     if not isinstance(message, dict):
         raise MalformedRecordError(f"record: expected a msgpack map, got {_type_name(message)}")
     _check_schema(message)
-    _check_keys(message, _SIGNED_WIRE_KEYS if "signature" in message else _WIRE_KEYS)
-    sig = _signature(message["signature"]) if "signature" in message else None
+    _check_keys(message, _WIRE_KEYS | {k for k in _SEALS if k in message})
+    sig = parse_signature(message["signature"]) if "signature" in message else None
+    origin_sig = parse_origin_signature(message["origin_signature"]) if "origin_signature" in message else None
     if message["dtype"] != DTYPE:
         raise MalformedRecordError(f"field 'dtype': expected {DTYPE!r}, got {_show(message['dtype'])}")
     rows, cols = _shape(message["shape"], max_cells)
     raw = _inflate(message["body"], rows * cols * 8)
     q = np.frombuffer(raw, dtype=DTYPE).reshape(rows, cols)
     header = {key: message[key] for key in _RECORD_KEYS}
-    return record_from_header(header, q), sig
+    return record_from_header(header, q), sig, origin_sig

@@ -367,9 +367,14 @@ def key_id(public_key) -> str:
     return signing_key_id(public_key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw))
 
 
-def sign_policy(sign_key_pem: bytes, rec: PolicyRecord, what: str = "signing key") -> RecordSignature:
+def sign_policy(sign_key_pem: bytes, rec: PolicyRecord, what: str = "signing key",
+                signed_at_ms: int | None = None) -> RecordSignature:
+    """The site's push signature of ``rec``, dated ``signed_at_ms`` (default: now), the push's epoch:
+    receivers keep the newest push and refuse older ones (``protocol.record_signatures``)."""
+    import time
     key = _load_private(sign_key_pem, what)
-    return RecordSignature(SIGNATURE_ALG, key_id(key.public_key()), key.sign(signed_message(rec.policy_id)))
+    at = int(time.time() * 1000) if signed_at_ms is None else int(signed_at_ms)
+    return RecordSignature(SIGNATURE_ALG, key_id(key.public_key()), key.sign(signed_message(rec.policy_id, at)), at)
 
 
 def load_signing_key_file(path: str | Path) -> bytes:
@@ -413,7 +418,7 @@ class PushVerifier:
         except SecurityError as exc:
             raise SecurityError(f"{', '.join(map(str, paths))}: {exc}") from None
 
-    def check(self, origin: str, rec: PolicyRecord, sig: RecordSignature | None) -> None:
+    def check(self, origin: str, rec: PolicyRecord, sig: RecordSignature | None, osig: object = None) -> None:
         pushed = origin.startswith("pushed-")
         if pushed and origin != keys.pushed_origin(rec.policy_id):
             raise BadSignatureError(f"pushed record under origin {origin}, but its policy_id names "
@@ -429,7 +434,7 @@ class PushVerifier:
                                     f"(site keys: {', '.join(sorted(self.keys)) or 'none'})")
         from cryptography.exceptions import InvalidSignature
         try:
-            key.verify(sig.sig, signed_message(rec.policy_id))
+            key.verify(sig.sig, signed_message(rec.policy_id, sig.signed_at_ms))
         except InvalidSignature:
             raise BadSignatureError(f"record {rec.policy_id[:19]}: the signature by key {sig.key_id} does not "
                                     f"verify (altered record or forged signature)") from None
@@ -581,7 +586,7 @@ def read_authority(site_dir: str | Path) -> Authority:
 
 
 # ---------------------------------------------------------------------- detached signature files
-SIGNATURE_FILE_SCHEMA: Final = "odvs-policy-signature/1"
+SIGNATURE_FILE_SCHEMA: Final = "odvs-policy-signature/2"
 
 
 def write_signature_file(path: str | Path, policy_id: str, sig: RecordSignature, out: Written | None = None,
@@ -589,7 +594,7 @@ def write_signature_file(path: str | Path, policy_id: str, sig: RecordSignature,
     """A detached signature (JSON): ``odvs-site sign-policy`` writes it, ``policy push --signature`` reads it."""
     out = out or Written()
     data = {"schema": SIGNATURE_FILE_SCHEMA, "policy_id": policy_id, "alg": sig.alg, "key_id": sig.key_id,
-            "sig": sig.sig.hex()}
+            "signed_at_ms": sig.signed_at_ms, "sig": sig.sig.hex()}
     _write(Path(path), (json.dumps(data, indent=2) + "\n").encode(), 0o644, force, out,
            f"signature of {policy_id[:19]} by key {sig.key_id}")
     return out
@@ -605,12 +610,12 @@ def read_signature_file(path: str | Path, policy_id: str) -> RecordSignature:
         raise SecurityError(f"{path}: cannot read the signature file: {exc.strerror or exc}") from None
     except ValueError as exc:
         raise SecurityError(f"{path}: not JSON: {exc}") from None
-    want = {"schema", "policy_id", "alg", "key_id", "sig"}
+    want = {"schema", "policy_id", "alg", "key_id", "signed_at_ms", "sig"}
     if not isinstance(data, dict) or set(data) != want or data["schema"] != SIGNATURE_FILE_SCHEMA:
         raise SecurityError(f"{path}: not an {SIGNATURE_FILE_SCHEMA} file (odvs-site sign-policy writes one)")
     if data["policy_id"] != policy_id:
         raise SecurityError(f"{path}: signs {str(data['policy_id'])[:19]}, not this policy ({policy_id[:19]})")
     try:
-        return RecordSignature(data["alg"], data["key_id"], bytes.fromhex(str(data["sig"])))
+        return RecordSignature(data["alg"], data["key_id"], bytes.fromhex(str(data["sig"])), data["signed_at_ms"])
     except (ValueError, MalformedRecordError) as exc:
         raise SecurityError(f"{path}: {exc}") from None

@@ -141,7 +141,7 @@ def test_a_signed_push_is_stored_and_unsigned_wrong_key_forged_and_tampered_ones
     rec = _record(4)
     origin = keys.pushed_origin(rec.policy_id)
     store = PolicyStore(LAYOUT, verifier=_verifier(auth))
-    forged = RecordSignature("ed25519", S.sign_policy(auth.sign_key_pem, rec).key_id, bytes(64))
+    forged = RecordSignature("ed25519", S.sign_policy(auth.sign_key_pem, rec).key_id, bytes(64), 0)
     q2 = rec.q + 1.0
     tampered = _retable(_signed_wire(auth, rec), q2)
     t_origin = keys.pushed_origin(decode_record(tampered).policy_id)
