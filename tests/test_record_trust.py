@@ -5,7 +5,6 @@ pushes that cannot be replayed once superseded."""
 from __future__ import annotations
 
 import datetime as dt
-from dataclasses import replace
 
 import msgpack
 import numpy as np
