@@ -186,6 +186,11 @@ def fetch_records(sc: SessionConfig, timeout_s: float = 1.0, status_s: float = 1
                     refused.append(f"{origin}: v{rec.version} {rec.policy_id[:19]} served by {n} replier(s) is not "
                                    f"what {origin} reports running (v{ver} {pid[:19]}): refused")
             copies = [c for c in copies if c[0].policy_id == pid or c[0].version < ver]
+        top = [c for c in copies if copies and c[0].version == copies[0][0].version]
+        if len(top) > 1:  # replicas disagree: neither is taken (only the origin, or anyone on a plain site, can do this)
+            refused.append(f"{origin}: {len(top)} different records of version v{top[0][0].version} are served ("
+                           + ", ".join(f"{r.policy_id[:19]} by {n}" for r, n in top) + "): replicas disagree, refused")
+            copies = [c for c in copies if c[0].version < top[0][0].version]
         if copies:
             found[origin] = (copies[0][0], copies[0][1])
     return found, refused

@@ -336,17 +336,27 @@ def test_the_tools_refuse_a_served_record_that_its_origin_does_not_report_runnin
                          version=99)
     payload = encode_record(forged)
     rogue = site.session.declare_queryable(keys.policy("va1"), lambda q: q.reply(keys.policy("va1"), payload))
+    # and two different records of one version for an origin that does not report: replicas disagree
+    twins = [encode_record(make_record(src.q * k, LAYOUT, preset="paper", agent="va9", version=3)) for k in (0.5, 2.0)]
+
+    def serve_twins(q):
+        for w in twins:
+            q.reply(keys.policy("va9"), w)
+    rogue2 = site.session.declare_queryable(keys.policy("va9"), serve_twins)
     try:
         data = json.loads(cli(site, "policy", "list", "--json").stdout)
         assert [(r["origin"], r["policy_id"], r["version"]) for r in data["records"]] == \
             [("va1", s1.policy_id, s1.policy_version)], data
         assert any(f"v99 {forged.policy_id[:19]} served by 1 replier(s) is not what va1 reports running" in line
                    for line in data["refused"]), data["refused"]
+        assert any(line.startswith("va9: 2 different records of version v3 are served") and "replicas disagree" in line
+                   for line in data["refused"]), data["refused"]
         pulled = tmp_path / "pulled.npz"
         out = cli(site, "policy", "pull", "va1", "--out", str(pulled), "--json")
         assert out.returncode == 0 and json.loads(out.stdout)["policy_id"] == s1.policy_id, out.stdout + out.stderr
     finally:
         rogue.undeclare()
+        rogue2.undeclare()
 
 
 def test_rejected_counts_each_refused_record_once(tmp_path, make_site):
