@@ -8,7 +8,7 @@ from typing import Annotated
 
 from msgspec import Meta
 
-from runtime.config import Fraction, PositiveInt, positive_up_to, section
+from runtime.config import Fraction, PositiveInt, between, positive_up_to, section
 
 
 @section("control")
@@ -30,3 +30,11 @@ class ControlConfig:
     publish_every_episodes: PositiveInt = 20  # new own policy record (disk + network) after this many episodes
     request_timeout_wall_s: positive_up_to(60) = 0.2  # lease request round trip bound
     goal_memory: PositiveInt = 1024  # goal ids remembered as over (a replay of one is ignored); older ones are forgotten
+    # Claims and hand-overs that need corroboration (docs/security.md, "A certified rogue agent and
+    # the robot"): a peer's sighting that this agent's own cannot corroborate is counted per peer and
+    # said at most once per peer this often (sim s; runtime.ratelimit's 5 s, as for other warnings).
+    contradicted_warn_s: positive_up_to(3600) = 5.0
+    # A co-sighting adds a gate sample only if the peer's position lies this far from every stored
+    # sample's in its image (the robot moved there too): one fake position sent at every sighting
+    # grows no gate. 3 px: GateTracker's near-duplicate distance, above a detection's jitter. 0: off.
+    gate_peer_separation_px: between(0, 1000) = 3.0

@@ -30,7 +30,8 @@ Phases (``Phase``) and what moves the controller between them::
 
 Every transition, in full (the picture leaves some arrows out)::
 
-    WATCHING   --robot seen, lease free, this agent preferred, claim_retry_s passed--> CLAIMING
+    WATCHING   --robot seen, lease free, this agent preferred (over the peers whose sightings it
+                 corroborates), claim_retry_s passed--> CLAIMING
     CLAIMING   --granted--> READY            --refused or no answer--> WATCHING
     READY      --a task, the robot at the rim heading out--> RIM_TURN
     READY, RIM_TURN --a task begins--> EPISODE(practice | gate | goal | detour)
@@ -44,7 +45,8 @@ Every transition, in full (the picture leaves some arrows out)::
     GATE_WAIT  --held control.handoff_wait_decisions decisions--> EPISODE(detour) (exploring:
                  the agent gives up the neighbour and practises)
     READY, RIM_TURN, GATE_WAIT --the next agent sees the robot; practising, a peer sees it
-                 control.handoff_margin_zones more inner--> HANDING_OVER
+                 control.handoff_margin_zones more inner (either sighting corroborated: the robot
+                 at this agent's own gate towards that peer)--> HANDING_OVER
     HANDING_OVER --handed over--> WATCHING   --refused--> READY, and the same decision goes on
                  with the next task, as if no hand-off were due
     READY, RIM_TURN, GATE_WAIT --the robot unseen: last seen at the rim or the tripod, or for
@@ -59,7 +61,8 @@ What each phase does on a decision (every ``actions.dt_s`` of frame time while h
 decisions the last command is repeated, so the bridge's watchdog stays fed):
 
 - WATCHING: nothing is driven. A claim is made when the robot is seen, the lease is free, at most
-  once per ``control.claim_retry_s``, and this agent is the preferred one.
+  once per ``control.claim_retry_s``, and this agent is the preferred one among itself and the
+  peers whose sightings it corroborates (below).
 - READY: between episodes, in this order: the robot unseen (stop; let go once it left the view or
   after ``online.occlusion_frames`` decisions unseen); a hand-over due (at the gate towards the next
   agent of the route or of exploration, or a practice hand-off to a peer that sees it more inner);
@@ -85,6 +88,18 @@ follows); where the robot goes and to whom it is handed is ``agent.tasks``'. The
 an episode is abandoned on the ``online.occlusion_frames``-th decision in a row without the robot
 (``agent.episode``); between episodes, the holder lets go of a robot unseen that many decisions,
 or at once when it was last seen at the rim or the tripod.
+
+Corroboration: a peer's sighting can make this agent yield (hold back from a claim because the
+peer is preferred; hand the robot over at a gate, to the next agent of the route or of exploring;
+practise-hand it to a peer that sees it more inner) only if both sightings can be true: this
+agent's own sighting at that frame lies at its own learned gate towards that peer (at the gate, as
+below; ``OverlapGraph.own_gate``: the gate of this agent's own report, never the peer's), where the
+views overlap. An uncorroborated sighting is treated as if the peer did not see the robot: this
+agent claims or keeps it. Each one that would have made it yield is counted per peer
+(``Controller.contradicted``) and said as a WARN event of kind ``contradicted`` at most once per
+peer every ``control.contradicted_warn_s``. Only an agent that sees the robot claims or hands over,
+so without its own sighting nothing changes: a hand-off at the gate needs the holder at the gate,
+where corroboration holds (``agent.tasks.corroborated``; protocol/README.md, section 6).
 
 "At the gate" means within the second distance class (``state.d_edges_px[1]``, 8 px with SPEC's
 edges), twice the success distance of an episode: the robot stops a few pixels on after reaching
@@ -148,6 +163,11 @@ class Controller:
     @property
     def turn_sense(self):
         return self.driving.turn_sense
+
+    @property
+    def contradicted(self) -> dict[str, int]:
+        """Per peer: its sightings this agent could not corroborate when they would have made it yield."""
+        return dict(self.driving.contradictions.counts)
 
     @property
     def rim_turns(self) -> int:
@@ -252,8 +272,12 @@ class Controller:
         self._lease_gone(out)
         if not self.sees or not s.lease.free or s.now - self._last_claim < self.control.claim_retry_s:
             return
-        fresh = tasks.fresh_peers(s.peers, det.t, self.control)
-        if not tasks.should_claim(self.me, det, fresh, s.graph, self.driving.goal(s)):
+        fresh, doubted = self.driving.believed(s, det)
+        goal = self.driving.goal(s)
+        for peer, theirs in sorted(doubted.items()):
+            if not tasks.should_claim(self.me, det, {peer: theirs}, s.graph, goal):  # it would have held back
+                self.driving.contradictions.note(peer, theirs, det, "holding back", s.now, out)
+        if not tasks.should_claim(self.me, det, fresh, s.graph, goal):
             return
         self._last_claim = s.now
         out.request = LeaseOp("claim", reason="sees the robot")

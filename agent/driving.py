@@ -51,7 +51,9 @@ class Driving:
         self.learner = OnlineLearner(np.zeros((lcfg.state.n_states, lcfg.actions.n)), lcfg, online, seed)
         self.generation = -1  # of the PolicyRef the learner runs on
         self.chooser = PracticeChooser(lcfg, online, seed, cx, cy)
-        self.router = tasks.Router(me, control, lcfg.state.d_edges_px[AT_GATE_CLASS], cx, cy)
+        self.at_gate_px = lcfg.state.d_edges_px[AT_GATE_CLASS]
+        self.router = tasks.Router(me, control, self.at_gate_px, cx, cy)
+        self.contradictions = tasks.Contradictions(me, control)
         self.turn_sense = TurnSense(-1 if mirrored else 1, online.turn_sense_evidence_rad)
         self.rim = RimTurn(lcfg, online)
         self.episode: Episode | None = None
@@ -285,7 +287,10 @@ class Driving:
     def _hand_over(self, s: Situation, det: Detection, out: Decision) -> tuple[str | None, Phase]:
         """``Router.hand_over``, carried out: a hand-off request, or the robot held at the gate."""
         goal = self.goal(s)
-        fresh = tasks.fresh_peers(s.peers, det.t, self.control)
+        fresh, doubted = self.believed(s, det)
+        for peer, theirs in sorted(doubted.items()):
+            if self.router.would_hand_to(s.graph, det, goal, peer, theirs):
+                self.contradictions.note(peer, theirs, det, "handing it over", s.now, out)
         verdict, who = self.router.hand_over(s.graph, det, goal, fresh, s.teammates, s.lease.came_from)
         if verdict == tasks.HAND:
             self.handing = goal.goal_id if goal is not None else None
@@ -297,6 +302,12 @@ class Driving:
         return verdict, Phase.READY
 
     # --- helpers ------------------------------------------------------------------------------------------
+    def believed(self, s: Situation, det: Detection) -> tuple[dict[str, Detection], dict[str, Detection]]:
+        """The peers that see the robot now, as (corroborated by this agent's own sighting ``det``,
+        not): only the first may make this agent yield (``tasks.corroborated``)."""
+        fresh = tasks.fresh_peers(s.peers, det.t, self.control)
+        return tasks.split_corroborated(s.graph, self.me, det, fresh, self.at_gate_px)
+
     def _lost_near(self, seen: Detection | None) -> str:
         if seen is None:
             return OCCLUDED

@@ -69,7 +69,10 @@ class GateTracker:
     A sample is recorded whenever the latest detection of a robot by me and the latest detection of
     the same robot by a peer are both seen with confidence >= ``min_confidence`` and their times
     (world seconds) differ by at most ``window_s``. A pair of detections is recorded once; a sample
-    within ``min_separation_px`` of a stored one in both images is a near-duplicate and skipped.
+    within ``min_separation_px`` of a stored one in both images is a near-duplicate and skipped, and
+    so is one within ``peer_separation_px`` of a stored one in the peer's image alone: a peer that
+    says the robot stood still while it moved in my image adds nothing to the gate (a rogue that
+    sends one fake position whenever I see the robot cannot grow a gate that way; 0: off).
     At most ``max_samples`` are kept per peer: beyond that, of the closest pair of samples the less
     deep one is dropped, so the kept set stays spread out and the deepest sample is never dropped.
 
@@ -80,7 +83,8 @@ class GateTracker:
     """
 
     def __init__(self, me: str, window_s: float = 0.06, min_confidence: float = 0.5,
-                 max_samples: int = 256, min_separation_px: float = 3.0, cx: float = 320.0,
+                 max_samples: int = 256, min_separation_px: float = 3.0, peer_separation_px: float = 0.0,
+                 cx: float = 320.0,
                  cy: float = 240.0, rim_px: float = 240.0, clear_px: float = 40.0,
                  zone_edges_px: tuple[float, ...] = DEFAULT_ZONE_EDGES):
         if not window_s >= 0:
@@ -91,6 +95,8 @@ class GateTracker:
             raise ValueError(f"handover.max_samples: must be an integer >= 2, got {max_samples!r}")
         if not min_separation_px >= 0:
             raise ValueError(f"handover.min_separation_px: must be >= 0, got {min_separation_px!r}")
+        if not peer_separation_px >= 0:
+            raise ValueError(f"handover.peer_separation_px: must be >= 0, got {peer_separation_px!r}")
         if not 0 <= clear_px < rim_px:
             raise ValueError(f"handover.clear_px: must be in [0, rim_px), got {clear_px!r}")
         self.me = me
@@ -98,6 +104,7 @@ class GateTracker:
         self.min_confidence = float(min_confidence)
         self.max_samples = int(max_samples)
         self.min_separation_px = float(min_separation_px)
+        self.peer_separation_px = float(peer_separation_px)
         self.cx, self.cy = float(cx), float(cy)
         self.rim_px, self.clear_px = float(rim_px), float(clear_px)
         self.zone_edges_px = tuple(float(e) for e in zone_edges_px)
@@ -153,10 +160,10 @@ class GateTracker:
         sample = GateSample(float(mine.u), float(mine.v), self._zone_of(mine), float(other.u),
                             float(other.v), self._zone_of(other), max(mine.t, other.t))
         samples = self._samples.setdefault(peer, [])
-        sep = self.min_separation_px
+        sep, peer_sep = self.min_separation_px, self.peer_separation_px
         for s in samples:
-            if (math.hypot(s.u - sample.u, s.v - sample.v) < sep
-                    and math.hypot(s.peer_u - sample.peer_u, s.peer_v - sample.peer_v) < sep):
+            peer_d = math.hypot(s.peer_u - sample.peer_u, s.peer_v - sample.peer_v)
+            if peer_d < peer_sep or (math.hypot(s.u - sample.u, s.v - sample.v) < sep and peer_d < sep):
                 self.duplicates += 1
                 return False
         samples.append(sample)
@@ -254,6 +261,11 @@ class OverlapGraph:
         if g is None or g.samples < self.min_samples or a in self._gone or b in self._gone:
             return None
         return g
+
+    def own_gate(self, a: str, b: str) -> Gate | None:
+        """The gate towards b that a itself learned (a's own report, backed by ``min_samples``), or
+        None. Unlike ``gate_record`` never b's report turned round: what b says is not a's evidence."""
+        return self._own_gate(a, b)
 
     def gate_record(self, a: str, b: str) -> Gate | None:
         """The gate between a and b seen from a: (u, v, zone) in a's image, peer_* in b's. From a's

@@ -86,7 +86,8 @@ class VisionAgent:
     def _build(self, cx: float, cy: float, view: bool = True) -> None:
         cfg = self.cfg
         self.peers = PeerView(self.me, cfg.robot, cfg.control.lease_margin, cx, cy, cfg.control.goal_memory,
-                              operators=site_operators(cfg.zenoh))
+                              operators=site_operators(cfg.zenoh),
+                              gate_peer_separation_px=cfg.control.gate_peer_separation_px)
         self.controller = Controller(self.me, cfg.robot, self.lcfg, cfg.control, cfg.online, cfg.seed, cx, cy,
                                      mirrored=self.lcfg.camera.mirrored)
         if view:

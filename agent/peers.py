@@ -106,7 +106,8 @@ class PeerView:
     the ring centre this agent's gate depths are measured from."""
 
     def __init__(self, me: str, robot: str, lease_margin: float, cx: float = 320.0, cy: float = 240.0,
-                 goal_memory: int = 1024, operators: frozenset[str] | None = None) -> None:
+                 goal_memory: int = 1024, operators: frozenset[str] | None = None,
+                 gate_peer_separation_px: float = 0.0) -> None:
         self.me, self.robot = me, robot
         self.lock = threading.Lock()
         self.alive: set[str] = set()
@@ -114,7 +115,7 @@ class PeerView:
         # robots; they are never a hand-over partner, a route's step or an exploration target
         self.other_robot: set[str] = set()
         self.detections: dict[str, m.Detection] = {}
-        self.tracker = GateTracker(me, cx=cx, cy=cy)
+        self.tracker = GateTracker(me, cx=cx, cy=cy, peer_separation_px=gate_peer_separation_px)
         self.graph = OverlapGraph()
         self.lease = LeaseTracker(me, robot, lease_margin)
         self.goal: m.Goal | None = None

@@ -1,12 +1,20 @@
 """What the Vision Agent's controller reads off a situation, pure: which peers see the robot now,
-whether this agent is the one to claim, where the robot should go next (a goal in its own view, its
+which of their sightings this agent's own can corroborate, whether this agent is the one to claim, where the robot should go next (a goal in its own view, its
 gate towards the next agent of the route, a neighbour to explore, a practice target), whether the
 robot is at a gate, and to whom a practising agent passes the robot.
 
 Functions of plain data (``agent.handover.OverlapGraph``, ``protocol.messages.Detection``), and the
 ``Router``, the small memory they need across decisions (the neighbour being explored, practice
-episodes since the grant, decisions held at a gate). ``agent.driving`` and ``agent.controller``
-hold the phases and call these.
+episodes since the grant, decisions held at a gate), and ``Contradictions``, the count of peers'
+sightings this agent could not corroborate. ``agent.driving`` and ``agent.controller`` hold the
+phases and call these.
+
+Corroboration (``corroborated``): a peer's sighting may make this agent yield (hold back from a
+claim, hand the robot over) only if both sightings can be true at once: this agent's own sighting
+lies at its own learned gate towards that peer (within the at-gate distance, the controller's
+``AT_GATE_CLASS``), where the two views overlap. A gate the peer reports is not evidence: the peer
+could say anything. Without its own sighting the agent neither claims nor hands over, so the rule
+never removes a peer sighting the agent could have used.
 """
 from __future__ import annotations
 
@@ -47,6 +55,45 @@ def fresh_peers(peers: Mapping[str, Detection], t: float, control: ControlConfig
     way (a detection stamped in the future, a forgery or a clock far off, is not fresh)."""
     return {a: d for a, d in peers.items()
             if usable(d, control.min_confidence) and abs(t - d.t) <= control.fresh_s}
+
+
+def corroborated(graph: OverlapGraph, me: str, peer: str, det: Detection, radius_px: float) -> bool:
+    """``peer``'s sighting of the robot can be true together with this agent's own ``det``: the
+    robot stands within ``radius_px`` of this agent's own learned gate towards ``peer``
+    (``OverlapGraph.own_gate``), where the two views overlap."""
+    gate = graph.own_gate(me, peer)
+    return gate is not None and math.hypot(det.u - gate.u, det.v - gate.v) <= radius_px
+
+
+def split_corroborated(graph: OverlapGraph, me: str, det: Detection, fresh: Mapping[str, Detection],
+                       radius_px: float) -> tuple[dict[str, Detection], dict[str, Detection]]:
+    """The fresh peers' sightings as (corroborated, contradicted) by this agent's own ``det``."""
+    ok = {a: d for a, d in fresh.items() if corroborated(graph, me, a, det, radius_px)}
+    return ok, {a: d for a, d in fresh.items() if a not in ok}
+
+
+class Contradictions:
+    """Peers' sightings this agent saw the robot against and could not corroborate, counted per peer
+    (``counts``) when they would have made it yield; said at most once per peer every
+    ``control.contradicted_warn_s`` (a WARN event of kind ``contradicted``, counted by the node)."""
+
+    def __init__(self, me: str, control: ControlConfig) -> None:
+        self.me = me
+        self.warn_s = control.contradicted_warn_s
+        self.counts: dict[str, int] = {}
+        self._said: dict[str, tuple[float, int]] = {}  # peer -> (when said, count then)
+
+    def note(self, peer: str, theirs: Detection, mine: Detection, what: str, now: float, out) -> None:
+        n = self.counts[peer] = self.counts.get(peer, 0) + 1
+        said = self._said.get(peer)
+        if said is not None and now - said[0] < self.warn_s:
+            return
+        since = n - (said[1] if said is not None else 0)
+        self._said[peer] = (now, n)
+        out.event(f"{self.me}: contradicted sighting: {peer} says it sees the robot at ({theirs.u:.0f}, "
+                  f"{theirs.v:.0f}) zone {theirs.zone}, but {self.me} sees it at ({mine.u:.0f}, {mine.v:.0f}), "
+                  f"not at its own gate towards {peer}: not {what} ({since} since the last line, {n} in all)",
+                  "WARN", kind="contradicted")
 
 
 def route(graph: OverlapGraph, src: str, goal: Goal | None) -> list[str] | None:
@@ -200,6 +247,21 @@ class Router:
             if successor is not None:
                 return HAND, successor
         return None, None
+
+    def would_hand_to(self, graph: OverlapGraph, det: Detection, goal: Goal | None, peer: str,
+                      theirs: Detection) -> bool:
+        """``hand_over`` would hand the robot to ``peer`` on its sighting ``theirs`` alone (pure: no
+        decision is held or counted): the next agent of the route or of exploring, or (practice,
+        after an episode) a peer that sees it ``handoff_margin_zones`` more inner."""
+        fresh = {peer: theirs}
+        if goal is not None and goal.agent != self.me:
+            nxt = next_on_route(graph, self.me, goal)
+        elif goal is None and self.exploring is not None:
+            nxt = self.exploring
+        else:
+            return goal is None and self.practised >= 1 and \
+                inner_peer(det, fresh, None, self.control.handoff_margin_zones) == peer
+        return peer == nxt and successor_sees(nxt, det, fresh, at_gate(graph, self.me, nxt, det, self.at_gate_px))
 
     def _at_gate(self, graph: OverlapGraph, det: Detection, nxt: str,
                  fresh: Mapping[str, Detection]) -> tuple[str | None, str | None]:

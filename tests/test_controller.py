@@ -172,10 +172,11 @@ def occluded_then_abandoned() -> FloorSim:
 
 def practice_hands_to_inner_peer() -> FloorSim:
     """No goal: va1 practises (its LEM curriculum's first mission, D4 targets); va2, whose lens was
-    covered when va1 claimed, sees the robot a zone more inner: after va1's episode it gets the robot."""
+    covered when va1 claimed, sees the robot a zone more inner: va1's episode ends at its own gate
+    towards va2, where va2's sighting is corroborated, and va2 gets the robot."""
     cams = [Camera("va1", 0.0, 0.0), Camera("va2", 2.0, 0.0, blind=True)]
     sim = FloorSim(cams, (1.6, 0.2, 1.0))
-    sim.add_gate("va1", "va2", 1.0, 0.0)
+    sim.add_gate("va1", "va2", 1.5, 0.21)  # where the episode ends (its target, pixel 446,258)
     sim.run(1)
     sim.agents["va2"].camera.blind = False
     sim.run(120, until=lambda s: s.agents["va1"].controller.handovers > 0)
@@ -183,10 +184,23 @@ def practice_hands_to_inner_peer() -> FloorSim:
     return sim
 
 
+def practice_keeps_the_robot_from_an_uncorroborated_peer() -> FloorSim:
+    """As practice_hands_to_inner_peer, but va1's gate towards va2 lies 0.5 m off where its episode
+    ends: va2's more inner sighting cannot be corroborated there, so va1 keeps the robot, goes on
+    practising and warns of a contradicted sighting (once per peer per contradicted_warn_s)."""
+    cams = [Camera("va1", 0.0, 0.0), Camera("va2", 2.0, 0.0, blind=True)]
+    sim = FloorSim(cams, (1.6, 0.2, 1.0))
+    sim.add_gate("va1", "va2", 1.0, 0.0)
+    sim.run(1)
+    sim.agents["va2"].camera.blind = False
+    sim.run(60, until=lambda s: sum(1 for ln in s.trace if ln.agent == "va1" and any("episode ended" in d for d in ln.did)) >= 3)
+    return sim
+
+
 SCENARIOS = {f.__name__: f for f in (goal_in_own_view, goal_two_views_away, successor_blind_at_gate,
                                      lease_lost_during_rim_turn, camera_stops_mid_episode, better_route_appears,
                                      pushed_policy_mid_episode, robot_lost_at_rim, occluded_then_abandoned,
-                                     practice_hands_to_inner_peer)}
+                                     practice_hands_to_inner_peer, practice_keeps_the_robot_from_an_uncorroborated_peer)}
 
 
 @pytest.fixture(scope="module")
@@ -239,6 +253,12 @@ def test_the_scenarios_show_what_they_are_named_for(runs):
     assert said(s, "va1", "abandoned: robot occluded") and said(s, "va1", "not seen any more")
     s = runs["practice_hands_to_inner_peer"]
     assert said(s, "va1", "practice episode ended") and said(s, "va1", "handed r1 to va2")
+    assert not said(s, "va1", "contradicted") and s.agents["va1"].controller.contradicted == {}
+    s = runs["practice_keeps_the_robot_from_an_uncorroborated_peer"]
+    ended = said(s, "va1", "practice episode ended")
+    assert len(ended) == 3 and not said(s, "va1", "handoff") and s.arbiter.holder == "va1"
+    assert s.agents["va1"].controller.contradicted["va2"] >= 2  # counted at the episodes' ends
+    assert 1 <= len(said(s, "va1", "contradicted sighting: va2")) <= 1 + s.t // CONTROL.contradicted_warn_s
 
 
 def test_one_controller_at_a_time_and_every_command_under_its_grant(runs):
@@ -384,6 +404,14 @@ def test_no_phase_lasts_longer_than_its_inputs_allow(frames):
 
 
 # --- decisions in detail -------------------------------------------------------------------------------
+def _own_gate_graph(u: float, v: float, peer: str = "va2") -> OverlapGraph:
+    """va1's own learned gate towards ``peer`` at (u, v) in va1's image."""
+    g = OverlapGraph()
+    g.update(m.GateReport(agent="va1", t=0.0, gates=(m.Gate(peer=peer, u=u, v=v, peer_u=170.0, peer_v=250.0,
+                                                             zone=3, peer_zone=3, samples=5),)))
+    return g
+
+
 def _holder(**kw) -> Controller:
     c = Controller("va1", "r1", CFG, CONTROL, kw.pop("online", ONLINE), seed=1, now=0.0, **kw)
     c.driving.use_policy(PolicyRef(0, Q), None)
@@ -530,14 +558,15 @@ def test_the_controller_runs_with_zenoh_and_threading_unavailable():
 def test_a_refused_hand_off_goes_on_with_the_next_task_in_the_same_decision():
     """The bridge refuses the hand-off (the successor's token is gone, say): the robot is not left
     on its last command; the decision goes on as if no hand-off were due and a practice episode
-    begins at once."""
+    begins at once. (The robot stands at va1's own gate towards va2, so va2's sighting counts.)"""
     cx, cy = CFG.camera.cx, CFG.camera.cy
+    graph = _own_gate_graph(cx + 150.0, cy)
 
     def situation(t, peers):
         det = m.Detection(agent="va1", robot="r1", seq=1, frame_seq=1, t=t, seen=True, u=cx + 150.0, v=cy,
                           heading=0.0, confidence=0.9, radius_px=150.0, zone=3)
         return Situation(now=t, detection=det, lease=Lease(True, 1, False), peers=peers,
-                         teammates=frozenset({"va2"}), graph=OverlapGraph(), policy=PolicyRef(0, Q))
+                         teammates=frozenset({"va2"}), graph=graph, policy=PolicyRef(0, Q))
 
     inner = {"va2": m.Detection(agent="va2", robot="r1", seq=1, frame_seq=1, t=0.5, seen=True, u=300.0, v=250.0,
                                 heading=0.0, confidence=0.9, radius_px=30.0, zone=0)}
@@ -592,3 +621,104 @@ def _det(t: float) -> m.Detection:
     cx, cy = CFG.camera.cx, CFG.camera.cy
     return m.Detection(agent="va1", robot="r1", seq=1, frame_seq=1, t=t, seen=True, u=cx + 120.0, v=cy,
                        heading=math.pi, confidence=0.9, radius_px=120.0, zone=4)
+
+
+# --- claims and hand-overs that need corroboration ----------------------------------------------------------
+def _seen_at(agent: str, t: float, u: float, v: float, zone: int) -> m.Detection:
+    r = math.hypot(u - CFG.camera.cx, v - CFG.camera.cy)
+    return m.Detection(agent=agent, robot="r1", seq=1, frame_seq=1, t=t, seen=True, u=u, v=v, heading=0.0,
+                       confidence=0.9, radius_px=r, zone=zone)
+
+
+def _watching(t: float, peers: dict, graph: OverlapGraph, goal=None) -> Situation:
+    cx, cy = CFG.camera.cx, CFG.camera.cy
+    return Situation(now=t, detection=_seen_at("va1", t, cx + 150.0, cy, 3), lease=Lease(False, 0, True), goal=goal,
+                     peers=peers, teammates=frozenset({"va2"}), graph=graph, policy=PolicyRef(0, Q))
+
+
+def _rogue(t: float) -> dict:
+    return {"va2": _seen_at("va2", t, 330.0, 245.0, 0)}  # "a zone more inner": it would be preferred
+
+
+def test_an_uncorroborated_peer_sighting_does_not_make_a_non_holder_hold_back():
+    """va1 sees the robot, the lease is free, va2 says it sees the robot in its innermost zone. The
+    robot is not at va1's own gate towards va2 (none learned; or va2's report claims one, which is
+    va2's word; or va1's gate lies elsewhere): va1 claims as if va2 did not see it, and counts a
+    contradicted sighting. At its own gate towards va2 the sighting is corroborated: va1 holds back."""
+    cx, cy = CFG.camera.cx, CFG.camera.cy
+    told = OverlapGraph()  # va2's own report puts a gate exactly where va1 sees the robot
+    told.update(m.GateReport(agent="va2", t=0.0, gates=(m.Gate(peer="va1", u=330.0, v=245.0, peer_u=cx + 150.0,
+                                                               peer_v=cy, zone=0, peer_zone=3, samples=50),)))
+    for graph in (OverlapGraph(), told, _own_gate_graph(cx + 100.0, cy)):
+        c = _holder()
+        d = c.step(_watching(0.0, _rogue(0.0), graph))
+        assert d.request is not None and d.request.op == "claim" and c.phase == Phase.CLAIMING
+        assert c.contradicted == {"va2": 1}
+        warn = [e for e in d.events if e.kind == "contradicted"]
+        assert len(warn) == 1 and warn[0].level == "WARN" and "va2" in warn[0].text and "holding back" in warn[0].text
+    c = _holder()  # corroborated: within the at-gate distance of va1's own gate towards va2
+    d = c.step(_watching(0.0, _rogue(0.0), _own_gate_graph(cx + 150.0 + 0.9 * CFG.state.d_edges_px[1], cy)))
+    assert d.request is None and c.phase == Phase.WATCHING and c.contradicted == {}
+    c = _holder()  # a peer that would not be preferred anyway is no contradiction
+    d = c.step(_watching(0.0, {"va2": _seen_at("va2", 0.0, 100.0, 240.0, 4)}, OverlapGraph()))
+    assert d.request is not None and d.request.op == "claim" and c.contradicted == {}
+
+
+def test_an_uncorroborated_peer_sighting_does_not_make_a_holder_hand_over():
+    """va1 holds the robot between practice episodes; va2 says it sees it a zone more inner. Away
+    from va1's own gate towards va2 va1 keeps the robot and practises on; at the gate it hands over."""
+    cx, cy = CFG.camera.cx, CFG.camera.cy
+    for graph, handed in ((OverlapGraph(), False), (_own_gate_graph(cx + 100.0, cy), False),
+                          (_own_gate_graph(cx + 150.0, cy), True)):
+        c = _holder()
+        held = lambda t: Situation(now=t, detection=_seen_at("va1", t, cx + 150.0, cy, 3), lease=Lease(True, 1, False),
+                                   peers=_rogue(t), teammates=frozenset({"va2"}), graph=graph, policy=PolicyRef(0, Q))
+        c.step(held(0.0))
+        c.driving.abandon("test", Decision())
+        c.phase = Phase.READY
+        c.driving.router.practised = 1  # an episode of its own already
+        d = c.step(held(0.5))
+        if handed:
+            assert d.request is not None and d.request.successor == "va2" and c.contradicted == {}
+        else:
+            assert d.request is None and c.phase == Phase.EPISODE and c.episode.kind == "practice"
+            assert c.contradicted == {"va2": 1} and [e for e in d.events if e.kind == "contradicted"]
+
+
+def test_on_a_route_the_next_agent_gets_the_robot_at_the_gate_not_earlier_on_its_word():
+    """A goal in va2's image: va1 drives to its gate towards va2. va2 says it already sees the robot
+    a zone more inner while the robot is still far from that gate: va1 does not hand over (the two
+    sightings cannot both be true there) and drives on; at the gate it hands over."""
+    cx, cy = CFG.camera.cx, CFG.camera.cy
+    gate_u = cx + 200.0
+    graph = _own_gate_graph(gate_u, cy)
+    goal = m.Goal(robot="r1", goal_id="g", agent="va2", u=300.0, v=300.0, t_wall=0.0)
+    inner = {"va2": _seen_at("va2", 0.0, 250.0, 240.0, 1)}
+    c = _holder()
+    d = c.step(Situation(now=0.0, detection=_seen_at("va1", 0.0, cx + 120.0, cy, 3), lease=Lease(True, 1, False),
+                         goal=goal, peers=inner, teammates=frozenset({"va2"}), graph=graph, policy=PolicyRef(0, Q)))
+    assert d.request is None and c.phase in (Phase.EPISODE, Phase.RIM_TURN) and c.contradicted == {"va2": 1}
+    c = _holder()
+    d = c.step(Situation(now=0.0, detection=_seen_at("va1", 0.0, gate_u, cy, 4), lease=Lease(True, 1, False),
+                         goal=goal, peers=inner, teammates=frozenset({"va2"}), graph=graph, policy=PolicyRef(0, Q)))
+    assert d.request is not None and d.request.op == "handoff" and d.request.successor == "va2"
+
+
+def test_contradicted_sightings_are_all_counted_and_said_once_per_peer_per_interval():
+    """Every contradicted sighting counts; the WARN line comes once per peer per
+    control.contradicted_warn_s (sim s), saying how many since the last line."""
+    control = replace(CONTROL, claim_retry_s=0.05, contradicted_warn_s=2.0)
+    c = Controller("va1", "r1", CFG, control, ONLINE, seed=1, now=0.0)
+    lines = []
+    for k in range(50):  # 5 s, a claim attempt every 0.1 s (each refused: the lease stays free)
+        t = 0.1 * k
+        peers = {**_rogue(t), "va3": _seen_at("va3", t, 320.0, 250.0, 0)}
+        d = c.step(_watching(t, peers, OverlapGraph()))
+        lines += [(t, e.text) for e in d.events if e.kind == "contradicted"]
+        if d.request is not None:
+            c.on_lease_reply(d.request, False)
+    assert c.contradicted == {"va2": 50, "va3": 50}
+    for peer in ("va2", "va3"):
+        said = [(t, x) for t, x in lines if f"contradicted sighting: {peer} " in x]
+        assert [round(t, 1) for t, _ in said] == [0.0, 2.0, 4.0]
+        assert said[1][1].endswith("(20 since the last line, 21 in all)")

@@ -238,3 +238,41 @@ def test_hand_off_rules():
     assert not route_hand_off_due(30.0, 4.0, None, 2)  # far, and the next does not see it
     assert route_hand_off_due(30.0, 4.0, 2, 2) and route_hand_off_due(30.0, 4.0, 1, 2)
     assert not route_hand_off_due(30.0, 4.0, 3, 2)  # the next sees it, but farther out than its gate
+
+
+def test_a_peer_that_reports_one_fixed_position_grows_no_gate_while_an_honest_one_does():
+    """A rogue that answers every sighting of mine with the same fake position (timed to the real
+    robot's passage) adds one gate sample and no more: with ``peer_separation_px`` a co-sighting
+    counts only where the robot moved in the peer's image too. An honest peer's co-sightings of
+    the moving robot still make a gate."""
+    rogue, honest = GateTracker("a", peer_separation_px=3.0), GateTracker("a", peer_separation_px=3.0)
+    for k in range(40):  # the robot drives 40 x 4 px across my image
+        t, u = 1.0 + 0.1 * k, 400.0 + 4.0 * k
+        rogue.on_own(det("a", t, u, 240))
+        rogue.on_peer(det("b", t, 300.0, 240.0, zone=0))
+        honest.on_own(det("a", t, u, 240))
+        honest.on_peer(det("b", t, 200.0 - 3.5 * k, 240.0))
+    assert len(rogue.samples("b")) == 1 and rogue.gate_to("b").samples == 1
+    assert OverlapGraph().min_samples > 1  # so the rogue's one sample makes no edge
+    assert len(honest.samples("b")) == 40
+    old = GateTracker("a")  # without the condition (peer_separation_px 0): the rogue's gate grows
+    for k in range(40):
+        old.on_own(det("a", 1.0 + 0.1 * k, 400.0 + 4.0 * k, 240))
+        old.on_peer(det("b", 1.0 + 0.1 * k, 300.0, 240.0))
+    assert len(old.samples("b")) == 40
+    with pytest.raises(ValueError, match="peer_separation_px"):
+        GateTracker("a", peer_separation_px=-1.0)
+
+
+def test_own_gate_is_only_what_the_agent_itself_reported():
+    g = OverlapGraph()
+    g.update(GateReport(agent="b", t=0.0, gates=(Gate(peer="a", u=100.0, v=240.0, peer_u=500.0, peer_v=240.0,
+                                                      zone=3, peer_zone=3, samples=9),)))
+    assert g.gate("a", "b") == (500.0, 240.0)  # b's report turned round: a route may use it
+    assert g.own_gate("a", "b") is None  # but it is b's word, not a's evidence
+    g.update(GateReport(agent="a", t=0.0, gates=(Gate(peer="b", u=480.0, v=250.0, peer_u=120.0, peer_v=240.0,
+                                                      zone=3, peer_zone=3, samples=2),)))
+    assert g.own_gate("a", "b") is None  # fewer than min_samples sightings
+    g.update(GateReport(agent="a", t=0.0, gates=(Gate(peer="b", u=480.0, v=250.0, peer_u=120.0, peer_v=240.0,
+                                                      zone=3, peer_zone=3, samples=3),)))
+    assert (g.own_gate("a", "b").u, g.own_gate("a", "b").v) == (480.0, 250.0)
