@@ -89,6 +89,15 @@ class BridgeConfig:
     heartbeat_s: positive_up_to(3600) = 0.25
     # claims and hand-offs only to agents whose liveliness token odvs/alive/va/<id> is present
     require_alive: bool = True
+    # Each agent's lease requests are budgeted (a token bucket per agent, sim seconds): a claim, or
+    # any refused request, takes one token; an agent without one is refused ("rate limited") and
+    # counted. An honest agent claims at most once per its control.claim_retry_s (0.5 s: 2 per s),
+    # so 4 per s with a burst of 4 is twice that (robot_bridge/README.md, "Claims are budgeted").
+    # The holder's requests under its current epoch are never limited.
+    claim_rate_per_s: positive_up_to(1000) = 4.0
+    claim_burst: int_between(1, 1000) = 4
+    # per-agent counters kept for at most this many agent ids (the rest are summed under "others")
+    agent_counters_max: int_between(1, 100000) = 256
     # the platform: "sim" (the simulated world, Zenoh), "udp" (a WLAN robot speaking RBP/1, rbp.py)
     # or "ros2" (a ROS 2 robot, the [ros2] section)
     driver: Literal["sim", "udp", "ros2"] = "sim"

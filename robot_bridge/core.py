@@ -13,6 +13,11 @@ seconds); ``now_wall`` is Unix time, used only for staleness and for message sta
     (held) --holder's liveliness token gone--> (free) "holder_left"   (ramp)
     (any)  --e-stop--> (free, latched)  robot zeroed at once; claims refused until "reset"
 
+Every agent's lease requests are budgeted (``ClaimBudget``, a token bucket per agent): a claim, or
+any refused request, takes a token; without one the request is refused ("rate limited") before
+anything else is looked at, except the holder's own requests under its current epoch. Claims,
+refusals and rate-limited requests are counted per agent (``Arbiter.by_agent``).
+
 Every grant (claim or hand-off) takes a new epoch from the ``EpochStore`` (persisted before the
 grant is returned), so epochs strictly increase across grants and restarts. A command is accepted
 iff it names this robot, comes from the holder with the current epoch, has a seq greater than the
@@ -55,6 +60,32 @@ class LeaseEvent:
     detail: str = ""
 
 
+AGENT_COUNTERS = ("claims", "refused", "rate_limited")
+
+
+class ClaimBudget:
+    """One token bucket per agent: ``rate_per_s`` tokens a (sim) second, at most ``burst`` held.
+    Pure; buckets that are full again are forgotten, so memory follows the agents active lately."""
+
+    def __init__(self, rate_per_s: float, burst: int) -> None:
+        self.rate_per_s, self.burst = float(rate_per_s), float(burst)
+        self._buckets: dict[str, tuple[float, float]] = {}  # agent -> (tokens, when)
+
+    def tokens(self, agent: str, now: float) -> float:
+        tokens, when = self._buckets.get(agent, (self.burst, now))
+        return min(self.burst, tokens + max(0.0, now - when) * self.rate_per_s)
+
+    def take(self, agent: str, now: float) -> bool:
+        """Take one token of ``agent``'s (True), or there is none (False, nothing taken)."""
+        tokens = self.tokens(agent, now)
+        if tokens < 1.0:
+            return False
+        self._buckets[agent] = (tokens - 1.0, now)
+        if len(self._buckets) > 64:
+            self._buckets = {a: b for a, b in self._buckets.items() if self.tokens(a, now) < self.burst}
+        return True
+
+
 class Arbiter:
     """The single authority over one robot's control (compare-and-set under the caller's lock)."""
 
@@ -75,6 +106,10 @@ class Arbiter:
         # Well-formed lease requests that were refused (not the holder, wrong epoch, held by another,
         # no liveliness token, e-stop), by op: a forger guessing ids and epochs shows up here.
         self.refused = {op: 0 for op in LEASE_OPS}
+        self.budget = ClaimBudget(cfg.claim_rate_per_s, cfg.claim_burst)
+        self.rate_limited = 0  # requests refused for want of a token (also in refused[op])
+        # per agent: claims, refused requests (rate-limited ones included), rate-limited requests
+        self.by_agent: dict[str, dict[str, int]] = {}
         self._events: list[LeaseEvent] = []
         self._record("start", None, now, detail=f"highest epoch ever granted {store.highest}")
 
@@ -135,10 +170,36 @@ class Arbiter:
         """Apply one lease request; the reply tells the lease after it (epoch, holder). A refusal
         of a well-formed request for this robot is counted in ``refused[op]``."""
         bad_before = self.counters["bad_request"]
-        reply = self._handle(req, now, alive)
+        own = self.holder is not None and req.agent == self.holder and req.epoch == self.epoch \
+            and req.robot == self.cfg.robot and req.op != "claim"
+        if req.op == "claim" and req.robot == self.cfg.robot:
+            self._count_agent(req.agent, "claims")
+        if not own and self.budget.tokens(req.agent, now) < 1.0:
+            reply = self._rate_limited(req, now)
+        else:
+            reply = self._handle(req, now, alive)
+            if not own and (req.op == "claim" or not reply.ok):
+                self.budget.take(req.agent, now)
         if not reply.ok and self.counters["bad_request"] == bad_before and req.op in self.refused:
             self.refused[req.op] += 1
+            self._count_agent(req.agent, "refused")
         return reply
+
+    def _rate_limited(self, req: LeaseRequest, now: float) -> LeaseReply:
+        self.tick(now)
+        self.rate_limited += 1
+        self._count_agent(req.agent, "rate_limited")
+        c = self.cfg
+        return self._reply(False, f"rate limited: {req.agent} made more than {c.claim_burst} claims or refused "
+                                  f"requests at {c.claim_rate_per_s:g} per s (bridge.claim_rate_per_s)")
+
+    def _count_agent(self, agent: str, name: str) -> None:
+        counts = self.by_agent.get(agent)
+        if counts is None:
+            if len(self.by_agent) >= self.cfg.agent_counters_max:
+                agent = "others"
+            counts = self.by_agent.setdefault(agent, {k: 0 for k in AGENT_COUNTERS})
+        counts[name] += 1
 
     def _handle(self, req: LeaseRequest, now: float, alive: set[str] | frozenset[str]) -> LeaseReply:
         self.tick(now)

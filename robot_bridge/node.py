@@ -425,7 +425,10 @@ class BridgeNode:
             return {"robot": self.cfg.robot, "epoch": a.epoch, "holder": a.holder, "estop": a.estop,
                     "watchdog_trips": self.core.motion.watchdog_trips, **a.counters,
                     "lease_refused": sum(a.refused.values()),
-                    **{f"refused_{op}": n for op, n in a.refused.items()}}
+                    **{f"refused_{op}": n for op, n in a.refused.items()},
+                    "rate_limited": a.rate_limited,
+                    **{f"{name}_by_{agent}": n for agent, counts in sorted(a.by_agent.items())
+                       for name, n in counts.items()}}
 
 
 def _other_bridge_alive(session, robot: str, timeout_s: float) -> bool:

@@ -4,7 +4,8 @@ What they prove: one holder at a time and strictly increasing epochs (also acros
 reopen); commands accepted only from the current holder with the current epoch, fenced after a
 hand-off; the watchdog brings the output to zero within watchdog_s + ramp time and never sends a
 non-zero value after that without a fresh command; limits and ramps hold on every tick; the
-e-stop latches until reset; a corrupt epoch store is refused.
+e-stop latches until reset; a corrupt epoch store is refused; each agent's claims and refused
+requests are budgeted and counted per agent, and the holder's own requests never are.
 """
 from __future__ import annotations
 
@@ -45,6 +46,7 @@ def arbiter(cfg=CFG, highest=0):
 
 
 ALL = {"va1", "va2", "va3"}
+UNBUDGETED = BridgeConfig(claim_rate_per_s=1000.0, claim_burst=1000)
 
 
 # --- config -------------------------------------------------------------------------------------------
@@ -274,7 +276,7 @@ op_st = st.one_of(
 def run_arbiter_sequence(ops, store, model=None, start_epoch=0):
     """Apply ops to an Arbiter (and the model); check the invariants at every step. Returns the
     epochs granted, in order."""
-    a = Arbiter(CFG, store)
+    a = Arbiter(UNBUDGETED, store)  # the model knows the lease, not the claim budget (tested apart)
     m = model or Model()
     m.epoch = a.epoch
     assert a.epoch == start_epoch
@@ -351,6 +353,62 @@ def test_property_epochs_increase_across_a_store_reopen(ops1, ops2):
             assert s2.highest == (first[-1] if first else 0)
             second = run_arbiter_sequence(ops2, s2, start_epoch=s2.highest)
         assert all(e > max(first, default=0) for e in second)
+
+
+# --- the claim budget ----------------------------------------------------------------------------------------
+def test_claims_over_an_agents_budget_are_refused_with_a_reason_and_counted_per_agent():
+    """A rogue claiming every 10 ms gets claim_burst claims looked at, then one per
+    1/claim_rate_per_s; the rest are refused as rate limited, counted for it alone. Another agent's
+    budget is untouched: its claim is granted once the lease is free."""
+    a = arbiter()
+    assert a.handle(req("va1", "claim"), 0.0, ALL).ok  # va1 holds the robot
+    replies = []
+    for k in range(200):  # 2 s; va1 renews as its commands would
+        assert a.handle(req("va1", "renew", a.epoch), 0.01 * k, ALL).ok
+        replies.append(a.handle(req("va2", "claim"), 0.01 * k, ALL))
+    assert not any(r.ok for r in replies)
+    limited = [r for r in replies if r.reason.startswith("rate limited")]
+    looked_at = 200 - len(limited)
+    assert looked_at == CFG.claim_burst + int(2.0 * CFG.claim_rate_per_s) - 1 or \
+        looked_at == CFG.claim_burst + int(2.0 * CFG.claim_rate_per_s)
+    assert "bridge.claim_rate_per_s" in limited[0].reason and "va2" in limited[0].reason
+    assert a.by_agent["va2"] == {"claims": 200, "refused": 200, "rate_limited": len(limited)}
+    assert a.rate_limited == len(limited) and a.refused["claim"] == 200
+    assert a.handle(req("va1", "release", a.epoch), 2.0, ALL).ok  # the holder is never limited
+    assert a.handle(req("va3", "claim"), 2.0, ALL).ok  # and va3 has a budget of its own
+    assert "va1" in a.by_agent and a.by_agent["va1"]["rate_limited"] == 0
+
+
+def test_an_honest_claim_rate_is_never_limited_and_refusals_spend_the_budget():
+    """An honest agent claims at most once per control.claim_retry_s (0.5 s): the default budget
+    (twice that rate) never refuses it, even when every claim is refused. Refused renews and
+    hand-offs (a forger guessing epochs) spend the same budget; the holder's own never do."""
+    from agent.control import ControlConfig
+
+    retry = ControlConfig().claim_retry_s
+    assert CFG.claim_rate_per_s >= 2.0 / retry  # the safety factor: 2
+    a = arbiter()
+    assert a.handle(req("va1", "claim"), 0.0, ALL).ok
+    for k in range(100):  # 50 s of refused claims at the honest rate
+        r = a.handle(req("va2", "claim"), retry * k, ALL)
+        assert not r.ok and r.reason.startswith("held by va1")
+        # the holder renews with its own epoch ten times as often: never limited
+        for j in range(10):
+            assert a.handle(req("va1", "renew", a.epoch), retry * k + 0.05 * j, ALL).ok
+    assert a.rate_limited == 0 and a.by_agent["va2"]["refused"] == 100
+    t = 100 * retry
+    guesses = [a.handle(req("va2", "renew", a.epoch + k), t, ALL) for k in range(10)]
+    assert [g.reason.startswith("rate limited") for g in guesses].count(False) == CFG.claim_burst
+    assert a.handle(req("va2", "claim"), t, ALL).reason.startswith("rate limited")
+    assert not a.handle(req("va2", "claim"), t + 1.0 / CFG.claim_rate_per_s, ALL).reason.startswith("rate")
+
+
+def test_per_agent_counters_are_bounded():
+    a = arbiter(BridgeConfig(agent_counters_max=3))
+    for k in range(10):
+        a.handle(req(f"ghost{k}", "claim"), 0.0, ALL)  # no liveliness token: refused
+    assert sorted(a.by_agent) == ["ghost0", "ghost1", "ghost2", "others"]
+    assert a.by_agent["others"]["claims"] == 7 and sum(c["refused"] for c in a.by_agent.values()) == 10
 
 
 # --- epoch store --------------------------------------------------------------------------------------------
