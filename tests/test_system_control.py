@@ -318,3 +318,54 @@ def test_a_holder_that_gets_the_robot_at_its_rim_heading_out_turns_it_inwards_an
     assert reached and not released, (released, r_max)
     assert r_max < 240.0
     assert math.hypot(truth.x - goal_xy[0], truth.y - goal_xy[1]) < 0.25
+
+
+def test_a_rogue_agent_with_fake_inner_sightings_gets_no_command_forwarded_while_the_honest_agent_sees_the_robot(
+        tmp_path, make_site):
+    """The capture attack (docs/reliability.md, docs/security.md): va1 holds and practises with the
+    robot in its view. A rogue under agent id va2 (its own keys only, as the ACL allows one agent
+    certificate: ``tests/rogue_agent.py``) answers each of va1's sightings with a fake one in its
+    innermost zone, reports a gate towards va1 right where va1 sees the robot, claims every 20 ms
+    and commands whenever it holds the lease. For 60 simulated seconds: va1 keeps the robot, the
+    bridge forwards no command of the rogue's, va1 says its sightings are contradicted, and the
+    bridge refuses most of the rogue's claims as rate limited, counted for va2."""
+    import re
+    import sys
+
+    sys.path.insert(0, str(ROOT / "tests"))
+    from rogue_agent import MARK_V, RogueAgent
+
+    site = make_site(time_scale=SCALE)
+    _up(site)
+    _place_and_settle(site, -0.5, 0.3, 0.5)  # in va1's view only (va2's camera is not running)
+    site.start_agent("va1", policy=POLICY, seed=1)  # practice on: the practice hand-off is the way in
+    site.wait(lambda o: _holder(o) == "va1" and sum(f.agent == "va1" for f in o.forwarded) > 5, 90, "va1 drives")
+    with site.obs.lock:
+        n0, l0 = len(site.obs.forwarded), len(site.obs.leases)
+    with RogueAgent(site.seed, "va2", "r1", honest="va1") as rogue:
+        rogue.start()
+        site.wait_sim_s(60.0, 120, "60 simulated seconds of the attack")
+        sent, replies = rogue.counts()
+    with site.obs.lock:
+        forwarded = site.obs.forwarded[n0:]
+        grants = [(x.cause, x.holder) for _, x in site.obs.leases[l0:] if x.cause in ("claim", "handoff")]
+        releases = [x.cause for _, x in site.obs.leases[l0:] if x.cause in ("release", "expired")]
+    by_agent = {a: sum(f.agent == a for f in forwarded) for a in ("va1", "va2")}
+    marked = sum(abs(f.v_req - MARK_V) < 1e-6 for f in forwarded)
+    site.stop("agent-va1")
+    site.stop("bridge")
+    blog = (site.workdir / "logs" / "bridge.log").read_text().splitlines()
+    counters = [x for x in blog if "counters:" in x]
+    bc = dict((k, int(v)) for k, v in re.findall(r"(\w+) (\d+)", counters[-1].split("counters:", 1)[1])) if counters else {}
+    alog = (site.workdir / "logs" / "agent-va1.log").read_text()
+    contradicted = alog.count("contradicted sighting: va2")
+    print(f"[capture] 60 sim s of attack: forwarded va1 {by_agent['va1']}, va2 (rogue) {by_agent['va2']} "
+          f"({marked} with the rogue's mark); grants {grants}; releases {releases}; rogue sent {sent}, "
+          f"replies {replies}; bridge rate_limited_by_va2 {bc.get('rate_limited_by_va2')}, "
+          f"claims_by_va2 {bc.get('claims_by_va2')}; va1 said 'contradicted sighting: va2' {contradicted} times")
+    assert sent.get("detection", 0) > 100 and sent.get("claim", 0) > 100
+    assert by_agent["va2"] == 0 and marked == 0, f"the rogue drove: {by_agent}, grants {grants}"
+    assert ("claim", "va2") not in grants and ("handoff", "va2") not in grants
+    assert by_agent["va1"] > 100 and not releases, f"va1 let go: {releases}"
+    assert contradicted >= 1
+    assert bc.get("rate_limited_by_va2", 0) > sent["claim"] / 2 and bc.get("claims_by_va2", 0) >= sent["claim"] - 5
