@@ -1,7 +1,8 @@
 """What the Vision Agent's controller reads off a situation, pure: which peers see the robot now,
-which of their sightings this agent's own can corroborate, whether this agent is the one to claim, where the robot should go next (a goal in its own view, its
-gate towards the next agent of the route, a neighbour to explore, a practice target), whether the
-robot is at a gate, and to whom a practising agent passes the robot.
+which of their sightings this agent's own can corroborate, whether this agent is the one to claim,
+where the robot should go next (a goal in its own view, its gate towards the next agent of the
+route, a neighbour to explore, a practice target), whether the robot is at a gate, and to whom a
+practising agent passes the robot.
 
 Functions of plain data (``agent.handover.OverlapGraph``, ``protocol.messages.Detection``), and the
 ``Router``, the small memory they need across decisions (the neighbour being explored, practice

@@ -193,14 +193,17 @@ def practice_keeps_the_robot_from_an_uncorroborated_peer() -> FloorSim:
     sim.add_gate("va1", "va2", 1.0, 0.0)
     sim.run(1)
     sim.agents["va2"].camera.blind = False
-    sim.run(60, until=lambda s: sum(1 for ln in s.trace if ln.agent == "va1" and any("episode ended" in d for d in ln.did)) >= 3)
+    def ended_three(s: FloorSim) -> bool:
+        return sum(1 for ln in s.trace if ln.agent == "va1" and any("episode ended" in d for d in ln.did)) >= 3
+    sim.run(60, until=ended_three)
     return sim
 
 
 SCENARIOS = {f.__name__: f for f in (goal_in_own_view, goal_two_views_away, successor_blind_at_gate,
                                      lease_lost_during_rim_turn, camera_stops_mid_episode, better_route_appears,
                                      pushed_policy_mid_episode, robot_lost_at_rim, occluded_then_abandoned,
-                                     practice_hands_to_inner_peer, practice_keeps_the_robot_from_an_uncorroborated_peer)}
+                                     practice_hands_to_inner_peer,
+                                     practice_keeps_the_robot_from_an_uncorroborated_peer)}
 
 
 @pytest.fixture(scope="module")

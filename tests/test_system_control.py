@@ -356,7 +356,8 @@ def test_a_rogue_agent_with_fake_inner_sightings_gets_no_command_forwarded_while
     site.stop("bridge")
     blog = (site.workdir / "logs" / "bridge.log").read_text().splitlines()
     counters = [x for x in blog if "counters:" in x]
-    bc = dict((k, int(v)) for k, v in re.findall(r"(\w+) (\d+)", counters[-1].split("counters:", 1)[1])) if counters else {}
+    bc = {} if not counters else \
+        dict((k, int(v)) for k, v in re.findall(r"(\w+) (\d+)", counters[-1].split("counters:", 1)[1]))
     alog = (site.workdir / "logs" / "agent-va1.log").read_text()
     contradicted = alog.count("contradicted sighting: va2")
     print(f"[capture] 60 sim s of attack: forwarded va1 {by_agent['va1']}, va2 (rogue) {by_agent['va2']} "
