@@ -181,6 +181,9 @@ class VisionAgent:
                 self._request(session, LeaseOp("release", reason="agent stopping"), lease.epoch)
             if self.keeper.record is not None and self.keeper.episodes_since_save > 0:
                 self.keeper.save_now(self.controller.learner)
+            if self.controller.contradicted:  # every one, also those the rate-limited lines left unsaid
+                log.info("%s: contradicted sightings by peer: %s", self.me,
+                         ", ".join(f"{p} {n}" for p, n in sorted(self.controller.contradicted.items())))
         except Exception as exc:  # noqa: BLE001 - shutting down: report, keep closing
             log.error("%s: error while stopping: %s", self.me, exc)
 

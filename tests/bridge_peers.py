@@ -72,13 +72,13 @@ class BridgePeers:
         return decode(LeaseReply, replies[0].ok.payload.to_bytes())
 
     def claim(self, agent: str, timeout_s: float = 10.0) -> LeaseReply:
-        """Claim, retrying only while the bridge has not yet seen this agent's token (bounded);
-        the last reply."""
+        """Claim, retrying only while the bridge has not yet seen this agent's token, or refuses for
+        the claim budget those retries spent (bounded); the last reply."""
         last: list[LeaseReply] = []
 
         def answered() -> bool:
             last[:] = [self.request(agent, "claim")]
-            return last[0].ok or "liveliness" not in last[0].reason
+            return last[0].ok or not ("liveliness" in last[0].reason or last[0].reason.startswith("rate limited"))
         try:
             wait_until(answered, timeout_s, f"the bridge to see {agent}'s token", 0.02)
         except WaitTimeout:

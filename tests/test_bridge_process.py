@@ -90,7 +90,11 @@ def procs():
 
 @pytest.fixture
 def bridge(tmp_path, procs):
-    b = BridgeProcess(tmp_path, "--state-dir", str(tmp_path / "state"))
+    # This test's session plays the agents at many times an honest agent's claim rate (races,
+    # back-to-back grants): a claim budget far above it keeps these tests about the lease itself.
+    # The default budget is tested in tests/test_bridge_core.py and tests/test_system_control.py.
+    b = BridgeProcess(tmp_path, "--state-dir", str(tmp_path / "state"), "--set", "bridge.claim_burst=1000",
+                      "--set", "bridge.claim_rate_per_s=1000")
     procs.append(b)
     return b
 

@@ -360,13 +360,15 @@ def test_a_rogue_agent_with_fake_inner_sightings_gets_no_command_forwarded_while
         dict((k, int(v)) for k, v in re.findall(r"(\w+) (\d+)", counters[-1].split("counters:", 1)[1]))
     alog = (site.workdir / "logs" / "agent-va1.log").read_text()
     contradicted = alog.count("contradicted sighting: va2")
+    total = re.findall(r"contradicted sightings by peer: va2 (\d+)", alog)
     print(f"[capture] 60 sim s of attack: forwarded va1 {by_agent['va1']}, va2 (rogue) {by_agent['va2']} "
           f"({marked} with the rogue's mark); grants {grants}; releases {releases}; rogue sent {sent}, "
           f"replies {replies}; bridge rate_limited_by_va2 {bc.get('rate_limited_by_va2')}, "
-          f"claims_by_va2 {bc.get('claims_by_va2')}; va1 said 'contradicted sighting: va2' {contradicted} times")
+          f"claims_by_va2 {bc.get('claims_by_va2')}; va1 said 'contradicted sighting: va2' {contradicted} times, "
+          f"counted {total}")
     assert sent.get("detection", 0) > 100 and sent.get("claim", 0) > 100
     assert by_agent["va2"] == 0 and marked == 0, f"the rogue drove: {by_agent}, grants {grants}"
     assert ("claim", "va2") not in grants and ("handoff", "va2") not in grants
     assert by_agent["va1"] > 100 and not releases, f"va1 let go: {releases}"
-    assert contradicted >= 1
+    assert contradicted >= 1 and total and int(total[-1]) >= contradicted
     assert bc.get("rate_limited_by_va2", 0) > sent["claim"] / 2 and bc.get("claims_by_va2", 0) >= sent["claim"] - 5
