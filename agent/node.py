@@ -86,7 +86,8 @@ class VisionAgent:
     def _build(self, cx: float, cy: float, view: bool = True) -> None:
         cfg = self.cfg
         self.peers = PeerView(self.me, cfg.robot, cfg.control.lease_margin, cx, cy, cfg.control.goal_memory,
-                              operators=site_operators(cfg.zenoh))
+                              operators=site_operators(cfg.zenoh),
+                              gate_peer_separation_px=cfg.control.gate_peer_separation_px)
         self.controller = Controller(self.me, cfg.robot, self.lcfg, cfg.control, cfg.online, cfg.seed, cx, cy,
                                      mirrored=self.lcfg.camera.mirrored)
         if view:
@@ -180,6 +181,9 @@ class VisionAgent:
                 self._request(session, LeaseOp("release", reason="agent stopping"), lease.epoch)
             if self.keeper.record is not None and self.keeper.episodes_since_save > 0:
                 self.keeper.save_now(self.controller.learner)
+            if self.controller.contradicted:  # every one, also those the rate-limited lines left unsaid
+                log.info("%s: contradicted sightings by peer: %s", self.me,
+                         ", ".join(f"{p} {n}" for p, n in sorted(self.controller.contradicted.items())))
         except Exception as exc:  # noqa: BLE001 - shutting down: report, keep closing
             log.error("%s: error while stopping: %s", self.me, exc)
 
