@@ -173,7 +173,7 @@ class PolicyKeeper:
         """The record to adopt among those held: a push under ``best`` (the newest), a named origin,
         else (probes on) the best of up to ``adopt_probe_max`` candidates by probe success on this
         agent's own camera model, if it beats zero knowledge there; the claims only order the
-        candidates and break ties. Probing costs a few ms a candidate (``warm_probe`` ran first)."""
+        candidates and break ties. Probing costs about 2 ms a candidate (``zero_probe`` loaded the kernel)."""
         cfg = self.cfg
         with self.lock:
             held = self.store.choose(cfg.adopt, exclude=self.me)
@@ -406,5 +406,7 @@ def probe(q: np.ndarray, cfg, tests: int) -> float:
     probe stream, ``agent.transfer.PROBE_SEED``): how a candidate would do here, whatever it claims."""
     from .train import evaluate
     from .transfer import PROBE_SEED
-    return evaluate(np.ascontiguousarray(q, dtype=np.float64), cfg, tests, PROBE_SEED).success_rate
+    # a writable copy: a record's table is read-only, and numba would compile (or load) another
+    # specialisation of the kernel for a read-only array at the join, ~100 ms later than warmed up
+    return evaluate(np.array(q, dtype=np.float64, order="C"), cfg, tests, PROBE_SEED).success_rate
 

@@ -82,7 +82,7 @@ class AgentConfig:
     adopt_until_episodes: Count = 50  # a record arriving later is adopted only before this many own episodes
     # A joiner does not rank its peers' records on what they claim (a record carries its own success
     # rate): it probes the candidates with this many greedy episodes each on its own camera model
-    # (about 8 ms a candidate of the paper's layout; docs/security.md, "What a record claims") and adopts the best one that
+    # (about 2 ms a candidate of the paper's layout; docs/security.md, "What a record claims") and adopts the best one that
     # beats zero knowledge on the same episodes; 0: rank on the claims alone. A signed push is
     # an operator's choice and is not probed.
     adopt_probe_tests: int_between(0, 100_000) = 50
