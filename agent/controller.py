@@ -95,9 +95,10 @@ practise-hand it to a peer that sees it more inner) only if both sightings can b
 agent's own sighting at that frame lies at its own learned gate towards that peer (at the gate, as
 below; ``OverlapGraph.own_gate``: the gate of this agent's own report, never the peer's), where the
 views overlap. An uncorroborated sighting is treated as if the peer did not see the robot: this
-agent claims or keeps it. Each one that would have made it yield is counted per peer
+agent claims or keeps it. Each one that would have made it yield, from a peer this agent has a
+gate of its own with (so it knows the robot is not where their views overlap), is counted per peer
 (``Controller.contradicted``; the agent logs these counts when it stops) and said as a WARN
-event of kind ``contradicted`` (each line counts in the status's ``rejected``) at most once per
+event ("contradicted sighting"; not a refused message, so not in the status's ``rejected``) at most once per
 peer every ``control.contradicted_warn_s``. Only an agent that sees the robot claims or hands over,
 so without its own sighting nothing changes: a hand-off at the gate needs the holder at the gate,
 where corroboration holds (``agent.tasks.corroborated``; protocol/README.md, section 6).

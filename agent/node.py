@@ -132,7 +132,15 @@ class VisionAgent:
     # --- the process ---------------------------------------------------------------------------------
     def run(self, stop: threading.Event, on_ready=None) -> int:
         cfg, keeper = self.cfg, self.keeper
-        with open_session(cfg.zenoh) as session:
+        keeper.prepare()  # a joiner's probe child loads the kernel meanwhile
+        try:
+            return self._run(session_cfg=cfg.zenoh, stop=stop, on_ready=on_ready)
+        finally:
+            keeper.close()
+
+    def _run(self, session_cfg, stop: threading.Event, on_ready) -> int:
+        cfg, keeper = self.cfg, self.keeper
+        with open_session(session_cfg) as session:
             keeper.session_open_wall = time.time()
             if cfg.zenoh.connect:
                 wait_for_peers(session, 1, 2.0)

@@ -35,6 +35,7 @@ from .situation import EpisodeNote, PolicyRef
 from .image_state import ABANDONED
 from .learner import OnlineLearner
 from .policy_file import PolicyFileError, load_policy
+from .prober import Prober
 from .policy_store import Held, PolicyStore, candidate_order, load_own, origin_mismatch, rank_key, save_own
 from .settings import AgentConfig
 
@@ -66,9 +67,19 @@ class PolicyKeeper:
         self._saves: queue.Queue = queue.Queue(maxsize=1)
         self.query_budget = TokenBucket(cfg.policy_queries_per_s, cfg.policy_query_burst)  # on_query's
         self.probes: dict[str, float] = {}  # the last adoption's probe successes, by origin (and "zero")
-        self._zero_probe: float | None = None
+        self.prober: Prober | None = None  # the probe child (``prepare``), while a join may need it
+
+    def prepare(self) -> None:
+        """Before the session opens: start the probe child when a join may need it, so that it has
+        loaded the kernel by the time the candidates are in (``_choose`` starts one otherwise)."""
         if self.will_probe():
-            self.zero_probe()  # before the session opens: loads the kernel, so the join probes in milliseconds
+            self._start_prober()
+
+    def _start_prober(self) -> None:
+        if self.prober is None and self.cfg.adopt_probe_tests > 0:
+            self.prober = Prober(self.lcfg.name, self.lcfg.lem.max_start_tries, self.cfg.adopt_probe_tests,
+                                 self.cfg.adopt_probe_timeout_wall_s)
+            self.prober.start()
 
     def will_probe(self) -> bool:
         """Whether this agent may join by probing: nothing of its own, no policy file, probes on."""
@@ -173,7 +184,8 @@ class PolicyKeeper:
         """The record to adopt among those held: a push under ``best`` (the newest), a named origin,
         else (probes on) the best of up to ``adopt_probe_max`` candidates by probe success on this
         agent's own camera model, if it beats zero knowledge there; the claims only order the
-        candidates and break ties. Probing costs about 2 ms a candidate (``zero_probe`` loaded the kernel)."""
+        candidates and break ties. The probes run in a child process (``agent.prober``), started with the
+        agent: about 2 ms a candidate once it is ready."""
         cfg = self.cfg
         with self.lock:
             held = self.store.choose(cfg.adopt, exclude=self.me)
@@ -183,8 +195,14 @@ class PolicyKeeper:
             return held
         pool.sort(key=lambda h: rank_key(h.record), reverse=True)
         pool = pool[:cfg.adopt_probe_max]
-        probes = {h.origin: probe(h.record.q, self.lcfg, cfg.adopt_probe_tests) for h in pool}
-        probes["zero"] = self.zero_probe()
+        self._start_prober()  # (already running when ``prepare`` started it)
+        got = self.prober.probe([h.record.q for h in pool]) if self.prober is not None else None
+        if got is None:
+            why = self.prober.why if self.prober is not None else "no probe process"
+            self.warn("policy", f"{self.me}: could not probe the candidates ({why}): adopts none, learns from zero")
+            return None
+        probes = {h.origin: v for h, v in zip(pool, got[0])}
+        probes["zero"] = got[1]
         self.probes = probes
         best = max(pool, key=lambda h: (probes[h.origin], rank_key(h.record)))
         if probes[best.origin] <= probes["zero"]:
@@ -193,12 +211,11 @@ class PolicyKeeper:
             return None
         return best
 
-    def zero_probe(self) -> float:
-        """The probe success of a zero table (what starting from nothing would do), computed once."""
-        if self._zero_probe is None:
-            self._zero_probe = probe(np.zeros((self.lcfg.state.n_states, self.lcfg.actions.n)), self.lcfg,
-                                     self.cfg.adopt_probe_tests)
-        return self._zero_probe
+    def close(self) -> None:
+        """End the probe child (the join and the late-adoption window are over, or the agent stops)."""
+        if self.prober is not None:
+            self.prober.close()
+            self.prober = None
 
     def probes_text(self) -> str:
         return "probes here: " + ", ".join(f"{o} {v:.0%}" for o, v in self.probes.items()) + \
@@ -218,6 +235,7 @@ class PolicyKeeper:
             return
         if self.adopted_after_s is None:
             self.adopted_after_s = time.time() - self.session_open_wall
+        self.close()  # joined: no more probes
         probed = f"; {self.probes_text()}" if origin in self.probes else ""
         self.event(f"{self.me}: adopted {origin}'s policy {src.policy_id[:19]} (success {src.success}{probed}) "
                    f"{own}, {1000 * self.adopted_after_s:.0f} ms after its session opened")
@@ -248,6 +266,8 @@ class PolicyKeeper:
                 self.episodes_since_save += 1
         with self.lock:
             self.episodes = learner.episodes
+        if self.prober is not None and self.episodes >= self.cfg.adopt_until_episodes:
+            self.close()  # past the window in which a later record would be adopted
         ended = any(n.outcome != ABANDONED for n in notes)
         if ended and self.episodes_since_save >= self.cfg.control.publish_every_episodes:
             self.save_now(learner)
@@ -399,14 +419,4 @@ def collect_records(session, me: str, wait_s: float, query_timeout_s: float, max
             break
         time.sleep(0.005)
     return list(seen)
-
-
-def probe(q: np.ndarray, cfg, tests: int) -> float:
-    """Greedy success of table ``q`` on this agent's own camera model (``tests`` episodes of the
-    probe stream, ``agent.transfer.PROBE_SEED``): how a candidate would do here, whatever it claims."""
-    from .train import evaluate
-    from .transfer import PROBE_SEED
-    # a writable copy: a record's table is read-only, and numba would compile (or load) another
-    # specialisation of the kernel for a read-only array at the join, ~100 ms later than warmed up
-    return evaluate(np.array(q, dtype=np.float64, order="C"), cfg, tests, PROBE_SEED).success_rate
 

@@ -82,11 +82,16 @@ class AgentConfig:
     adopt_until_episodes: Count = 50  # a record arriving later is adopted only before this many own episodes
     # A joiner does not rank its peers' records on what they claim (a record carries its own success
     # rate): it probes the candidates with this many greedy episodes each on its own camera model
-    # (about 2 ms a candidate of the paper's layout; docs/security.md, "What a record claims") and adopts the best one that
+    # (about 2 ms a candidate of the paper's layout once its probe process is ready; docs/security.md,
+    # "What a record claims") and adopts the best one that
     # beats zero knowledge on the same episodes; 0: rank on the claims alone. A signed push is
     # an operator's choice and is not probed.
     adopt_probe_tests: int_between(0, 100_000) = 50
     adopt_probe_max: int_between(1, 1000) = 8  # candidates probed at most (the best-claimed first)
+    # The probes run in a child process (the agent's own never loads the offline kernel), started
+    # with the agent; a machine's very first run compiles the kernel there (about 15 s here). A join
+    # waits for the answer at most this long, then adopts nothing and learns from zero.
+    adopt_probe_timeout_wall_s: positive_up_to(3600) = 60.0
     # Serving the records it holds (queries on odvs/policy/*; docs/security.md, "Transport limits";
     # docs/reliability.md has 180 queries of 30 bytes that once brought back 666 MB). The querier's
     # certificate is not visible to the application, so one budget covers every querier: this many

@@ -68,15 +68,18 @@ def corroborated(graph: OverlapGraph, me: str, peer: str, det: Detection, radius
 
 def split_corroborated(graph: OverlapGraph, me: str, det: Detection, fresh: Mapping[str, Detection],
                        radius_px: float) -> tuple[dict[str, Detection], dict[str, Detection]]:
-    """The fresh peers' sightings as (corroborated, contradicted) by this agent's own ``det``."""
+    """The fresh peers' sightings as (corroborated, contradicted) by this agent's own ``det``. A
+    sighting of a peer this agent has no gate with yet is neither: it cannot make this agent yield,
+    and it contradicts nothing this agent knows (at start-up no agent has a gate: no warning then)."""
     ok = {a: d for a, d in fresh.items() if corroborated(graph, me, a, det, radius_px)}
-    return ok, {a: d for a, d in fresh.items() if a not in ok}
+    return ok, {a: d for a, d in fresh.items() if a not in ok and graph.own_gate(me, a) is not None}
 
 
 class Contradictions:
     """Peers' sightings this agent saw the robot against and could not corroborate, counted per peer
     (``counts``) when they would have made it yield; said at most once per peer every
-    ``control.contradicted_warn_s`` (a WARN event of kind ``contradicted``, counted by the node)."""
+    ``control.contradicted_warn_s`` (a WARN event; not a refused message: an honest peer's sighting
+    elsewhere in a wide overlap is one too, so it is not counted in the status's ``rejected``)."""
 
     def __init__(self, me: str, control: ControlConfig) -> None:
         self.me = me
@@ -94,7 +97,7 @@ class Contradictions:
         out.event(f"{self.me}: contradicted sighting: {peer} says it sees the robot at ({theirs.u:.0f}, "
                   f"{theirs.v:.0f}) zone {theirs.zone}, but {self.me} sees it at ({mine.u:.0f}, {mine.v:.0f}), "
                   f"not at its own gate towards {peer}: not {what} ({since} since the last line, {n} in all)",
-                  "WARN", kind="contradicted")
+                  "WARN")
 
 
 def route(graph: OverlapGraph, src: str, goal: Goal | None) -> list[str] | None:

@@ -425,9 +425,11 @@ class Truth(_Message):
     """Ground truth of one robot (evaluation and viewers only). Floor frame: metres, radians."""
 
     TYPE = "truth"
+    VERSION = 2  # (kept in step with protocol.messages, so both codecs read the same bytes)
     FIELDS = {"robot": AGENT, "t": TIME, "x": F("float", -1e6, 1e6), "y": F("float", -1e6, 1e6),
               "yaw": ANGLE, "v": VEL, "w": VEL, "collided": F("bool"), "rescues": COUNT,
-              "cameras": F("list", max_len=64, item=CameraTruth)}
+              "cameras": F("list", max_len=64, item=CameraTruth), "contacts": COUNT,
+              "gap_m": F("float", 0.0, 1e6, optional=True), "closest_gap_m": F("float", 0.0, 1e6, optional=True)}
     robot: str
     t: float
     x: float
@@ -438,6 +440,9 @@ class Truth(_Message):
     collided: bool
     rescues: int
     cameras: tuple[CameraTruth, ...] = ()
+    contacts: int = 0
+    gap_m: float | None = None
+    closest_gap_m: float | None = None
 
 
 @dataclass(frozen=True)

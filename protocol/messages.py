@@ -212,9 +212,13 @@ class CameraTruth(_Nested):
 
 
 class Truth(_Message):
-    """Ground truth of one robot (evaluation and viewers only). Floor frame: metres, radians."""
+    """Ground truth of one robot (evaluation and viewers only). Floor frame: metres, radians. ver 2:
+    the other robots as obstacles: ``contacts`` (this robot's contacts with another robot so far),
+    ``gap_m`` (the floor distance between its body and the nearest other robot's now) and
+    ``closest_gap_m`` (the smallest gap so far); nil in a world with one robot."""
 
     TYPE = "truth"
+    VERSION = 2
     robot: AGENT
     t: TIME
     x: Float(-1e6, 1e6)
@@ -225,6 +229,9 @@ class Truth(_Message):
     collided: bool
     rescues: COUNT
     cameras: Items(CameraTruth, 64) = ()
+    contacts: COUNT = 0
+    gap_m: Optional[Float(0.0, 1e6)] = None
+    closest_gap_m: Optional[Float(0.0, 1e6)] = None
 
 
 class SimControl(_Message):

@@ -472,7 +472,9 @@ def run_bridge(cfg: BridgeConfig, session_cfg: SessionConfig, time_scale: float 
             if not wait_for_peers(session, 1, peer_wait_s):
                 log.warning("no peer reached yet at %s; continuing (peers may join later)",
                             ", ".join(session_cfg.connect))
-        if _other_bridge_alive(session, cfg.robot, 0.5):
+        # the query ends as soon as every peer answered; the bound only matters on a loaded machine,
+        # where 0.5 s once let a second bridge of the same robot start
+        if _other_bridge_alive(session, cfg.robot, max(0.5, peer_wait_s)):
             raise BridgeConflictError(f"another bridge of robot {cfg.robot} is alive "
                                       f"({keys.alive_bridge(cfg.robot)}): one arbiter per robot")
         viewer = _open_viewer(rerun, rerun_id, cfg.robot)

@@ -12,6 +12,10 @@
   that stays pinned against a tripod, for ``rescue_after_s`` is put back by hand
   (placed inside the nearest view, counted as a rescue): a sensorless robot nobody sees cannot be
   driven back by anyone.
+* Robots are obstacles to each other: a step that would make two robots' bodies touch while closing
+  in is refused and stops both (a contact, counted for each; a step that separates them is
+  allowed). The ground truth reports each robot's contacts, its gap to the nearest other robot and
+  the closest gap so far.
 * Ground truth (``odvs/sim/robot/<r>/truth``) is for evaluation and viewers only.
 
 The clock is a ``ScaledClock``: ``--time-scale 5`` runs five simulated seconds per wall second.
@@ -61,6 +65,9 @@ class SimRunConfig:
     # image and the self-reflection disc hides part of it, so it is seen only with low confidence.
     rescue_blind_band_px: NonNegative = 15.0
     truth_hz: positive_up_to(1000) = 20.0
+    # Two robots stop a step short of touching (the step that would touch is refused): they are in
+    # contact until their gap grows past this, so one contact counts once, not at every refused step.
+    contact_clear_m: positive_up_to(10) = 0.02
     # A wheel command whose t_wall is further than this from the world's wall clock (scaled to
     # simulated seconds, either way) is refused as stale: a replayed old command (0: no check).
     # Generous on purpose: it catches replays, not slow links (the bridge bounds command age).
@@ -90,7 +97,11 @@ class RobotBody:
         self.cmd_t = -math.inf
         self.v = self.w = 0.0
         self.collided = False
-        self.collisions = 0
+        self.collisions = 0  # with a tripod
+        self.contacts = 0  # with another robot
+        self.touching: set[str] = set()  # the robots it is in contact with now
+        self.closest_gap: float | None = None  # the smallest gap to another robot so far (m)
+        self.stopped_at = -math.inf  # the step on which another robot touched it (it does not move then)
         self.rescues = 0
         self.unseen_since: float | None = None
         self.stuck_since = 0.0
@@ -153,6 +164,30 @@ class World:
     def _blocked(self, x: float, y: float) -> bool:
         return any(math.hypot(x - ox, y - oy) <= r for ox, oy, r in self.obstacles)
 
+    def _gap(self, a: RobotBody, b: RobotBody, x: float | None = None, y: float | None = None) -> float:
+        """The floor distance between two robots' bodies (``a`` at (x, y) when given); < 0: overlapping."""
+        ax, ay = (a.x, a.y) if x is None else (x, y)
+        return math.hypot(ax - b.x, ay - b.y) - a.spec.radius_m - b.spec.radius_m
+
+    def _bumps(self, body: RobotBody, x: float, y: float) -> list[RobotBody]:
+        """The other robots that the step of ``body`` to (x, y) would touch while closing in: a robot
+        is an obstacle to the others, and a step that separates two touching robots is allowed."""
+        return [o for o in self.robots.values() if o is not body and self._gap(body, o, x, y) <= 0.0
+                and self._gap(body, o, x, y) < self._gap(body, o)]
+
+    def _contact(self, body: RobotBody, others: list[RobotBody]) -> None:
+        """A contact stops both robots; each new one is counted once for each robot."""
+        for o in others:
+            if o.spec.id not in body.touching:
+                body.touching.add(o.spec.id)
+                o.touching.add(body.spec.id)
+                body.contacts += 1
+                o.contacts += 1
+                o.v = o.w = 0.0
+                o.stopped_at = self.t  # it does not move on this step either
+                log.info("world: robots %s and %s touched at t=%.2f s", body.spec.id, o.spec.id, self.t)
+        body.v = body.w = 0.0
+
     def step(self, dt: float) -> None:
         """Advance every robot by dt simulated seconds."""
         with self.lock:
@@ -166,7 +201,13 @@ class World:
                     v *= 1.0 + rc.noise_v_rel * self.rng.standard_normal() * math.sqrt(dt / 0.5)
                     w += (rc.noise_w_rel * abs(w) + math.radians(rc.noise_w_abs_deg_s)) * \
                         self.rng.standard_normal() * math.sqrt(dt / 0.5)
+                if body.stopped_at == self.t:
+                    continue  # a robot that another one touched on this step
                 x, y, yaw = unicycle_step(body.x, body.y, body.yaw, v, w, dt)
+                bumped = self._bumps(body, x, y) if len(self.robots) > 1 else []
+                if bumped:
+                    self._contact(body, bumped)
+                    continue
                 if self._blocked(x, y):
                     if not body.collided:
                         body.collisions += 1
@@ -180,6 +221,22 @@ class World:
                 body.x, body.y, body.yaw = x, y, float(wrap_angle(yaw))
                 body.v, body.w = v, w
                 self._rescue_if_lost(body)
+            if len(self.robots) > 1:
+                self._gaps()
+
+    def _gaps(self) -> None:
+        """Contacts that ended, and each robot's closest approach so far."""
+        for body in self.robots.values():
+            for oid in list(body.touching):
+                if self._gap(body, self.robots[oid]) > self.run.contact_clear_m:
+                    body.touching.discard(oid)
+            g = self.nearest_gap(body)
+            if g is not None and (body.closest_gap is None or g < body.closest_gap):
+                body.closest_gap = g
+
+    def nearest_gap(self, body: RobotBody) -> float | None:
+        gaps = [self._gap(body, o) for o in self.robots.values() if o is not body]
+        return max(0.0, min(gaps)) if gaps else None
 
     def _drivable(self, body: RobotBody) -> bool:
         """Some camera sees the whole robot: its centre inside the ring by more than ``rescue_band_px``
@@ -233,8 +290,11 @@ class World:
                 vis, u, v, hd = camera_view(cam, b.x, b.y, b.yaw)
                 cams.append(m.CameraTruth(camera=cam.id, visible=bool(vis), u=float(u) if vis else 0.0,
                                           v=float(v) if vis else 0.0, heading=float(hd) if vis else 0.0))
+            gap = self.nearest_gap(b)
             return m.Truth(robot=robot, t=self.t, x=b.x, y=b.y, yaw=float(wrap_angle(b.yaw)), v=b.v, w=b.w,
-                           collided=b.collided, rescues=b.rescues, cameras=tuple(cams))
+                           collided=b.collided or bool(b.touching), rescues=b.rescues, cameras=tuple(cams),
+                           contacts=b.contacts, gap_m=gap,
+                           closest_gap_m=gap if gap is None or b.closest_gap is None else min(gap, b.closest_gap))
 
 
 def run_world(world: WorldConfig, run: SimRunConfig, zenoh_cfg: SessionConfig, stop: threading.Event,
@@ -346,6 +406,9 @@ def run_world(world: WorldConfig, run: SimRunConfig, zenoh_cfg: SessionConfig, s
         skipped = sum(late.values())
         print(f"odvs-sim: stopped at t={state.t:.1f} s; frames {sum(seq.values())} (late {skipped}); "
               f"rescues {sum(b.rescues for b in state.robots.values())}; collisions "
-              f"{sum(b.collisions for b in state.robots.values())}; bad messages {refusals.total} "
+              f"{sum(b.collisions for b in state.robots.values())}; "
+              + (f"robot contacts {sum(b.contacts for b in state.robots.values()) // 2}; "
+                 if len(state.robots) > 1 else "")
+              + f"bad messages {refusals.total} "
               f"({refusals.summary()})", flush=True)
     return 0

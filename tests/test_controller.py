@@ -646,18 +646,23 @@ def _rogue(t: float) -> dict:
 def test_an_uncorroborated_peer_sighting_does_not_make_a_non_holder_hold_back():
     """va1 sees the robot, the lease is free, va2 says it sees the robot in its innermost zone. The
     robot is not at va1's own gate towards va2 (none learned; or va2's report claims one, which is
-    va2's word; or va1's gate lies elsewhere): va1 claims as if va2 did not see it, and counts a
-    contradicted sighting. At its own gate towards va2 the sighting is corroborated: va1 holds back."""
+    va2's word; or va1's gate lies elsewhere): va1 claims as if va2 did not see it. Only the last
+    contradicts what va1 knows (where the views overlap): counted and said; without a gate of its
+    own towards va2 (every agent at start-up) it is not. At its own gate towards va2 the sighting is
+    corroborated: va1 holds back."""
     cx, cy = CFG.camera.cx, CFG.camera.cy
     told = OverlapGraph()  # va2's own report puts a gate exactly where va1 sees the robot
     told.update(m.GateReport(agent="va2", t=0.0, gates=(m.Gate(peer="va1", u=330.0, v=245.0, peer_u=cx + 150.0,
                                                                peer_v=cy, zone=0, peer_zone=3, samples=50),)))
-    for graph in (OverlapGraph(), told, _own_gate_graph(cx + 100.0, cy)):
+    for graph, counted in ((OverlapGraph(), False), (told, False), (_own_gate_graph(cx + 100.0, cy), True)):
         c = _holder()
         d = c.step(_watching(0.0, _rogue(0.0), graph))
         assert d.request is not None and d.request.op == "claim" and c.phase == Phase.CLAIMING
+        warn = [e for e in d.events if "contradicted sighting" in e.text]
+        if not counted:
+            assert c.contradicted == {} and not warn
+            continue
         assert c.contradicted == {"va2": 1}
-        warn = [e for e in d.events if e.kind == "contradicted"]
         assert len(warn) == 1 and warn[0].level == "WARN" and "va2" in warn[0].text and "holding back" in warn[0].text
     c = _holder()  # corroborated: within the at-gate distance of va1's own gate towards va2
     d = c.step(_watching(0.0, _rogue(0.0), _own_gate_graph(cx + 150.0 + 0.9 * CFG.state.d_edges_px[1], cy)))
@@ -671,7 +676,7 @@ def test_an_uncorroborated_peer_sighting_does_not_make_a_holder_hand_over():
     """va1 holds the robot between practice episodes; va2 says it sees it a zone more inner. Away
     from va1's own gate towards va2 va1 keeps the robot and practises on; at the gate it hands over."""
     cx, cy = CFG.camera.cx, CFG.camera.cy
-    for graph, handed in ((OverlapGraph(), False), (_own_gate_graph(cx + 100.0, cy), False),
+    for graph, handed in ((OverlapGraph(), None), (_own_gate_graph(cx + 100.0, cy), False),
                           (_own_gate_graph(cx + 150.0, cy), True)):
         c = _holder()
         held = lambda t: Situation(now=t, detection=_seen_at("va1", t, cx + 150.0, cy, 3), lease=Lease(True, 1, False),
@@ -683,9 +688,11 @@ def test_an_uncorroborated_peer_sighting_does_not_make_a_holder_hand_over():
         d = c.step(held(0.5))
         if handed:
             assert d.request is not None and d.request.successor == "va2" and c.contradicted == {}
-        else:
+        else:  # kept; counted only against a gate of its own (None: no gate towards va2 yet)
             assert d.request is None and c.phase == Phase.EPISODE and c.episode.kind == "practice"
-            assert c.contradicted == {"va2": 1} and [e for e in d.events if e.kind == "contradicted"]
+            counted = handed is False
+            assert (c.contradicted == {"va2": 1}) == counted
+            assert bool([e for e in d.events if "contradicted sighting" in e.text]) == counted
 
 
 def test_on_a_route_the_next_agent_gets_the_robot_at_the_gate_not_earlier_on_its_word():
@@ -713,11 +720,16 @@ def test_contradicted_sightings_are_all_counted_and_said_once_per_peer_per_inter
     control = replace(CONTROL, claim_retry_s=0.05, contradicted_warn_s=2.0)
     c = Controller("va1", "r1", CFG, control, ONLINE, seed=1, now=0.0)
     lines = []
+    cx, cy = CFG.camera.cx, CFG.camera.cy
+    graph = OverlapGraph()  # va1's own gates towards both lie elsewhere than where it sees the robot
+    graph.update(m.GateReport(agent="va1", t=0.0, gates=tuple(
+        m.Gate(peer=p, u=cx + 100.0, v=cy, peer_u=170.0, peer_v=250.0, zone=3, peer_zone=3, samples=5)
+        for p in ("va2", "va3"))))
     for k in range(50):  # 5 s, a claim attempt every 0.1 s (each refused: the lease stays free)
         t = 0.1 * k
         peers = {**_rogue(t), "va3": _seen_at("va3", t, 320.0, 250.0, 0)}
-        d = c.step(_watching(t, peers, OverlapGraph()))
-        lines += [(t, e.text) for e in d.events if e.kind == "contradicted"]
+        d = c.step(_watching(t, peers, graph))
+        lines += [(t, e.text) for e in d.events if "contradicted sighting" in e.text]
         if d.request is not None:
             c.on_lease_reply(d.request, False)
     assert c.contradicted == {"va2": 50, "va3": 50}

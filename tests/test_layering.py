@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("agent", "protocol", "robot_bridge", "simworld", "worldmodel", "runtime", "viewer", "security",
             "harness", "bench", "tests")
 OFFLINE = ("agent.kernel", "agent.gym_env", "agent.train", "agent.experiments", "agent.transfer", "agent.figures",
-           "agent.reference", "agent.offline_view")
+           "agent.reference", "agent.offline_view", "agent.probe")
 FORBIDDEN_LIVE = ("simworld", "gymnasium", "bench", "tests", *OFFLINE)
 
 

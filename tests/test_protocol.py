@@ -107,7 +107,7 @@ SAMPLES: list = [
                 mission=-1, frames=0, frames_dropped=0, detect_ms=0.0, peers=0, gates=0, rejected=0),
 ]
 # The schema version of each type (protocol/README.md, "Versioning"): a change of one is deliberate.
-VERSIONS = {t: 1 for t in MESSAGE_TYPES} | {"goal_status": 2, "agent_status": 2}
+VERSIONS = {t: 1 for t in MESSAGE_TYPES} | {"goal_status": 2, "agent_status": 2, "truth": 2}
 SAMPLE_OF = {}
 for _s in SAMPLES:
     SAMPLE_OF.setdefault(type(_s), _s)
@@ -258,7 +258,10 @@ GOLDEN: dict[str, object] = {
     "wheel_command": WheelCommand(robot="r1", seq=5, v=1e-300, w=-2.5, t_wall=0.0),
     "truth": Truth(robot="r1", t=5.5, x=-1e6, y=1e6, yaw=math.pi, v=0.2, w=-0.125, collided=True, rescues=3,
                    cameras=(CameraTruth(camera="cam-1", visible=True, u=320.1, v=-0.5, heading=-math.pi),
-                            CameraTruth(camera="cam-2", visible=False, u=0.0, v=0.0, heading=math.pi))),
+                            CameraTruth(camera="cam-2", visible=False, u=0.0, v=0.0, heading=math.pi)),
+                   contacts=2, gap_m=0.0, closest_gap_m=1e6),
+    "truth-nil": Truth(robot="r2", t=0.0, x=1.0, y=2.0, yaw=0.0, v=0.0, w=0.0, collided=False, rescues=0,
+                       cameras=(), contacts=0, gap_m=None, closest_gap_m=None),
     "sim_control": SimControl(robot="r1", op="place", x=1.0, y=-2.0, yaw=-0.5),
     "goal": Goal(robot="r1", goal_id="g-0001", agent="va-3", u=400.0, v=300.5, t_wall=1_766_000_001.0),
     "goal_status": GoalStatus(robot="r1", goal_id="g-0001", agent="va-1", state="cancelled", next_agent="va-2",
@@ -281,6 +284,7 @@ GOLDEN: dict[str, object] = {
 EARLIER: dict[str, tuple[str, int, int]] = {
     "goal_status-v1": ("goal_status", 1, 7), "goal_status-nil-v1": ("goal_status", 1, 7),
     "agent_status-v1": ("agent_status", 1, 21), "agent_status-nil-v1": ("agent_status", 1, 21),
+    "truth-v1": ("truth", 1, 10),
 }
 
 

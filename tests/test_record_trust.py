@@ -12,7 +12,8 @@ import pytest
 
 import security.authority as S
 from agent.policy_file import load_policy
-from agent.policy_keeper import PolicyKeeper, probe
+from agent.policy_keeper import PolicyKeeper
+from agent.probe import probe
 from agent.policy_store import PolicyStore, candidate_order
 from agent.settings import AgentConfig
 from protocol import keys
@@ -150,14 +151,20 @@ def test_a_joiner_adopts_what_probes_best_on_its_own_camera_not_what_claims_best
     found = [("va2", encode_record(rogue)), ("va1", encode_record(honest))]
     assert candidate_order(found, "best")[0][0] == "va2"  # the claims put the rogue first ...
     k, events, _ = _joiner(tmp_path)
-    k.start(Peers(found))
+    try:
+        k.prepare()  # as the agent process does before its session opens: the probe child starts
+        assert k.prober is not None and k.prober.proc.poll() is None
+        k.start(Peers(found))
+    finally:
+        k.close()
     assert k.origin == "va1" and k.record.parent == honest.policy_id  # ... the probes do not
     assert k.probes["va1"] > 0.5 > k.probes["va2"] and k.probes["va2"] <= k.probes["zero"] + 0.1
     assert any("adopted va1's policy" in e and "probes here: va2 0%, va1 " in e for e in events)
+    assert k.prober is None  # joined: the child is gone
     # the old rule, ranking on the claims (probes off), takes the rogue's table
     k0, _, _ = _joiner(tmp_path / "claims", adopt_probe_tests=0)
     k0.start(Peers(found))
-    assert k0.origin == "va2"
+    assert k0.origin == "va2" and k0.prober is None
 
 
 def test_a_joiner_whose_only_candidates_are_worse_than_zero_starts_from_zero(tmp_path):
@@ -165,9 +172,26 @@ def test_a_joiner_whose_only_candidates_are_worse_than_zero_starts_from_zero(tmp
     bad_q = -np.abs(np.random.default_rng(8).normal(size=good.q.shape))
     rogue = make_record(bad_q, good.layout, agent="va2", success=1.0, success_tests=10**6, preset="paper")
     k, _, warned = _joiner(tmp_path)
-    k.start(Peers([("va2", encode_record(rogue))]))
+    try:
+        k.start(Peers([("va2", encode_record(rogue))]))  # no prepare(): the join starts the child itself
+    finally:
+        k.close()
     assert probe(bad_q, k.lcfg, 50) <= probe(np.zeros_like(bad_q), k.lcfg, 50)
     assert k.origin == "zero" and any("no record beats zero knowledge" in w for w in warned)
+
+
+def test_a_joiner_that_cannot_probe_adopts_nothing_and_says_why(tmp_path, monkeypatch):
+    from agent import prober
+    good = load_policy(POLICY)
+    rec = make_record(good.q, good.layout, agent="va1", success=1.0, success_tests=100, preset="paper")
+    monkeypatch.setattr(prober.sys, "executable", "/bin/false")  # a child that exits at once
+    k, _, warned = _joiner(tmp_path, adopt_probe_timeout_wall_s=10.0)
+    try:
+        k.start(Peers([("va1", encode_record(rec))]))
+    finally:
+        k.close()
+    assert k.origin == "zero" and any("could not probe the candidates (the probe process exited" in w
+                                      for w in warned), warned
 
 
 # ----------------------------------------------------------------------------- pushes

@@ -126,3 +126,59 @@ def test_the_world_command_sets_or_refuses_the_rescue_time_naming_the_option(cap
     assert cli.main(["run", "--world", str(Path(__file__).resolve().parent / "data" / "world_two.toml"),
                      "--time-scale", "0", "--duration", "0.1"]) == 3
     assert "--time-scale: sim.time_scale: expected a number > 0, got 0" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------- robots as obstacles
+def _two_robots() -> World:
+    from simworld.world import world_from_dict
+    cfg = world_from_dict({"camera": [{"id": "va1", "x_m": 0.0, "y_m": 0.0}],
+                           "robot": [{"id": "r1", "x_m": 1.0, "y_m": 1.0, "yaw_deg": 0.0},
+                                     {"id": "r2", "x_m": 2.0, "y_m": 1.0, "yaw_deg": 180.0}]}, "two robots")
+    return World(cfg, SimRunConfig())
+
+
+def _drive(w: World, robot: str, v: float, seq: int) -> None:
+    w.command(m.WheelCommand(robot=robot, seq=seq, v=v, w=0.0, t_wall=1.0), w.t)
+
+
+def test_two_robots_head_on_touch_stop_both_and_the_truth_reports_gap_and_contacts():
+    w = _two_robots()
+    r1, r2 = w.robots["r1"], w.robots["r2"]
+    start_gap = w.nearest_gap(r1)
+    assert start_gap == pytest.approx(1.0 - 2 * 0.15)
+    gaps = []
+    for i in range(100):  # 4 s of both driving at each other at 0.3 m/s: they meet after about 1.2 s
+        _drive(w, "r1", 0.3, i)
+        _drive(w, "r2", 0.3, i)
+        _run(w, 0.04)
+        gaps.append(w.nearest_gap(r1))
+    assert min(gaps) >= 0.0 and gaps[-1] < 0.02  # they never overlap; they stand touching
+    assert r1.contacts == r2.contacts == 1 and r1.v == r2.v == 0.0  # one contact, both stopped
+    t1, t2 = w.truth("r1"), w.truth("r2")
+    assert t1.contacts == t2.contacts == 1 and t1.collided and t2.collided
+    assert t1.gap_m == t2.gap_m == pytest.approx(gaps[-1]) and t1.closest_gap_m <= t1.gap_m
+    assert r1.collisions == r2.collisions == 0 and r1.rescues == r2.rescues == 0  # not a tripod
+    back = m.decode(m.Truth, m.encode(t1))
+    assert back == t1
+    # backing away separates them: allowed, and the contact is over (a new one would count again)
+    for i in range(100, 110):
+        _drive(w, "r1", -0.3, i)
+        _run(w, 0.04)
+    assert w.nearest_gap(r1) > 0.02 and not r1.touching and not w.truth("r1").collided  # gap > contact_clear_m
+    assert w.truth("r1").closest_gap_m == pytest.approx(min(gaps), abs=1e-9)
+
+
+def test_a_robot_that_drives_into_one_at_rest_stops_and_the_other_does_not_move():
+    w = _two_robots()
+    r2 = w.robots["r2"]
+    x2 = r2.x
+    for i in range(100):
+        _drive(w, "r1", 0.3, i)
+        _run(w, 0.04)
+    assert w.robots["r1"].contacts == r2.contacts == 1 and r2.x == x2 and w.nearest_gap(r2) >= 0.0
+
+
+def test_one_robot_has_no_gap_and_no_contact_in_its_truth():
+    w = World(WORLD, SimRunConfig())
+    t = w.truth("r1")
+    assert t.contacts == 0 and t.gap_m is None and t.closest_gap_m is None
