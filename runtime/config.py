@@ -476,7 +476,8 @@ def _to_object(merged: dict, schema: Schema) -> dict:
 _WORDS = (("Expected `float`", "expected a number"), ("Expected `int`", "expected an integer"),
           ("Expected `str`", "expected a string"), ("Expected `bool`", "expected true or false"),
           ("Expected `array`", "expected a list"), ("Expected `object`", "expected a table"),
-          ("Expected `str | null`", "expected a string"), ("Expected `int | float`", "expected a number"),
+          ("Expected `str | null`", "expected a string"), ("Expected `int | null`", "expected an integer"),
+          ("Expected `int | float`", "expected a number"),
           ("Expected `array` of length", "expected a list of length"),
           ("`float`", "a number"), ("`int`", "an integer"), ("`str`", "a string"), ("`bool`", "true or false"),
           ("`array`", "a list"), ("`null`", "nothing"))

@@ -39,6 +39,8 @@ from runtime.config import (
 from worldmodel.camera import CameraConfig, wrap_angle
 from worldmodel.kinematics import RobotConfig
 
+from .tags import DEFAULT_TAG_FAMILY, DEFAULT_TAG_SIZE_M, family, paper_side_m
+
 __all__ = [
     "CameraPose", "RobotSpec", "WorldConfig", "Tripod", "world_from_dict", "load_world",
     "to_camera", "to_world", "camera_view", "views_overlap", "tripods", "DEMO_WORLD",
@@ -81,7 +83,12 @@ class RobotSpec:
     how its platform answers commands (``robot``). The green heading marker is a smaller disc at
     the front: centre ``marker_offset * radius_m`` ahead of the body centre, radius
     ``marker_radius * radius_m`` (it lies inside the body disc, so the robot's outline stays a
-    disc and its centroid stays its centre)."""
+    disc and its centroid stays its centre).
+
+    A robot may carry a fiducial tag on top (simworld.tags, docs/tags.md): ``tag_id`` of the family
+    ``tag_family`` (one of ``simworld.tags.TAG_FAMILIES``), its black square ``tag_size_m`` on a
+    side, centred on the robot, its x axis forward. Its paper (the square and a one-cell white
+    quiet zone) must lie on the body disc. ``tag_id`` None: no tag, the coloured body only."""
 
     id: str = "r1"
     x_m: float = 0.0
@@ -93,6 +100,9 @@ class RobotSpec:
     marker_bgr: BGR = (60, 220, 60)  # green
     marker_offset: Fraction = 0.55
     marker_radius: Annotated[float, Meta(gt=0, lt=1)] = 0.4  # a fraction of radius_m
+    tag_id: Annotated[int, Meta(ge=0)] | None = None
+    tag_family: str = DEFAULT_TAG_FAMILY
+    tag_size_m: Annotated[float, Meta(gt=0, le=5)] = DEFAULT_TAG_SIZE_M
 
     def __post_init__(self) -> None:
         try:
@@ -102,10 +112,42 @@ class RobotSpec:
         if not self.marker_offset <= 1 - self.marker_radius:
             raise ValueError(f"robot.marker_offset: must be in [0, 1 - marker_radius] (the marker stays on "
                              f"the body), got {self.marker_offset!r}")
+        check_tag(self)
 
     @property
     def yaw_rad(self) -> float:
         return math.radians(self.yaw_deg)
+
+
+def check_tag(spec: "RobotSpec") -> None:
+    """The tag's family is known, its id in the family's range, its paper on the body disc."""
+    try:
+        fam = family(spec.tag_family)
+    except ValueError as exc:
+        raise ValueError(f"robot.tag_family: {exc}") from None
+    if spec.tag_id is None:
+        return
+    if spec.tag_id >= fam.ids:
+        raise ValueError(f"robot.tag_id: out of range for {spec.tag_family} (ids 0-{fam.ids - 1}), got {spec.tag_id!r}")
+    paper = paper_side_m(spec.tag_family, spec.tag_size_m)
+    if paper * math.sqrt(2.0) > 2.0 * spec.radius_m + 1e-12:
+        most = spec.tag_size_m * 2.0 * spec.radius_m / (paper * math.sqrt(2.0))
+        raise ValueError(f"robot.tag_size_m: the tag's paper ({paper:g} m with its quiet zone) must lie on the "
+                         f"body (radius_m {spec.radius_m:g}: at most {most:.4f} m), got {spec.tag_size_m!r}")
+
+
+@section("world")
+class TagDefaults:
+    """``[world]`` tag_family and tag_size_m: the tag of every robot that does not set its own."""
+
+    tag_family: str = DEFAULT_TAG_FAMILY
+    tag_size_m: Annotated[float, Meta(gt=0, le=5)] = DEFAULT_TAG_SIZE_M
+
+    def __post_init__(self) -> None:
+        try:
+            family(self.tag_family)
+        except ValueError as exc:
+            raise ValueError(f"world.tag_family: {exc}") from None
 
 
 @section("world")
@@ -129,6 +171,13 @@ class WorldConfig:
                 if item.id in seen:
                     raise ValueError(f"world.{key}[{i}].id: {item.id!r} already used by world.{key}[{seen[item.id]}]")
                 seen[item.id] = i
+        tagged: dict[int, int] = {}  # a tag names its robot: one tag id per world, whatever the family
+        for i, spec in enumerate(self.robots):
+            if spec.tag_id is not None:
+                if spec.tag_id in tagged:
+                    raise ValueError(f"world.robots[{i}].tag_id: {spec.tag_id!r} already used by "
+                                     f"world.robots[{tagged[spec.tag_id]}]")
+                tagged[spec.tag_id] = i
 
     def camera(self, camera_id: str) -> CameraPose:
         for pose in self.cameras:
@@ -146,11 +195,13 @@ class WorldConfig:
 # --- loading ----------------------------------------------------------------------------------------
 # The TOML layout: [world], [[camera]] (optics flattened in), [[robot]] (platform flattened in).
 # Keys not listed are errors (a typo must not pass silently); types and bounds are the dataclasses'.
-_WORLD_KEYS = ("physics_hz", "seed", "tripod_radius_m")
+_WORLD_TAG_KEYS = ("tag_family", "tag_size_m")  # defaults for the robots' tags ([world], TagDefaults)
+_WORLD_KEYS = ("physics_hz", "seed", "tripod_radius_m", *_WORLD_TAG_KEYS)
 _CAMERA_OPTICS = ("height_m", "xi", "g_px", "mirrored")
 _CAMERA_KEYS = ("id", "x_m", "y_m", "yaw_deg", *_CAMERA_OPTICS, "fps", "noise_sigma", "jpeg_quality")
 _ROBOT_PLATFORM = ("linear_gain", "angular_gain", "noise")
-_ROBOT_KEYS = ("id", "x_m", "y_m", "yaw_deg", "radius_m", *_ROBOT_PLATFORM)
+_ROBOT_TAG_KEYS = ("tag_id", "tag_family", "tag_size_m")
+_ROBOT_KEYS = ("id", "x_m", "y_m", "yaw_deg", "radius_m", *_ROBOT_PLATFORM, *_ROBOT_TAG_KEYS)
 
 
 def _table(source: str, where: str, table: object, keys: tuple[str, ...]) -> dict[str, Any]:
@@ -174,6 +225,7 @@ def world_from_dict(data: dict, source: str = "<world>") -> WorldConfig:
         if key not in ("world", "camera", "robot"):
             raise ConfigError(source, key, "unknown table; known: world, [[camera]], [[robot]]")
     w = _table(source, "world", data.get("world", {}), _WORLD_KEYS)
+    tag_defaults = convert_table(TagDefaults, {k: w.pop(k) for k in _WORLD_TAG_KEYS if k in w}, source, "world")
     raws = {name: data.get(name) for name in ("camera", "robot")}
     for name, raw in raws.items():
         if not isinstance(raw, list) or not raw:
@@ -184,6 +236,13 @@ def world_from_dict(data: dict, source: str = "<world>") -> WorldConfig:
                 if item["id"] in first:
                     raise ConfigError(source, f"{name}[{i}].id", f"{item['id']!r} already used by {name}[{first[item['id']]}]")
                 first[item["id"]] = i
+    tags: dict[int, int] = {}
+    for i, item in enumerate(raws["robot"]):
+        tag = item.get("tag_id") if isinstance(item, dict) else None
+        if isinstance(tag, int) and not isinstance(tag, bool):
+            if tag in tags:
+                raise ConfigError(source, f"robot[{i}].tag_id", f"{tag!r} already used by robot[{tags[tag]}]")
+            tags[tag] = i
     cameras = []
     for i, raw in enumerate(raws["camera"]):
         c = _table(source, f"camera[{i}]", raw, _CAMERA_KEYS)
@@ -195,6 +254,8 @@ def world_from_dict(data: dict, source: str = "<world>") -> WorldConfig:
     for i, raw in enumerate(raws["robot"]):
         r = _table(source, f"robot[{i}]", raw, _ROBOT_KEYS)
         r["robot"] = {k: r.pop(k) for k in _ROBOT_PLATFORM if k in r}
+        for k in _WORLD_TAG_KEYS:
+            r.setdefault(k, getattr(tag_defaults, k))
         robots.append(convert_table(RobotSpec, r, source, f"robot[{i}]"))
     return convert_table(WorldConfig, {**w, "cameras": cameras, "robots": robots}, source, "world")
 
