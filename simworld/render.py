@@ -3,7 +3,11 @@
 What a frame holds: black outside the mirror's ring (r > r_rim), a grey floor with a 0.5 m tile
 grid inside it, the dark self-reflection disc (r <= r_blind) in the middle, and every robot in view
 as its floor outline (a red body disc with a green heading marker at the front) projected through
-the camera model (``worldmodel.camera``), plus Gaussian image noise. The tile grid is laid in *world*
+the camera model (``worldmodel.camera``), plus Gaussian image noise. A robot with a fiducial tag
+(``RobotSpec.tag_id``, simworld.tags) also shows the tag on top: its paper and cells, each cell's
+corners projected through the same model (so the tag is warped as the mirror warps it), drawn at
+``TAG_SUPERSAMPLE`` times the resolution into the small patch around the tag and averaged down, as
+a camera's pixels average what they see (a tag's cells are 1.5-3 px wide in these images). The tile grid is laid in *world*
 coordinates, so neighbouring cameras show the same floor, each rotated and scaled its own way.
 
 Cost: the static background is computed once per camera (``Renderer.__init__``, tens of ms); a
@@ -23,9 +27,10 @@ import numpy as np
 
 from protocol.messages import Frame
 
+from .tags import QUIET_CELLS, paper_side_m, tag_cells, tag_lattice
 from .world import CameraPose, RobotSpec, WorldConfig, to_camera, to_world
 
-__all__ = ["Renderer", "frame_message", "FLOOR_GREY", "TILE_M"]
+__all__ = ["Renderer", "frame_message", "tag_corners_px", "FLOOR_GREY", "TILE_M"]
 
 TILE_M = 0.5  # floor tile size
 FLOOR_GREY = 150  # floor grey level at the image centre (darkens towards the rim, as vignetting does)
@@ -36,6 +41,9 @@ RING_EDGE_GREY = 70
 _BODY_VERTICES = 40  # polygon vertices of the body outline; the marker uses fewer
 _MARKER_VERTICES = 20
 _SHIFT = 4  # fillPoly fixed-point fraction bits: vertices at 1/16 px
+TAG_PAPER_GREY = 235  # matte white paper
+TAG_INK_GREY = 30  # printed black
+TAG_SUPERSAMPLE = 4  # a tag is drawn at 4x and averaged down (INTER_AREA) into the frame
 
 
 class Renderer:
@@ -110,6 +118,53 @@ class Renderer:
         rho = math.hypot(float(xc), float(yc))
         return rho - spec.radius_m < self._rim_m and rho + spec.radius_m > self._blind_m
 
+    def _project_floor(self, x, y):
+        """World floor points -> image (u, v) (arrays), the model the body outline goes through."""
+        xc, yc, _ = to_camera(self.pose, x, y, 0.0)
+        u, v, _ = self.pose.camera.project(xc, yc, 0.0)
+        return u, v
+
+    def _draw_tag(self, img: np.ndarray, spec: RobotSpec, x: float, y: float, yaw: float) -> np.ndarray | None:
+        """Draw the robot's tag into ``img`` (in place); its paper's outline in fillPoly's fixed point
+        (for the ring clean-up), or None when it falls outside the image."""
+        cells = tag_cells(spec.tag_family, spec.tag_id)
+        n = cells.shape[0]
+        m = n + 2 * QUIET_CELLS  # cells across the paper
+        side = paper_side_m(spec.tag_family, spec.tag_size_m)
+        # the lattice of cell corners over the paper, (m + 1) x (m + 1), tag frame in units of the paper's side
+        k = np.arange(m + 1, dtype=np.float64) / m - 0.5
+        a, b = np.meshgrid(k, k)  # a along a row (the tag's x, forward), b down the columns
+        u, v = self._project_floor(*tag_lattice(x, y, yaw, side, a, b))
+        u0 = max(int(math.floor(u.min())) - 1, 0)
+        v0 = max(int(math.floor(v.min())) - 1, 0)
+        u1 = min(int(math.ceil(u.max())) + 1, self.width)
+        v1 = min(int(math.ceil(v.max())) + 1, self.height)
+        if u1 <= u0 or v1 <= v0:
+            return None
+        s = TAG_SUPERSAMPLE
+        # canvas drawing coordinates: a canvas pixel's centre is an integer (OpenCV), image pixel
+        # (u0 + j) covers canvas pixels s j .. s j + s - 1
+        pts = np.stack([(u - u0) * s - 0.5, (v - v0) * s - 0.5], axis=-1) * (1 << _SHIFT)
+        pts = np.round(pts).astype(np.int32)
+        edge = np.concatenate([pts[0, :-1], pts[:-1, -1], pts[-1, :0:-1], pts[:0:-1, 0]])  # the paper's outline
+        alpha = np.zeros(((v1 - v0) * s, (u1 - u0) * s), np.uint8)
+        ink = np.full_like(alpha, TAG_PAPER_GREY)
+        cv2.fillPoly(alpha, [edge], 255, cv2.LINE_8, _SHIFT)
+        q = QUIET_CELLS
+        ii, jj = np.nonzero(cells)
+        ii, jj = ii + q, jj + q  # lattice indices of each black cell's top-left corner
+        quads = np.stack([pts[ii, jj], pts[ii, jj + 1], pts[ii + 1, jj + 1], pts[ii + 1, jj]], axis=1)
+        cv2.fillPoly(ink, list(quads), TAG_INK_GREY, cv2.LINE_8, _SHIFT)
+        size = (u1 - u0, v1 - v0)
+        a_small = cv2.resize(alpha, size, interpolation=cv2.INTER_AREA).astype(np.float32) * (1.0 / 255.0)
+        grey = cv2.resize(ink, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+        patch = img[v0:v1, u0:u1]
+        a3 = a_small[:, :, None]
+        blended = patch.astype(np.float32) * (1.0 - a3) + (grey * a_small)[:, :, None]
+        patch[...] = np.clip(np.rint(blended), 0, 255).astype(np.uint8)
+        outline = np.stack([u.ravel() - 0.5, v.ravel() - 0.5], axis=1) * (1 << _SHIFT)  # its bounding box is what counts
+        return np.round(outline).astype(np.int32)
+
     def render(self, robots, rng: np.random.Generator) -> np.ndarray:
         """One BGR uint8 frame (height, width, 3) with every robot of ``robots`` that is in view."""
         img = self.background.copy()
@@ -124,6 +179,10 @@ class Renderer:
             cv2.fillPoly(img, [body], spec.body_bgr, cv2.LINE_8, _SHIFT)
             cv2.fillPoly(img, [marker], spec.marker_bgr, cv2.LINE_8, _SHIFT)
             drawn.append(body)
+            if spec.tag_id is not None:
+                paper = self._draw_tag(img, spec, x, y, yaw)
+                if paper is not None:
+                    drawn.append(paper)
         for body in drawn:
             # The mirror shows the floor only inside the ring: restore what the outline covered
             # outside it or over the self-reflection disc (only inside the outline's bounding box).
@@ -144,6 +203,18 @@ class Renderer:
             # saturate(img + noise - 128), in one pass
             cv2.addWeighted(sub, 1.0, self._noise, 1.0, -128.0, dst=sub)
         return img
+
+
+def tag_corners_px(pose: CameraPose, spec: RobotSpec, x: float, y: float, yaw: float) -> np.ndarray:
+    """Ground truth: the image (u, v) of the 4 corners of the robot's tag (its black square), in
+    OpenCV's order (top-left, top-right, bottom-right, bottom-left of the tag as it reads), as a
+    (4, 2) array in the pixel convention of this module (add nothing: (0, 0) is a pixel's corner)."""
+    a = np.array([-0.5, 0.5, 0.5, -0.5])
+    b = np.array([-0.5, -0.5, 0.5, 0.5])
+    xw, yw = tag_lattice(x, y, yaw, spec.tag_size_m, a, b)
+    xc, yc, _ = to_camera(pose, xw, yw, 0.0)
+    u, v, _ = pose.camera.project(xc, yc, 0.0)
+    return np.stack([u, v], axis=1)
 
 
 def frame_message(camera_id: str, seq: int, t: float, img: np.ndarray, encoding: str = "bgr8",
