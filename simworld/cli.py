@@ -5,6 +5,8 @@
     odvs-sim demo [--goals N] [--time-scale S] [--listen-port P] [--json]   the whole system
     odvs-sim record-video --world FILE --camera va1 --seconds S --out PATH [--fps 10] [--centre-offset=DX,DY]
                                                    one camera's frames as a video file, ground truth beside it
+    odvs-sim tags --ids 400,401 --size-mm 65 --out tags.png [--family F] [--dpi 300]
+                                                   a printable sheet of robot tags (docs/tags.md)
 """
 from __future__ import annotations
 
@@ -158,10 +160,49 @@ def cmd_record_video(args) -> int:
     return 0
 
 
+def _ids(text: str) -> list[int]:
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, dash, hi = part.strip().partition("-")
+            first, last = int(lo), int(hi) if dash else int(lo)
+            if last < first or last - first > 10_000:
+                raise ValueError
+            out.extend(range(first, last + 1))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected ids like 400,401 or 400-403, got {text!r}") from None
+    return out
+
+
+def cmd_tags(args) -> int:
+    from pathlib import Path
+
+    from .tags import page_paths, tag_sheet, write_png
+
+    if Path(args.out).suffix.lower() != ".png":
+        raise ValueError(f"tags: --out must name a .png file (the sheet is a PNG), got {args.out!r}")
+    pages, info = tag_sheet(args.ids, args.size_mm, args.family, dpi=args.dpi)
+    paths = page_paths(args.out, len(pages))
+    for path, page in zip(paths, pages):
+        write_png(path, page, info["dpi"])
+    if args.json:
+        print(json.dumps({"out": [str(p) for p in paths], **info}, sort_keys=True))
+        return 0
+    ids = ", ".join(str(t["id"]) for t in info["tags"])
+    print(f"wrote {', '.join(str(p) for p in paths)}: {len(info['tags'])} tags of {info['family']} (ids {ids}), "
+          f"black square {info['tag_mm']:.1f} mm ({info['tags'][0]['side_px']} px) on a side")
+    print(f"{info['pages']} {info['paper']} page{'s' if info['pages'] > 1 else ''}, {info['width_px']} x "
+          f"{info['height_px']} px at {info['dpi']} dpi = {info['width_mm']:.1f} x {info['height_mm']:.1f} mm: "
+          f"print at 100% (actual size, no fit to page), then measure the black square")
+    print("cut along the grey frame, keeping the white margin; mount flat on top, centred, the label's "
+          "reading direction (the tag's x axis) forward (docs/deployment.md)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="odvs-sim", description="odvs-sim: the simulated world. run: the world process "
                                 "(cameras and robot platforms over Zenoh; config: what it would use); demo: the "
-                                "whole site on this machine; camera, record-video: tools.")
+                                "whole site on this machine; camera, record-video, tags: tools.")
     from runtime.options import add_version
     add_version(p)
     sub = p.add_subparsers(dest="command", required=True)
@@ -213,6 +254,16 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--seed", type=int, help="image noise seed (default the world's)")
     v.add_argument("--json", action="store_true", help="print a JSON summary")
     v.set_defaults(func=cmd_record_video)
+    from .tags import DEFAULT_TAG_FAMILY, TAG_FAMILIES
+    t = sub.add_parser("tags", help="write a printable sheet of robot tags (PNG at a stated dpi)")
+    t.add_argument("--ids", type=_ids, required=True, help="tag ids, e.g. 400,401 or 400-403 (one per robot)")
+    t.add_argument("--size-mm", type=float, required=True, help="side of each tag's black square, mm")
+    t.add_argument("--out", required=True, metavar="PATH", help="the sheet, a .png file")
+    t.add_argument("--family", default=DEFAULT_TAG_FAMILY, choices=list(TAG_FAMILIES), metavar="FAMILY",
+                   help=f"tag family (default {DEFAULT_TAG_FAMILY}; known: {', '.join(TAG_FAMILIES)})")
+    t.add_argument("--dpi", type=int, default=300, choices=(150, 300, 600), help="printer resolution (default 300)")
+    t.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    t.set_defaults(func=cmd_tags)
     return p
 
 

@@ -219,7 +219,8 @@ NEEDS = {"evaluate": [str(POLICY)], "transfer": [str(POLICY)], "show": [str(POLI
          "pull": ["va1", "--out", "{tmp}/x.npz"], "goal": ["--agent", "va1", "100", "100"],
          "estop": ["--robot", "r1"], "record-video": ["--seconds", "1", "--out", "{tmp}/v.avi"],
          "init": ["--dir", "{tmp}/site"], "issue": ["x", "--role", "agent", "--dir", "{tmp}/site"],
-         "acl": ["--dir", "{tmp}/site"], "sign-policy": [str(POLICY), "--key", "{tmp}/k"]}
+         "acl": ["--dir", "{tmp}/site"], "sign-policy": [str(POLICY), "--key", "{tmp}/k"],
+         "tags": ["--ids", "1", "--size-mm", "30", "--out", "{tmp}/t.png"]}
 NEEDS_BY_PROG = {("odvs-bridge", "status"): ["--robot", "r1"], ("odvs-site", "show"): ["--dir", "{tmp}/site"]}
 
 
