@@ -19,7 +19,10 @@ For one camera of the demo world (simworld/worlds/demo.toml; va1 hangs at 1.8 m)
   detected corners vs the projected robot centre), heading error (deg, the tag's x axis in the
   image, from corner 0 to 1 and 3 to 2, vs the projected robot heading);
 * time: the detector's call on the full frame (grey conversion included), and the render call
-  with the tag against the same pose without it.
+  with the tag against the same pose without it;
+* the colour detector the agent runs today (agent.perception, which looks for the red body and
+  the green marker) on the same frames: the share of frames where it finds no robot, and its
+  position error when it does (the tag covers the middle of the body and half the marker).
 
 OpenCV runs on one thread (cv2.setNumThreads(1)): per-core figures. Timings on a shared machine
 are noisy; read rates and errors are deterministic given the seed.
@@ -37,6 +40,7 @@ import time
 import cv2
 import numpy as np
 
+from agent.perception import Detector
 from simworld.render import Renderer, tag_corners_px
 from simworld.tags import DEFAULT_TAG_FAMILY, TAG_FAMILIES, dictionary
 from simworld.world import DEMO_WORLD, camera_view, load_world, to_world
@@ -108,6 +112,7 @@ def run(camera: str = "va1", sizes=SIZES, frames: int = 40, band_px: float = 20.
     base = dataclasses.replace(world.robots[0], tag_id=None)
     rend = Renderer(pose, world)
     detector = cv2.aruco.ArucoDetector(dictionary(family), detector_parameters(params))
+    blob = Detector()
     cam = pose.camera
     rows = []
     render_plain_ms, render_tag_ms = [], []
@@ -117,6 +122,7 @@ def run(camera: str = "va1", sizes=SIZES, frames: int = 40, band_px: float = 20.
         for lo, hi in bands(pose, spec, band_px):
             reads = wrong = 0
             corner_px, centre_px, heading_deg, detect_ms = [], [], [], []
+            blob_lost, blob_px = 0, []
             for k in range(frames):
                 r = rng.uniform(lo, hi)
                 az = rng.uniform(-math.pi, math.pi)
@@ -137,13 +143,19 @@ def run(camera: str = "va1", sizes=SIZES, frames: int = 40, band_px: float = 20.
                 ids, corners = read_tags(detector, img)
                 detect_ms.append((time.perf_counter() - t0) * 1e3)
                 wrong += int(any(i != tag_id for i in ids))
+                _, u, v, heading = camera_view(pose, x, y, yaw)
+                blob.reset()  # no track: the whole ring is searched
+                seen = blob.detect(img)
+                if seen.seen:
+                    blob_px.append(math.hypot(seen.u - u, seen.v - v))
+                else:
+                    blob_lost += 1
                 if tag_id not in ids:
                     continue
                 reads += 1
                 got = corners[ids.index(tag_id)]
                 truth = tag_corners_px(pose, spec, x, y, yaw)
                 corner_px.append(float(np.mean(np.hypot(*(got - truth).T))))
-                _, u, v, heading = camera_view(pose, x, y, yaw)
                 cu, cv_ = got.mean(axis=0)
                 centre_px.append(math.hypot(cu - u, cv_ - v))
                 ax = (got[1] - got[0]) + (got[2] - got[3])
@@ -152,7 +164,8 @@ def run(camera: str = "va1", sizes=SIZES, frames: int = 40, band_px: float = 20.
                          "rho_lo_m": float(cam.floor_radius(lo)), "rho_hi_m": float(cam.floor_radius(hi)),
                          "frames": frames, "read_rate": reads / frames, "wrong_reads": wrong,
                          "corner_px": _stats(corner_px, 95), "centre_px": _stats(centre_px, 95),
-                         "heading_deg": _stats(heading_deg, 95), "detect_ms": _stats(detect_ms, 95)})
+                         "heading_deg": _stats(heading_deg, 95), "detect_ms": _stats(detect_ms, 95),
+                         "colour_lost_rate": blob_lost / frames, "colour_px": _stats(blob_px, 95)})
     return {"camera": camera, "height_m": cam.height_m, "noise_sigma": pose.noise_sigma, "family": family,
             "tag_id": tag_id, "params": params, "sizes": [float(s) for s in sizes], "frames_per_band": frames,
             "band_px": band_px, "seed": seed, "robot_radius_m": base.radius_m, "world": DEMO_WORLD.name,
@@ -190,7 +203,8 @@ def format_report(res: dict) -> str:
            f"Python {m['python']}, numpy {m['numpy']}, OpenCV {m['opencv']} ({m['cv2_threads']} thread)",
            res["note"], ""]
     hdr = (f"{'size m':>6} | {'r px':>9} {'rho m':>11} | {'read %':>6} {'wrong':>5} | {'corner px med':>13} {'p95':>5} | "
-           f"{'centre px med':>13} {'p95':>5} | {'head deg med':>12} {'p95':>5} | {'detect ms med':>13} {'p95':>5}")
+           f"{'centre px med':>13} {'p95':>5} | {'head deg med':>12} {'p95':>5} | {'detect ms med':>13} {'p95':>5} | "
+           f"{'colour lost %':>13} {'px med':>6}")
     out.append(hdr)
     out.append("-" * len(hdr))
     last = None
@@ -202,7 +216,8 @@ def format_report(res: dict) -> str:
         out.append(f"{r['size_m']:>6.3f} | {r['r_lo_px']:>4.0f}-{r['r_hi_px']:<4.0f} {r['rho_lo_m']:>5.2f}-{r['rho_hi_m']:<5.2f} | "
                    f"{100 * r['read_rate']:>6.0f} {r['wrong_reads']:>5} | {_f(c, 'median'):>13} {_f(c, 'p95'):>5} | "
                    f"{_f(e, 'median'):>13} {_f(e, 'p95'):>5} | {_f(h, 'median', '{:.1f}'):>12} {_f(h, 'p95', '{:.1f}'):>5} | "
-                   f"{_f(t, 'median'):>13} {_f(t, 'p95'):>5}")
+                   f"{_f(t, 'median'):>13} {_f(t, 'p95'):>5} | {100 * r['colour_lost_rate']:>13.0f} "
+                   f"{_f(r['colour_px'], 'median', '{:.1f}'):>6}")
     out.append("")
     for size, edge in res["reach"].items():
         if edge is None:
@@ -210,6 +225,8 @@ def format_report(res: dict) -> str:
         else:
             out.append(f"size {float(size):.3f} m: reads in >= 90% of frames from the tripod out to r = {edge['r_px']:.0f} px "
                        f"(rho = {edge['rho_m']:.2f} m)")
+    out.append("colour: the agent's colour detector (agent.perception) on the same frames: frames without a sighting, "
+               "and its position error vs the robot's centre")
     rw, rp = res["render_ms"]["with_tag"], res["render_ms"]["without_tag"]
     out.append(f"render (noise included): with the tag {rw['median']:.3f} ms median ({rw['p95']:.3f} p95), the same "
                f"pose without it {rp['median']:.3f} ms ({rp['p95']:.3f} p95): +{rw['median'] - rp['median']:.3f} ms per "
