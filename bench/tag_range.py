@@ -53,7 +53,7 @@ NOISE_NOTE = ("Timings are noisy (shared machine, CPU frequency scaling, other p
 
 def detector_parameters(kind: str = "tuned") -> "cv2.aruco.DetectorParameters":
     """The detector's parameters. ``tuned`` differs from OpenCV's defaults only where it measured
-    better here (docs/tags.md shows both): the tag's cells are 1.5-3 px wide in our images, so each
+    better here (docs/tags.md shows both): the tag's cells are 1-2 px wide in our images, so each
     cell is resampled at 8 px rather than 4 when the tag is unwarped for decoding (more reads from
     mid-ring out), and the corners are refined on the tag's contour (centre and heading errors
     about half of the default's; sub-pixel refinement gave better corners but worse headings)."""

@@ -3,15 +3,19 @@
 What a frame holds: black outside the mirror's ring (r > r_rim), a grey floor with a 0.5 m tile
 grid inside it, the dark self-reflection disc (r <= r_blind) in the middle, and every robot in view
 as its floor outline (a red body disc with a green heading marker at the front) projected through
-the camera model (``worldmodel.camera``), plus Gaussian image noise. A robot with a fiducial tag
-(``RobotSpec.tag_id``, simworld.tags) also shows the tag on top: its paper and cells, each cell's
-corners projected through the same model (so the tag is warped as the mirror warps it), drawn at
-``TAG_SUPERSAMPLE`` times the resolution into the small patch around the tag and averaged down, as
-a camera's pixels average what they see (a tag's cells are 1.5-3 px wide in these images). The tile grid is laid in *world*
-coordinates, so neighbouring cameras show the same floor, each rotated and scaled its own way.
+the camera model (``worldmodel.camera``), plus Gaussian image noise. The tile grid is laid in
+*world* coordinates, so neighbouring cameras show the same floor, each rotated and scaled its own
+way.
+
+A robot with a fiducial tag (``RobotSpec.tag_id``, simworld.tags) also shows the tag on top, at
+floor level like its outline: its paper and its cells, every cell corner projected through the
+same model (so the tag is warped as the mirror warps it), drawn at ``TAG_SUPERSAMPLE`` times the
+resolution into the small patch around the tag and averaged down, as a camera's pixels average
+what they see (a tag's cells are 1-2 px wide in these images).
 
 Cost: the static background is computed once per camera (``Renderer.__init__``, tens of ms); a
-frame is a copy of it, one ``cv2.fillPoly`` per disc and the noise (measured in bench.detector).
+frame is a copy of it, one ``cv2.fillPoly`` per disc and the noise (measured in bench.detector);
+a tag adds two fillPoly calls on its patch and the blend, about 0.5 ms (bench.tag_range).
 
 Pixel convention: image coordinates (u, v) have their origin at the top-left *corner* of the top-
 left pixel (protocol.messages), so the centre of pixel (row i, column j) is (j + 0.5, i + 0.5).

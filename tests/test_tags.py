@@ -194,6 +194,29 @@ def test_a_tag_at_the_rim_or_over_the_blind_disc_stays_inside_the_ring(demo):
         assert np.array_equal(img[~rend.ring_mask], bg[~rend.ring_mask])
 
 
+def test_a_mirrored_camera_shows_the_tag_mirrored_and_flipping_the_frame_reads_it(demo):
+    pose = demo.cameras[0]
+    flipped = dataclasses.replace(pose, camera=dataclasses.replace(pose.camera, mirrored=True))
+    spec = dataclasses.replace(demo.robots[0], tag_id=400)
+    x, y, yaw = _pose_at(pose, 60.0, 0.5, 0.3)
+    det = cv2.aruco.ArucoDetector(dictionary(DEFAULT_TAG_FAMILY), detector_parameters("tuned"))
+    img = Renderer(flipped, demo).render([(spec, x, y, yaw)], np.random.default_rng(0))
+    assert read_tags(det, img)[0] != [400]  # as a raw catadioptric image: mirrored
+    assert read_tags(det, np.ascontiguousarray(img[:, ::-1]))[0] == [400]
+
+
+def test_the_bench_runs_and_reports_every_band(capsys):
+    from bench import tag_range
+
+    assert tag_range.main(["--sizes", "0.165", "--frames", "2", "--band-px", "60", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    rows = res["rows"]
+    assert [r["size_m"] for r in rows] == [0.165] * len(rows) and len(rows) == 4
+    assert rows[0]["read_rate"] == 1.0 and rows[-1]["read_rate"] == 0.0 and rows[0]["centre_px"]["max"] < 0.5
+    assert res["reach"]["0.165"]["r_px"] in [r["r_hi_px"] for r in rows[:-1]] and res["render_ms"]["with_tag"]["n"] == 8
+    assert "r px" in tag_range.format_report(res)
+
+
 # --- the printable sheet -------------------------------------------------------------------------------------
 def test_the_sheet_decodes_to_the_asked_ids_at_the_stated_dpi(tmp_path, capsys):
     out = tmp_path / "tags.png"
