@@ -77,6 +77,29 @@ def test_bad_tags_are_refused_naming_the_key(mutate, needle):
     assert needle in str(exc.value)
 
 
+def test_the_example_and_the_errors_of_docs_tags_md_are_what_the_loader_does(tmp_path, capsys):
+    import re
+    import tomllib
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "tags.md").read_text()
+    example = tomllib.loads(re.search(r"```toml\n(.*?)```", page, re.S).group(1))
+    w = world_from_dict({**example, "camera": [{"id": "va1"}]}, "w.toml")
+    assert [(r.id, r.tag_id, r.tag_size_m) for r in w.robots] == [("r1", 400, 0.165), ("r2", 401, 0.165)]
+    shown = re.search(r"exits with 3:\n\n```\n(.*?)```", page, re.S).group(1).splitlines()
+    bad = [{"id": "r2", "tag_id": 400}, {"id": "r1", "tag_id": 400, "tag_family": "apriltag_99h1"},
+           {"id": "r1", "tag_id": 587}]
+    assert len(shown) == len(bad)
+    for line, robot in zip(shown, bad):
+        robots = [{"id": "r1", "tag_id": 400}, robot] if robot["id"] == "r2" else [robot]
+        path = tmp_path / "w.toml"
+        path.write_text('[[camera]]\nid = "va1"\n' + "".join(
+            "[[robot]]\n" + "".join(f"{k} = {v!r}\n".replace("'", '"') for k, v in r.items()) for r in robots))
+        assert cli.main(["run", "--world", str(path), "--listen", "tcp/127.0.0.1:1"]) == 3
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(line.removesuffix("...").rstrip(", .")), (line, err)
+
+
 def test_dataclasses_refuse_bad_tags_naming_the_key():
     with pytest.raises(ValueError, match=r"robot\.tag_family: unknown tag family 'x'"):
         RobotSpec(tag_id=1, tag_family="x")
