@@ -4,6 +4,11 @@ Golden: the bytes real rclpy writes (recorded from rclpy) for Twist and
 TwistStamped; an Odometry built by hand from the CDR rules. Cross-check: ``rosbags`` (a pure
 Python ROS 2 type store, dev extra) serializes and hashes the same messages; skipped without it.
 Property: any truncation of a valid payload raises ``CdrError``, never anything else.
+
+The publisher GID: xxHash's own test vectors for XXH3-128 (``cli/xsum_sanity_check.c`` of
+Cyan4973/xxHash) pin the hash and the byte order; a GID computed by rmw_zenoh's own code
+(``simplified_xxhash3.cpp`` and the copy into the GID in ``liveliness::Entity``'s constructor,
+compiled from the ros2/rmw_zenoh sources) pins which string is hashed.
 """
 from __future__ import annotations
 
@@ -272,6 +277,45 @@ def test_attachment_is_the_zenoh_serialization_rmw_zenoh_uses():
     ours = rz.attachment(42, STAMP_NS, gid)
     theirs = ext.z_serialize((ext.Int64(42), ext.Int64(STAMP_NS), gid)).to_bytes()
     assert ours == theirs
+
+
+# --- the publisher GID ----------------------------------------------------------------------------
+def xsum_test_buffer(n: int) -> bytes:
+    """xxHash's sanity buffer (``XSUM_fillTestBuffer``): byte i is the top byte of PRIME32 * PRIME64^i."""
+    out, gen = bytearray(), 2654435761
+    for _ in range(n):
+        out.append(gen >> 56)
+        gen = (gen * 11400714785074694797) % 2**64
+    return bytes(out)
+
+
+# (length of the sanity buffer, XXH3_128bits low64, high64): xxHash's XSUM_testXXH128 vectors, seed 0.
+# 222 is in the 129..240-byte branch, where rmw_zenoh's tokens (150-200 characters) fall.
+XXH128_VECTORS = [(0, 0x6001C324468D497F, 0x99AA06D3014798D8), (12, 0x061A192713F69AD9, 0x6E3EFD8FC7802B18),
+                  (222, 0xF1AEBD597CEC6B3A, 0x337E09641B948717), (2367, 0xCB37AEB9E5D361ED, 0xE89C0F6FF369B427)]
+
+
+@pytest.mark.parametrize("n, low64, high64", XXH128_VECTORS)
+def test_entity_gid_is_xxh3_128_low64_then_high64_little_endian(n, low64, high64):
+    assert rz.entity_gid(xsum_test_buffer(n)) == struct.pack("<QQ", low64, high64)
+
+
+# The publisher token of a bridge node on a session whose zid is GOLDEN_ZID, and the GID that
+# rmw_zenoh's own code gives it (its simplified_XXH3_128bits, then memcpy low64, high64 as in
+# liveliness::Entity::Entity), computed once from the ros2/rmw_zenoh sources.
+GOLDEN_ZID = "1f2e3d4c5b6a7988"
+GOLDEN_MP_TOKEN = (f"@ros2_lv/0/{GOLDEN_ZID}/0/1/MP/%/%/odvs_bridge/%cmd_vel/geometry_msgs::msg::dds_::Twist_/"
+                   f"{TWIST_HASH}/::,10:,:,:,,")
+GOLDEN_GID = bytes.fromhex("3244e252032c09b7f034932f9c0572b1")
+
+
+def test_the_publisher_gid_is_rmw_zenohs_hash_of_its_whole_token():
+    token = rz.entity_token("MP", 0, GOLDEN_ZID, 0, 1, "", "odvs_bridge", "/cmd_vel", rz.TopicType(rz.TWIST, TWIST_HASH))
+    assert token == GOLDEN_MP_TOKEN and len(token) == 177
+    assert rz.entity_gid(token) == GOLDEN_GID
+    assert rz.entity_gid(token.encode()) == GOLDEN_GID
+    assert rz.entity_gid(token.removeprefix("@ros2_lv/")) != GOLDEN_GID  # the admin prefix is hashed too
+    assert rz.format_gid(GOLDEN_GID) == "32.44.e2.52.03.2c.09.b7.f0.34.93.2f.9c.05.72.b1"  # as ros2 topic info -v
 
 
 # --- graph tokens --------------------------------------------------------------------------------

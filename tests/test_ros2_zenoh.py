@@ -5,13 +5,16 @@ robot's nodes (its cmd_vel subscriber with its graph token, its odometry publish
 peers attached to that router would. The driver's session is a **client** of it, as on a real robot.
 What is checked is what the robot would see: keys, CDR payloads (decoded), the 33-byte attachment,
 the graph tokens, the Twist -> TwistStamped switch, plain mode, odometry back, and the bridge's safety
-core (``run_bridge`` with this driver) bringing the robot to rest when its holder hangs or dies.
+core (``run_bridge`` with this driver) bringing the robot to rest when its holder hangs or dies. The
+publisher GID in the attachment is the golden one of tests/test_ros2_cdr.py (a session with that
+zid).
 
 Free ports, bounded loops (every wait has a deadline), every session closed, threads joined.
 """
 from __future__ import annotations
 
 import contextlib
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +23,7 @@ import pytest
 
 from protocol import keys
 from protocol.messages import Command, LeaseReply, LeaseRequest, decode, encode
-from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
+from runtime.session import SessionConfig, free_port, open_session, wait_for_peers, zenoh_config
 from robot_bridge.config import BridgeConfig
 from robot_bridge.ros2 import cdr
 from robot_bridge.ros2 import rmw_zenoh as rz
@@ -28,6 +31,7 @@ from robot_bridge.ros2.driver import Ros2Config, Ros2ConfigError, Ros2Driver, ma
 
 from bridge_peers import bridge_in_thread
 from runtime.wait import wait_until
+from test_ros2_cdr import GOLDEN_GID, GOLDEN_MP_TOKEN, GOLDEN_ZID
 
 pytestmark = pytest.mark.timeout(60)
 TWIST_KEY = rz.topic_key(0, "/cmd_vel", rz.TopicType(rz.TWIST, rz.TWIST.rihs01))
@@ -117,6 +121,22 @@ def client(endpoint: str):
 
 
 @contextlib.contextmanager
+def client_with_zid(endpoint: str, zid: str):
+    """A client session whose Zenoh id is ``zid`` (Zenoh's ``id`` setting), so its tokens are known."""
+    import zenoh
+
+    conf = zenoh_config(SessionConfig(mode="client", connect=(endpoint,)))
+    conf.insert_json5("id", json.dumps(zid))
+    session = zenoh.open(conf)
+    try:
+        assert str(session.info.zid()) == zid
+        assert wait_for_peers(session, 1, 20.0), "the router was not reached"
+        yield session
+    finally:
+        session.close()
+
+
+@contextlib.contextmanager
 def driver_on(endpoint: str, **cfg):
     with client(endpoint) as session:
         driver = Ros2Driver(session, Ros2Config(**{**QUICK, **cfg}))
@@ -162,6 +182,27 @@ def test_commands_reach_a_plain_subscriber_with_the_attachment(router):
     assert seqs == sorted(set(seqs)) and 1 <= seqs[0] and seqs[-1] == seq_sent  # increasing, from 1
     assert len({a[2] for a in atts}) == 1  # one gid per publisher
     assert all(t0 <= a[1] <= t1 for a in atts)  # source timestamps: ns since the epoch, at sending
+
+
+def test_the_attachment_carries_the_gid_rmw_zenoh_derives_from_the_publisher_token(router, robot):
+    """The golden GID (rmw_zenoh's own code on this token) in every attachment; a new publisher (the
+    TwistStamped switch) has its own token, hence its own GID, derived the same way."""
+    _, endpoint = router
+    with client_with_zid(endpoint, GOLDEN_ZID) as session:
+        driver = Ros2Driver(session, Ros2Config(**QUICK))
+        try:
+            got = drive_until(driver, lambda: [r for r in robot.received if r.key == TWIST_KEY])
+            assert {rz.parse_attachment(r.attachment)[2] for r in got} == {GOLDEN_GID}
+            assert driver.publisher_token_key == GOLDEN_MP_TOKEN and driver.publisher_gid == GOLDEN_GID
+            assert driver.status()["publisher_gid"] == rz.format_gid(GOLDEN_GID)
+            robot.declare_cmd_vel_subscriber(rz.TWIST_STAMPED, rz.TWIST_STAMPED.rihs01)
+            wait_until(lambda: driver.key == STAMPED_KEY, 10.0, "the switch to TwistStamped", detail=driver.status)
+            stamped = drive_until(driver, lambda: [r for r in robot.received if r.key == STAMPED_KEY])
+            new_gid = rz.entity_gid(driver.publisher_token_key)
+            assert "/0/3/MP/" in driver.publisher_token_key and new_gid != GOLDEN_GID
+            assert {rz.parse_attachment(r.attachment)[2] for r in stamped} == {new_gid}
+        finally:
+            driver.close()
 
 
 def test_node_publisher_and_subscription_tokens_are_visible_on_the_router(router, robot):
@@ -456,3 +497,4 @@ def test_the_driver_reaches_a_robot_router_on_mutual_tls_and_a_plain_client_does
                     open_session(SessionConfig(mode="client", connect=(ep,))).close()
         finally:
             robot.close()
+

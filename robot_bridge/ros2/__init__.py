@@ -4,7 +4,8 @@
 - ``cdr``: hand-written CDR of Twist, TwistStamped (encode, decode) and Odometry (decode; encode
   for tests and simulated robots), with typed errors (``CdrError`` and subclasses).
 - ``rmw_zenoh``: what rmw_zenoh puts on Zenoh, as pure functions: data keys, type names and RIHS01
-  hashes, the 33-byte attachment, graph liveliness tokens (NN, MP, MS) and their parser.
+  hashes, the entity GID (XXH3-128 of the liveliness key), the 33-byte attachment, graph liveliness
+  tokens (NN, MP, MS) and their parser.
 - ``driver``: ``Ros2Config`` (the ``[ros2]`` table) and ``Ros2Driver`` (``send(v, w)``, ``close()``,
   ``last_odom``), modes ``rmw_zenoh`` and ``plain`` (zenoh-bridge-ros2dds, zenoh-pico).
 

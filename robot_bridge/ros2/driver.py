@@ -18,6 +18,10 @@ because rmw_zenoh routers do not forward between peers. ``make_ros2_driver`` ope
 ``Ros2Config.connect`` is set (the driver then owns and closes it); otherwise it uses the session
 it is given. Feedback: the last ``nav_msgs/Odometry`` on ``odom_topic`` is kept in ``last_odom``.
 
+The publisher's GID (in every attachment) is the one rmw_zenoh would give it: the XXH3-128 of its
+``MP`` liveliness key (``rmw_zenoh.entity_gid``), so ``message_info.publisher_gid`` on the robot
+matches the GID ``ros2 topic info -v`` shows for the bridge.
+
 Like every driver it decides nothing: the safety core has already clamped, ramped and watchdogged
 (v, w). It never raises into the control loop: a non-finite input sends zeros, a failed put, a
 malformed odometry payload or an unparsable graph token is counted in ``counters`` and logged at
@@ -31,7 +35,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -164,7 +167,7 @@ class Ros2Driver:
         self._pub = None  # guarded by _lock, with the next five
         self._pub_token = None
         self._pub_token_key: str | None = None
-        self._gid = b""
+        self._gid = bytes(rz.GID_SIZE)  # the publisher's: entity_gid of its MP token (rmw_zenoh mode)
         self.seq = 0
         self.topic_type: rz.TopicType = cfg.fallback
         self._subscribers: dict[str, rz.TopicType] = {}  # MS token key -> what it wants (graph lock)
@@ -231,12 +234,18 @@ class Ros2Driver:
         with self._lock:
             return self._pub_token_key
 
+    @property
+    def publisher_gid(self) -> bytes:
+        """The GID in the attachments now: ``rz.entity_gid(publisher_token_key)`` in rmw_zenoh mode."""
+        with self._lock:
+            return self._gid
+
     def _key_of(self, tt: rz.TopicType) -> str:
         return rz.topic_key(self.cfg.domain_id, self.topic, tt) if self._rmw else rz.plain_key(self.topic)
 
     def _declare_publisher_locked(self, tt: rz.TopicType, why: str) -> None:
         """(Under _lock.) Publisher and MP token for ``tt``; the new ones before the old go, seq from 1
-        and a fresh gid (a new publisher, as rmw_zenoh would make)."""
+        and the new token's gid (a new publisher, as rmw_zenoh would make)."""
         import zenoh
 
         key = self._key_of(tt)
@@ -253,14 +262,16 @@ class Ros2Driver:
                 raise
         old_pub, old_token = self._pub, self._pub_token
         self._pub, self._pub_token, self._pub_token_key, self.topic_type = pub, token, token_key, tt
-        self._gid, self.seq = os.urandom(rz.GID_SIZE), 0
+        # rmw_zenoh's rule: the GID is the hash of the entity's liveliness key (plain mode: unused)
+        self._gid, self.seq = (rz.entity_gid(token_key) if token_key is not None else bytes(rz.GID_SIZE)), 0
         for ent in (old_token, old_pub):
             if ent is not None:
                 try:
                     ent.undeclare()
                 except Exception:  # noqa: BLE001 - the session may be going away
                     pass
-        log.info("ros2 driver: commands as %s on %s (%s)", tt.message.ros_name, key, why)
+        log.info("ros2 driver: commands as %s on %s (%s)%s", tt.message.ros_name, key, why,
+                 f"; publisher GID {rz.format_gid(self._gid)}" if self._rmw else "")
 
     # --- the graph (rmw_zenoh): which type does the robot's cmd_vel subscriber want? -------------
     def _snapshot_graph(self, timeout_s: float) -> None:
@@ -435,7 +446,8 @@ class Ros2Driver:
         with self._lock:
             tt = self.topic_type
             out = {"mode": self.cfg.mode, "key": self._key_of(tt), "message": tt.message.ros_name,
-                   "type_hash": tt.type_hash, "seq": self.seq}
+                   "type_hash": tt.type_hash, "seq": self.seq,
+                   "publisher_gid": rz.format_gid(self._gid) if self._rmw else None}
         with self._graph_lock:
             out["cmd_vel_subscribers"] = len(self._subscribers)
         odom_at = self.last_odom_at

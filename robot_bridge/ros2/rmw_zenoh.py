@@ -15,7 +15,11 @@ Mapping (from rmw_zenoh's ``docs/design.md`` and ``liveliness_utils.cpp``, summa
   ``@ros2_lv/<domain>/``: a node ``.../<zid>/<nid>/<nid>/NN/<enclave>/<namespace>/<name>``, a
   publisher ``MP`` and a subscription ``MS`` add ``/<topic>/<dds type>/<type hash>/<qos>``
   (``node_token``, ``entity_token``); ``/`` inside a name becomes ``%``, so the root namespace and
-  the default enclave are ``%``.
+  the default enclave are ``%``;
+- an entity's GID (the one in the attachment, ``message_info.publisher_gid`` and
+  ``ros2 topic info -v``) is not random: it is the XXH3-128 of the entity's whole liveliness key,
+  ``@ros2_lv`` prefix included, its low 64 bits then its high 64 bits, each little-endian
+  (``entity_gid``; rmw_zenoh's ``liveliness::Entity`` constructor in ``liveliness_utils.cpp``).
 
 No Zenoh import here: everything is strings and bytes, tested without a network.
 """
@@ -24,6 +28,8 @@ from __future__ import annotations
 import re
 import struct
 from dataclasses import dataclass
+
+import xxhash
 
 ADMIN_SPACE = "@ros2_lv"
 TYPE_HASH_NOT_SUPPORTED = "TypeHashNotSupported"  # Humble has no type hashes
@@ -149,10 +155,31 @@ def plain_key(topic: str) -> str:
     return topic.strip("/")
 
 
+# --- the entity GID ------------------------------------------------------------------------------
+def entity_gid(liveliness_key: str | bytes) -> bytes:
+    """The 16-byte GID rmw_zenoh gives the entity whose liveliness token is ``liveliness_key``.
+
+    rmw_zenoh (``rmw_zenoh_cpp/src/detail/liveliness_utils.cpp``, ``liveliness::Entity::Entity``)
+    hashes the complete token key expression, ``@ros2_lv/...`` prefix included, with XXH3-128 (its
+    ``simplified_XXH3_128bits`` is a portable copy of xxHash's ``XXH3_128bits``: default secret,
+    seed 0) and copies ``low64`` then ``high64`` into the GID in host byte order, little-endian on
+    every platform ROS 2 supports. That is the 128-bit digest as one little-endian integer. The same
+    GID goes into every attachment (``PublisherData::publish``: ``entity_->copy_gid()``) and is what
+    ``ros2 topic info -v`` prints for the publisher."""
+    data = liveliness_key.encode("utf-8") if isinstance(liveliness_key, str) else bytes(liveliness_key)
+    return xxhash.xxh3_128_intdigest(data).to_bytes(GID_SIZE, "little")
+
+
+def format_gid(gid: bytes) -> str:
+    """The GID as ``ros2 topic info -v`` prints it: two hex digits per byte, joined by dots."""
+    return ".".join(f"{b:02x}" for b in bytes(gid))
+
+
 # --- the attachment ------------------------------------------------------------------------------
 def attachment(seq: int, source_timestamp_ns: int, gid: bytes) -> bytes:
     """The 33 bytes rmw_zenoh requires on every sample: seq (int64, from 1 per publisher), source
-    timestamp (int64 ns since the epoch), then the 16-byte publisher gid with its length byte."""
+    timestamp (int64 ns since the epoch), then the 16-byte publisher gid (``entity_gid`` of its
+    ``MP`` token) with its length byte."""
     if len(gid) != GID_SIZE:
         raise ValueError(f"gid: expected {GID_SIZE} bytes, got {len(gid)}")
     return struct.pack(ATTACHMENT_FORMAT, int(seq), int(source_timestamp_ns), GID_SIZE, bytes(gid))
