@@ -331,11 +331,15 @@ class LeaseState(_Message):
     """Published by the bridge on every change (``cause`` says why) and as a heartbeat."""
 
     TYPE = "lease_state"
+    VERSION = 2  # (kept in step with protocol.messages, so both codecs read the same bytes)
     FIELDS = {"robot": AGENT, "epoch": COUNT, "holder": OPT_AGENT,
               "cause": F("enum", choices=("start", "claim", "handoff", "release", "expired", "holder_left",
                                           "estop", "reset", "heartbeat")),
               "estop": F("bool"), "t_wall": TIME, "accepted": COUNT, "fenced": COUNT, "stale": COUNT,
-              "moving": F("bool")}
+              "moving": F("bool"), "odom_received": F("int", 0, 2**63 - 1, optional=True),
+              "odom_age_s": F("float", 0.0, 1e9, optional=True), "odom_x": F("float", -1e6, 1e6, optional=True),
+              "odom_y": F("float", -1e6, 1e6, optional=True),
+              "odom_yaw": F("float", -math.pi - 1e-9, math.pi + 1e-9, optional=True)}
     robot: str
     epoch: int
     holder: str | None
@@ -346,6 +350,11 @@ class LeaseState(_Message):
     fenced: int = 0
     stale: int = 0
     moving: bool = False
+    odom_received: int | None = None
+    odom_age_s: float | None = None
+    odom_x: float | None = None
+    odom_y: float | None = None
+    odom_yaw: float | None = None
 
 
 @dataclass(frozen=True)

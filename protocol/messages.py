@@ -137,9 +137,12 @@ class LeaseReply(_Message):
 
 
 class LeaseState(_Message):
-    """Published by the bridge on every change (``cause`` says why) and as a heartbeat."""
+    """Published by the bridge on every change (``cause`` says why) and as a heartbeat. ver 2: the
+    robot's own odometry as the bridge's driver reads it (``odom_*``; nil when the driver reads
+    none: ``odom_received`` nil; the age and pose nil before the first sample)."""
 
     TYPE = "lease_state"
+    VERSION = 2
     robot: AGENT
     epoch: COUNT
     holder: OPT_AGENT
@@ -150,6 +153,11 @@ class LeaseState(_Message):
     fenced: COUNT = 0
     stale: COUNT = 0
     moving: bool = False
+    odom_received: Optional[COUNT] = None  # good odometry samples since the driver started
+    odom_age_s: Optional[Float(0.0, 1e9)] = None  # wall seconds since the last one arrived
+    odom_x: Optional[Float(-1e6, 1e6)] = None  # m, the last pose in the robot's odometry frame
+    odom_y: Optional[Float(-1e6, 1e6)] = None
+    odom_yaw: Optional[ANGLE] = None  # rad
 
 
 class Command(_Message):

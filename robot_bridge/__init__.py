@@ -8,6 +8,8 @@
   zenoh-pico) with its CDR codec and rmw_zenoh keys and tokens.
 - ``rbp``: the RBP/1 datagrams (command, telemetry) and sequence rules; ``emulator``: the
   reference RBP/1 robot (``odvs-bridge emulate-robot``).
+- ``odometry``: ``OdometryReport`` (a driver's reading of the robot's odometry) and ``OdomWatch``
+  (which odometry log lines are due).
 - ``node``: ``run_bridge``, the Zenoh process around the core.
 - ``config``: ``BridgeConfig`` and its TOML loader. ``cli``: ``odvs-bridge``.
 

@@ -187,7 +187,20 @@ def _lease_states(session, robot: str):
 
 def _state_dict(m) -> dict:
     return {"robot": m.robot, "epoch": m.epoch, "holder": m.holder, "cause": m.cause, "estop": m.estop,
-            "t_wall": m.t_wall, "accepted": m.accepted, "fenced": m.fenced, "stale": m.stale, "moving": m.moving}
+            "t_wall": m.t_wall, "accepted": m.accepted, "fenced": m.fenced, "stale": m.stale, "moving": m.moving,
+            "odom_received": m.odom_received, "odom_age_s": m.odom_age_s, "odom_x": m.odom_x, "odom_y": m.odom_y,
+            "odom_yaw": m.odom_yaw}
+
+
+def odometry_text(m) -> str:
+    """The status line's odometry part ("" when the bridge's driver reads no odometry)."""
+    if m.odom_received is None:
+        return ""
+    if not m.odom_received or m.odom_age_s is None:
+        return "; odometry: none received yet"
+    pose = ("no pose" if m.odom_x is None or m.odom_y is None or m.odom_yaw is None
+            else f"x {m.odom_x:.3f} y {m.odom_y:.3f} yaw {m.odom_yaw:.3f}")
+    return f"; odometry: {m.odom_received} received, last {pose}, {m.odom_age_s:.2f} s ago"
 
 
 def cmd_estop(args) -> int:
@@ -277,7 +290,8 @@ def cmd_status(args) -> int:
         return EXIT_RUNTIME
     _emit(args, f"{PROG} {m.robot}: epoch {m.epoch}, holder {m.holder or 'none'}, "
                 f"e-stop {'ENGAGED' if m.estop else 'off'}, {'moving' if m.moving else 'at rest'}; "
-                f"accepted {m.accepted}, fenced {m.fenced}, stale {m.stale}", {"event": "status", **_state_dict(m)})
+                f"accepted {m.accepted}, fenced {m.fenced}, stale {m.stale}{odometry_text(m)}",
+          {"event": "status", **_state_dict(m)})
     return EXIT_OK
 
 

@@ -34,6 +34,7 @@ from protocol.messages import Command, EStop, Forwarded, LeaseReply, LeaseReques
 
 from .config import BridgeConfig
 from .epochs import EpochStore, EpochStoreError
+from .odometry import OdometryReport, finite_or_none
 
 CAUSES = ("start", "claim", "handoff", "release", "expired", "holder_left", "estop", "reset")
 LEASE_OPS = ("claim", "renew", "release", "handoff")
@@ -455,23 +456,32 @@ class BridgeCore:
         return out
 
     # --- outputs --------------------------------------------------------------------------------
-    def state(self, cause: str, epoch: int, holder: str | None, estop: bool, now_wall: float) -> LeaseState:
+    def state(self, cause: str, epoch: int, holder: str | None, estop: bool, now_wall: float,
+              odom: OdometryReport | None = None) -> LeaseState:
+        """The LeaseState to publish; ``odom``: what the driver read of the robot's odometry (None:
+        the driver reads none, the ``odom_*`` fields are nil)."""
         c = self.arbiter.counters
+        extra = {} if odom is None else dict(
+            odom_received=odom.received,
+            odom_age_s=None if odom.age_s is None else min(max(0.0, odom.age_s), 1e9),
+            odom_x=finite_or_none(odom.x), odom_y=finite_or_none(odom.y),
+            odom_yaw=finite_or_none(odom.yaw, math.pi))
         return LeaseState(robot=self.cfg.robot, epoch=epoch, holder=holder, cause=cause, estop=estop,
                           t_wall=now_wall, accepted=c["accepted"], fenced=c["fenced"], stale=c["stale"],
-                          moving=self.motion.moving)
+                          moving=self.motion.moving, **extra)
 
-    def take_outbox(self, now: float, now_wall: float) -> list:
+    def take_outbox(self, now: float, now_wall: float, odom: OdometryReport | None = None) -> list:
         """Messages to publish, in order: a LeaseState per lease event (or a heartbeat when one is
-        due and nothing changed), then one Forwarded per accepted command."""
+        due and nothing changed), then one Forwarded per accepted command. ``odom`` goes into every
+        LeaseState (``state``)."""
         out: list = []
         for ev in self._events:
-            out.append(self.state(ev.cause, ev.epoch, ev.holder, ev.estop, now_wall))
+            out.append(self.state(ev.cause, ev.epoch, ev.holder, ev.estop, now_wall, odom))
         if out:
             self._last_state = now
         elif self._heartbeat_due:
             a = self.arbiter
-            out.append(self.state("heartbeat", a.epoch, a.holder, a.estop, now_wall))
+            out.append(self.state("heartbeat", a.epoch, a.holder, a.estop, now_wall, odom))
             self._last_state = now
         self._heartbeat_due = False
         self._events = []

@@ -15,7 +15,9 @@ Optional method ``estop(latched)``: the node calls it on every control-loop pass
 with the core's e-stop latch, if the driver has it. A platform with its own latch (RBP/1) uses it to
 latch and clear the robot's e-stop; ``SimDriver`` has none (the zeros suffice).
 
-ROS 2 (rmw_zenoh, zenoh-bridge-ros2dds) drivers fit the same protocol; not built yet.
+Optional method ``odometry() -> robot_bridge.odometry.OdometryReport | None``: the robot's own
+odometry as the driver reads it; the node asks on every pass and shows it (lease state, log,
+recording). ``Ros2Driver`` (``robot_bridge.ros2``, rmw_zenoh and zenoh-bridge-ros2dds) has it.
 """
 from __future__ import annotations
 

@@ -27,6 +27,15 @@ seconds, with the count) and the velocity given to the driver (at most ``COMMAND
 second). The viewer is only used from the control-loop thread: callbacks merely note a dropped
 command or an applied e-stop (who, why), under the lock, and only when the viewer is on. Off,
 nothing is built and rerun is never imported.
+
+The robot's odometry
+--------------------
+When the driver reads the robot's odometry (``odometry()``, ``robot_bridge.odometry``), the control
+loop asks it on every pass, outside the lock, and puts it into every LeaseState it publishes
+(``odom_*``: ``odvs-bridge status`` shows it). ``OdomWatch`` decides the log lines (first sample,
+stopped for longer than the driver's ``timeout_s``, arriving again; rate-limited), which also go
+to the recording's robot events; with the viewer on, the pose goes to ``/world/top/odom/<r>``
+(at most ``ODOM_HZ`` per wall second, only when a new sample has arrived).
 """
 from __future__ import annotations
 
@@ -51,11 +60,13 @@ from .config import BridgeConfig
 from .core import BridgeCore
 from .drivers import Driver, make_driver
 from .epochs import EpochStore
+from .odometry import OdometryReport, OdomWatch
 
 log = logging.getLogger("odvs.bridge")
 MSGPACK = "application/msgpack"
 DROP_LINE_S = 1.0  # wall seconds between two recorded lines about dropped commands of one verdict
 COMMAND_HZ = 10.0  # at most this many recorded driver velocities per wall second
+ODOM_HZ = 10.0  # at most this many recorded odometry poses per wall second
 
 
 
@@ -128,6 +139,9 @@ class BridgeNode:
         self.clock = clock
         self.driver = driver
         self._driver_estop = getattr(driver, "estop", None)  # optional: estop(latched) every pass
+        self._driver_odometry = getattr(driver, "odometry", None)  # optional: odometry() every pass
+        self._odom_watch = OdomWatch()
+        self._odom_logged: tuple[int, float] = (0, -math.inf)  # (received, monotonic time) last recorded
         self.viewer = viewer if viewer is not None else rv.Viewer()
         self.core = BridgeCore(cfg, store, clock.scale, clock.now())
         self._last_state: LeaseState | None = None  # the last LeaseState published: holder changes
@@ -347,6 +361,39 @@ class BridgeNode:
         self.viewer.scalar(rv.command(self.cfg.robot, "w"), given[1])
         self._given_logged, self._given_at = given, mono
 
+    def _read_odometry(self) -> OdometryReport | None:
+        """(Control loop.) The driver's odometry report, or None (no odometry, or it failed)."""
+        if self._driver_odometry is None:
+            return None
+        try:
+            report = self._driver_odometry()
+        except Exception as exc:  # noqa: BLE001 - the lease state goes out without it
+            self._rl.warn("odometry", f"reading the driver's odometry failed: {exc!r}")
+            return None
+        return report if isinstance(report, OdometryReport) else None
+
+    def _odometry_pass(self, report: OdometryReport | None, mono: float) -> None:
+        """(Control loop.) The odometry log lines due, and the pose into the recording."""
+        if report is None:
+            return
+        r = self.cfg.robot
+        for level, text in self._odom_watch.check(report, mono):
+            getattr(log, level)("%s", text)
+            if self.viewer.enabled:
+                self.viewer.time()
+                self.viewer.text(rv.robot_events(r), text, "WARN" if level == "warning" else "INFO")
+        n, at = self._odom_logged
+        if (self.viewer.enabled and report.received != n and report.x is not None and report.y is not None
+                and mono - at >= 1 / ODOM_HZ):
+            self._odom_logged = (report.received, mono)
+            yaw = report.yaw or 0.0
+            x, y = report.x, -report.y  # the world map's convention: (x, -y), north up
+            self.viewer.time()
+            self.viewer.point(rv.odometry(r), x, y, radius=0.1, colour=rv.COLOURS["odom"],
+                              label=f"{r}: odometry ({report.received} received)")
+            self.viewer.arrow(rv.odometry_heading(r), x, y, 0.3 * math.cos(yaw), -0.3 * math.sin(yaw),
+                              colour=rv.COLOURS["odom"])
+
     def run(self, stop_event: threading.Event) -> None:
         period_wall = self.clock.wall(self.cfg.period_s)
         next_tick = time.monotonic()
@@ -355,12 +402,13 @@ class BridgeNode:
             self._wake.clear()
             mono = time.monotonic()
             send = None
+            odom = self._read_odometry()
             with self._lock:
                 due = mono >= next_tick
                 if due or self.core.urgent:
                     v, w, ok = self.core.tick(self.clock.now())
                     send = (v, w) if ok else None
-                out = self.core.take_outbox(self.clock.now(), time.time())
+                out = self.core.take_outbox(self.clock.now(), time.time(), odom)
                 noted = self._take_noted(mono) if self.viewer.enabled else None
                 latched = self.core.arbiter.estop
             if self._driver_estop is not None:  # a platform with its own e-stop latch (RBP/1)
@@ -376,6 +424,7 @@ class BridgeNode:
             self._publish(out, noted.estops if noted is not None else {})
             if noted is not None:
                 self._record_pass(noted, send, mono)
+            self._odometry_pass(odom, mono)
             if due:
                 next_tick += period_wall
                 if next_tick < mono:  # fell behind (stall): no burst of catch-up ticks
@@ -420,15 +469,19 @@ class BridgeNode:
             log.warning("driver close failed: %r", exc)
 
     def summary(self) -> dict:
+        odom = self._read_odometry()
         with self._lock:
             a = self.core.arbiter
-            return {"robot": self.cfg.robot, "epoch": a.epoch, "holder": a.holder, "estop": a.estop,
-                    "watchdog_trips": self.core.motion.watchdog_trips, **a.counters,
-                    "lease_refused": sum(a.refused.values()),
-                    **{f"refused_{op}": n for op, n in a.refused.items()},
-                    "rate_limited": a.rate_limited,
-                    **{f"{name}_by_{agent}": n for agent, counts in sorted(a.by_agent.items())
-                       for name, n in counts.items()}}
+            out = {"robot": self.cfg.robot, "epoch": a.epoch, "holder": a.holder, "estop": a.estop,
+                   "watchdog_trips": self.core.motion.watchdog_trips, **a.counters,
+                   "lease_refused": sum(a.refused.values()),
+                   **{f"refused_{op}": n for op, n in a.refused.items()},
+                   "rate_limited": a.rate_limited,
+                   **{f"{name}_by_{agent}": n for agent, counts in sorted(a.by_agent.items())
+                      for name, n in counts.items()}}
+        if odom is not None:  # a driver that reads the robot's odometry
+            out.update(odom_received=odom.received, odom_bad=odom.bad)
+        return out
 
 
 def _other_bridge_alive(session, robot: str, timeout_s: float) -> bool:

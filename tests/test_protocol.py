@@ -107,7 +107,7 @@ SAMPLES: list = [
                 mission=-1, frames=0, frames_dropped=0, detect_ms=0.0, peers=0, gates=0, rejected=0),
 ]
 # The schema version of each type (protocol/README.md, "Versioning"): a change of one is deliberate.
-VERSIONS = {t: 1 for t in MESSAGE_TYPES} | {"goal_status": 2, "agent_status": 2}
+VERSIONS = {t: 1 for t in MESSAGE_TYPES} | {"goal_status": 2, "agent_status": 2, "lease_state": 2}
 SAMPLE_OF = {}
 for _s in SAMPLES:
     SAMPLE_OF.setdefault(type(_s), _s)
@@ -249,7 +249,10 @@ GOLDEN: dict[str, object] = {
     "lease_reply": LeaseReply(robot="r1", ok=True, epoch=41, holder="va-1", reason="granted", lease_s=3600.0),
     "lease_reply-nil": LeaseReply(robot="r1", ok=False, epoch=0, holder=None, reason="", lease_s=0.0),
     "lease_state": LeaseState(robot="r1", epoch=2**32, holder="va-3", cause="holder_left", estop=True,
-                              t_wall=1_766_000_000.123456, accepted=65536, fenced=255, stale=256, moving=True),
+                              t_wall=1_766_000_000.123456, accepted=65536, fenced=255, stale=256, moving=True,
+                              odom_received=2**31, odom_age_s=0.04, odom_x=-1e6, odom_y=1.25, odom_yaw=-math.pi),
+    "lease_state-nil": LeaseState(robot="r1", epoch=0, holder=None, cause="start", estop=False,
+                                  t_wall=1_766_000_000.0),
     "command": Command(robot="r1", agent="va-1", epoch=1, seq=2**31 - 1, v=-100.0, w=100.0,
                        t_wall=1_766_000_000.5, rx_wall=1_766_000_000.25),
     "forwarded": Forwarded(robot="r1", agent="va-1", epoch=2**63 - 1, seq=0, v_req=0.3, w_req=-1.1,
@@ -281,6 +284,7 @@ GOLDEN: dict[str, object] = {
 EARLIER: dict[str, tuple[str, int, int]] = {
     "goal_status-v1": ("goal_status", 1, 7), "goal_status-nil-v1": ("goal_status", 1, 7),
     "agent_status-v1": ("agent_status", 1, 21), "agent_status-nil-v1": ("agent_status", 1, 21),
+    "lease_state-v1": ("lease_state", 1, 10),
 }
 
 
@@ -1094,7 +1098,8 @@ def wire_range(spec: F) -> str:
     if k == "int":
         return f"{_num(int(spec.lo))} .. {_num(int(spec.hi))}"
     if k == "float":
-        if spec == Detection.FIELDS["heading"]:  # the angle bounds, +-(pi + 1e-9)
+        angle = Detection.FIELDS["heading"]
+        if (spec.lo, spec.hi) == (angle.lo, angle.hi):  # the angle bounds, +-(pi + 1e-9)
             return "-pi .. pi"
         return f"{_num(spec.lo)} .. {_num(spec.hi)}"
     if k == "bool":

@@ -7,7 +7,7 @@ What is checked is what the robot would see: keys, CDR payloads (decoded), the 3
 the graph tokens, the Twist -> TwistStamped switch, plain mode, odometry back, and the bridge's safety
 core (``run_bridge`` with this driver) bringing the robot to rest when its holder hangs or dies. The
 publisher GID in the attachment is the golden one of tests/test_ros2_cdr.py (a session with that
-zid).
+zid); the robot's odometry shows in ``odvs-bridge status``, the bridge's log and its recording.
 
 Free ports, bounded loops (every wait has a deadline), every session closed, threads joined.
 """
@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import re
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,7 +34,9 @@ from robot_bridge.ros2.driver import Ros2Config, Ros2ConfigError, Ros2Driver, ma
 
 from bridge_peers import bridge_in_thread
 from runtime.wait import wait_until
+from test_bridge_process import REPO, BridgeProcess
 from test_ros2_cdr import GOLDEN_GID, GOLDEN_MP_TOKEN, GOLDEN_ZID
+from viewer import recording as rv
 
 pytestmark = pytest.mark.timeout(60)
 TWIST_KEY = rz.topic_key(0, "/cmd_vel", rz.TopicType(rz.TWIST, rz.TWIST.rihs01))
@@ -498,3 +503,67 @@ def test_the_driver_reaches_a_robot_router_on_mutual_tls_and_a_plain_client_does
         finally:
             robot.close()
 
+
+# --- the robot's odometry, shown by the bridge process ----------------------------------------------
+def test_the_bridge_shows_the_robots_odometry_in_status_its_log_and_its_recording(router, tmp_path):
+    """``odvs-bridge run --driver ros2 --rerun save:...``; the robot publishes odometry, then stops,
+    then publishes again. ``odvs-bridge status`` (text and --json) shows the count, the pose and its
+    age; the bridge logs the first sample, the stop (after ``ros2.odom_timeout_s``) and the return;
+    the recording has the pose at ``/world/top/odom/r1`` (as the world map logs it: (x, -y))."""
+    session, router_ep = router
+    rrd = tmp_path / "bridge.rrd"
+    bridge = BridgeProcess(tmp_path, "--driver", "ros2", "--ros2-connect", router_ep, "--rerun", f"save:{rrd}",
+                           "--set", "ros2.detect_timeout_s=0.2", "--set", "ros2.odom_timeout_s=0.5")
+    odom = cdr.Odometry(1_700_000_000_000_000_000, "odom", "base_link", 1.25, -0.5, 0.3, 0.2, -0.1)
+    pub = session.declare_publisher(ODOM_KEY)
+    seq = 0
+
+    def publish_until(pred, what: str, timeout_s: float = 20.0):
+        def one() -> object:  # one sample per poll (20 Hz), as a robot's odometry would come
+            nonlocal seq
+            seq += 1
+            pub.put(cdr.encode_odometry(odom), attachment=rz.attachment(seq, time.time_ns(), bytes(16)))
+            return pred()
+        return wait_until(one, timeout_s, what, 0.05, detail=bridge.stderr)
+
+    def status(*extra: str) -> str:
+        done = subprocess.run([sys.executable, "-m", "robot_bridge.cli", "status", "--robot", ROBOT, "--connect",
+                               bridge.endpoint, "--timeout", "10", *extra], cwd=REPO, capture_output=True,
+                              text=True, timeout=30)
+        assert done.returncode == 0, done.stderr
+        return done.stdout.strip()
+
+    try:
+        wait_until(lambda: pub.matching_status.matching, 20.0, "the bridge's odometry subscription routed")
+        publish_until(lambda: "odometry: first sample" in bridge.stderr(), "the bridge's first-sample line")
+        assert "odometry: first sample from the robot on /odom: x 1.250 y -0.500 yaw 0.300" in bridge.stderr()
+        text = status()
+        print(text)
+        assert text.startswith(f"odvs-bridge {ROBOT}: epoch 0, holder none, e-stop off, at rest; accepted 0")
+        shown = re.search(r"; odometry: (\d+) received, last x 1\.250 y -0\.500 yaw 0\.300, (\d+\.\d\d) s ago$", text)
+        assert shown and int(shown[1]) >= 1, text
+        # the samples stopped while status ran: the stop is logged (after odom_timeout_s)
+        wait_until(lambda: "odometry: none for" in bridge.stderr(), 10.0, "the bridge's odometry-stopped line",
+                   detail=bridge.stderr)
+        publish_until(lambda: "odometry: arriving again" in bridge.stderr(), "the bridge's odometry-back line")
+        obj = json.loads(status("--json"))
+        assert obj["odom_received"] >= int(shown[1]) and 0 <= obj["odom_age_s"] < 1e9
+        assert (obj["odom_x"], obj["odom_y"], obj["odom_yaw"]) == (1.25, -0.5, pytest.approx(0.3))
+    finally:
+        pub.undeclare()
+        try:
+            rc = bridge.terminate()
+            log = bridge.stderr()
+        finally:
+            bridge.kill()
+    assert rc == 0, log
+    assert log.count("odometry: first sample") == 1 and log.count("odometry: none for") >= 1, log
+    data = rv.read_rrd(rrd)
+    poses = rv.values(data, rv.odometry(ROBOT), "Points2D:positions")
+    assert poses and all(p.value == [[1.25, 0.5]] for p in poses)  # (x, -y), like the world map
+    assert all(p.wall is not None for p in poses)  # on the wall timeline every process shares
+    labels = rv.values(data, rv.odometry(ROBOT), "Points2D:labels")
+    assert labels and labels[-1].value[0].startswith(f"{ROBOT}: odometry (")
+    assert rv.values(data, rv.odometry_heading(ROBOT), "Arrows2D:vectors")
+    events = [r.value for r in rv.values(data, rv.robot_events(ROBOT), "TextLog:text")]
+    assert any("odometry: first sample" in str(e) for e in events)

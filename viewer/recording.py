@@ -23,6 +23,11 @@ together (``rerun out/demo/rerun/*.rrd``). The entity layout, defined here and o
         robot/<r>                     Points2D + label: the robot now
         robot/<r>/heading             Arrows2D: its heading
         path/<r>                      LineStrips2D: where it went (the last ``path_points`` poses)
+        odom/<r>                      Points2D + label: the robot's own odometry, as its bridge's
+                                      driver reads it (the robot's odometry frame, logged as (x, -y)
+                                      like the map: it matches the map where the robot's odometry
+                                      origin is the map's)
+        odom/<r>/heading              Arrows2D: the odometry's heading
     /agents/<va>/camera/...           one camera's image space (pixels, origin top-left, 640x480)
         image                         EncodedImage: the JPEG frame (every ``rerun_image_every``-th)
         ring                          LineStrips2D: the mirror's rim and the zone circles (static)
@@ -113,6 +118,14 @@ def events(agent: str) -> str:
     return f"/agents/{agent}/events"
 
 
+def odometry(robot: str) -> str:
+    return f"{WORLD}/odom/{robot}"
+
+
+def odometry_heading(robot: str) -> str:
+    return f"{WORLD}/odom/{robot}/heading"
+
+
 def driver(robot: str) -> str:
     return f"/robots/{robot}/driver"
 
@@ -142,7 +155,7 @@ LEARNING_SERIES = ("episodes", "return", "success_rate", "epsilon", "mission", "
 COLOURS = {
     "robot": (230, 60, 40), "target": (40, 200, 80), "gate": (250, 200, 30), "path": (255, 140, 0),
     "ring": (120, 120, 255), "zone": (90, 90, 160), "camera": (60, 140, 255), "view": (60, 140, 255),
-    "tripod": (110, 110, 110), "policy": (200, 200, 255),
+    "tripod": (110, 110, 110), "policy": (200, 200, 255), "odom": (170, 70, 230),
 }
 
 

@@ -7,7 +7,7 @@
   hashes, the entity GID (XXH3-128 of the liveliness key), the 33-byte attachment, graph liveliness
   tokens (NN, MP, MS) and their parser.
 - ``driver``: ``Ros2Config`` (the ``[ros2]`` table) and ``Ros2Driver`` (``send(v, w)``, ``close()``,
-  ``last_odom``), modes ``rmw_zenoh`` and ``plain`` (zenoh-bridge-ros2dds, zenoh-pico).
+  ``last_odom``, ``odometry()``), modes ``rmw_zenoh`` and ``plain`` (zenoh-bridge-ros2dds, zenoh-pico).
 
 See ``robot_bridge/ros2/README.md`` for the mapping and the first-real-robot checklist.
 Zenoh is imported only inside the driver's methods: ``cdr`` and ``rmw_zenoh`` need nothing.

@@ -16,7 +16,9 @@ Two wire modes, one per robot (they cannot talk to each other):
 The session: in real use a **client**-mode session to the robot's router (``tcp/<robot>:7447``),
 because rmw_zenoh routers do not forward between peers. ``make_ros2_driver`` opens one when
 ``Ros2Config.connect`` is set (the driver then owns and closes it); otherwise it uses the session
-it is given. Feedback: the last ``nav_msgs/Odometry`` on ``odom_topic`` is kept in ``last_odom``.
+it is given. Feedback: the last ``nav_msgs/Odometry`` on ``odom_topic`` is kept in ``last_odom``;
+``odometry()`` reports it to the bridge node (``robot_bridge.odometry``), which shows it in its
+lease state, its log and its recording.
 
 The publisher's GID (in every attachment) is the one rmw_zenoh would give it: the XXH3-128 of its
 ``MP`` liveliness key (``rmw_zenoh.entity_gid``), so ``message_info.publisher_gid`` on the robot
@@ -54,6 +56,7 @@ from runtime.config import (
 from runtime.ratelimit import LogLimits, RateLimitedLog
 from runtime.session import Endpoint
 
+from ..odometry import OdometryReport, finite_or_none
 from . import cdr
 from . import rmw_zenoh as rz
 
@@ -83,6 +86,8 @@ class Ros2Config:
     humble: bool = False  # Humble: the type hash is the literal TypeHashNotSupported
     frame_id: Annotated[str, Meta(pattern="^[^\\x00]*$")] = "base_link"  # TwistStamped header.frame_id
     odom_topic: str = "odom"  # nav_msgs/Odometry feedback; "" for none
+    # odometry samples further apart than this (wall seconds) are logged as stopped
+    odom_timeout_s: between(0.01, 3600) = 1.0
     node_name: str = "odvs_bridge"  # as ros2 node list shows it
     connect: tuple[Endpoint, ...] = ()  # the robot's router, e.g. ("tcp/192.168.1.20:7447",): own client session
     # mutual TLS to the robot's router (its endpoints then tls/...): a node directory of odvs-site
@@ -156,8 +161,9 @@ class Ros2Driver:
         self.own_session = own_session
         self.counters = {name: 0 for name in COUNTERS}
         self.topic = cfg.cmd_topic
-        self.last_odom: cdr.Odometry | None = None
-        self.last_odom_at: float | None = None  # time.monotonic() of its arrival
+        # (the last good odometry, time.monotonic() of its arrival): one tuple, replaced whole by the
+        # odometry callback, so a reader never pairs one sample with another's arrival time
+        self._odom: tuple[cdr.Odometry, float] | None = None
         self.zid = str(session.info.zid())
         self._rmw = cfg.mode == "rmw_zenoh"
         self._lock = threading.Lock()
@@ -174,6 +180,7 @@ class Ros2Driver:
         self._graph_lock = threading.Lock()
         self._started = False
         self._node_token = self._odom_token = self._graph_sub = self._odom_sub = None
+        self._odom_source = cfg.odom_fqn or ""  # the ROS topic, for the bridge's log lines
         try:
             self._start()
         except BaseException:
@@ -239,6 +246,17 @@ class Ros2Driver:
         """The GID in the attachments now: ``rz.entity_gid(publisher_token_key)`` in rmw_zenoh mode."""
         with self._lock:
             return self._gid
+
+    @property
+    def last_odom(self) -> cdr.Odometry | None:
+        odom = self._odom
+        return None if odom is None else odom[0]
+
+    @property
+    def last_odom_at(self) -> float | None:
+        """``time.monotonic()`` of the last good odometry's arrival."""
+        odom = self._odom
+        return None if odom is None else odom[1]
 
     def _key_of(self, tt: rz.TopicType) -> str:
         return rz.topic_key(self.cfg.domain_id, self.topic, tt) if self._rmw else rz.plain_key(self.topic)
@@ -355,8 +373,23 @@ class Ros2Driver:
             self.counters["odom_bad"] += 1
             self._rl_warn("odom", "ros2 driver: odometry callback failed: %r", exc)
             return
-        self.last_odom, self.last_odom_at = odom, time.monotonic()
+        self._odom = (odom, time.monotonic())
         self.counters["odom_received"] += 1
+
+    def odometry(self) -> OdometryReport | None:
+        """The odometry read so far, for the bridge node; None when ``odom_topic`` is empty."""
+        if self.cfg.odom_fqn is None:
+            return None
+        odom = self._odom
+        source = self._odom_source
+        received, bad = self.counters["odom_received"], self.counters["odom_bad"]
+        if odom is None:
+            return OdometryReport(received, bad, None, timeout_s=self.cfg.odom_timeout_s, source=source)
+        o, at = odom
+        yaw = finite_or_none(o.yaw)
+        return OdometryReport(received, bad, max(0.0, time.monotonic() - at), finite_or_none(o.x),
+                              finite_or_none(o.y), None if yaw is None else math.remainder(yaw, math.tau),
+                              timeout_s=self.cfg.odom_timeout_s, source=source)
 
     # --- the Driver protocol --------------------------------------------------------------------
     def _encode(self, tt: rz.TopicType, v: float, w: float, stamp_ns: int) -> bytes:
