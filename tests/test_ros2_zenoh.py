@@ -5,13 +5,19 @@ robot's nodes (its cmd_vel subscriber with its graph token, its odometry publish
 peers attached to that router would. The driver's session is a **client** of it, as on a real robot.
 What is checked is what the robot would see: keys, CDR payloads (decoded), the 33-byte attachment,
 the graph tokens, the Twist -> TwistStamped switch, plain mode, odometry back, and the bridge's safety
-core (``run_bridge`` with this driver) bringing the robot to rest when its holder hangs or dies.
+core (``run_bridge`` with this driver) bringing the robot to rest when its holder hangs or dies. The
+publisher GID in the attachment is the golden one of tests/test_ros2_cdr.py (a session with that
+zid); the robot's odometry shows in ``odvs-bridge status``, the bridge's log and its recording.
 
 Free ports, bounded loops (every wait has a deadline), every session closed, threads joined.
 """
 from __future__ import annotations
 
 import contextlib
+import json
+import re
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +26,7 @@ import pytest
 
 from protocol import keys
 from protocol.messages import Command, LeaseReply, LeaseRequest, decode, encode
-from runtime.session import SessionConfig, free_port, open_session, wait_for_peers
+from runtime.session import SessionConfig, free_port, open_session, wait_for_peers, zenoh_config
 from robot_bridge.config import BridgeConfig
 from robot_bridge.ros2 import cdr
 from robot_bridge.ros2 import rmw_zenoh as rz
@@ -28,6 +34,9 @@ from robot_bridge.ros2.driver import Ros2Config, Ros2ConfigError, Ros2Driver, ma
 
 from bridge_peers import bridge_in_thread
 from runtime.wait import wait_until
+from test_bridge_process import REPO, BridgeProcess
+from test_ros2_cdr import GOLDEN_GID, GOLDEN_MP_TOKEN, GOLDEN_ZID
+from viewer import recording as rv
 
 pytestmark = pytest.mark.timeout(60)
 TWIST_KEY = rz.topic_key(0, "/cmd_vel", rz.TopicType(rz.TWIST, rz.TWIST.rihs01))
@@ -117,6 +126,22 @@ def client(endpoint: str):
 
 
 @contextlib.contextmanager
+def client_with_zid(endpoint: str, zid: str):
+    """A client session whose Zenoh id is ``zid`` (Zenoh's ``id`` setting), so its tokens are known."""
+    import zenoh
+
+    conf = zenoh_config(SessionConfig(mode="client", connect=(endpoint,)))
+    conf.insert_json5("id", json.dumps(zid))
+    session = zenoh.open(conf)
+    try:
+        assert str(session.info.zid()) == zid
+        assert wait_for_peers(session, 1, 20.0), "the router was not reached"
+        yield session
+    finally:
+        session.close()
+
+
+@contextlib.contextmanager
 def driver_on(endpoint: str, **cfg):
     with client(endpoint) as session:
         driver = Ros2Driver(session, Ros2Config(**{**QUICK, **cfg}))
@@ -162,6 +187,27 @@ def test_commands_reach_a_plain_subscriber_with_the_attachment(router):
     assert seqs == sorted(set(seqs)) and 1 <= seqs[0] and seqs[-1] == seq_sent  # increasing, from 1
     assert len({a[2] for a in atts}) == 1  # one gid per publisher
     assert all(t0 <= a[1] <= t1 for a in atts)  # source timestamps: ns since the epoch, at sending
+
+
+def test_the_attachment_carries_the_gid_rmw_zenoh_derives_from_the_publisher_token(router, robot):
+    """The golden GID (rmw_zenoh's own code on this token) in every attachment; a new publisher (the
+    TwistStamped switch) has its own token, hence its own GID, derived the same way."""
+    _, endpoint = router
+    with client_with_zid(endpoint, GOLDEN_ZID) as session:
+        driver = Ros2Driver(session, Ros2Config(**QUICK))
+        try:
+            got = drive_until(driver, lambda: [r for r in robot.received if r.key == TWIST_KEY])
+            assert {rz.parse_attachment(r.attachment)[2] for r in got} == {GOLDEN_GID}
+            assert driver.publisher_token_key == GOLDEN_MP_TOKEN and driver.publisher_gid == GOLDEN_GID
+            assert driver.status()["publisher_gid"] == rz.format_gid(GOLDEN_GID)
+            robot.declare_cmd_vel_subscriber(rz.TWIST_STAMPED, rz.TWIST_STAMPED.rihs01)
+            wait_until(lambda: driver.key == STAMPED_KEY, 10.0, "the switch to TwistStamped", detail=driver.status)
+            stamped = drive_until(driver, lambda: [r for r in robot.received if r.key == STAMPED_KEY])
+            new_gid = rz.entity_gid(driver.publisher_token_key)
+            assert "/0/3/MP/" in driver.publisher_token_key and new_gid != GOLDEN_GID
+            assert {rz.parse_attachment(r.attachment)[2] for r in stamped} == {new_gid}
+        finally:
+            driver.close()
 
 
 def test_node_publisher_and_subscription_tokens_are_visible_on_the_router(router, robot):
@@ -456,3 +502,68 @@ def test_the_driver_reaches_a_robot_router_on_mutual_tls_and_a_plain_client_does
                     open_session(SessionConfig(mode="client", connect=(ep,))).close()
         finally:
             robot.close()
+
+
+# --- the robot's odometry, shown by the bridge process ----------------------------------------------
+def test_the_bridge_shows_the_robots_odometry_in_status_its_log_and_its_recording(router, tmp_path):
+    """``odvs-bridge run --driver ros2 --rerun save:...``; the robot publishes odometry, then stops,
+    then publishes again. ``odvs-bridge status`` (text and --json) shows the count, the pose and its
+    age; the bridge logs the first sample, the stop (after ``ros2.odom_timeout_s``) and the return;
+    the recording has the pose at ``/world/top/odom/r1`` (as the world map logs it: (x, -y))."""
+    session, router_ep = router
+    rrd = tmp_path / "bridge.rrd"
+    bridge = BridgeProcess(tmp_path, "--driver", "ros2", "--ros2-connect", router_ep, "--rerun", f"save:{rrd}",
+                           "--set", "ros2.detect_timeout_s=0.2", "--set", "ros2.odom_timeout_s=0.5")
+    odom = cdr.Odometry(1_700_000_000_000_000_000, "odom", "base_link", 1.25, -0.5, 0.3, 0.2, -0.1)
+    pub = session.declare_publisher(ODOM_KEY)
+    seq = 0
+
+    def publish_until(pred, what: str, timeout_s: float = 20.0):
+        def one() -> object:  # one sample per poll (20 Hz), as a robot's odometry would come
+            nonlocal seq
+            seq += 1
+            pub.put(cdr.encode_odometry(odom), attachment=rz.attachment(seq, time.time_ns(), bytes(16)))
+            return pred()
+        return wait_until(one, timeout_s, what, 0.05, detail=bridge.stderr)
+
+    def status(*extra: str) -> str:
+        done = subprocess.run([sys.executable, "-m", "robot_bridge.cli", "status", "--robot", ROBOT, "--connect",
+                               bridge.endpoint, "--timeout", "10", *extra], cwd=REPO, capture_output=True,
+                              text=True, timeout=30)
+        assert done.returncode == 0, done.stderr
+        return done.stdout.strip()
+
+    try:
+        wait_until(lambda: pub.matching_status.matching, 20.0, "the bridge's odometry subscription routed")
+        publish_until(lambda: "odometry: first sample" in bridge.stderr(), "the bridge's first-sample line")
+        assert "odometry: first sample from the robot on /odom: x 1.250 y -0.500 yaw 0.300" in bridge.stderr()
+        text = status()
+        print(text)
+        assert text.startswith(f"odvs-bridge {ROBOT}: epoch 0, holder none, e-stop off, at rest; accepted 0")
+        shown = re.search(r"; odometry: (\d+) received, last x 1\.250 y -0\.500 yaw 0\.300, (\d+\.\d\d) s ago$", text)
+        assert shown and int(shown[1]) >= 1, text
+        # the samples stopped while status ran: the stop is logged (after odom_timeout_s)
+        wait_until(lambda: "odometry: none for" in bridge.stderr(), 10.0, "the bridge's odometry-stopped line",
+                   detail=bridge.stderr)
+        publish_until(lambda: "odometry: arriving again" in bridge.stderr(), "the bridge's odometry-back line")
+        obj = json.loads(status("--json"))
+        assert obj["odom_received"] >= int(shown[1]) and 0 <= obj["odom_age_s"] < 1e9
+        assert (obj["odom_x"], obj["odom_y"], obj["odom_yaw"]) == (1.25, -0.5, pytest.approx(0.3))
+    finally:
+        pub.undeclare()
+        try:
+            rc = bridge.terminate()
+            log = bridge.stderr()
+        finally:
+            bridge.kill()
+    assert rc == 0, log
+    assert log.count("odometry: first sample") == 1 and log.count("odometry: none for") >= 1, log
+    data = rv.read_rrd(rrd)
+    poses = rv.values(data, rv.odometry(ROBOT), "Points2D:positions")
+    assert poses and all(p.value == [[1.25, 0.5]] for p in poses)  # (x, -y), like the world map
+    assert all(p.wall is not None for p in poses)  # on the wall timeline every process shares
+    labels = rv.values(data, rv.odometry(ROBOT), "Points2D:labels")
+    assert labels and labels[-1].value[0].startswith(f"{ROBOT}: odometry (")
+    assert rv.values(data, rv.odometry_heading(ROBOT), "Arrows2D:vectors")
+    events = [r.value for r in rv.values(data, rv.robot_events(ROBOT), "TextLog:text")]
+    assert any("odometry: first sample" in str(e) for e in events)

@@ -16,7 +16,13 @@ Two wire modes, one per robot (they cannot talk to each other):
 The session: in real use a **client**-mode session to the robot's router (``tcp/<robot>:7447``),
 because rmw_zenoh routers do not forward between peers. ``make_ros2_driver`` opens one when
 ``Ros2Config.connect`` is set (the driver then owns and closes it); otherwise it uses the session
-it is given. Feedback: the last ``nav_msgs/Odometry`` on ``odom_topic`` is kept in ``last_odom``.
+it is given. Feedback: the last ``nav_msgs/Odometry`` on ``odom_topic`` is kept in ``last_odom``;
+``odometry()`` reports it to the bridge node (``robot_bridge.odometry``), which shows it in its
+lease state, its log and its recording.
+
+The publisher's GID (in every attachment) is the one rmw_zenoh would give it: the XXH3-128 of its
+``MP`` liveliness key (``rmw_zenoh.entity_gid``), so ``message_info.publisher_gid`` on the robot
+matches the GID ``ros2 topic info -v`` shows for the bridge.
 
 Like every driver it decides nothing: the safety core has already clamped, ramped and watchdogged
 (v, w). It never raises into the control loop: a non-finite input sends zeros, a failed put, a
@@ -31,7 +37,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -51,6 +56,7 @@ from runtime.config import (
 from runtime.ratelimit import LogLimits, RateLimitedLog
 from runtime.session import Endpoint
 
+from ..odometry import OdometryReport, finite_or_none
 from . import cdr
 from . import rmw_zenoh as rz
 
@@ -80,6 +86,8 @@ class Ros2Config:
     humble: bool = False  # Humble: the type hash is the literal TypeHashNotSupported
     frame_id: Annotated[str, Meta(pattern="^[^\\x00]*$")] = "base_link"  # TwistStamped header.frame_id
     odom_topic: str = "odom"  # nav_msgs/Odometry feedback; "" for none
+    # odometry samples further apart than this (wall seconds) are logged as stopped
+    odom_timeout_s: between(0.01, 3600) = 1.0
     node_name: str = "odvs_bridge"  # as ros2 node list shows it
     connect: tuple[Endpoint, ...] = ()  # the robot's router, e.g. ("tcp/192.168.1.20:7447",): own client session
     # mutual TLS to the robot's router (its endpoints then tls/...): a node directory of odvs-site
@@ -153,8 +161,9 @@ class Ros2Driver:
         self.own_session = own_session
         self.counters = {name: 0 for name in COUNTERS}
         self.topic = cfg.cmd_topic
-        self.last_odom: cdr.Odometry | None = None
-        self.last_odom_at: float | None = None  # time.monotonic() of its arrival
+        # (the last good odometry, time.monotonic() of its arrival): one tuple, replaced whole by the
+        # odometry callback, so a reader never pairs one sample with another's arrival time
+        self._odom: tuple[cdr.Odometry, float] | None = None
         self.zid = str(session.info.zid())
         self._rmw = cfg.mode == "rmw_zenoh"
         self._lock = threading.Lock()
@@ -164,13 +173,14 @@ class Ros2Driver:
         self._pub = None  # guarded by _lock, with the next five
         self._pub_token = None
         self._pub_token_key: str | None = None
-        self._gid = b""
+        self._gid = bytes(rz.GID_SIZE)  # the publisher's: entity_gid of its MP token (rmw_zenoh mode)
         self.seq = 0
         self.topic_type: rz.TopicType = cfg.fallback
         self._subscribers: dict[str, rz.TopicType] = {}  # MS token key -> what it wants (graph lock)
         self._graph_lock = threading.Lock()
         self._started = False
         self._node_token = self._odom_token = self._graph_sub = self._odom_sub = None
+        self._odom_source = cfg.odom_fqn or ""  # the ROS topic, for the bridge's log lines
         try:
             self._start()
         except BaseException:
@@ -231,12 +241,29 @@ class Ros2Driver:
         with self._lock:
             return self._pub_token_key
 
+    @property
+    def publisher_gid(self) -> bytes:
+        """The GID in the attachments now: ``rz.entity_gid(publisher_token_key)`` in rmw_zenoh mode."""
+        with self._lock:
+            return self._gid
+
+    @property
+    def last_odom(self) -> cdr.Odometry | None:
+        odom = self._odom
+        return None if odom is None else odom[0]
+
+    @property
+    def last_odom_at(self) -> float | None:
+        """``time.monotonic()`` of the last good odometry's arrival."""
+        odom = self._odom
+        return None if odom is None else odom[1]
+
     def _key_of(self, tt: rz.TopicType) -> str:
         return rz.topic_key(self.cfg.domain_id, self.topic, tt) if self._rmw else rz.plain_key(self.topic)
 
     def _declare_publisher_locked(self, tt: rz.TopicType, why: str) -> None:
         """(Under _lock.) Publisher and MP token for ``tt``; the new ones before the old go, seq from 1
-        and a fresh gid (a new publisher, as rmw_zenoh would make)."""
+        and the new token's gid (a new publisher, as rmw_zenoh would make)."""
         import zenoh
 
         key = self._key_of(tt)
@@ -253,14 +280,16 @@ class Ros2Driver:
                 raise
         old_pub, old_token = self._pub, self._pub_token
         self._pub, self._pub_token, self._pub_token_key, self.topic_type = pub, token, token_key, tt
-        self._gid, self.seq = os.urandom(rz.GID_SIZE), 0
+        # rmw_zenoh's rule: the GID is the hash of the entity's liveliness key (plain mode: unused)
+        self._gid, self.seq = (rz.entity_gid(token_key) if token_key is not None else bytes(rz.GID_SIZE)), 0
         for ent in (old_token, old_pub):
             if ent is not None:
                 try:
                     ent.undeclare()
                 except Exception:  # noqa: BLE001 - the session may be going away
                     pass
-        log.info("ros2 driver: commands as %s on %s (%s)", tt.message.ros_name, key, why)
+        log.info("ros2 driver: commands as %s on %s (%s)%s", tt.message.ros_name, key, why,
+                 f"; publisher GID {rz.format_gid(self._gid)}" if self._rmw else "")
 
     # --- the graph (rmw_zenoh): which type does the robot's cmd_vel subscriber want? -------------
     def _snapshot_graph(self, timeout_s: float) -> None:
@@ -344,8 +373,23 @@ class Ros2Driver:
             self.counters["odom_bad"] += 1
             self._rl_warn("odom", "ros2 driver: odometry callback failed: %r", exc)
             return
-        self.last_odom, self.last_odom_at = odom, time.monotonic()
+        self._odom = (odom, time.monotonic())
         self.counters["odom_received"] += 1
+
+    def odometry(self) -> OdometryReport | None:
+        """The odometry read so far, for the bridge node; None when ``odom_topic`` is empty."""
+        if self.cfg.odom_fqn is None:
+            return None
+        odom = self._odom
+        source = self._odom_source
+        received, bad = self.counters["odom_received"], self.counters["odom_bad"]
+        if odom is None:
+            return OdometryReport(received, bad, None, timeout_s=self.cfg.odom_timeout_s, source=source)
+        o, at = odom
+        yaw = finite_or_none(o.yaw)
+        return OdometryReport(received, bad, max(0.0, time.monotonic() - at), finite_or_none(o.x),
+                              finite_or_none(o.y), None if yaw is None else math.remainder(yaw, math.tau),
+                              timeout_s=self.cfg.odom_timeout_s, source=source)
 
     # --- the Driver protocol --------------------------------------------------------------------
     def _encode(self, tt: rz.TopicType, v: float, w: float, stamp_ns: int) -> bytes:
@@ -435,7 +479,8 @@ class Ros2Driver:
         with self._lock:
             tt = self.topic_type
             out = {"mode": self.cfg.mode, "key": self._key_of(tt), "message": tt.message.ros_name,
-                   "type_hash": tt.type_hash, "seq": self.seq}
+                   "type_hash": tt.type_hash, "seq": self.seq,
+                   "publisher_gid": rz.format_gid(self._gid) if self._rmw else None}
         with self._graph_lock:
             out["cmd_vel_subscribers"] = len(self._subscribers)
         odom_at = self.last_odom_at
