@@ -328,8 +328,10 @@ def test_a_rogue_agent_with_fake_inner_sightings_gets_no_command_forwarded_while
     innermost zone, reports a gate towards va1 right where va1 sees the robot, claims every 20 ms
     and commands whenever it holds the lease. For 60 simulated seconds: va1 keeps the robot, the
     bridge forwards no command of the rogue's, and the bridge refuses most of the rogue's claims as
-    rate limited, counted for va2. Without a gate of its own towards the rogue va1 does not believe
-    the rogue's sightings and has nothing they contradict: it reports none."""
+    rate limited, counted for va2. The rogue's fixed fake position grows va1 no gate of its own
+    towards it, so va1 does not believe its sightings and has nothing they contradict: it reports
+    none. (``gates`` in va1's status counts the edges of its overlap graph, the rogue's own gate
+    report included.)"""
     import re
     import sys
 
@@ -353,7 +355,7 @@ def test_a_rogue_agent_with_fake_inner_sightings_gets_no_command_forwarded_while
         releases = [x.cause for _, x in site.obs.leases[l0:] if x.cause in ("release", "expired")]
     by_agent = {a: sum(f.agent == a for f in forwarded) for a in ("va1", "va2")}
     marked = sum(abs(f.v_req - MARK_V) < 1e-6 for f in forwarded)
-    gates = site.status("va1").gates  # va1's own gates (its only peer is the rogue)
+    gates = site.status("va1").gates  # edges of va1's overlap graph: the rogue's report makes one
     site.stop("agent-va1")
     site.stop("bridge")
     blog = (site.workdir / "logs" / "bridge.log").read_text().splitlines()
@@ -367,14 +369,13 @@ def test_a_rogue_agent_with_fake_inner_sightings_gets_no_command_forwarded_while
           f"({marked} with the rogue's mark); grants {grants}; releases {releases}; rogue sent {sent}, "
           f"replies {replies}; bridge rate_limited_by_va2 {bc.get('rate_limited_by_va2')}, "
           f"claims_by_va2 {bc.get('claims_by_va2')}; va1 said 'contradicted sighting: va2' {contradicted} times, "
-          f"counted {total}; va1's own gates {gates}")
+          f"counted {total}; edges in va1's overlap graph {gates}")
     assert sent.get("detection", 0) > 100 and sent.get("claim", 0) > 100
     assert by_agent["va2"] == 0 and marked == 0, f"the rogue drove: {by_agent}, grants {grants}"
     assert ("claim", "va2") not in grants and ("handoff", "va2") not in grants
     assert by_agent["va1"] > 100 and not releases, f"va1 let go: {releases}"
-    if gates == 0:  # nothing of its own to contradict: the rogue's sightings are just not believed
-        assert contradicted == 0, f"va1 reported {contradicted} contradicted sightings without a gate"
-    # with a gate (the rogue's fake position may jitter enough to grow one, late in the run) they are
-    # reported once they would have made va1 yield; the count at the stop covers every line said
-    assert contradicted == 0 or (total and int(total[-1]) >= contradicted)
+    # one fixed fake position grows va1 no gate of its own towards the rogue (a co-sighting adds a
+    # sample only where the peer's position moved too): nothing for the rogue's sightings to
+    # contradict, so they are just not believed, and none is reported
+    assert contradicted == 0 and not total, f"va1 reported {contradicted} contradicted sightings ({total})"
     assert bc.get("rate_limited_by_va2", 0) > sent["claim"] / 2 and bc.get("claims_by_va2", 0) >= sent["claim"] - 5
